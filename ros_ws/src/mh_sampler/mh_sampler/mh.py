@@ -1,0 +1,224 @@
+"""Reward-driven Metropolis-Hastings (paper, Algorithm 1), as a plain numpy ask/tell object.
+
+No ROS and no environment in here: `next_iteration()` hands out the two parameter vectors
+to score (the proposal W' and the current sample W_{n-1}, re-evaluated every iteration),
+`complete_iteration()` takes their episode returns and applies the acceptance rule.
+
+Parameters are an unconstrained vector theta (the policy maps it to its constrained form).
+
+    proposal      W' ~ N(W_{n-1}, proposal_std^2 I)                       (Q, symmetric)
+    prior         P(W) = N(W; 0, prior_std^2 I)
+    acceptance    u ~ U(0,1);  accept iff u < min(1, p)
+
+Two likelihood ratios p are offered:
+
+    "tempered" (default)  p = exp((R' - R) / T) · P(W') / P(W)
+        Defined for any sign of the returns and invariant to adding a constant to every
+        reward; T (in return units) sets how sharply better returns are preferred.
+    "shifted"             p = ((R' + c) / (R + c)) · P(W') / P(W)
+        The paper's ratio L1/L2 = R(W')/R(W_{n-1}) on returns shifted by c so that they are
+        positive.  With c = 0 this is exactly the paper (valid when returns are > 0, e.g.
+        CartPole).  For Acrobot (-1 per step, return in [-500, 0]) c = 501 makes every
+        likelihood >= 1.  A shifted return <= 0 is clamped to a tiny positive value and
+        counted in `clamped_likelihoods`.
+
+Best tracking ("best" config):
+    "proposal_return"  Algorithm 1: if R(W') > R_best the proposal becomes the best.  (The
+        listing writes W_best <- W_n; we keep W', the parameters that actually earned R(W')
+        -- the two coincide whenever the proposal is accepted.)  On CartPole many proposals
+        reach the 500 cap on their single episode, and the first one keeps the title.
+    "sample_mean" (default)  every sample the chain has held is scored by the mean of all
+        episodes it was run on: its own proposal episodes plus every re-evaluation while it
+        was the current sample (Algorithm 1 re-runs W_{n-1} each iteration anyway).  Among
+        samples with >= best_min_episodes episodes the highest mean wins, more episodes
+        breaking ties.  This uses only training episodes -- no held-out data.
+
+Everything random comes from one numpy Generator seeded with `seed`: the same seed and the
+same returns give the same chain.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ACCEPTANCE_RULES = ("tempered", "shifted")
+BEST_RULES = ("sample_mean", "proposal_return")
+TINY_LIKELIHOOD = 1e-300
+
+
+@dataclass(frozen=True)
+class MHConfig:
+    proposal_std: float = 0.1
+    prior_std: float = 1.0
+    acceptance: str = "tempered"
+    temperature: float = 10.0
+    reward_shift: float = 0.0
+    best: str = "sample_mean"
+    best_min_episodes: int = 3
+
+    def __post_init__(self):
+        if not self.proposal_std > 0 or not math.isfinite(self.proposal_std):
+            raise ValueError(f"proposal_std must be a finite number > 0, got {self.proposal_std}")
+        if not self.prior_std > 0 or not math.isfinite(self.prior_std):
+            raise ValueError(f"prior_std must be a finite number > 0, got {self.prior_std}")
+        if self.acceptance not in ACCEPTANCE_RULES:
+            raise ValueError(f"acceptance must be one of {ACCEPTANCE_RULES}, got {self.acceptance!r}")
+        if not self.temperature > 0 or not math.isfinite(self.temperature):
+            raise ValueError(f"temperature must be a finite number > 0, got {self.temperature}")
+        if self.best not in BEST_RULES:
+            raise ValueError(f"best must be one of {BEST_RULES}, got {self.best!r}")
+        if self.best_min_episodes < 1:
+            raise ValueError(f"best_min_episodes must be >= 1, got {self.best_min_episodes}")
+        if not math.isfinite(self.reward_shift):
+            raise ValueError(f"reward_shift must be finite, got {self.reward_shift}")
+
+
+def log_prior(theta, prior_std: float) -> float:
+    """log N(theta; 0, prior_std^2 I) up to a constant (constants cancel in the ratio)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    return float(-0.5 * np.dot(theta, theta) / prior_std ** 2)
+
+
+def log_acceptance_ratio(config: MHConfig, r_proposal: float, r_current: float,
+                         log_prior_proposal: float, log_prior_current: float) -> tuple[float, bool]:
+    """log p of the chosen rule, and whether a shifted likelihood had to be clamped."""
+    log_prior_ratio = log_prior_proposal - log_prior_current
+    if config.acceptance == "tempered":
+        return (r_proposal - r_current) / config.temperature + log_prior_ratio, False
+    l1 = r_proposal + config.reward_shift
+    l2 = r_current + config.reward_shift
+    clamped = l1 <= 0 or l2 <= 0
+    l1, l2 = max(l1, TINY_LIKELIHOOD), max(l2, TINY_LIKELIHOOD)
+    return math.log(l1) - math.log(l2) + log_prior_ratio, clamped
+
+
+def accept(log_p: float, u: float) -> bool:
+    """Bernoulli(min(1, p)) with p = exp(log_p), decided by u ~ U(0, 1): accept iff u < min(1, p)."""
+    return u < math.exp(min(0.0, log_p))
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    proposal_id: int
+    r_proposal: float
+    r_current: float
+    log_p: float
+    u: float
+    accepted: bool
+    new_best: bool
+
+
+@dataclass
+class MHChain:
+    """One Metropolis-Hastings chain over theta."""
+
+    config: MHConfig
+    theta0: np.ndarray
+    seed: int
+    iteration: int = 0
+    proposals_made: int = 0
+    accepted_count: int = 0
+    clamped_likelihoods: int = 0
+    best_return: float = -math.inf
+    best_theta: np.ndarray | None = None
+    best_proposal_id: int | None = None
+    best_episodes: int = 0
+    history: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.theta = np.array(self.theta0, dtype=np.float64)
+        if self.theta.ndim != 1 or not np.all(np.isfinite(self.theta)):
+            raise ValueError("theta0 must be a finite 1-D vector")
+        self.best_theta = self.theta.copy()
+        self.current_proposal_id = 0          # id 0 names the initial sample W_0
+        self.rng = np.random.default_rng(self.seed)
+        self._pending = None
+        # per held sample: proposal_id -> [theta, sum of returns, number of episodes]
+        self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0]}
+
+    @classmethod
+    def from_prior(cls, config: MHConfig, n_params: int, seed: int) -> "MHChain":
+        """W_0 drawn from the prior with its own stream, so the chain's stream is unaffected."""
+        init_rng = np.random.default_rng([seed, 0x5EED])
+        return cls(config, init_rng.normal(0.0, config.prior_std, n_params), seed)
+
+    def next_iteration(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """Start iteration n: (proposal_id, W', W_{n-1}).  Call complete_iteration next."""
+        if self._pending is not None:
+            raise RuntimeError("previous iteration not completed")
+        self.proposals_made += 1
+        proposal_id = self.proposals_made
+        proposal = self.theta + self.rng.normal(0.0, self.config.proposal_std, self.theta.shape)
+        self._pending = (proposal_id, proposal)
+        return proposal_id, proposal.copy(), self.theta.copy()
+
+    def complete_iteration(self, proposal_returns, current_returns) -> IterationRecord:
+        """Apply Algorithm 1 lines 6-18 to the episode returns of the pending iteration.
+
+        R(W') and R(W_{n-1}) are the means of the given episode returns (one each in the paper).
+        """
+        if self._pending is None:
+            raise RuntimeError("no iteration pending")
+        proposal_returns = np.atleast_1d(np.asarray(proposal_returns, dtype=np.float64))
+        current_returns = np.atleast_1d(np.asarray(current_returns, dtype=np.float64))
+        if not (np.all(np.isfinite(proposal_returns)) and np.all(np.isfinite(current_returns))):
+            raise ValueError("returns must be finite")
+        r_proposal, r_current = float(proposal_returns.mean()), float(current_returns.mean())
+        proposal_id, proposal = self._pending
+        self._pending = None
+        self.iteration += 1
+        stats = self.sample_stats[self.current_proposal_id]
+        stats[1] += float(current_returns.sum())
+        stats[2] += current_returns.size
+        log_p, clamped = log_acceptance_ratio(self.config, r_proposal, r_current,
+                                              log_prior(proposal, self.config.prior_std),
+                                              log_prior(self.theta, self.config.prior_std))
+        self.clamped_likelihoods += int(clamped)
+        u = float(self.rng.uniform())
+        accepted = accept(log_p, u)
+        if accepted:
+            self.theta = proposal
+            self.current_proposal_id = proposal_id
+            self.accepted_count += 1
+            self.sample_stats[proposal_id] = [proposal.copy(), float(proposal_returns.sum()),
+                                              proposal_returns.size]
+        if self.config.best == "proposal_return":
+            new_best = r_proposal > self.best_return
+            if new_best:
+                self._set_best(proposal_id, proposal, r_proposal, proposal_returns.size)
+        else:
+            new_best = self._update_sample_mean_best(proposal_id, proposal, proposal_returns)
+        record = IterationRecord(self.iteration, proposal_id, float(r_proposal), float(r_current),
+                                 float(log_p), u, accepted, new_best)
+        self.history.append(record)
+        return record
+
+    def _set_best(self, proposal_id, theta, score, episodes):
+        self.best_return = float(score)
+        self.best_theta = np.array(theta, dtype=np.float64)
+        self.best_proposal_id = proposal_id
+        self.best_episodes = int(episodes)
+
+    def _update_sample_mean_best(self, proposal_id, proposal, proposal_returns) -> bool:
+        """Best = held sample with the highest mean return over >= best_min_episodes episodes.
+
+        A rejected proposal is never re-run, so it competes only if its own episodes suffice.
+        """
+        candidates = [(s[1] / s[2], s[2], pid, s[0]) for pid, s in self.sample_stats.items()
+                      if s[2] >= self.config.best_min_episodes]
+        if proposal_id not in self.sample_stats and proposal_returns.size >= self.config.best_min_episodes:
+            candidates.append((float(proposal_returns.mean()), proposal_returns.size, proposal_id, proposal))
+        if not candidates:
+            return False
+        mean, count, pid, theta = max(candidates, key=lambda c: (c[0], c[1], -c[2]))
+        changed = pid != self.best_proposal_id
+        if changed or mean != self.best_return or count != self.best_episodes:
+            self._set_best(pid, theta, mean, count)
+        return changed
+
+    @property
+    def acceptance_rate(self) -> float:
+        return self.accepted_count / self.iteration if self.iteration else 0.0

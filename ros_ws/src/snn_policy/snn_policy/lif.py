@@ -1,0 +1,167 @@
+"""One-layer leaky integrate-and-fire (LIF) network, batched over parameter sets.
+
+Plain numpy, no ROS.  Equations from the paper (Methods, "Spiking Neural Networks"):
+
+    J[m] = W_in · s + W_lateral · u[m-1]          input current of every output neuron
+    V[m] = alpha · V[m-1] + (1 - alpha) · J[m]     leaky integration
+    u[m] = 1 where V[m] >= mu, then V[m] <- 0      spike and reset to zero
+
+The observation s is held constant for the M simulation steps of one environment step.
+The network has obs_dim input neurons (the observation itself, as in the paper's
+"6 neurons (4 input, 2 output)") and one LIF output neuron per discrete action.
+
+Readout (one action per environment step): the output neuron with the most spikes over
+the M steps wins; ties are broken by the larger membrane potential V[M] after the last
+step (so a silent network still acts on sub-threshold evidence), then by the lowest index.
+
+The learnable parameters live in an unconstrained vector theta (what MH samples):
+
+    theta = [ W_in (A*O) | W_lateral (A*A) | alpha_raw (A) | mu_raw (A) ]
+    alpha = sigmoid(alpha_raw)  in (0, 1)        per neuron
+    mu    = exp(mu_raw)         in (0, inf)      per neuron
+
+Every array carries a leading batch dimension B (one row per parameter set).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LAYOUT_KIND = "snn_policy/lif-1layer/v1"
+
+
+def sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def logit(p):
+    p = np.asarray(p, dtype=np.float64)
+    return np.log(p) - np.log1p(-p)
+
+
+@dataclass(frozen=True)
+class LifShape:
+    """Sizes of the network; everything else follows from these two numbers."""
+
+    obs_dim: int
+    n_actions: int
+
+    def __post_init__(self):
+        if self.obs_dim < 1 or self.n_actions < 2:
+            raise ValueError(f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}")
+
+    @property
+    def n_neurons(self) -> int:
+        return self.obs_dim + self.n_actions
+
+    def blocks(self):
+        """(name, shape, transform, constraint) of every block of theta, in order."""
+        A, O = self.n_actions, self.obs_dim
+        return (
+            ("W_in", (A, O), "identity", "real"),
+            ("W_lateral", (A, A), "identity", "real"),
+            ("alpha", (A,), "sigmoid", "0 < alpha < 1"),
+            ("mu", (A,), "exp", "mu > 0"),
+        )
+
+    @property
+    def n_params(self) -> int:
+        return sum(int(np.prod(shape)) for _, shape, _, _ in self.blocks())
+
+    def layout(self) -> dict:
+        """The parameter layout the policy announces, so the sampler needs no SNN knowledge."""
+        blocks, offset = [], 0
+        for name, shape, transform, constraint in self.blocks():
+            size = int(np.prod(shape))
+            blocks.append({"name": name, "shape": list(shape), "offset": offset, "size": size,
+                           "transform": transform, "constraint": constraint})
+            offset += size
+        return {"kind": LAYOUT_KIND, "obs_dim": self.obs_dim, "n_actions": self.n_actions,
+                "n_neurons": self.n_neurons, "n_params": offset, "blocks": blocks}
+
+
+@dataclass
+class LifParams:
+    """Constrained parameters of B networks."""
+
+    W_in: np.ndarray       # (B, A, O)
+    W_lateral: np.ndarray  # (B, A, A)
+    alpha: np.ndarray      # (B, A)
+    mu: np.ndarray         # (B, A)
+
+    def as_dict(self, index: int = 0) -> dict:
+        return {"W_in": self.W_in[index].tolist(), "W_lateral": self.W_lateral[index].tolist(),
+                "alpha": self.alpha[index].tolist(), "mu": self.mu[index].tolist()}
+
+
+def unpack(shape: LifShape, theta) -> LifParams:
+    """theta (B, n_params) or (n_params,) -> constrained LifParams with batch dimension."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
+    if theta.shape[1] != shape.n_params:
+        raise ValueError(f"theta has {theta.shape[1]} values, layout needs {shape.n_params}")
+    B, A, O = theta.shape[0], shape.n_actions, shape.obs_dim
+    i = 0
+    W_in = theta[:, i:i + A * O].reshape(B, A, O); i += A * O
+    W_lateral = theta[:, i:i + A * A].reshape(B, A, A); i += A * A
+    alpha = sigmoid(theta[:, i:i + A]); i += A
+    mu = np.exp(theta[:, i:i + A])
+    return LifParams(W_in, W_lateral, alpha, mu)
+
+
+def pack(shape: LifShape, W_in, W_lateral, alpha, mu) -> np.ndarray:
+    """Inverse of unpack for one network: constrained values -> theta (n_params,)."""
+    alpha, mu = np.asarray(alpha, float), np.asarray(mu, float)
+    if np.any(alpha <= 0) or np.any(alpha >= 1) or np.any(mu <= 0):
+        raise ValueError("constraints violated: need 0 < alpha < 1 and mu > 0")
+    A = shape.n_actions
+    return np.concatenate([np.asarray(W_in, float).reshape(-1), np.asarray(W_lateral, float).reshape(-1),
+                           logit(np.broadcast_to(alpha, (A,))), np.log(np.broadcast_to(mu, (A,)))])
+
+
+class LifNetwork:
+    """B independent LIF networks stepped together; membrane state persists within an episode."""
+
+    def __init__(self, shape: LifShape, theta, sim_steps: int = 8, input_scale=1.0):
+        if sim_steps < 1:
+            raise ValueError(f"sim_steps must be >= 1, got {sim_steps}")
+        self.shape = shape
+        self.sim_steps = int(sim_steps)
+        self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (shape.obs_dim,)).copy()
+        self.params = unpack(shape, theta)
+        self.batch = self.params.W_in.shape[0]
+        self.V = np.zeros((self.batch, shape.n_actions))
+        self.u = np.zeros((self.batch, shape.n_actions))
+
+    def reset(self, rows=None):
+        """Zero the membrane and spike state (all rows, or a boolean/index selection)."""
+        if rows is None:
+            self.V[:] = 0.0
+            self.u[:] = 0.0
+        else:
+            self.V[rows] = 0.0
+            self.u[rows] = 0.0
+
+    def step(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """Run M LIF steps on obs (B, O); return (actions (B,), spike counts (B, A))."""
+        s = np.asarray(obs, dtype=np.float64).reshape(self.batch, self.shape.obs_dim) * self.input_scale
+        p = self.params
+        drive = np.einsum("bao,bo->ba", p.W_in, s)          # W_in · s, constant over the M steps
+        counts = np.zeros_like(self.V)
+        V, u = self.V, self.u
+        for _ in range(self.sim_steps):
+            J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
+            V = p.alpha * V + (1.0 - p.alpha) * J                  # V[m] = αV[m-1] + (1-α)J[m]
+            fired = V >= p.mu
+            u = fired.astype(np.float64)
+            counts += u
+            V = np.where(fired, 0.0, V)                            # reset to 0 after a spike
+        self.V, self.u = V, u
+        return readout(counts, V), counts
+
+
+def readout(counts: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Most spikes wins; ties -> larger final membrane potential; then lowest index."""
+    top = counts.max(axis=1, keepdims=True)
+    tie_score = np.where(counts == top, V, -np.inf)
+    return np.argmax(tie_score, axis=1)   # argmax returns the lowest index among equals
