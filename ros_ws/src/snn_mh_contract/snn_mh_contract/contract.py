@@ -1,0 +1,313 @@
+"""The topic contract between mh_sampler, snn_policy and any plant (gym_bridge or hardware).
+
+This module is the only implementation of the contract documented in docs/topics.md:
+topic names, QoS profiles and the codec between ROS messages (common_interfaces only) and
+plain Python records.  Every decoder raises `ContractError(reason, detail)`; `reason` is a
+short fixed key that nodes use as the name of their drop counter.
+
+Topic names are relative, so a whole graph (or one worker pair) can be pushed into a
+namespace with `--ros-args -r __ns:=/worker1`.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
+
+CONTRACT_VERSION = 1
+
+# --- topics --------------------------------------------------------------------------------
+TOPIC_PLANT_INFO = "plant/info"               # String(JSON PlantInfo), latched, by the plant
+TOPIC_POLICY_LAYOUT = "policy/layout"         # String(JSON layout), latched, by the policy
+TOPIC_EPISODE_REQUEST = "mh/episode_request"  # String(JSON EpisodeRequest), by the sampler
+TOPIC_EPISODE_RESULT = "mh/episode_result"    # String(JSON EpisodeResult), by the plant
+TOPIC_DECISION = "mh/decision"                # String(JSON Decision), by the sampler
+TOPIC_STATE = "plant/state"                   # Float64MultiArray rows, by the plant
+TOPIC_ACTION = "policy/action"                # Int64MultiArray rows, by the policy
+TOPIC_DIAGNOSTICS = "/diagnostics"            # diagnostic_msgs/DiagnosticArray, every node
+
+ROLES = ("proposal", "current", "heldout")
+RESULT_STATUSES = ("completed", "aborted")
+
+# --- QoS profiles --------------------------------------------------------------------------
+# Announcements: a late joiner must still get the last one.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Requests, results, decisions: low rate, none may be lost while both ends are up.
+CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+# State/action lockstep: one message in flight per episode; reliable so a loss costs a
+# retransmission, not an action timeout.  Small depth: old steps are worthless.
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+
+# Row layouts of the step messages: leading id columns, then the payload.
+STATE_ID_FIELDS = ("episode_id", "attempt", "step")
+ACTION_FIELDS = ("episode_id", "attempt", "step", "action")
+MAX_EXACT_INT = 2 ** 53     # ids travel as float64 in state rows: keep them exact
+
+
+class ContractError(ValueError):
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+# --- records ---------------------------------------------------------------------------------
+@dataclass
+class PlantInfo:
+    env_id: str
+    obs_dim: int
+    n_actions: int
+    max_episode_steps: int | None
+    reward_threshold: float | None
+    plant: str = "gym_bridge"
+    seedable: bool = True
+    contract_version: int = CONTRACT_VERSION
+
+
+@dataclass
+class EpisodeRequest:
+    episode_id: int
+    attempt: int
+    proposal_id: int
+    role: str
+    seed: int
+    theta: list
+    layout_kind: str = ""
+
+
+@dataclass
+class EpisodeResult:
+    episode_id: int
+    attempt: int
+    proposal_id: int
+    role: str
+    seed: int
+    episode_return: float
+    steps: int
+    status: str = "completed"
+    terminated: bool = False
+    truncated: bool = False
+    seeded: bool = True
+    plant: str = "gym_bridge"
+    reason: str = ""
+
+
+@dataclass
+class StateRow:
+    episode_id: int
+    attempt: int
+    step: int
+    obs: np.ndarray = field(repr=False)
+
+
+@dataclass
+class ActionRow:
+    episode_id: int
+    attempt: int
+    step: int
+    action: int
+
+
+# --- JSON helpers ------------------------------------------------------------------------------
+def _to_json_msg(payload: dict) -> String:
+    msg = String()
+    msg.data = json.dumps(payload, allow_nan=False, separators=(",", ":"))
+    return msg
+
+
+def _from_json_msg(msg: String) -> dict:
+    try:
+        payload = json.loads(msg.data, parse_constant=_reject_constant)
+    except (ValueError, TypeError) as exc:
+        raise ContractError("malformed_json", str(exc)) from exc
+    if not isinstance(payload, dict):
+        raise ContractError("malformed_json", "top level is not an object")
+    return payload
+
+
+def _reject_constant(name):
+    raise ContractError("non_finite", f"JSON constant {name}")
+
+
+def _int_field(payload, name, minimum=0):
+    value = payload.get(name)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ContractError("bad_field", f"{name} must be an integer, got {value!r}")
+    if value < minimum or value >= MAX_EXACT_INT:
+        raise ContractError("bad_field", f"{name}={value} out of range")
+    return value
+
+
+def _float_field(payload, name):
+    value = payload.get(name)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ContractError("bad_field", f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ContractError("non_finite", f"{name}={value}")
+    return float(value)
+
+
+def _role_field(payload):
+    role = payload.get("role")
+    if role not in ROLES:
+        raise ContractError("bad_field", f"role must be one of {ROLES}, got {role!r}")
+    return role
+
+
+# --- plant info / layout -------------------------------------------------------------------
+def encode_plant_info(info: PlantInfo) -> String:
+    return _to_json_msg(asdict(info))
+
+
+def decode_plant_info(msg: String) -> PlantInfo:
+    p = _from_json_msg(msg)
+    try:
+        info = PlantInfo(env_id=str(p["env_id"]), obs_dim=_int_field(p, "obs_dim", 1),
+                         n_actions=_int_field(p, "n_actions", 2),
+                         max_episode_steps=p.get("max_episode_steps"),
+                         reward_threshold=p.get("reward_threshold"),
+                         plant=str(p.get("plant", "unknown")), seedable=bool(p.get("seedable", True)),
+                         contract_version=int(p.get("contract_version", 0)))
+    except KeyError as exc:
+        raise ContractError("bad_field", f"missing {exc}") from exc
+    if info.contract_version != CONTRACT_VERSION:
+        raise ContractError("bad_version", f"contract_version {info.contract_version} != {CONTRACT_VERSION}")
+    return info
+
+
+def encode_layout(layout: dict) -> String:
+    return _to_json_msg(layout)
+
+
+def decode_layout(msg: String) -> dict:
+    p = _from_json_msg(msg)
+    n_params = _int_field(p, "n_params", 1)
+    blocks = p.get("blocks")
+    if not isinstance(blocks, list) or not blocks:
+        raise ContractError("bad_field", "layout needs a non-empty blocks list")
+    if sum(int(b.get("size", -1)) for b in blocks) != n_params:
+        raise ContractError("bad_layout", "block sizes do not add up to n_params")
+    for key in ("kind", "obs_dim", "n_actions"):
+        if key not in p:
+            raise ContractError("bad_field", f"layout missing {key}")
+    return p
+
+
+# --- episode requests / results -----------------------------------------------------------------
+def encode_request(req: EpisodeRequest) -> String:
+    payload = asdict(req)
+    payload["theta"] = [float(x) for x in req.theta]
+    return _to_json_msg(payload)
+
+
+def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
+    p = _from_json_msg(msg)
+    theta = p.get("theta")
+    if not isinstance(theta, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                              for x in theta):
+        raise ContractError("bad_field", "theta must be a list of numbers")
+    if n_params is not None and len(theta) != n_params:
+        raise ContractError("wrong_size", f"theta has {len(theta)} values, layout has {n_params}")
+    if not all(math.isfinite(x) for x in theta):
+        raise ContractError("non_finite", "theta contains NaN/inf")
+    return EpisodeRequest(episode_id=_int_field(p, "episode_id", 1), attempt=_int_field(p, "attempt", 0),
+                          proposal_id=_int_field(p, "proposal_id", 0), role=_role_field(p),
+                          seed=_int_field(p, "seed", 0), theta=[float(x) for x in theta],
+                          layout_kind=str(p.get("layout_kind", "")))
+
+
+def encode_result(res: EpisodeResult) -> String:
+    return _to_json_msg(asdict(res))
+
+
+def decode_result(msg: String) -> EpisodeResult:
+    p = _from_json_msg(msg)
+    status = p.get("status")
+    if status not in RESULT_STATUSES:
+        raise ContractError("bad_field", f"status must be one of {RESULT_STATUSES}, got {status!r}")
+    return EpisodeResult(episode_id=_int_field(p, "episode_id", 1), attempt=_int_field(p, "attempt", 0),
+                         proposal_id=_int_field(p, "proposal_id", 0), role=_role_field(p),
+                         seed=_int_field(p, "seed", 0), episode_return=_float_field(p, "episode_return"),
+                         steps=_int_field(p, "steps", 0), status=status,
+                         terminated=bool(p.get("terminated", False)), truncated=bool(p.get("truncated", False)),
+                         seeded=bool(p.get("seeded", True)), plant=str(p.get("plant", "unknown")),
+                         reason=str(p.get("reason", "")))
+
+
+def encode_decision(payload: dict) -> String:
+    return _to_json_msg(payload)
+
+
+def decode_json(msg: String) -> dict:
+    """Decode any JSON String topic of the contract (decisions, for tools and tests)."""
+    return _from_json_msg(msg)
+
+
+# --- state / action rows ---------------------------------------------------------------------------
+def _set_layout(msg, rows: int, cols: int, col_label: str):
+    msg.layout.dim = [MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
+                      MultiArrayDimension(label=col_label, size=cols, stride=cols)]
+    msg.layout.data_offset = 0
+
+
+def _rows_of(msg, expected_cols: int | None, what: str) -> np.ndarray:
+    dims = msg.layout.dim
+    if len(dims) != 2 or msg.layout.data_offset != 0:
+        raise ContractError("bad_layout", f"{what} needs 2 dims (rows, fields) and data_offset 0")
+    rows, cols = int(dims[0].size), int(dims[1].size)
+    if rows < 1 or (expected_cols is not None and cols != expected_cols):
+        raise ContractError("wrong_size", f"{what} is {rows}x{cols}, expected Nx{expected_cols}")
+    data = np.asarray(msg.data)
+    if data.size != rows * cols:
+        raise ContractError("wrong_size", f"{what} has {data.size} values for {rows}x{cols}")
+    return data.reshape(rows, cols)
+
+
+def encode_states(rows: list[StateRow]) -> Float64MultiArray:
+    """One message for B rows: [episode_id, attempt, step, obs_0 .. obs_{O-1}] each."""
+    obs_dim = len(rows[0].obs)
+    table = np.empty((len(rows), len(STATE_ID_FIELDS) + obs_dim))
+    for i, r in enumerate(rows):
+        table[i, 0:3] = (r.episode_id, r.attempt, r.step)
+        table[i, 3:] = r.obs
+    msg = Float64MultiArray()
+    _set_layout(msg, len(rows), table.shape[1], "episode_id,attempt,step,obs[%d]" % obs_dim)
+    msg.data = table.reshape(-1).tolist()
+    return msg
+
+
+def decode_states(msg: Float64MultiArray, obs_dim: int) -> list[StateRow]:
+    table = _rows_of(msg, len(STATE_ID_FIELDS) + obs_dim, "state")
+    if not np.all(np.isfinite(table)):
+        raise ContractError("non_finite", "state contains NaN/inf")
+    ids = table[:, 0:3]
+    if np.any(ids != np.floor(ids)) or np.any(ids < 0) or np.any(ids >= MAX_EXACT_INT):
+        raise ContractError("bad_field", "episode_id/attempt/step must be non-negative integers")
+    return [StateRow(int(r[0]), int(r[1]), int(r[2]), r[3:].copy()) for r in table]
+
+
+def encode_actions(rows: list[ActionRow]) -> Int64MultiArray:
+    msg = Int64MultiArray()
+    _set_layout(msg, len(rows), len(ACTION_FIELDS), ",".join(ACTION_FIELDS))
+    msg.data = [int(v) for r in rows for v in (r.episode_id, r.attempt, r.step, r.action)]
+    return msg
+
+
+def decode_actions(msg: Int64MultiArray) -> list[ActionRow]:
+    table = _rows_of(msg, len(ACTION_FIELDS), "action")
+    if np.any(table[:, 0:3] < 0):
+        raise ContractError("bad_field", "episode_id/attempt/step must be non-negative")
+    return [ActionRow(int(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in table]
