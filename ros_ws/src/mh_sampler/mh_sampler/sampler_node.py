@@ -1,0 +1,252 @@
+"""mh_sampler node: runs reward-driven MH training over the ROS graph and writes the run folder.
+
+    sub  plant/info          (LATCHED_QOS)   env id, sizes, reward threshold
+    sub  policy/layout       (LATCHED_QOS)   how many parameters, what they mean
+    pub  mh/episode_request  (CONTROL_QOS)   one per episode: ids, role, seed, theta
+    sub  mh/episode_result   (CONTROL_QOS)   the return of exactly one requested episode
+    pub  mh/decision         (CONTROL_QOS)   accept/reject of every iteration
+
+The MH logic lives in mh_sampler.training / mh_sampler.mh; this node only moves jobs to
+messages and back.  Each request carries a unique episode_id; a result is used only if it
+names an outstanding episode_id with the same attempt, proposal_id, role and seed.  A result
+that never comes is re-requested after episode_timeout_s; an aborted episode is re-run with
+the next attempt number (its partial return is never used).  The node exits when training
+and the held-out evaluation are done.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import String
+
+from mh_sampler.mh import ACCEPTANCE_RULES, BEST_RULES, MHConfig
+from mh_sampler.run_folder import best_params, summarize, write_run_folder
+from mh_sampler.training import TrainConfig, Trainer
+from snn_mh_contract import contract as c
+from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+
+EXIT_OK, EXIT_FAILED = 0, 3
+
+
+class MhSampler(Node):
+    def __init__(self):
+        super().__init__("mh_sampler")
+        d = lambda *a, **k: declare(self, *a, **k)   # noqa: E731
+        finite_pos = lambda v: 0.0 < v < math.inf     # noqa: E731
+        self.seed = d("seed", 0, "seed of the chain and of the training episode seeds",
+                      lambda v: 0 <= v < 10 ** 6, "0 <= seed < 1000000")
+        self.output_dir = d("output_dir", "runs/latest", "run folder to write",
+                            lambda v: bool(v.strip()), "non-empty path")
+        episodes = d("episodes", 400, "training budget in environment episodes (both roles counted)",
+                     lambda v: 2 <= v < 10 ** 6, "2 <= episodes < 1000000")
+        evals = d("evals_per_iteration", 1, "episodes per role per iteration (1 = paper)",
+                  lambda v: 1 <= v <= 1000, "1 <= evals_per_iteration <= 1000")
+        crn = d("common_random_numbers", True, "score proposal and current sample on the same seeds")
+        heldout = d("heldout_episodes", 100, "held-out evaluation episodes",
+                    lambda v: 1 <= v <= 100000, "1 <= heldout_episodes <= 100000")
+        checks = d("heldout_checks", True, "score a new best on the held-out seeds once its training "
+                   "score reaches the threshold (gives episodes_to_solve)")
+        stop = d("stop_when_solved", True, "end training once a held-out check passes")
+        proposal_std = d("proposal_std", 0.3, "std of the Gaussian proposal in theta space", finite_pos, "> 0")
+        prior_std = d("prior_std", 1.0, "std of the zero-mean Gaussian prior on theta", finite_pos, "> 0")
+        acceptance = d("acceptance", "tempered", "likelihood ratio: tempered exp((R'-R)/T) or shifted "
+                       "(R'+c)/(R+c)", lambda v: v in ACCEPTANCE_RULES, f"one of {ACCEPTANCE_RULES}")
+        temperature = d("temperature", 10.0, "T of the tempered rule, in return units", finite_pos, "> 0")
+        shift = d("reward_shift", float("nan"), "c of the shifted rule; nan = max_episode_steps + 1",
+                  lambda v: math.isnan(v) or math.isfinite(v), "finite or nan")
+        best = d("best", "sample_mean", "best-parameter rule", lambda v: v in BEST_RULES, f"one of {BEST_RULES}")
+        best_min = d("best_min_episodes", 3, "episodes a sample needs before it can be best (sample_mean)",
+                     lambda v: 1 <= v <= 10000, "1 <= best_min_episodes <= 10000")
+        self.episode_timeout_s = d("episode_timeout_s", 60.0, "re-request an episode without result after "
+                                   "this many seconds", finite_pos, "> 0")
+        self.max_attempts = d("max_attempts", 5, "aborted runs of one episode before training fails",
+                              lambda v: 1 <= v <= 1000, "1 <= max_attempts <= 1000")
+        self.max_in_flight = d("max_in_flight", 2, "episode requests outstanding at once",
+                               lambda v: 1 <= v <= 100000, "1 <= max_in_flight <= 100000")
+        self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
+                                   "policy/layout", finite_pos, "> 0")
+        self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
+                       if p != "use_sim_time"}
+        try:
+            self.mh_config = MHConfig(proposal_std=proposal_std, prior_std=prior_std, acceptance=acceptance,
+                                      temperature=temperature, reward_shift=0.0 if math.isnan(shift) else shift,
+                                      best=best, best_min_episodes=best_min)
+            self.train_config = TrainConfig(episodes=episodes, evals_per_iteration=evals,
+                                            common_random_numbers=crn, heldout_episodes=heldout,
+                                            heldout_checks=checks, stop_when_solved=stop, mh=self.mh_config)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.auto_shift = math.isnan(shift)
+
+        self.finished = Future()
+        self.counters = DropCounters(self, hardware_id="mh_sampler")
+        self.request_pub = self.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+        self.decision_pub = self.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
+        self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
+        self.create_subscription(String, c.TOPIC_POLICY_LAYOUT, self.on_layout, c.LATCHED_QOS)
+        self.create_subscription(String, c.TOPIC_EPISODE_RESULT, self.on_result, c.CONTROL_QOS)
+        self.create_timer(0.25, self.on_timer)
+
+        self.plant: c.PlantInfo | None = None
+        self.layout: dict | None = None
+        self.trainer: Trainer | None = None
+        self.to_send: deque = deque()
+        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at]
+        self.completed_ids: set[int] = set()
+        self.started_at = time.monotonic()
+        self.train_started_at = None
+        self.decisions_sent = 0
+        self.get_logger().info(f"waiting for plant/info and policy/layout (seed={self.seed}, "
+                               f"budget={episodes} episodes, output_dir={self.output_dir})")
+
+    # -- start-up ---------------------------------------------------------------------------
+    def on_plant_info(self, msg: String):
+        try:
+            self.plant = c.decode_plant_info(msg)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"plant info: {exc.detail}")
+            return
+        self.try_start()
+
+    def on_layout(self, msg: String):
+        try:
+            self.layout = c.decode_layout(msg)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"policy layout: {exc.detail}")
+            return
+        self.try_start()
+
+    def try_start(self):
+        if self.trainer is not None or self.plant is None or self.layout is None:
+            return
+        if (self.layout["obs_dim"], self.layout["n_actions"]) != (self.plant.obs_dim, self.plant.n_actions):
+            self.get_logger().warning("policy layout does not match the plant yet; waiting")
+            return
+        if self.auto_shift and self.mh_config.acceptance == "shifted":
+            steps = self.plant.max_episode_steps or 0
+            self.mh_config = MHConfig(**{**self.mh_config.__dict__, "reward_shift": float(steps + 1)})
+            self.train_config = TrainConfig(**{**self.train_config.__dict__, "mh": self.mh_config})
+        self.params["reward_shift"] = self.mh_config.reward_shift
+        self.trainer = Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
+        self.train_started_at = time.monotonic()
+        self.get_logger().info(f"training {self.plant.env_id} on plant {self.plant.plant}: "
+                               f"{self.layout['n_params']} parameters, {self.layout['n_neurons']} neurons")
+        self.dispatch()
+
+    # -- jobs <-> messages ----------------------------------------------------------------------
+    def dispatch(self):
+        if not self.to_send and not self.in_flight:
+            self.to_send.extend(self.trainer.next_jobs())
+            if self.trainer.done:
+                self.complete()
+                return
+        while self.to_send and len(self.in_flight) < self.max_in_flight:
+            job = self.to_send.popleft()
+            self.in_flight[job.episode_id] = [job, 0, 0.0]
+            self.send(job.episode_id)
+
+    def send(self, episode_id: int):
+        entry = self.in_flight[episode_id]
+        job, attempt = entry[0], entry[1]
+        self.request_pub.publish(c.encode_request(c.EpisodeRequest(
+            episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
+            seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"])))
+        entry[2] = time.monotonic()
+
+    def on_result(self, msg: String):
+        try:
+            res = c.decode_result(msg)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"episode result: {exc.detail}")
+            return
+        entry = self.in_flight.get(res.episode_id)
+        if entry is None:
+            reason = "duplicate_result" if res.episode_id in self.completed_ids else "unknown_episode"
+            self.counters.drop(reason, f"episode {res.episode_id} is not outstanding")
+            return
+        job, attempt = entry[0], entry[1]
+        if (res.proposal_id, res.role, res.seed) != (job.proposal_id, job.role, job.seed):
+            self.counters.drop("mismatched_result", f"episode {res.episode_id}: got proposal {res.proposal_id} "
+                               f"{res.role} seed {res.seed}, asked proposal {job.proposal_id} {job.role} "
+                               f"seed {job.seed}")
+            return
+        if res.attempt != attempt:
+            self.counters.drop("stale_attempt", f"episode {res.episode_id} attempt {res.attempt}, "
+                                                f"outstanding attempt {attempt}")
+            return
+        if res.status == "aborted":
+            self.counters.count("episodes_aborted")
+            if attempt + 1 >= self.max_attempts:
+                self.get_logger().error(f"episode {res.episode_id} aborted {attempt + 1} times "
+                                        f"({res.reason}); giving up")
+                self.finished.set_result(EXIT_FAILED)
+                return
+            self.get_logger().warning(f"episode {res.episode_id} aborted by the plant ({res.reason}); re-running")
+            entry[1] = attempt + 1
+            self.send(res.episode_id)
+            return
+        del self.in_flight[res.episode_id]
+        self.completed_ids.add(res.episode_id)
+        self.trainer.record_result(res.episode_id, res.episode_return, res.steps)
+        self.publish_decisions()
+        self.dispatch()
+
+    def publish_decisions(self):
+        history = self.trainer.chain.history
+        while self.decisions_sent < len(history):
+            rec = history[self.decisions_sent]
+            self.decisions_sent += 1
+            self.decision_pub.publish(c.encode_decision({
+                "iteration": rec.iteration, "proposal_id": rec.proposal_id, "r_proposal": rec.r_proposal,
+                "r_current": rec.r_current, "log_p": max(rec.log_p, -1e300), "u": rec.u,
+                "accepted": rec.accepted, "best_proposal_id": self.trainer.chain.best_proposal_id,
+                "best_score": self.trainer.chain.best_return if math.isfinite(self.trainer.chain.best_return)
+                else None, "episodes": self.trainer.episodes_run}))
+            if rec.iteration % 25 == 0:
+                self.get_logger().info(f"iteration {rec.iteration}: episodes {self.trainer.episodes_run}, "
+                                       f"R'={rec.r_proposal:.1f} R={rec.r_current:.1f}, acceptance "
+                                       f"{self.trainer.chain.acceptance_rate:.2f}, best "
+                                       f"{self.trainer.chain.best_return:.1f}")
+
+    def on_timer(self):
+        now = time.monotonic()
+        if self.trainer is None:
+            if now - self.started_at > self.startup_timeout_s and not self.finished.done():
+                missing = [n for n, v in (("plant/info", self.plant), ("policy/layout", self.layout)) if v is None]
+                self.get_logger().error(f"no {' and '.join(missing) or 'matching layout'} after "
+                                        f"{self.startup_timeout_s:.0f} s; is the graph on this ROS_DOMAIN_ID?")
+                self.finished.set_result(EXIT_FAILED)
+            return
+        for episode_id, entry in list(self.in_flight.items()):
+            if now - entry[2] > self.episode_timeout_s:
+                self.counters.count("requests_resent")
+                self.get_logger().warning(f"no result for episode {episode_id} after "
+                                          f"{self.episode_timeout_s:.0f} s; requesting it again")
+                self.send(episode_id)
+
+    # -- end ------------------------------------------------------------------------------------------
+    def complete(self):
+        summary = summarize(self.trainer, self.plant.__dict__, self.layout, self.params,
+                            wall_time_s=time.monotonic() - self.train_started_at, transport="ros2",
+                            counters=self.counters.snapshot())
+        write_run_folder(self.output_dir, summary, self.trainer, best_params(self.trainer, self.plant.__dict__,
+                                                                              self.layout))
+        self.get_logger().info(
+            f"done: {summary['episodes']} training episodes, held-out mean {summary['eval_mean_return']:.1f} "
+            f"over {summary['eval_episodes']} episodes, solved={summary['solved']}, episodes_to_solve="
+            f"{summary['episodes_to_solve']}; run folder {os.path.abspath(self.output_dir)}")
+        self.counters.publish()
+        self.finished.set_result(EXIT_OK)
+
+
+def main(args=None):
+    raise SystemExit(run_node(MhSampler, args, until_finished=True))
+
+
+if __name__ == "__main__":
+    main()

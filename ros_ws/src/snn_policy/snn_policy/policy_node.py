@@ -1,0 +1,161 @@
+"""snn_policy node: the LIF SNN answering plant states with actions.
+
+    sub  plant/info          (LATCHED_QOS)   sizes the network (obs_dim inputs, n_actions outputs)
+    pub  policy/layout       (LATCHED_QOS)   parameter layout + settings, for the sampler
+    sub  mh/episode_request  (CONTROL_QOS)   the parameters theta of one episode
+    sub  plant/state         (STEP_QOS)      [episode_id, attempt, step, obs...]
+    pub  policy/action       (STEP_QOS)      [episode_id, attempt, step, action]
+
+Every episode gets its own network (membrane state persists across the steps of that
+episode only).  Each action answers one specific state; a re-sent state gets the same
+action again, a state for an episode whose request has not arrived yet is held briefly
+(the request and the first state travel on different topics), and anything else that
+does not fit is dropped and counted.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
+
+from snn_mh_contract import contract as c
+from snn_mh_contract.node_support import DropCounters, declare, run_node
+from snn_policy.lif import LifNetwork, LifShape
+
+MAX_ORPHANS = 256
+READOUT = "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
+
+
+@dataclass
+class EpisodeSlot:
+    attempt: int
+    net: LifNetwork
+    last_step: int = -1
+    last_action: int = -1
+
+
+class SnnPolicy(Node):
+    def __init__(self):
+        super().__init__("snn_policy")
+        self.sim_steps = declare(self, "sim_steps", 8, "LIF simulation steps M per environment step",
+                                 lambda v: 1 <= v <= 1000, "1 <= sim_steps <= 1000")
+        self.input_scale = declare(self, "input_scale", 1.0, "factor applied to every observation before W_in",
+                                   lambda v: v > 0.0 and v < float("inf"), "finite and > 0")
+        self.max_episodes = declare(self, "max_episodes", 64, "episodes whose parameters are kept at once",
+                                    lambda v: 1 <= v <= 100000, "1 <= max_episodes <= 100000")
+        self.orphan_timeout_s = declare(self, "orphan_timeout_s", 2.0,
+                                        "how long a state of a not-yet-requested episode is held",
+                                        lambda v: 0.0 <= v <= 600.0, "0 <= orphan_timeout_s <= 600")
+
+        self.counters = DropCounters(self, hardware_id="snn_policy")
+        self.layout_pub = self.create_publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
+        self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
+        self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
+        self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
+        self.create_subscription(Float64MultiArray, c.TOPIC_STATE, self.on_state, c.STEP_QOS)
+        self.create_timer(0.5, self.expire_orphans)
+
+        self.shape: LifShape | None = None
+        self.layout: dict | None = None
+        self.episodes: OrderedDict[int, EpisodeSlot] = OrderedDict()
+        self.orphans: OrderedDict[tuple, tuple] = OrderedDict()   # (episode, attempt) -> (row, t)
+        self.get_logger().info("waiting for plant/info")
+
+    # -- network shape from the plant -------------------------------------------------------
+    def on_plant_info(self, msg: String):
+        try:
+            info = c.decode_plant_info(msg)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"plant info: {exc.detail}")
+            return
+        shape = LifShape(info.obs_dim, info.n_actions)
+        if shape == self.shape:
+            return
+        self.shape = shape
+        self.episodes.clear()
+        self.layout = shape.layout()
+        self.layout["settings"] = {"sim_steps": self.sim_steps, "input_scale": self.input_scale,
+                                   "readout": READOUT, "membrane_state": "reset at episode start"}
+        self.layout_pub.publish(c.encode_layout(self.layout))
+        self.get_logger().info(f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
+                               f"{shape.n_params} parameters; layout announced")
+
+    # -- episode parameters -------------------------------------------------------------------
+    def on_request(self, msg: String):
+        if self.shape is None:
+            self.counters.drop("no_layout", "episode request before plant/info")
+            return
+        try:
+            req = c.decode_request(msg, n_params=self.shape.n_params)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"episode request: {exc.detail}")
+            return
+        slot = self.episodes.get(req.episode_id)
+        if slot is not None and slot.attempt == req.attempt:
+            return                                   # a re-sent request: keep the running network
+        self.episodes[req.episode_id] = EpisodeSlot(req.attempt, LifNetwork(
+            self.shape, req.theta, sim_steps=self.sim_steps, input_scale=self.input_scale))
+        self.episodes.move_to_end(req.episode_id)
+        while len(self.episodes) > self.max_episodes:
+            self.episodes.popitem(last=False)
+        held = self.orphans.pop((req.episode_id, req.attempt), None)
+        if held is not None:
+            self.answer([held[0]])
+
+    # -- states -> actions ------------------------------------------------------------------------
+    def on_state(self, msg: Float64MultiArray):
+        if self.shape is None:
+            self.counters.drop("no_layout", "state before plant/info")
+            return
+        try:
+            rows = c.decode_states(msg, self.shape.obs_dim)
+        except c.ContractError as exc:
+            self.counters.drop(exc.reason, f"state: {exc.detail}")
+            return
+        self.answer(rows)
+
+    def answer(self, rows):
+        actions = []
+        for row in rows:
+            slot = self.episodes.get(row.episode_id)
+            if slot is None or row.attempt > slot.attempt:
+                self.orphans[(row.episode_id, row.attempt)] = (row, time.monotonic())
+                self.counters.count("states_held")
+                if len(self.orphans) > MAX_ORPHANS:
+                    (episode, attempt), _ = self.orphans.popitem(last=False)
+                    self.counters.drop("unknown_episode", f"no request for episode {episode} attempt {attempt}")
+                continue
+            if row.attempt < slot.attempt:
+                self.counters.drop("stale_state", f"episode {row.episode_id} attempt {row.attempt} superseded")
+                continue
+            if row.step == slot.last_step:           # plant re-sent the state: same answer again
+                self.counters.count("actions_resent")
+            elif row.step == slot.last_step + 1:
+                action, _ = slot.net.step(row.obs[None, :])
+                slot.last_step, slot.last_action = row.step, int(action[0])
+                self.counters.count("actions")
+            else:
+                reason = "stale_state" if row.step < slot.last_step else "step_gap"
+                self.counters.drop(reason, f"episode {row.episode_id} step {row.step}, last answered "
+                                           f"{slot.last_step}")
+                continue
+            actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
+        if actions:
+            self.action_pub.publish(c.encode_actions(actions))
+
+    def expire_orphans(self):
+        now = time.monotonic()
+        for key in [k for k, (_, t) in self.orphans.items() if now - t > self.orphan_timeout_s]:
+            del self.orphans[key]
+            self.counters.drop("unknown_episode", f"no request for episode {key[0]} attempt {key[1]}")
+
+
+def main(args=None):
+    raise SystemExit(run_node(SnnPolicy, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,101 @@
+"""Start and stop the training graph's node processes, the way `ros2 run` would.
+
+ros2cli is not installable on pip-only machines, so this module does what `ros2 run PKG EXE`
+does: find PKG's prefix through the ament index on AMENT_PREFIX_PATH and execute
+`<prefix>/lib/PKG/EXE`.  Used by tools/train_graph.py and by the tests.
+
+Every process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and an explicit ROS_DOMAIN_ID.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+INSTALL = REPO / "ros_ws" / "install"
+PR_SET_PDEATHSIG = 1
+
+
+def workspace_env(domain_id: int, base: dict | None = None) -> dict:
+    """Environment of a sourced workspace (like `source install/setup.bash`) confined to loopback."""
+    env = dict(os.environ if base is None else base)
+    prefixes = sorted(p for p in INSTALL.iterdir() if (p / "share" / "ament_index").is_dir()) \
+        if INSTALL.is_dir() else []
+    if not prefixes:
+        raise RuntimeError(f"no colcon install under {INSTALL}; run `make setup` first")
+    pyver = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    site = [str(p / "lib" / pyver / "site-packages") for p in prefixes]
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join([str(p) for p in prefixes] +
+                                               [x for x in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if x])
+    env["PYTHONPATH"] = os.pathsep.join(site + [x for x in env.get("PYTHONPATH", "").split(os.pathsep) if x])
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(int(domain_id))
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def resolve_executable(package: str, executable: str, env: dict) -> Path:
+    """`ros2 run` resolution: package prefix from the ament index, then lib/<package>/<exe>."""
+    for prefix in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        marker = Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / package
+        if prefix and marker.is_file():
+            path = Path(prefix) / "lib" / package / executable
+            if path.is_file() and os.access(path, os.X_OK):
+                return path
+            raise FileNotFoundError(f"package {package!r} found at {prefix}, but no executable {path}")
+    raise FileNotFoundError(f"package {package!r} not found on AMENT_PREFIX_PATH")
+
+
+def _die_with_parent():
+    """In the child: get SIGTERM if the launcher dies (even by SIGKILL), so no orphans remain."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def start_node(package: str, executable: str, env: dict, ros_args: list[str] = (), stdout=None,
+               stderr=None) -> subprocess.Popen:
+    path = resolve_executable(package, executable, env)
+    cmd = [str(path)] + (["--ros-args", *ros_args] if ros_args else [])
+    return subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL,
+                            start_new_session=True, preexec_fn=_die_with_parent)
+
+
+def param_args(params: dict) -> list[str]:
+    out = []
+    for key, value in params.items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        out += ["-p", f"{key}:={value}"]
+    return out
+
+
+def stop(procs, sig=signal.SIGINT, timeout: float = 10.0) -> None:
+    """Signal every live process, wait, and SIGKILL whatever is left after timeout."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def pick_domain_id() -> int:
+    """A domain id for one run: ROS_DOMAIN_ID if the user set one, else a random one in [1, 200]."""
+    if os.environ.get("ROS_DOMAIN_ID", "").strip():
+        return int(os.environ["ROS_DOMAIN_ID"])
+    return random.SystemRandom().randint(1, 200)
