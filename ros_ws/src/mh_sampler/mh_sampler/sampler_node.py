@@ -71,7 +71,7 @@ class MhSampler(Node):
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
         self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
-                       if p != "use_sim_time"}
+                       if p not in ("use_sim_time", "start_type_description_service")}
         try:
             self.mh_config = MHConfig(proposal_std=proposal_std, prior_std=prior_std, acceptance=acceptance,
                                       temperature=temperature, reward_shift=0.0 if math.isnan(shift) else shift,
@@ -231,7 +231,8 @@ class MhSampler(Node):
 
     # -- end ------------------------------------------------------------------------------------------
     def complete(self):
-        summary = summarize(self.trainer, self.plant.__dict__, self.layout, self.params,
+        config = {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
+        summary = summarize(self.trainer, self.plant.__dict__, self.layout, config,
                             wall_time_s=time.monotonic() - self.train_started_at, transport="ros2",
                             counters=self.counters.snapshot())
         write_run_folder(self.output_dir, summary, self.trainer, best_params(self.trainer, self.plant.__dict__,

@@ -131,6 +131,8 @@ def _to_json_msg(payload: dict) -> String:
 def _from_json_msg(msg: String) -> dict:
     try:
         payload = json.loads(msg.data, parse_constant=_reject_constant)
+    except ContractError:
+        raise
     except (ValueError, TypeError) as exc:
         raise ContractError("malformed_json", str(exc)) from exc
     if not isinstance(payload, dict):

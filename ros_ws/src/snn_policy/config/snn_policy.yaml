@@ -1,0 +1,8 @@
+# Parameters of snn_policy_node (defaults shown).  Use with:
+#   ros2 run snn_policy snn_policy_node --ros-args --params-file <this file>
+snn_policy:
+  ros__parameters:
+    sim_steps: 8               # LIF simulation steps M per environment step
+    input_scale: 1.0           # observation multiplier before W_in
+    max_episodes: 64           # episodes whose parameters are kept at once
+    orphan_timeout_s: 2.0      # s a state waits for its episode request before it is dropped

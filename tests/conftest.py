@@ -1,0 +1,158 @@
+"""Shared test fixtures: unique ROS domains, node processes started like `ros2 run`, and an
+in-test rclpy probe node that talks to them over real DDS on loopback."""
+from __future__ import annotations
+
+import itertools
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "mh_sampler"):
+    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
+
+# Every DDS participant of the test process stays on loopback.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import graph  # noqa: E402
+
+_domains = itertools.count(random.SystemRandom().randint(0, 199))
+
+
+def new_domain_id() -> int:
+    """A domain id per test, in 1..200, so tests never hear each other or a user's run."""
+    return next(_domains) % 200 + 1
+
+
+@pytest.fixture
+def domain_id():
+    return new_domain_id()
+
+
+class NodeProcs:
+    """Node processes of one test; all are stopped (and reaped) at teardown."""
+
+    def __init__(self, domain_id: int, tmp_path: Path):
+        self.domain_id = domain_id
+        self.env = graph.workspace_env(domain_id)
+        self.env["ROS_LOG_DIR"] = str(tmp_path / "ros_logs")
+        self.tmp_path = tmp_path
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+
+    def start(self, package: str, executable: str, params: dict | None = None, name: str | None = None,
+              extra_args: list[str] = ()) -> subprocess.Popen:
+        name = name or package
+        log = self.tmp_path / f"{name}.log"
+        fh = open(log, "w")
+        proc = graph.start_node(package, executable, self.env, graph.param_args(params or {}) + list(extra_args),
+                                stdout=fh, stderr=subprocess.STDOUT)
+        self.procs[name], self.logs[name] = proc, log
+        return proc
+
+    def log(self, name: str) -> str:
+        return self.logs[name].read_text()
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def kill(self, name: str, sig=signal.SIGKILL):
+        proc = self.procs[name]
+        proc.send_signal(sig)
+        proc.wait(10)
+
+    def stop_all(self):
+        graph.stop(list(self.procs.values()), signal.SIGINT, timeout=10)
+
+
+@pytest.fixture
+def nodes(domain_id, tmp_path):
+    procs = NodeProcs(domain_id, tmp_path)
+    yield procs
+    procs.stop_all()
+
+
+class Probe:
+    """An rclpy node inside the test process, on its own context and domain, spun by one
+    executor in a background thread."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node("test_probe", context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.lock = threading.Lock()
+        self.received: dict[str, list] = {}
+        self.diagnostics: dict[str, dict] = {}
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:   # context shut down at teardown
+            pass
+
+    def publisher(self, msg_type, topic, qos):
+        return self.node.create_publisher(msg_type, topic, qos)
+
+    def collect(self, msg_type, topic, qos, raw=False):
+        self.received.setdefault(topic, [])
+
+        def cb(msg):
+            with self.lock:
+                self.received[topic].append(msg)
+        self.node.create_subscription(msg_type, topic, cb, qos, raw=raw)
+        return self.received[topic]
+
+    def watch_diagnostics(self):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS
+
+        def cb(msg):
+            with self.lock:
+                for status in msg.status:
+                    self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+        self.node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, cb, DIAGNOSTICS_QOS)
+
+    def counter(self, node_name: str, key: str) -> int:
+        with self.lock:
+            return int(self.diagnostics.get(node_name, {}).get(key, 0))
+
+    def wait_for(self, predicate, timeout: float = 20.0, what: str = "condition") -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate():
+                    return
+            time.sleep(0.05)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def wait_for_subscribers(self, publisher, n: int = 1, timeout: float = 20.0):
+        self.wait_for(lambda: publisher.get_subscription_count() >= n, timeout, f"{n} subscriber(s)")
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        self.thread.join(5)
+
+
+@pytest.fixture
+def probe(domain_id):
+    p = Probe(domain_id)
+    yield p
+    p.close()

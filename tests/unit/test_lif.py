@@ -1,0 +1,95 @@
+"""LIF equations against hand-computed values, readout tie-breaks, constraints, batching."""
+import numpy as np
+import pytest
+
+from snn_policy.lif import LifNetwork, LifShape, logit, pack, readout, unpack
+
+
+def net_of(W_in, W_lat, alpha, mu, M):
+    W_in = np.asarray(W_in, float)
+    shape = LifShape(obs_dim=W_in.shape[1], n_actions=W_in.shape[0])
+    return LifNetwork(shape, pack(shape, W_in, W_lat, alpha, mu), sim_steps=M)
+
+
+def test_integration_spike_and_reset_by_hand():
+    # J = W_in s = [1.0, 0.5]; alpha = 0.5, mu = 0.6, no lateral weights.
+    # neuron 0: V1 = 0.5*0 + 0.5*1.0 = 0.5; V2 = 0.25 + 0.5 = 0.75 >= 0.6 -> spike, V2 <- 0; V3 = 0.5
+    # neuron 1: V1 = 0.25; V2 = 0.375; V3 = 0.4375 (never fires)
+    net = net_of([[1.0], [0.5]], np.zeros((2, 2)), [0.5, 0.5], [0.6, 0.6], M=3)
+    action, counts = net.step([[1.0]])
+    np.testing.assert_allclose(counts, [[1.0, 0.0]])
+    np.testing.assert_allclose(net.V, [[0.5, 0.4375]])
+    assert action.tolist() == [0]
+
+
+def test_lateral_weights_feed_previous_spikes():
+    # neuron 0 fires at m=1 (V1 = 0.5*2 = 1.0 >= 0.9, reset) and again at m=2 (same input).
+    # Neuron 1 has no input drive; at m=2 it gets J = 4 * u0[1] = 4 from the lateral weight:
+    # V2 = 0.5*0 + 0.5*4 = 2.0 >= 0.9 -> fires.  Without the lateral weight it stays at 0.
+    W_in = [[2.0], [0.0]]
+    lateral = [[0.0, 0.0], [4.0, 0.0]]
+    net = net_of(W_in, lateral, [0.5, 0.5], [0.9, 0.9], M=2)
+    _, counts = net.step([[1.0]])
+    np.testing.assert_allclose(counts, [[2.0, 1.0]])
+    quiet = net_of(W_in, np.zeros((2, 2)), [0.5, 0.5], [0.9, 0.9], M=2)
+    _, counts = quiet.step([[1.0]])
+    np.testing.assert_allclose(counts, [[2.0, 0.0]])
+
+
+def test_membrane_state_persists_across_env_steps_until_reset():
+    net = net_of([[1.0], [0.0]], np.zeros((2, 2)), [0.5, 0.5], [10.0, 10.0], M=1)
+    net.step([[1.0]])
+    net.step([[1.0]])
+    np.testing.assert_allclose(net.V[0, 0], 0.75)      # 0.5 -> 0.5*0.5 + 0.5 = 0.75
+    net.reset()
+    np.testing.assert_allclose(net.V, 0.0)
+
+
+def test_readout_tie_breaks():
+    counts = np.array([[2.0, 2.0, 1.0], [0.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    V = np.array([[0.1, 0.3, 9.0], [0.2, 0.2, 0.1], [0.5, 0.5, 0.0]])
+    # row 0: tie on 2 spikes -> larger V wins (index 1, not the 9.0 of a loser);
+    # row 1: no spikes -> larger V (indices 0/1 tie) -> lowest index; row 2: full tie -> index 0
+    assert readout(counts, V).tolist() == [1, 0, 0]
+
+
+def test_constraint_transforms_and_round_trip():
+    shape = LifShape(4, 2)
+    assert (shape.n_neurons, shape.n_params) == (6, 16)
+    assert LifShape(6, 3).n_neurons == 9
+    theta = np.random.default_rng(0).normal(0, 30, size=(5, shape.n_params))   # extreme values
+    p = unpack(shape, theta)
+    assert np.all((p.alpha > 0) & (p.alpha < 1)) and np.all(p.mu > 0)
+    q = unpack(shape, pack(shape, [[1, 2, 3, 4], [5, 6, 7, 8]], [[0, 1], [1, 0]], [0.2, 0.9], [0.5, 3.0]))
+    np.testing.assert_allclose(q.alpha[0], [0.2, 0.9])
+    np.testing.assert_allclose(q.mu[0], [0.5, 3.0])
+    np.testing.assert_allclose(q.W_in[0], [[1, 2, 3, 4], [5, 6, 7, 8]])
+    np.testing.assert_allclose(logit(0.5), 0.0)
+    with pytest.raises(ValueError):
+        pack(shape, np.zeros((2, 4)), np.zeros((2, 2)), [0.5, 1.0], [1, 1])
+    with pytest.raises(ValueError):
+        pack(shape, np.zeros((2, 4)), np.zeros((2, 2)), [0.5, 0.5], [1, 0])
+    with pytest.raises(ValueError):
+        unpack(shape, np.zeros(15))
+
+
+def test_layout_describes_theta():
+    layout = LifShape(6, 3).layout()
+    assert layout["n_params"] == 33 and layout["n_neurons"] == 9
+    assert [b["name"] for b in layout["blocks"]] == ["W_in", "W_lateral", "alpha", "mu"]
+    assert sum(b["size"] for b in layout["blocks"]) == 33
+    assert layout["blocks"][2]["offset"] == 18 + 9
+
+
+def test_batch_rows_are_independent_networks():
+    shape = LifShape(4, 2)
+    rng = np.random.default_rng(1)
+    thetas = rng.normal(0, 1, (8, shape.n_params))
+    obs = rng.normal(0, 1, (8, 4))
+    batched = LifNetwork(shape, thetas, sim_steps=5)
+    a_batch, c_batch = batched.step(obs)
+    for b in range(8):
+        single = LifNetwork(shape, thetas[b], sim_steps=5)
+        a, c = single.step(obs[b:b + 1])
+        assert a[0] == a_batch[b]
+        np.testing.assert_allclose(c[0], c_batch[b])

@@ -1,0 +1,114 @@
+"""Acceptance rule (negative and equal returns, both forms), prior, seeding, best tracking."""
+import math
+
+import numpy as np
+import pytest
+
+from mh_sampler.mh import MHChain, MHConfig, accept, log_acceptance_ratio, log_prior
+
+
+def ratio(config, r1, r2, lp1=0.0, lp2=0.0):
+    return math.exp(log_acceptance_ratio(config, r1, r2, lp1, lp2)[0])
+
+
+def test_tempered_ratio_negative_and_equal_returns():
+    cfg = MHConfig(acceptance="tempered", temperature=10.0)
+    assert ratio(cfg, -110.0, -100.0) == pytest.approx(math.exp(-1.0))      # worse by 10 -> e^-1
+    assert ratio(cfg, -90.0, -100.0) == pytest.approx(math.e)               # better -> p > 1
+    assert ratio(cfg, -500.0, -500.0) == pytest.approx(1.0)                 # equal -> always accepted
+    assert ratio(cfg, 30.0, 20.0) == pytest.approx(ratio(cfg, 1030.0, 1020.0))   # shift invariant
+
+
+def test_shifted_ratio_is_the_papers_ratio_on_shifted_returns():
+    paper = MHConfig(acceptance="shifted", reward_shift=0.0)
+    assert ratio(paper, 50.0, 200.0) == pytest.approx(0.25)                 # R'/R exactly
+    acrobot = MHConfig(acceptance="shifted", reward_shift=501.0)
+    assert ratio(acrobot, -300.0, -200.0) == pytest.approx(201.0 / 301.0)
+    assert ratio(acrobot, -500.0, -500.0) == pytest.approx(1.0)
+    # a non-positive shifted likelihood is clamped and reported, never a crash or a NaN
+    log_p, clamped = log_acceptance_ratio(paper, -5.0, 10.0, 0.0, 0.0)
+    assert clamped and math.isfinite(log_p) and log_p < -600
+
+
+def test_prior_ratio_enters_the_acceptance():
+    cfg = MHConfig(prior_std=2.0, temperature=10.0)
+    a, b = np.array([2.0, 0.0]), np.zeros(2)
+    assert log_prior(a, 2.0) - log_prior(b, 2.0) == pytest.approx(-0.5)     # -|a|^2 / (2 * 4)
+    assert ratio(cfg, 0.0, 0.0, log_prior(a, 2.0), log_prior(b, 2.0)) == pytest.approx(math.exp(-0.5))
+
+
+def test_bernoulli_min_one_p():
+    assert accept(0.0, 0.999999)                       # p = 1: every u in [0, 1) accepts
+    assert accept(5.0, 0.999999)                       # p > 1 is capped at 1
+    assert accept(math.log(0.3), 0.29) and not accept(math.log(0.3), 0.31)
+    assert not accept(-math.inf, 0.0)
+
+
+def test_config_validation():
+    for bad in (dict(proposal_std=0), dict(prior_std=-1), dict(acceptance="raw"), dict(temperature=0),
+                dict(temperature=float("nan")), dict(best="last"), dict(best_min_episodes=0),
+                dict(reward_shift=float("inf"))):
+        with pytest.raises(ValueError):
+            MHConfig(**bad)
+
+
+def run_chain(seed, objective, iterations=200, **cfg):
+    chain = MHChain.from_prior(MHConfig(**cfg), 3, seed)
+    for _ in range(iterations):
+        _, proposal, current = chain.next_iteration()
+        chain.complete_iteration([objective(proposal)], [objective(current)])
+    return chain
+
+
+def quadratic(theta):
+    return -float(np.sum((theta - 1.5) ** 2)) * 10
+
+
+def test_same_seed_same_chain_and_different_seed_differs():
+    a, b, c = (run_chain(s, quadratic) for s in (7, 7, 8))
+    assert [r.accepted for r in a.history] == [r.accepted for r in b.history]
+    np.testing.assert_array_equal(a.theta, b.theta)
+    assert not np.array_equal(a.theta, c.theta)
+
+
+def test_chain_climbs_a_smooth_objective():
+    chain = run_chain(0, quadratic, iterations=400, temperature=1.0, proposal_std=0.2)
+    assert quadratic(chain.theta) > quadratic(chain.theta0) + 10
+    assert 0.05 < chain.acceptance_rate < 0.95
+
+
+def test_current_sample_is_rescored_every_iteration():
+    chain = MHChain.from_prior(MHConfig(), 2, 0)
+    _, proposal, current = chain.next_iteration()
+    np.testing.assert_array_equal(current, chain.theta)
+    with pytest.raises(RuntimeError):
+        chain.next_iteration()                          # must complete before the next proposal
+    chain.complete_iteration([1.0], [1.0])
+    with pytest.raises(RuntimeError):
+        chain.complete_iteration([1.0], [1.0])
+    chain.next_iteration()
+    with pytest.raises(ValueError):
+        chain.complete_iteration([float("nan")], [1.0])
+
+
+def test_best_proposal_return_is_algorithm_1():
+    chain = MHChain.from_prior(MHConfig(best="proposal_return"), 2, 0)
+    returns = [(5.0, 1.0), (3.0, 5.0), (5.0, 5.0), (9.0, 5.0)]
+    best_ids = []
+    for rp, rc in returns:
+        pid, proposal, _ = chain.next_iteration()
+        chain.complete_iteration([rp], [rc])
+        best_ids.append(chain.best_proposal_id)
+    assert best_ids == [1, 1, 1, 4]                     # strictly greater replaces; ties do not
+    assert chain.best_return == 9.0
+
+
+def test_best_sample_mean_uses_reevaluations():
+    chain = MHChain.from_prior(MHConfig(best="sample_mean", best_min_episodes=3, temperature=1e-3), 2, 0)
+    # proposal 1 scores 500 once and is accepted; as the current sample it then scores 100, 100
+    chain.next_iteration(); chain.complete_iteration([500.0], [10.0])
+    assert chain.current_proposal_id == 1
+    chain.next_iteration(); chain.complete_iteration([0.0], [100.0])      # rejected, 1 re-scored
+    assert chain.best_proposal_id is None                                  # nobody has 3 episodes yet
+    chain.next_iteration(); chain.complete_iteration([0.0], [100.0])
+    assert chain.best_proposal_id == 1 and chain.best_return == pytest.approx(700.0 / 3)

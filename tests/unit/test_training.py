@@ -1,0 +1,96 @@
+"""Trainer: episode accounting, seeds, result routing, held-out checks; and the no-ROS rule."""
+import random
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mh_sampler.mh import MHConfig
+from mh_sampler.training import HELDOUT_SEED_BASE, TrainConfig, Trainer
+
+
+def fake_return(job):
+    """A deterministic 'environment': return depends on theta and seed only."""
+    return float(100 - 10 * np.sum((job.theta - 0.5) ** 2) + (job.seed % 7))
+
+
+def drive(trainer, shuffle=None, score=fake_return, seen=None):
+    while not trainer.done:
+        jobs = trainer.next_jobs()
+        if seen is not None:
+            seen.extend(jobs)
+        if shuffle is not None:
+            shuffle.shuffle(jobs)
+        for job in jobs:
+            assert trainer.record_result(job.episode_id, score(job), 10)
+    return trainer
+
+
+def test_budget_is_counted_in_episodes_with_both_roles():
+    t = drive(Trainer(TrainConfig(episodes=21, evals_per_iteration=2, heldout_episodes=5), 3, 1, None))
+    assert t.episodes_run == 20 and len(t.rows) == 20 and t.chain.iteration == 5   # 21 // 4 iterations
+    assert [r.episode for r in t.rows] == list(range(1, 21))
+    assert {r.role for r in t.rows} == {"proposal", "current"}
+    assert len(t.final_eval["returns"]) == 5
+
+
+def test_common_random_numbers_and_disjoint_heldout_seeds():
+    jobs = []
+    t = drive(Trainer(TrainConfig(episodes=40, evals_per_iteration=2, heldout_episodes=10), 3, 4, None), seen=jobs)
+    for it in range(1, t.chain.iteration + 1):
+        rows = [r for r in t.rows if r.iteration == it]
+        assert sorted(r.seed for r in rows if r.role == "proposal") == sorted(r.seed for r in rows
+                                                                              if r.role == "current")
+    train_seeds = {r.seed for r in t.rows}
+    assert all(4_000_000 <= s < 5_000_000 for s in train_seeds)
+    heldout = [j.seed for j in jobs if j.role == "heldout"]
+    assert heldout == list(range(HELDOUT_SEED_BASE, HELDOUT_SEED_BASE + 10))
+    assert not train_seeds & set(heldout)
+    t2 = drive(Trainer(TrainConfig(episodes=40, common_random_numbers=False, heldout_episodes=3), 3, 4, None))
+    assert len({r.seed for r in t2.rows}) == len(t2.rows)                 # every episode its own seed
+
+
+def test_arrival_order_does_not_change_the_chain():
+    cfg = TrainConfig(episodes=60, evals_per_iteration=3, heldout_episodes=4)
+    a = drive(Trainer(cfg, 3, 9, None))
+    b = drive(Trainer(cfg, 3, 9, None), shuffle=random.Random(0))
+    assert [(r.episode, r.role, r.seed, r.episode_return, r.accepted) for r in a.rows] == \
+        [(r.episode, r.role, r.seed, r.episode_return, r.accepted) for r in b.rows]
+    np.testing.assert_array_equal(a.chain.best_theta, b.chain.best_theta)
+
+
+def test_unknown_duplicate_and_nan_results_are_refused():
+    t = Trainer(TrainConfig(episodes=10, heldout_episodes=2), 3, 0, None)
+    jobs = t.next_jobs()
+    assert not t.record_result(999, 1.0, 1)
+    assert not t.record_result(jobs[0].episode_id, float("nan"), 1)
+    assert t.record_result(jobs[0].episode_id, 1.0, 1)
+    assert not t.record_result(jobs[0].episode_id, 1.0, 1)                # already used
+    assert t.next_jobs() == []                                            # batch still outstanding
+
+
+def test_episodes_to_solve_and_final_eval_reuse():
+    # returns reach the threshold once theta is close to 0.5: the held-out check fixes the episode
+    cfg = TrainConfig(episodes=400, heldout_episodes=5, stop_when_solved=True,
+                      mh=MHConfig(proposal_std=0.2, temperature=1.0, best_min_episodes=2))
+    t = drive(Trainer(cfg, 3, 2, reward_threshold=95.0))
+    assert t.final_eval["solved"] and t.episodes_to_solve is not None
+    assert t.episodes_to_solve <= t.episodes_run < 400                    # stopped early
+    heldout_jobs = t.next_episode_id - 1 - t.episodes_run
+    assert heldout_jobs % 5 == 0 and heldout_jobs >= 5                    # final eval re-used a check
+
+
+def test_config_validation():
+    for bad in (dict(episodes=1), dict(episodes=3, evals_per_iteration=2), dict(evals_per_iteration=0),
+                dict(heldout_episodes=0)):
+        with pytest.raises(ValueError):
+            TrainConfig(**bad)
+    with pytest.raises(ValueError):
+        Trainer(TrainConfig(), 3, -1, None)
+
+
+def test_core_modules_do_not_import_rclpy():
+    code = ("import sys; import snn_policy.lif, mh_sampler.mh, mh_sampler.training, mh_sampler.run_folder, "
+            "gym_bridge.episode_runner; assert 'rclpy' not in sys.modules, 'rclpy imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, env={"PYTHONPATH": ":".join(sys.path)})
