@@ -93,7 +93,7 @@ class Probe:
         self.node = rclpy.create_node("test_probe", context=self.ctx)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
         self.received: dict[str, list] = {}
         self.diagnostics: dict[str, dict] = {}
         self.thread = threading.Thread(target=self._spin, daemon=True)

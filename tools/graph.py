@@ -40,16 +40,26 @@ def workspace_env(domain_id: int, base: dict | None = None) -> dict:
     return env
 
 
+def package_share(package: str, env: dict) -> Path:
+    """`ros2 pkg prefix PKG`/share/PKG, through the same ament index lookup."""
+    for prefix in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        if prefix and (Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / package).is_file():
+            return Path(prefix) / "share" / package
+    raise FileNotFoundError(f"package {package!r} not found on AMENT_PREFIX_PATH")
+
+
+def default_params_file(package: str, env: dict) -> Path:
+    """The parameter file a package installs as share/<package>/config/<package>.yaml."""
+    return package_share(package, env) / "config" / f"{package}.yaml"
+
+
 def resolve_executable(package: str, executable: str, env: dict) -> Path:
     """`ros2 run` resolution: package prefix from the ament index, then lib/<package>/<exe>."""
-    for prefix in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
-        marker = Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / package
-        if prefix and marker.is_file():
-            path = Path(prefix) / "lib" / package / executable
-            if path.is_file() and os.access(path, os.X_OK):
-                return path
-            raise FileNotFoundError(f"package {package!r} found at {prefix}, but no executable {path}")
-    raise FileNotFoundError(f"package {package!r} not found on AMENT_PREFIX_PATH")
+    prefix = package_share(package, env).parents[1]
+    path = prefix / "lib" / package / executable
+    if path.is_file() and os.access(path, os.X_OK):
+        return path
+    raise FileNotFoundError(f"package {package!r} found at {prefix}, but no executable {path}")
 
 
 def _die_with_parent():

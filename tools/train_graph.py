@@ -42,7 +42,10 @@ def main(argv=None) -> int:
     domain = args.domain_id if args.domain_id is not None else graph.pick_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(logs / "ros")
-    extra = lambda items: [a for item in items for a in ("-p", item)]   # noqa: E731
+    def ros_args(package, params, extra):
+        """The package's installed parameter file, then explicit -p overrides (later wins)."""
+        return (["--params-file", str(graph.default_params_file(package, env))] + graph.param_args(params)
+                + [a for item in extra for a in ("-p", item)])
 
     procs = []
     interrupted = []
@@ -59,13 +62,14 @@ def main(argv=None) -> int:
         bridge_log = open(logs / "gym_bridge.log", "w")
         policy_log = open(logs / "snn_policy.log", "w")
         procs.append(graph.start_node("gym_bridge", "gym_bridge_node", env,
-                                      graph.param_args({"env_id": args.env}) + extra(args.bridge_param),
+                                      ros_args("gym_bridge", {"env_id": args.env}, args.bridge_param),
                                       stdout=bridge_log, stderr=bridge_log))
-        procs.append(graph.start_node("snn_policy", "snn_policy_node", env, extra(args.policy_param),
+        procs.append(graph.start_node("snn_policy", "snn_policy_node", env,
+                                      ros_args("snn_policy", {}, args.policy_param),
                                       stdout=policy_log, stderr=policy_log))
-        sampler = graph.start_node("mh_sampler", "mh_sampler_node", env,
-                                   graph.param_args({"seed": args.seed, "episodes": args.episodes,
-                                                     "output_dir": str(out)}) + extra(args.sampler_param))
+        sampler = graph.start_node("mh_sampler", "mh_sampler_node", env, ros_args(
+            "mh_sampler", {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out)},
+            args.sampler_param))
         procs.append(sampler)
         while sampler.poll() is None:
             for p, name in zip(procs[:2], ("gym_bridge", "snn_policy")):

@@ -50,7 +50,7 @@ TINY_LIKELIHOOD = 1e-300
 
 @dataclass(frozen=True)
 class MHConfig:
-    proposal_std: float = 0.1
+    proposal_std: float = 0.3
     prior_std: float = 1.0
     acceptance: str = "tempered"
     temperature: float = 10.0

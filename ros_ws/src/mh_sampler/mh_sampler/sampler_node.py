@@ -36,32 +36,33 @@ EXIT_OK, EXIT_FAILED = 0, 3
 class MhSampler(Node):
     def __init__(self):
         super().__init__("mh_sampler")
+        T, M = TrainConfig(), MHConfig()            # the defaults live in the core's configs
         d = lambda *a, **k: declare(self, *a, **k)   # noqa: E731
         finite_pos = lambda v: 0.0 < v < math.inf     # noqa: E731
         self.seed = d("seed", 0, "seed of the chain and of the training episode seeds",
                       lambda v: 0 <= v < 10 ** 6, "0 <= seed < 1000000")
         self.output_dir = d("output_dir", "runs/latest", "run folder to write",
                             lambda v: bool(v.strip()), "non-empty path")
-        episodes = d("episodes", 400, "training budget in environment episodes (both roles counted)",
-                     lambda v: 2 <= v < 10 ** 6, "2 <= episodes < 1000000")
-        evals = d("evals_per_iteration", 1, "episodes per role per iteration (1 = paper)",
-                  lambda v: 1 <= v <= 1000, "1 <= evals_per_iteration <= 1000")
-        crn = d("common_random_numbers", True, "score proposal and current sample on the same seeds")
-        heldout = d("heldout_episodes", 100, "held-out evaluation episodes",
-                    lambda v: 1 <= v <= 100000, "1 <= heldout_episodes <= 100000")
-        checks = d("heldout_checks", True, "score a new best on the held-out seeds once its training "
-                   "score reaches the threshold (gives episodes_to_solve)")
-        stop = d("stop_when_solved", True, "end training once a held-out check passes")
-        proposal_std = d("proposal_std", 0.3, "std of the Gaussian proposal in theta space", finite_pos, "> 0")
-        prior_std = d("prior_std", 1.0, "std of the zero-mean Gaussian prior on theta", finite_pos, "> 0")
-        acceptance = d("acceptance", "tempered", "likelihood ratio: tempered exp((R'-R)/T) or shifted "
-                       "(R'+c)/(R+c)", lambda v: v in ACCEPTANCE_RULES, f"one of {ACCEPTANCE_RULES}")
-        temperature = d("temperature", 10.0, "T of the tempered rule, in return units", finite_pos, "> 0")
+        d("episodes", T.episodes, "training budget in environment episodes (both roles counted)",
+          lambda v: 2 <= v < 10 ** 6, "2 <= episodes < 1000000")
+        d("evals_per_iteration", T.evals_per_iteration, "episodes per role per iteration (1 = paper)",
+          lambda v: 1 <= v <= 1000, "1 <= evals_per_iteration <= 1000")
+        d("common_random_numbers", T.common_random_numbers, "score proposal and current sample on the same seeds")
+        d("heldout_episodes", T.heldout_episodes, "held-out evaluation episodes",
+          lambda v: 1 <= v <= 100000, "1 <= heldout_episodes <= 100000")
+        d("heldout_checks", T.heldout_checks, "score a new best on the held-out seeds once its training "
+          "score reaches the threshold (gives episodes_to_solve)")
+        d("stop_when_solved", T.stop_when_solved, "end training once a held-out check passes")
+        d("proposal_std", M.proposal_std, "std of the Gaussian proposal in theta space", finite_pos, "> 0")
+        d("prior_std", M.prior_std, "std of the zero-mean Gaussian prior on theta", finite_pos, "> 0")
+        d("acceptance", M.acceptance, "likelihood ratio: tempered exp((R'-R)/T) or shifted (R'+c)/(R+c)",
+          lambda v: v in ACCEPTANCE_RULES, f"one of {ACCEPTANCE_RULES}")
+        d("temperature", M.temperature, "T of the tempered rule, in return units", finite_pos, "> 0")
         shift = d("reward_shift", float("nan"), "c of the shifted rule; nan = max_episode_steps + 1",
                   lambda v: math.isnan(v) or math.isfinite(v), "finite or nan")
-        best = d("best", "sample_mean", "best-parameter rule", lambda v: v in BEST_RULES, f"one of {BEST_RULES}")
-        best_min = d("best_min_episodes", 3, "episodes a sample needs before it can be best (sample_mean)",
-                     lambda v: 1 <= v <= 10000, "1 <= best_min_episodes <= 10000")
+        d("best", M.best, "best-parameter rule", lambda v: v in BEST_RULES, f"one of {BEST_RULES}")
+        d("best_min_episodes", M.best_min_episodes, "episodes a sample needs before it can be best "
+          "(sample_mean)", lambda v: 1 <= v <= 10000, "1 <= best_min_episodes <= 10000")
         self.episode_timeout_s = d("episode_timeout_s", 60.0, "re-request an episode without result after "
                                    "this many seconds", finite_pos, "> 0")
         self.max_attempts = d("max_attempts", 5, "aborted runs of one episode before training fails",
@@ -72,16 +73,12 @@ class MhSampler(Node):
                                    "policy/layout", finite_pos, "> 0")
         self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
                        if p not in ("use_sim_time", "start_type_description_service")}
+        self.auto_shift = math.isnan(shift)
         try:
-            self.mh_config = MHConfig(proposal_std=proposal_std, prior_std=prior_std, acceptance=acceptance,
-                                      temperature=temperature, reward_shift=0.0 if math.isnan(shift) else shift,
-                                      best=best, best_min_episodes=best_min)
-            self.train_config = TrainConfig(episodes=episodes, evals_per_iteration=evals,
-                                            common_random_numbers=crn, heldout_episodes=heldout,
-                                            heldout_checks=checks, stop_when_solved=stop, mh=self.mh_config)
+            self.train_config = TrainConfig.from_flat({**self.params, "reward_shift": 0.0 if self.auto_shift
+                                                       else shift})
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        self.auto_shift = math.isnan(shift)
 
         self.finished = Future()
         self.counters = DropCounters(self, hardware_id="mh_sampler")
@@ -102,7 +99,7 @@ class MhSampler(Node):
         self.train_started_at = None
         self.decisions_sent = 0
         self.get_logger().info(f"waiting for plant/info and policy/layout (seed={self.seed}, "
-                               f"budget={episodes} episodes, output_dir={self.output_dir})")
+                               f"budget={self.train_config.episodes} episodes, output_dir={self.output_dir})")
 
     # -- start-up ---------------------------------------------------------------------------
     def on_plant_info(self, msg: String):
@@ -127,11 +124,11 @@ class MhSampler(Node):
         if (self.layout["obs_dim"], self.layout["n_actions"]) != (self.plant.obs_dim, self.plant.n_actions):
             self.get_logger().warning("policy layout does not match the plant yet; waiting")
             return
-        if self.auto_shift and self.mh_config.acceptance == "shifted":
+        if self.auto_shift and self.train_config.mh.acceptance == "shifted":
             steps = self.plant.max_episode_steps or 0
-            self.mh_config = MHConfig(**{**self.mh_config.__dict__, "reward_shift": float(steps + 1)})
-            self.train_config = TrainConfig(**{**self.train_config.__dict__, "mh": self.mh_config})
-        self.params["reward_shift"] = self.mh_config.reward_shift
+            self.params["reward_shift"] = float(steps + 1)
+            self.train_config = TrainConfig.from_flat(self.params)
+        self.params["reward_shift"] = self.train_config.mh.reward_shift
         self.trainer = Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
         self.train_started_at = time.monotonic()
         self.get_logger().info(f"training {self.plant.env_id} on plant {self.plant.plant}: "

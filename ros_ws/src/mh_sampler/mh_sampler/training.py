@@ -39,7 +39,7 @@ class TrainConfig:
     common_random_numbers: bool = True  # proposal and current scored on the same seeds
     heldout_episodes: int = 100
     heldout_checks: bool = True         # needed for episodes_to_solve
-    stop_when_solved: bool = False
+    stop_when_solved: bool = True
     mh: MHConfig = field(default_factory=MHConfig)
 
     def __post_init__(self):
@@ -51,6 +51,15 @@ class TrainConfig:
             raise ValueError("episodes budget smaller than one iteration (2 * evals_per_iteration)")
         if self.heldout_episodes < 1:
             raise ValueError(f"heldout_episodes must be >= 1, got {self.heldout_episodes}")
+
+    @classmethod
+    def from_flat(cls, params: dict) -> "TrainConfig":
+        """Build from flat parameter names (as the node declares them and summary.json records
+        them); names that are not config fields are ignored, missing ones take the defaults."""
+        mh_fields = set(MHConfig.__dataclass_fields__)
+        own_fields = set(cls.__dataclass_fields__) - {"mh"}
+        mh = MHConfig(**{k: v for k, v in params.items() if k in mh_fields})
+        return cls(mh=mh, **{k: v for k, v in params.items() if k in own_fields})
 
 
 @dataclass

@@ -106,6 +106,12 @@ def run_node(node_factory, args=None, until_finished: bool = False) -> int:
         code = EXIT_CONFIG_ERROR
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0 if not until_finished else 130
+    except Exception:
+        # SIGTERM shuts the context down while a callback may still be publishing; the
+        # resulting "context is invalid" error is part of a clean shutdown, anything else is not.
+        if rclpy.ok():
+            raise
+        code = 0 if not until_finished else 130
     finally:
         if node is not None:
             close = getattr(node, "close", None)

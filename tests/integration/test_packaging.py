@@ -1,0 +1,59 @@
+"""Every node executable is where `ros2 run` looks for it, and starts from there."""
+import re
+import signal
+import subprocess
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+import graph
+from conftest import REPO
+
+PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "snn_mh_contract")
+
+
+def console_scripts(package):
+    text = (REPO / "ros_ws" / "src" / package / "setup.py").read_text()
+    return re.findall(r"'(\w+) = [\w.]+:\w+'", text)
+
+
+EXECUTABLES = [(pkg, exe) for pkg in PACKAGES for exe in console_scripts(pkg)]
+
+
+def test_every_package_is_ament_python_format_3():
+    for pkg in PACKAGES:
+        root = ET.parse(REPO / "ros_ws" / "src" / pkg / "package.xml").getroot()
+        assert root.get("format") == "3" and root.findtext("name") == pkg
+        assert root.find("export").findtext("build_type") == "ament_python"
+        assert (REPO / "ros_ws" / "src" / pkg / "resource" / pkg).is_file()
+    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge"}
+
+
+@pytest.mark.parametrize("package,executable", EXECUTABLES)
+def test_ament_index_resolution_finds_lib_package_executable(package, executable, domain_id):
+    env = graph.workspace_env(domain_id)
+    path = graph.resolve_executable(package, executable, env)
+    prefix = next(Path(p) for p in env["AMENT_PREFIX_PATH"].split(":")
+                  if (Path(p) / "share/ament_index/resource_index/packages" / package).is_file())
+    assert path == prefix / "lib" / package / executable
+    assert graph.default_params_file(package, env).is_file()
+    # start it exactly that way; it must come up (log its first line) and stop cleanly on SIGINT
+    proc = subprocess.Popen([str(path), "--ros-args", "--params-file", str(graph.default_params_file(package, env))],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        line = proc.stdout.readline().decode()
+        assert f"[{package}]" in line, line
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    assert proc.returncode in (0, 130), out.decode()
+
+
+def test_unknown_package_is_reported(domain_id):
+    env = graph.workspace_env(domain_id)
+    with pytest.raises(FileNotFoundError, match="not found on AMENT_PREFIX_PATH"):
+        graph.resolve_executable("no_such_pkg", "x", env)
+    with pytest.raises(FileNotFoundError, match="no executable"):
+        graph.resolve_executable("mh_sampler", "no_such_exe", env)

@@ -1,0 +1,78 @@
+"""End-to-end training through the three node processes over DDS on loopback."""
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from gym_bridge.episode_runner import EpisodeRunner, run_episode
+from mh_sampler.inprocess import train_inprocess
+from mh_sampler.run_folder import EPISODE_COLUMNS
+from mh_sampler.training import TrainConfig, heldout_seeds
+from snn_policy.lif import LifNetwork, LifShape
+
+RUN_FILES = ("summary.json", "episodes.csv", "best_params.json", "reward_curve.png")
+SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "best_episode_return",
+                "eval_episodes", "eval_mean_return", "eval_std_return", "eval_seeds", "solved",
+                "episodes_to_solve", "n_neurons", "n_params", "wall_time_s", "transport", "config")
+
+
+def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, timeout=420):
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--env", env_id, "--seed", str(seed),
+           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id)]
+    for p in sampler_params:
+        cmd += ["--sampler-param", p]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert f"run folder: {out}" in proc.stdout
+    for name in RUN_FILES:
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    with open(out / "episodes.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    return out, summary, rows
+
+
+def rerun_heldout(out, n):
+    """Re-run best_params.json in-process on the held-out seeds: what a user would do."""
+    params = json.loads((out / "best_params.json").read_text())
+    layout, settings = params["layout"], params["settings"]
+    shape = LifShape(layout["obs_dim"], layout["n_actions"])
+    runner = EpisodeRunner(params["env_id"])
+    returns = []
+    for seed in heldout_seeds(n):
+        net = LifNetwork(shape, params["theta"], sim_steps=settings["sim_steps"], input_scale=settings["input_scale"])
+        returns.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
+    return np.array(returns)
+
+
+def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
+    out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 1, 400)
+    for key in SUMMARY_KEYS:
+        assert key in s, key
+    assert s["transport"] == "ros2" and s["env_id"] == "CartPole-v1" and (s["n_neurons"], s["n_params"]) == (6, 16)
+    assert s["solved"] is True and s["eval_mean_return"] >= 475 and s["eval_episodes"] == 100
+    assert 0 < s["episodes_to_solve"] <= s["episodes"] == len(rows)
+    assert list(rows[0].keys()) == list(EPISODE_COLUMNS)
+    assert s["counters"]["dropped.total"] == 0
+    # held-out figures are reproducible from best_params.json alone
+    heldout = rerun_heldout(out, s["eval_episodes"])
+    assert heldout.mean() == pytest.approx(s["eval_mean_return"]) and heldout.std() == pytest.approx(s["eval_std_return"])
+    # the ROS graph ran exactly the chain the in-process core runs with the same seed and config
+    ref = train_inprocess("CartPole-v1", 1, TrainConfig.from_flat(s["config"]))
+    assert [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"]) for r in rows] == \
+        [(r.episode, r.role, r.seed, r.episode_return, str(int(r.accepted))) for r in ref.rows]
+    assert ref.episodes_to_solve == s["episodes_to_solve"]
+
+
+def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
+    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20")
+    assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == 200
+    assert s["initial_return"] == -500.0
+    assert s["best_score"] >= s["initial_return"] + 200          # averaged over >= 3 episodes
+    assert s["eval_mean_return"] > s["initial_return"] + 200     # and it holds on held-out seeds
+    assert s["eval_episodes"] == 20 and s["solved"] is False
