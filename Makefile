@@ -8,13 +8,19 @@ EPISODES  ?= 400
 OUT       ?= runs/$(ENV)-seed$(SEED)-$(shell date +%Y%m%d-%H%M%S)
 DOMAIN    ?=
 SAMPLER_PARAMS ?=
+RECORD    ?= 1
+STORAGE   ?= mcap
+RECORD_STEPS ?= 1
+BAG       ?=
+BAGS      ?=
+SEEDS     ?=
 PYTEST_ARGS ?=
 
 WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null)
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test clean
+.PHONY: setup train test report compare reeval recover clean
 
 setup: $(BUILD_STAMP)
 
@@ -30,7 +36,20 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 
 train: setup
 	$(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
+	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p))
+
+# Tools on bags (BAG=<run folder>/bag): rebuild the report, compare runs, re-run the best
+# parameters on seeds (SEEDS=FIRST:STOP, default the 100 held-out seeds), repair a killed bag.
+RUN_TOOL = . ros_ws/install/setup.sh && ros_ws/install/snn_mh_bag/lib/snn_mh_bag/$(1)
+report: setup
+	$(call RUN_TOOL,bag_report) $(BAG)
+compare: setup
+	$(call RUN_TOOL,bag_compare) $(BAGS) --out $(or $(OUT_PNG),compare.png)
+reeval: setup
+	$(call RUN_TOOL,bag_reeval) $(BAG) $(if $(SEEDS),--seeds $(SEEDS))
+recover: setup
+	$(call RUN_TOOL,bag_recover) $(BAG)
 
 test: setup
 	$(VPY) -m pytest tests $(PYTEST_ARGS)

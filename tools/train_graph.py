@@ -27,11 +27,26 @@ def parse_args(argv=None):
     ap.add_argument("--episodes", type=int, default=400, help="training budget in environment episodes")
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1..200)")
+    ap.add_argument("--record", type=int, default=1, choices=(0, 1), help="record a bag into <out>/bag")
+    ap.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"), help="bag storage")
+    ap.add_argument("--record-steps", type=int, default=1, choices=(0, 1),
+                    help="0: leave the high-rate plant/state and policy/action topics out of the bag")
     ap.add_argument("--sampler-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra mh_sampler parameter (repeatable)")
     ap.add_argument("--policy-param", action="append", default=[], metavar="NAME:=VALUE")
     ap.add_argument("--bridge-param", action="append", default=[], metavar="NAME:=VALUE")
     return ap.parse_args(argv)
+
+
+def wait_for_line(path: Path, text: str, proc, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in path.read_text():
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"{path.stem} exited with {proc.returncode}: {path.read_text()[-2000:]}")
+        time.sleep(0.05)
+    raise RuntimeError(f"{path.stem} not ready after {timeout} s")
 
 
 def main(argv=None) -> int:
@@ -48,17 +63,28 @@ def main(argv=None) -> int:
                 + [a for item in extra for a in ("-p", item)])
 
     procs = []
+    recorder = []
     interrupted = []
 
     def on_signal(signum, _frame):
         interrupted.append(signum)
         graph.stop(procs, signal.SIGINT)
+        graph.stop(recorder, signal.SIGINT)
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     print(f"[train] ROS_DOMAIN_ID={domain} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST run folder {out}", flush=True)
     started = time.monotonic()
     try:
+        subscribers = 2
+        if args.record:
+            recorder_log = logs / "recorder.log"
+            with open(recorder_log, "w") as fh:
+                recorder.append(graph.start_node("snn_mh_bag", "recorder_node", env, ros_args(
+                    "snn_mh_bag", {"output_dir": str(out / "bag"), "storage": args.storage,
+                                   "record_steps": bool(args.record_steps)}, []), stdout=fh, stderr=fh))
+            wait_for_line(recorder_log, "; ready", recorder[0])
+            subscribers = 3                      # the sampler starts once the recorder listens too
         bridge_log = open(logs / "gym_bridge.log", "w")
         policy_log = open(logs / "snn_policy.log", "w")
         procs.append(graph.start_node("gym_bridge", "gym_bridge_node", env,
@@ -68,8 +94,8 @@ def main(argv=None) -> int:
                                       ros_args("snn_policy", {}, args.policy_param),
                                       stdout=policy_log, stderr=policy_log))
         sampler = graph.start_node("mh_sampler", "mh_sampler_node", env, ros_args(
-            "mh_sampler", {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out)},
-            args.sampler_param))
+            "mh_sampler", {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out),
+                           "min_request_subscribers": subscribers}, args.sampler_param))
         procs.append(sampler)
         while sampler.poll() is None:
             for p, name in zip(procs[:2], ("gym_bridge", "snn_policy")):
@@ -81,6 +107,7 @@ def main(argv=None) -> int:
         code = sampler.returncode
     finally:
         graph.stop(procs, signal.SIGINT)
+        graph.stop(recorder, signal.SIGINT, timeout=30)     # last, so it has every message
     if interrupted:
         print("[train] interrupted; all nodes stopped", file=sys.stderr, flush=True)
         return 130
@@ -93,6 +120,8 @@ def main(argv=None) -> int:
           f"acceptance {s['acceptance_rate']:.2f}, held-out mean {s['eval_mean_return']:.1f} "
           f"(solved={s['solved']}, episodes_to_solve={s['episodes_to_solve']}), "
           f"{time.monotonic() - started:.1f} s", flush=True)
+    if args.record:
+        print(f"[train] bag: {out / 'bag'} ({args.storage})", flush=True)
     print(f"[train] run folder: {out}", flush=True)
     return 0
 

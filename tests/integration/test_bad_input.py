@@ -139,7 +139,8 @@ def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp
     seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
     forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     nodes.start("mh_sampler", "mh_sampler_node", {"seed": 3, "episodes": 40, "heldout_episodes": 10,
-                                                  "stop_when_solved": False, "output_dir": str(run)})
+                                                  "stop_when_solved": False, "output_dir": str(run),
+                                                  "min_request_subscribers": 1})
     probe.wait_for(lambda: len(seen) >= 1, what="a request")
     probe.wait_for_subscribers(forged, 1)
     req = c.decode_request(seen[0])

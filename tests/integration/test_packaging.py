@@ -11,7 +11,7 @@ import pytest
 import graph
 from conftest import REPO
 
-PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "snn_mh_contract")
+PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "snn_mh_contract", "snn_mh_bag")
 
 
 def console_scripts(package):
@@ -28,23 +28,28 @@ def test_every_package_is_ament_python_format_3():
         assert root.get("format") == "3" and root.findtext("name") == pkg
         assert root.find("export").findtext("build_type") == "ament_python"
         assert (REPO / "ros_ws" / "src" / pkg / "resource" / pkg).is_file()
-    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge"}
+    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge", "snn_mh_bag"}
 
 
 @pytest.mark.parametrize("package,executable", EXECUTABLES)
-def test_ament_index_resolution_finds_lib_package_executable(package, executable, domain_id):
+def test_ament_index_resolution_finds_lib_package_executable(package, executable, domain_id, tmp_path):
     env = graph.workspace_env(domain_id)
     path = graph.resolve_executable(package, executable, env)
     prefix = next(Path(p) for p in env["AMENT_PREFIX_PATH"].split(":")
                   if (Path(p) / "share/ament_index/resource_index/packages" / package).is_file())
     assert path == prefix / "lib" / package / executable
     assert graph.default_params_file(package, env).is_file()
+    if not executable.endswith("_node"):                    # a command-line tool
+        proc = subprocess.run([str(path), "--help"], env=env, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0 and "usage:" in proc.stdout, proc.stderr
+        return
     # start it exactly that way; it must come up (log its first line) and stop cleanly on SIGINT
-    proc = subprocess.Popen([str(path), "--ros-args", "--params-file", str(graph.default_params_file(package, env))],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    extra = ["-p", f"output_dir:={tmp_path / 'out'}"]
+    proc = subprocess.Popen([str(path), "--ros-args", "--params-file", str(graph.default_params_file(package, env)),
+                             *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
     try:
         line = proc.stdout.readline().decode()
-        assert f"[{package}]" in line, line
+        assert line.startswith("[INFO]"), line               # the node is up and logging
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=15)

@@ -68,10 +68,8 @@ class GymBridge(Node):
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
-        try:
-            req = c.decode_request(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"episode request: {exc.detail}")
+        req = self.counters.decode(c.decode_request, msg, "episode request")
+        if req is None:
             return
         key = (req.episode_id, req.attempt)
         if key in self.finished:                 # the sampler missed our result: send it again
@@ -103,10 +101,8 @@ class GymBridge(Node):
 
     # -- actions ---------------------------------------------------------------------------
     def on_action(self, msg: Int64MultiArray):
-        try:
-            rows = c.decode_actions(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"action: {exc.detail}")
+        rows = self.counters.decode(c.decode_actions, msg, "action")
+        if rows is None:
             return
         if len(rows) != 1:
             self.counters.drop("wrong_size", f"action has {len(rows)} rows, this plant runs 1 episode")

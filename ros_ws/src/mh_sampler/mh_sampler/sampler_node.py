@@ -69,6 +69,9 @@ class MhSampler(Node):
                               lambda v: 1 <= v <= 1000, "1 <= max_attempts <= 1000")
         self.max_in_flight = d("max_in_flight", 2, "episode requests outstanding at once",
                                lambda v: 1 <= v <= 100000, "1 <= max_in_flight <= 100000")
+        self.min_request_subscribers = d("min_request_subscribers", 2, "start only when this many nodes "
+                                         "subscribe to mh/episode_request (plant + policy; +1 for a recorder)",
+                                         lambda v: 0 <= v <= 10000, "0 <= min_request_subscribers <= 10000")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
         self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
@@ -84,6 +87,7 @@ class MhSampler(Node):
         self.counters = DropCounters(self, hardware_id="mh_sampler")
         self.request_pub = self.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
         self.decision_pub = self.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
+        self.run_info_pub = self.create_publisher(String, c.TOPIC_RUN_INFO, c.LATCHED_QOS)
         self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
         self.create_subscription(String, c.TOPIC_POLICY_LAYOUT, self.on_layout, c.LATCHED_QOS)
         self.create_subscription(String, c.TOPIC_EPISODE_RESULT, self.on_result, c.CONTROL_QOS)
@@ -103,24 +107,24 @@ class MhSampler(Node):
 
     # -- start-up ---------------------------------------------------------------------------
     def on_plant_info(self, msg: String):
-        try:
-            self.plant = c.decode_plant_info(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"plant info: {exc.detail}")
+        plant = self.counters.decode(c.decode_plant_info, msg, "plant info")
+        if plant is None:
             return
+        self.plant = plant
         self.try_start()
 
     def on_layout(self, msg: String):
-        try:
-            self.layout = c.decode_layout(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"policy layout: {exc.detail}")
+        layout = self.counters.decode(c.decode_layout, msg, "policy layout")
+        if layout is None:
             return
+        self.layout = layout
         self.try_start()
 
     def try_start(self):
         if self.trainer is not None or self.plant is None or self.layout is None:
             return
+        if self.request_pub.get_subscription_count() < self.min_request_subscribers:
+            return                                  # on_timer tries again
         if (self.layout["obs_dim"], self.layout["n_actions"]) != (self.plant.obs_dim, self.plant.n_actions):
             self.get_logger().warning("policy layout does not match the plant yet; waiting")
             return
@@ -130,6 +134,8 @@ class MhSampler(Node):
             self.train_config = TrainConfig.from_flat(self.params)
         self.params["reward_shift"] = self.train_config.mh.reward_shift
         self.trainer = Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
+        self.run_info_pub.publish(c.encode_json({"seed": self.seed, "config": self.run_config(),
+                                                 "transport": "ros2"}))
         self.train_started_at = time.monotonic()
         self.get_logger().info(f"training {self.plant.env_id} on plant {self.plant.plant}: "
                                f"{self.layout['n_params']} parameters, {self.layout['n_neurons']} neurons")
@@ -152,14 +158,13 @@ class MhSampler(Node):
         job, attempt = entry[0], entry[1]
         self.request_pub.publish(c.encode_request(c.EpisodeRequest(
             episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
-            seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"])))
+            seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"], iteration=job.iteration)))
+        self.counters.count("requests_published")
         entry[2] = time.monotonic()
 
     def on_result(self, msg: String):
-        try:
-            res = c.decode_result(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"episode result: {exc.detail}")
+        res = self.counters.decode(c.decode_result, msg, "episode result")
+        if res is None:
             return
         entry = self.in_flight.get(res.episode_id)
         if entry is None:
@@ -198,12 +203,13 @@ class MhSampler(Node):
         while self.decisions_sent < len(history):
             rec = history[self.decisions_sent]
             self.decisions_sent += 1
-            self.decision_pub.publish(c.encode_decision({
+            self.decision_pub.publish(c.encode_json({
                 "iteration": rec.iteration, "proposal_id": rec.proposal_id, "r_proposal": rec.r_proposal,
                 "r_current": rec.r_current, "log_p": max(rec.log_p, -1e300), "u": rec.u,
                 "accepted": rec.accepted, "best_proposal_id": self.trainer.chain.best_proposal_id,
                 "best_score": self.trainer.chain.best_return if math.isfinite(self.trainer.chain.best_return)
-                else None, "episodes": self.trainer.episodes_run}))
+                else None, "best_found_at": self.trainer.best_found_at, "episodes": self.trainer.episodes_run}))
+            self.counters.count("decisions_published")
             if rec.iteration % 25 == 0:
                 self.get_logger().info(f"iteration {rec.iteration}: episodes {self.trainer.episodes_run}, "
                                        f"R'={rec.r_proposal:.1f} R={rec.r_current:.1f}, acceptance "
@@ -213,9 +219,14 @@ class MhSampler(Node):
     def on_timer(self):
         now = time.monotonic()
         if self.trainer is None:
+            self.try_start()
+        if self.trainer is None:
             if now - self.started_at > self.startup_timeout_s and not self.finished.done():
                 missing = [n for n, v in (("plant/info", self.plant), ("policy/layout", self.layout)) if v is None]
-                self.get_logger().error(f"no {' and '.join(missing) or 'matching layout'} after "
+                if not missing:
+                    missing = [f"{self.min_request_subscribers} subscribers of mh/episode_request "
+                               f"(have {self.request_pub.get_subscription_count()})"]
+                self.get_logger().error(f"no {' and '.join(missing)} after "
                                         f"{self.startup_timeout_s:.0f} s; is the graph on this ROS_DOMAIN_ID?")
                 self.finished.set_result(EXIT_FAILED)
             return
@@ -226,10 +237,12 @@ class MhSampler(Node):
                                           f"{self.episode_timeout_s:.0f} s; requesting it again")
                 self.send(episode_id)
 
+    def run_config(self) -> dict:
+        return {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
+
     # -- end ------------------------------------------------------------------------------------------
     def complete(self):
-        config = {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
-        summary = summarize(self.trainer, self.plant.__dict__, self.layout, config,
+        summary = summarize(self.trainer, self.plant.__dict__, self.layout, self.run_config(),
                             wall_time_s=time.monotonic() - self.train_started_at, transport="ros2",
                             counters=self.counters.snapshot())
         write_run_folder(self.output_dir, summary, self.trainer, best_params(self.trainer, self.plant.__dict__,

@@ -69,7 +69,7 @@ class EpisodeJob:
     role: str
     seed: int
     theta: np.ndarray
-    iteration: int          # training iteration (0 for held-out jobs)
+    iteration: int          # training iteration scored; held-out: iterations completed when queued
 
 
 @dataclass
@@ -144,7 +144,7 @@ class Trainer:
 
     def _heldout_batch(self, proposal_id, theta, purpose) -> list[EpisodeJob]:
         self._batch_context = (purpose, proposal_id)
-        return [self._job(proposal_id, "heldout", s, theta, 0)
+        return [self._job(proposal_id, "heldout", s, theta, self.chain.iteration)
                 for s in heldout_seeds(self.config.heldout_episodes)]
 
     def next_jobs(self) -> list[EpisodeJob]:

@@ -26,6 +26,7 @@ TOPIC_POLICY_LAYOUT = "policy/layout"         # String(JSON layout), latched, by
 TOPIC_EPISODE_REQUEST = "mh/episode_request"  # String(JSON EpisodeRequest), by the sampler
 TOPIC_EPISODE_RESULT = "mh/episode_result"    # String(JSON EpisodeResult), by the plant
 TOPIC_DECISION = "mh/decision"                # String(JSON Decision), by the sampler
+TOPIC_RUN_INFO = "mh/run_info"                # String(JSON run info), latched, by the sampler
 TOPIC_STATE = "plant/state"                   # Float64MultiArray rows, by the plant
 TOPIC_ACTION = "policy/action"                # Int64MultiArray rows, by the policy
 TOPIC_DIAGNOSTICS = "/diagnostics"            # diagnostic_msgs/DiagnosticArray, every node
@@ -86,6 +87,7 @@ class EpisodeRequest:
     seed: int
     theta: list
     layout_kind: str = ""
+    iteration: int = 0          # training iteration this episode scores (0: held-out)
 
 
 @dataclass
@@ -228,7 +230,8 @@ def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
     return EpisodeRequest(episode_id=_int_field(p, "episode_id", 1), attempt=_int_field(p, "attempt", 0),
                           proposal_id=_int_field(p, "proposal_id", 0), role=_role_field(p),
                           seed=_int_field(p, "seed", 0), theta=[float(x) for x in theta],
-                          layout_kind=str(p.get("layout_kind", "")))
+                          layout_kind=str(p.get("layout_kind", "")),
+                          iteration=_int_field(p, "iteration", 0) if "iteration" in p else 0)
 
 
 def encode_result(res: EpisodeResult) -> String:
@@ -249,12 +252,13 @@ def decode_result(msg: String) -> EpisodeResult:
                          reason=str(p.get("reason", "")))
 
 
-def encode_decision(payload: dict) -> String:
+def encode_json(payload: dict) -> String:
+    """Encode a free-form JSON topic of the contract (decision, run info)."""
     return _to_json_msg(payload)
 
 
 def decode_json(msg: String) -> dict:
-    """Decode any JSON String topic of the contract (decisions, for tools and tests)."""
+    """Decode any JSON String topic of the contract (decisions, run info, for tools and tests)."""
     return _from_json_msg(msg)
 
 

@@ -12,12 +12,13 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS
+from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS, ContractError
 
 EXIT_CONFIG_ERROR = 2
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
+          list: ParameterType.PARAMETER_STRING_ARRAY}   # lists are lists of strings here
 
 
 class ConfigError(ValueError):
@@ -60,6 +61,14 @@ class DropCounters:
             self._last_log[reason] = now
             self.node.get_logger().warning(
                 f"dropped input ({reason}, total {self.drops[reason]}): {detail}")
+
+    def decode(self, decoder, msg, what: str, *args, **kwargs):
+        """decoder(msg, ...), or None after counting and logging a ContractError."""
+        try:
+            return decoder(msg, *args, **kwargs)
+        except ContractError as exc:
+            self.drop(exc.reason, f"{what}: {exc.detail}")
+            return None
 
     def count(self, name: str, n: int = 1):
         self.stats[name] += n

@@ -66,10 +66,8 @@ class SnnPolicy(Node):
 
     # -- network shape from the plant -------------------------------------------------------
     def on_plant_info(self, msg: String):
-        try:
-            info = c.decode_plant_info(msg)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"plant info: {exc.detail}")
+        info = self.counters.decode(c.decode_plant_info, msg, "plant info")
+        if info is None:
             return
         shape = LifShape(info.obs_dim, info.n_actions)
         if shape == self.shape:
@@ -88,10 +86,8 @@ class SnnPolicy(Node):
         if self.shape is None:
             self.counters.drop("no_layout", "episode request before plant/info")
             return
-        try:
-            req = c.decode_request(msg, n_params=self.shape.n_params)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"episode request: {exc.detail}")
+        req = self.counters.decode(c.decode_request, msg, "episode request", n_params=self.shape.n_params)
+        if req is None:
             return
         slot = self.episodes.get(req.episode_id)
         if slot is not None and slot.attempt == req.attempt:
@@ -110,10 +106,8 @@ class SnnPolicy(Node):
         if self.shape is None:
             self.counters.drop("no_layout", "state before plant/info")
             return
-        try:
-            rows = c.decode_states(msg, self.shape.obs_dim)
-        except c.ContractError as exc:
-            self.counters.drop(exc.reason, f"state: {exc.detail}")
+        rows = self.counters.decode(c.decode_states, msg, "state", self.shape.obs_dim)
+        if rows is None:
             return
         self.answer(rows)
 

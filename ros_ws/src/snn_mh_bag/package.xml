@@ -1,0 +1,26 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>snn_mh_bag</name>
+  <version>0.1.0</version>
+  <description>rosbag2 recorder for the MH-SNN training graph (rosbags library, MCAP or sqlite3), bag recovery, and reports rebuilt from bags.</description>
+  <maintainer email="maintainers@example.org">MH-SNN maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <depend>rclpy</depend>
+  <depend>std_msgs</depend>
+  <depend>diagnostic_msgs</depend>
+  <depend>snn_mh_contract</depend>
+  <exec_depend>mh_sampler</exec_depend>
+  <exec_depend>snn_policy</exec_depend>
+  <exec_depend>gym_bridge</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- rosbags and mcap come from PyPI (requirements.txt); they have no rosdep keys -->
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,173 @@
+"""Rebuild a training run from its bag alone: the bag is the source of truth.
+
+Reads the contract topics with rosbags' AnyReader and decodes them with the contract codec
+(rosbags' message objects have the same fields as rclpy's).  The episode log is rebuilt by
+the sampler's own rules: a result counts only if it completes the latest attempt of a
+requested episode and names that request's proposal, role and seed; training rows are the
+scored proposal/current episodes of iterations that have a decision, in episode-id order.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from mh_sampler.run_folder import constrained_values
+from mh_sampler.training import EpisodeRow, heldout_seeds
+from snn_mh_contract import contract as c
+
+TOPICS = {c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO, c.TOPIC_EPISODE_REQUEST,
+          c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION}
+# summary.json keys that the bag determines (everything but wall time, transport, counters)
+SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "best_episode_return",
+                "best_score", "best_proposal_id", "best_found_at_episode", "initial_return", "eval_episodes",
+                "eval_mean_return", "eval_std_return", "eval_seeds", "train_seeds", "reward_threshold", "solved",
+                "episodes_to_solve", "n_neurons", "n_params", "plant", "config")
+
+
+@dataclass
+class BagRun:
+    plant: dict = field(default_factory=dict)
+    layout: dict = field(default_factory=dict)
+    run_info: dict = field(default_factory=dict)
+    requests: dict = field(default_factory=dict)      # episode_id -> latest EpisodeRequest
+    scored: dict = field(default_factory=dict)        # episode_id -> EpisodeResult used
+    decisions: dict = field(default_factory=dict)     # iteration -> decision
+    rows: list = field(default_factory=list)
+    heldout: dict = field(default_factory=dict)       # proposal_id -> [returns] in episode order
+    heldout_after: dict = field(default_factory=dict)  # proposal_id -> iterations done when checked
+
+
+def _messages(bag: Path):
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with AnyReader([Path(bag)], default_typestore=store) as reader:
+        conns = [x for x in reader.connections if x.topic.lstrip("/") in TOPICS]
+        for conn, _stamp, raw in reader.messages(connections=conns):
+            yield conn.topic.lstrip("/"), reader.deserialize(raw, conn.msgtype)
+
+
+def load(bag: str | Path) -> BagRun:
+    run = BagRun()
+    results = []
+    for topic, msg in _messages(Path(bag)):
+        if topic == c.TOPIC_PLANT_INFO:
+            run.plant = c.decode_plant_info(msg).__dict__
+        elif topic == c.TOPIC_POLICY_LAYOUT:
+            run.layout = c.decode_layout(msg)
+        elif topic == c.TOPIC_RUN_INFO:
+            run.run_info = c.decode_json(msg)
+        elif topic == c.TOPIC_EPISODE_REQUEST:
+            req = c.decode_request(msg)
+            prev = run.requests.get(req.episode_id)
+            if prev is None or req.attempt >= prev.attempt:
+                run.requests[req.episode_id] = req
+        elif topic == c.TOPIC_DECISION:
+            d = c.decode_json(msg)
+            run.decisions[d["iteration"]] = d
+        elif topic == c.TOPIC_EPISODE_RESULT:
+            try:
+                results.append(c.decode_result(msg))
+            except c.ContractError:
+                pass                                   # the sampler dropped it too
+    for res in results:
+        req = run.requests.get(res.episode_id)
+        if (req is None or res.episode_id in run.scored or res.status != "completed"
+                or (res.attempt, res.proposal_id, res.role, res.seed) !=
+                (req.attempt, req.proposal_id, req.role, req.seed)):
+            continue
+        run.scored[res.episode_id] = res
+    _rebuild_rows(run)
+    return run
+
+
+def _rebuild_rows(run: BagRun):
+    episode = 0
+    for eid in sorted(run.scored):
+        req, res = run.requests[eid], run.scored[eid]
+        if req.role == "heldout":
+            run.heldout.setdefault(req.proposal_id, []).append(res.episode_return)
+            run.heldout_after.setdefault(req.proposal_id, req.iteration)
+        elif req.iteration in run.decisions:
+            episode += 1
+            run.rows.append(EpisodeRow(episode, req.iteration, req.proposal_id, req.role, req.seed,
+                                       res.episode_return, res.steps, bool(run.decisions[req.iteration]["accepted"])))
+
+
+def summary(run: BagRun) -> dict:
+    """The bag-determined part of summary.json (keys SUMMARY_KEYS)."""
+    last = run.decisions[max(run.decisions)] if run.decisions else {}
+    config = run.run_info.get("config", {})
+    threshold = run.plant.get("reward_threshold")
+    n_heldout = config.get("heldout_episodes", 100)
+    best_id = last.get("best_proposal_id")
+    best_id = 0 if best_id is None else best_id
+    final = np.asarray(run.heldout.get(best_id, []), dtype=np.float64)
+    passes = lambda v: threshold is not None and len(v) > 0 and float(np.mean(v)) >= threshold   # noqa: E731
+    # The trainer's rule: the first held-out run that passes (a check, or the final evaluation)
+    # fixes episodes_to_solve at the training episodes run when that sample became best, which
+    # the decision of the iteration after which it was queued carries.
+    episodes_to_solve = None
+    if config.get("heldout_checks", True):
+        first_episode = {}
+        for eid, r in run.requests.items():
+            if r.role == "heldout":
+                first_episode[r.proposal_id] = min(eid, first_episode.get(r.proposal_id, eid))
+        for pid in sorted(run.heldout, key=first_episode.get):
+            if passes(run.heldout[pid]):
+                episodes_to_solve = run.decisions[run.heldout_after[pid]]["best_found_at"]
+                break
+    seeds = [r.seed for r in run.rows]
+    accepted = sum(1 for d in run.decisions.values() if d["accepted"])
+    return {
+        "env_id": run.plant.get("env_id"),
+        "seed": run.run_info.get("seed"),
+        "episodes": len(run.rows),
+        "iterations": len(run.decisions),
+        "acceptance_rate": accepted / len(run.decisions) if run.decisions else 0.0,
+        "best_episode_return": max((r.episode_return for r in run.rows), default=None),
+        "best_score": last.get("best_score"),
+        "best_proposal_id": best_id,
+        "best_found_at_episode": last.get("best_found_at", 0),
+        "initial_return": next((r.episode_return for r in run.rows if r.role == "current"), None),
+        "eval_episodes": int(final.size),
+        "eval_mean_return": float(final.mean()) if final.size else None,
+        "eval_std_return": float(final.std()) if final.size else None,
+        "eval_seeds": {"first": heldout_seeds(n_heldout)[0], "last": heldout_seeds(n_heldout)[-1],
+                       "count": n_heldout, "rule": "10**12 + i for i in range(count)"},
+        "train_seeds": {"first": min(seeds, default=None), "last": max(seeds, default=None),
+                        "rule": "seed * 10**6 + k"},
+        "reward_threshold": threshold,
+        "solved": bool(passes(final)),
+        "episodes_to_solve": episodes_to_solve,
+        "n_neurons": run.layout.get("n_neurons"),
+        "n_params": run.layout.get("n_params"),
+        "plant": run.plant.get("plant"),
+        "config": config,
+    }
+
+
+def best_params(run: BagRun) -> dict:
+    """best_params.json content from the bag: the final best's theta as requested."""
+    s = summary(run)
+    pid = s["best_proposal_id"]
+    reqs = [r for e, r in sorted(run.requests.items()) if r.proposal_id == pid]
+    theta = reqs[0].theta
+    return {"env_id": s["env_id"], "proposal_id": pid,
+            "score": s["best_score"] if s["best_score"] is None or math.isfinite(s["best_score"]) else None,
+            "layout": run.layout, "theta": theta, "values": constrained_values(run.layout, theta),
+            "settings": run.layout.get("settings", {})}
+
+
+def chain_trace(run: BagRun) -> tuple[np.ndarray, np.ndarray]:
+    """(iterations, theta of the current sample W_{n-1} scored in each iteration)."""
+    its, thetas = [], []
+    for eid in sorted(run.requests):
+        req = run.requests[eid]
+        if req.role == "current" and req.iteration in run.decisions and (not its or its[-1] != req.iteration):
+            its.append(req.iteration)
+            thetas.append(req.theta)
+    return np.asarray(its), np.asarray(thetas)

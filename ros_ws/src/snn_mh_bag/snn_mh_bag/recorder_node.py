@@ -1,0 +1,186 @@
+"""recorder node: records topics of the graph into a rosbag2 bag (MCAP or sqlite3, version 9).
+
+It subscribes with raw=True and writes the CDR bytes exactly as they arrived (rclpy's
+serialize_message would re-pad some types), stamped with the receive time, under the real
+type name, the type hash and the QoS the publishers offer.  Topics are found by polling the
+graph, so topics that appear later are picked up; the contract's topics are subscribed at
+start so nothing of a run is missed while discovery settles.
+
+Every message the middleware reports lost (QoS "message lost" event) is counted in
+`dropped.message_lost` on /diagnostics, and the per-topic counts are written on close.
+"""
+from __future__ import annotations
+
+import fnmatch
+import importlib
+import json
+import os
+
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+from snn_mh_bag.bag_writer import STORAGES, BagWriter
+from snn_mh_contract import contract as c
+from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+
+DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
+STEP_TOPICS = [c.TOPIC_STATE, c.TOPIC_ACTION]
+CONTRACT_TYPES = {
+    c.TOPIC_PLANT_INFO: "std_msgs/msg/String", c.TOPIC_POLICY_LAYOUT: "std_msgs/msg/String",
+    c.TOPIC_EPISODE_REQUEST: "std_msgs/msg/String", c.TOPIC_EPISODE_RESULT: "std_msgs/msg/String",
+    c.TOPIC_DECISION: "std_msgs/msg/String", c.TOPIC_RUN_INFO: "std_msgs/msg/String",
+    c.TOPIC_STATE: "std_msgs/msg/Float64MultiArray", c.TOPIC_ACTION: "std_msgs/msg/Int64MultiArray",
+    c.TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+}
+ALWAYS = [c.TOPIC_EPISODE_REQUEST, c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION]   # never excluded
+
+
+def message_class(msgtype: str):
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def to_bag_qos(profile) -> Qos:
+    t = lambda d: QosTime(int(d.nanoseconds // 10 ** 9), int(d.nanoseconds % 10 ** 9))   # noqa: E731
+    return Qos(history=QosHistory(int(profile.history)), depth=int(profile.depth),
+               reliability=QosReliability(int(profile.reliability)),
+               durability=QosDurability(int(profile.durability)),
+               deadline=t(profile.deadline), lifespan=t(profile.lifespan),
+               liveliness=QosLiveliness(int(profile.liveliness)),
+               liveliness_lease_duration=t(profile.liveliness_lease_duration),
+               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+
+
+class Recorder(Node):
+    def __init__(self):
+        super().__init__("recorder")
+        self.output = declare(self, "output_dir", "bag", "bag folder to create (must not exist)",
+                              lambda v: bool(v.strip()) and not os.path.exists(v), "a path that does not exist")
+        storage = declare(self, "storage", "mcap", "rosbag2 storage: mcap or sqlite3",
+                          lambda v: v in STORAGES, f"one of {sorted(STORAGES)}")
+        self.topics = declare(self, "topics", [""], "topics to record (glob patterns); empty = all")
+        self.exclude = declare(self, "exclude_topics", DEFAULT_EXCLUDE, "topics never recorded (globs)")
+        self.include_steps = declare(self, "record_steps", True,
+                                     "record the high-rate plant/state and policy/action topics")
+        self.flush_period_s = declare(self, "flush_period_s", 0.5, "make the bag durable this often",
+                                      lambda v: 0.0 < v <= 60.0, "0 < flush_period_s <= 60")
+        self.queue_depth = declare(self, "queue_depth", 1000, "subscription history depth per topic",
+                                   lambda v: 1 <= v <= 1000000, "1 <= queue_depth <= 1000000")
+        self.topics = [t for t in self.topics if t]
+        self.counters = DropCounters(self, hardware_id="recorder")
+        try:
+            self.bag = BagWriter(self.output, storage)
+        except Exception as exc:
+            raise ConfigError(f"cannot create bag {self.output}: {exc}") from exc
+        self.subs = {}
+        for topic in CONTRACT_TYPES:
+            name = self.resolve_topic_name(topic)
+            if self.wanted(name):
+                self.subscribe(name, CONTRACT_TYPES[topic])
+        self.create_timer(0.2, self.discover)
+        self.create_timer(self.flush_period_s, self.bag.flush)
+        self.get_logger().info(f"recording into {self.output} ({storage}); ready")
+
+    def wanted(self, name: str) -> bool:
+        if name in [self.resolve_topic_name(t) for t in ALWAYS]:
+            return True
+        if not self.include_steps and name in [self.resolve_topic_name(t) for t in STEP_TOPICS]:
+            return False
+        if any(fnmatch.fnmatch(name, pat) for pat in self.exclude):
+            return False
+        return not self.topics or any(fnmatch.fnmatch(name, pat) for pat in self.topics)
+
+    def discover(self):
+        for name, types in self.get_topic_names_and_types():
+            if name in self.subs or not self.wanted(name):
+                continue
+            if len(types) != 1:
+                self.counters.drop("ambiguous_type", f"{name} has types {types}; not recorded")
+                continue
+            self.subscribe(name, types[0])
+        self.update_offered_qos()
+
+    def publishers_of(self, name):
+        return [p for p in self.get_publishers_info_by_topic(name) if p.node_name != self.get_name()]
+
+    def subscribe(self, name: str, msgtype: str):
+        try:
+            cls = message_class(msgtype)
+        except (ImportError, AttributeError, ValueError):
+            self.counters.drop("unknown_type", f"{name}: cannot import {msgtype}")
+            self.subs[name] = None
+            return
+        # Ask for the weakest QoS every publisher can serve, but latched data if offered.
+        offered = self.publishers_of(name)
+        durable = bool(offered) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                        for p in offered)
+        if name == self.resolve_topic_name(c.TOPIC_PLANT_INFO) or name == self.resolve_topic_name(
+                c.TOPIC_POLICY_LAYOUT) or name == self.resolve_topic_name(c.TOPIC_RUN_INFO):
+            durable = True
+        reliable = not offered or all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.queue_depth,
+                         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
+        events = SubscriptionEventCallbacks(message_lost=lambda info, n=name: self.on_lost(n, info))
+        self.subs[name] = {"type": msgtype, "registered": False, "pending": []}
+        self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data), qos, raw=True,
+                                 event_callbacks=events)
+        self.get_logger().info(f"recording {name} [{msgtype}]")
+
+    def update_offered_qos(self):
+        """Register a topic in the bag once its publishers (and their QoS, type hash) are known."""
+        for name, sub in self.subs.items():
+            if sub is None or sub["registered"]:
+                continue
+            offered = self.publishers_of(name)
+            if not offered and not sub["pending"]:
+                continue
+            self.register(name, sub, offered)
+
+    def register(self, name, sub, offered):
+        type_hash = None
+        for p in offered:
+            h = p.topic_type_hash
+            if getattr(h, "version", 0) == 1:
+                type_hash = "RIHS01_" + bytes(h.value).hex()
+                break
+        self.bag.add_topic(name, sub["type"], type_hash, [to_bag_qos(p.qos_profile) for p in offered])
+        sub["registered"] = True
+        for stamp, data in sub["pending"]:
+            self.bag.write(name, stamp, data)
+        sub["pending"] = []
+
+    def on_message(self, name: str, data: bytes):
+        stamp = self.get_clock().now().nanoseconds
+        sub = self.subs[name]
+        if not sub["registered"]:
+            offered = self.publishers_of(name)
+            if not offered:
+                sub["pending"].append((stamp, bytes(data)))
+                return
+            self.register(name, sub, offered)
+        self.bag.write(name, stamp, data)
+        self.counters.count("messages")
+
+    def on_lost(self, name, info):
+        self.counters.drop("message_lost", f"{name}: {info.total_count_change} lost")
+        self.counters.drops["message_lost"] += max(0, int(info.total_count_change) - 1)
+
+    def close(self):
+        for name, sub in self.subs.items():
+            if sub is not None and not sub["registered"] and sub["pending"]:
+                self.register(name, sub, [])
+        counts = {"per_topic": self.bag.counts, "dropped": dict(self.counters.drops)}
+        self.bag.writer.set_custom_data("snn_mh.recorder_counts", json.dumps(counts))
+        self.bag.close()
+        self.get_logger().info(f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}")
+
+
+def main(args=None):
+    raise SystemExit(run_node(Recorder, args))
+
+
+if __name__ == "__main__":
+    main()

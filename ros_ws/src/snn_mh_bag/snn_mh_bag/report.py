@@ -1,0 +1,196 @@
+"""Reports from bags: bag_report, bag_compare, bag_reeval.
+
+    bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (as the live run
+                                      wrote them) + acceptance.png, chain_trace.png, heldout_returns.png
+    bag_compare BAG [BAG ...] --out compare.png
+    bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mh_sampler.run_folder import (MOVING_AVERAGE_WIDTH, constrained_values, moving_average,
+                                   plot_reward_curve, write_episodes_csv)
+from mh_sampler.training import heldout_seeds
+from snn_mh_bag import bag_run
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_report(bag: str | Path, out: str | Path) -> dict:
+    run = bag_run.load(bag)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = bag_run.summary(run)
+    s["source"] = f"rebuilt from bag {Path(bag).resolve()}"
+    (out / "summary.json").write_text(json.dumps(s, indent=2, allow_nan=False) + "\n")
+    (out / "best_params.json").write_text(json.dumps(bag_run.best_params(run), indent=2) + "\n")
+    write_episodes_csv(out / "episodes.csv", run.rows)
+    title = f"{s['env_id']} seed {s['seed']} (ros2)"
+    plot_reward_curve(out / "reward_curve.png", [r.episode_return for r in run.rows], title)
+    plot_acceptance(out / "acceptance.png", run, title)
+    plot_chain_trace(out / "chain_trace.png", run, title)
+    plot_heldout(out / "heldout_returns.png", run, s, title)
+    return s
+
+
+def plot_acceptance(path, run, title):
+    plt = _plt()
+    its = sorted(run.decisions)
+    acc = np.array([float(run.decisions[i]["accepted"]) for i in its])
+    fig, ax = plt.subplots(figsize=(8, 3.5), dpi=100)
+    ax.plot(its, np.cumsum(acc) / np.arange(1, acc.size + 1), label="cumulative acceptance rate")
+    ax.plot(its, moving_average(acc, 25), label="moving acceptance rate (width 25)")
+    ax.set_xlabel("MH iteration")
+    ax.set_ylabel("acceptance rate")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_chain_trace(path, run, title):
+    """alpha, mu and weight norms of the chain's current sample along the iterations."""
+    plt = _plt()
+    its, thetas = bag_run.chain_trace(run)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), dpi=100, sharex=True)
+    if len(its):
+        values = [constrained_values(run.layout, t) for t in thetas]
+        for name, ax in (("alpha", axes[0]), ("mu", axes[1])):
+            arr = np.array([v[name] for v in values])
+            for k in range(arr.shape[1]):
+                ax.plot(its, arr[:, k], label=f"{name}[{k}]")
+            ax.set_ylabel(name)
+            ax.legend(loc="best", fontsize=8)
+        for name in ("W_in", "W_lateral"):
+            axes[2].plot(its, [np.linalg.norm(np.asarray(v[name])) for v in values], label=f"|{name}|")
+        axes[2].set_ylabel("Frobenius norm")
+        axes[2].legend(loc="best", fontsize=8)
+    axes[2].set_xlabel("MH iteration (current sample W_{n-1})")
+    axes[0].set_title(f"chain trace: {title}")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_heldout(path, run, s, title):
+    plt = _plt()
+    returns = np.asarray(run.heldout.get(s["best_proposal_id"], []))
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    if returns.size:
+        ax.hist(returns, bins=20, color="tab:green", alpha=0.8)
+        ax.axvline(returns.mean(), color="k", lw=2, label=f"mean {returns.mean():.1f}")
+    if s["reward_threshold"] is not None:
+        ax.axvline(s["reward_threshold"], color="tab:red", ls="--", label=f"threshold {s['reward_threshold']:g}")
+    ax.set_xlabel("held-out episode return")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"held-out evaluation ({returns.size} episodes): {title}", fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_compare(path, bags):
+    """Moving-average reward curves of several runs, one panel per environment."""
+    plt = _plt()
+    runs = [(b, bag_run.load(b)) for b in bags]
+    envs = sorted({r.plant.get("env_id") for _, r in runs})
+    fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), dpi=100, squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for bag, r in runs:
+            if r.plant.get("env_id") != env:
+                continue
+            returns = [row.episode_return for row in r.rows]
+            s = bag_run.summary(r)
+            ax.plot(np.arange(1, len(returns) + 1), moving_average(returns),
+                    label=f"seed {s['seed']} ({Path(bag).parent.name}) held-out {s['eval_mean_return']:.0f}")
+        ax.set_title(env)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(f"return, moving average (width {MOVING_AVERAGE_WIDTH})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def reeval(source: str | Path, seeds: list[int], env_id: str | None = None) -> dict:
+    """Run the best parameters (from a bag or best_params.json) in-process on the given seeds."""
+    from gym_bridge.episode_runner import EpisodeRunner, run_episode
+    from snn_policy.lif import LifNetwork, LifShape
+
+    source = Path(source)
+    params = json.loads(source.read_text()) if source.suffix == ".json" else bag_run.best_params(bag_run.load(source))
+    layout, settings = params["layout"], params["settings"]
+    shape = LifShape(layout["obs_dim"], layout["n_actions"])
+    runner = EpisodeRunner(env_id or params["env_id"])
+    returns = []
+    for seed in seeds:
+        net = LifNetwork(shape, params["theta"], sim_steps=settings.get("sim_steps", 8),
+                         input_scale=settings.get("input_scale", 1.0))
+        returns.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
+    runner.close()
+    r = np.asarray(returns)
+    threshold = runner.info["reward_threshold"]
+    return {"env_id": runner.env_id, "proposal_id": params.get("proposal_id"), "episodes": int(r.size),
+            "seeds": {"first": seeds[0], "last": seeds[-1]}, "mean": float(r.mean()), "std": float(r.std()),
+            "min": float(r.min()), "max": float(r.max()), "reward_threshold": threshold,
+            "solved": bool(threshold is not None and r.mean() >= threshold)}
+
+
+def main_report(argv=None):
+    ap = argparse.ArgumentParser(description="rebuild a run's report from its bag alone")
+    ap.add_argument("bag")
+    ap.add_argument("--out", help="output folder (default: <bag>/../report)")
+    args = ap.parse_args(argv)
+    out = Path(args.out) if args.out else Path(args.bag).resolve().parent / "report"
+    s = write_report(args.bag, out)
+    print(f"report of {args.bag}: {s['episodes']} episodes, held-out mean {s['eval_mean_return']}, "
+          f"solved={s['solved']} -> {out}")
+    return 0
+
+
+def main_compare(argv=None):
+    ap = argparse.ArgumentParser(description="compare the reward curves of several runs from their bags")
+    ap.add_argument("bags", nargs="+")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    plot_compare(args.out, args.bags)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _seed_range(text):
+    first, _, stop = text.partition(":")
+    return list(range(int(first), int(stop)))
+
+
+def main_reeval(argv=None):
+    ap = argparse.ArgumentParser(description="re-run the best parameters of a bag or best_params.json")
+    ap.add_argument("source", help="bag folder or best_params.json")
+    ap.add_argument("--seeds", type=_seed_range, default=heldout_seeds(100), metavar="FIRST:STOP",
+                    help="env seeds to run (default: the 100 held-out seeds)")
+    ap.add_argument("--env", default=None, help="override the env id")
+    args = ap.parse_args(argv)
+    print(json.dumps(reeval(args.source, args.seeds, args.env), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_report())

@@ -1,0 +1,169 @@
+"""Bags of real training runs: readable by rosbags and by the mcap library, complete, and the
+report rebuilt from them equals what the live run wrote; SIGKILLed recorders are recovered."""
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from std_msgs.msg import String
+
+import graph
+from conftest import REPO
+from mh_sampler.run_folder import read_episodes_csv
+from snn_mh_bag import bag_run
+from snn_mh_bag.report import reeval, write_report
+from snn_mh_contract import contract as c
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def train(tmp_path, domain_id, *extra, seed=0, episodes=60, env="CartPole-v1"):
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--env", env, "--seed", str(seed),
+           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id),
+           "--sampler-param", "heldout_episodes:=20", *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=420)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out
+
+
+def bag_counts(bag: Path):
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        types = {x.topic: x.msgtype for x in reader.connections}
+        hashes = {x.topic: x.digest for x in reader.connections}
+        counts = Counter(conn.topic for conn, _, _ in reader.messages())
+        results = [c.decode_result(reader.deserialize(raw, conn.msgtype)) for conn, _, raw in
+                   reader.messages(connections=[x for x in reader.connections if x.topic == "/mh/episode_result"])]
+    return types, hashes, counts, results
+
+
+def assert_report_equals_live(out: Path):
+    report = out / "report"
+    write_report(out / "bag", report)
+    assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    assert (report / "reward_curve.png").read_bytes() == (out / "reward_curve.png").read_bytes()
+    live, rebuilt = (json.loads((d / "summary.json").read_text()) for d in (out, report))
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == live[key], key
+    for name in ("acceptance.png", "chain_trace.png", "heldout_returns.png"):
+        assert (report / name).stat().st_size > 10_000
+    return live
+
+
+def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
+    out = train(tmp_path, domain_id)
+    bag = out / "bag"
+    assert (bag / "metadata.yaml").is_file() and (bag / "bag.mcap").is_file()
+    types, hashes, counts, results = bag_counts(bag)
+    assert types["/mh/episode_request"] == "std_msgs/msg/String"
+    assert types["/plant/state"] == "std_msgs/msg/Float64MultiArray"
+    assert types["/policy/action"] == "std_msgs/msg/Int64MultiArray"
+    assert types["/diagnostics"] == "diagnostic_msgs/msg/DiagnosticArray"
+    assert "/rosout" not in types and "/parameter_events" not in types
+    for topic, msgtype in types.items():                      # the hash the publishers offered
+        assert hashes[topic] == TYPESTORE.hash_rihs01(msgtype), topic
+    live = json.loads((out / "summary.json").read_text())
+    # counts against what the nodes published: requests and decisions by the sampler's own
+    # counters; every request got one result; one state and one action per step run
+    assert counts["/mh/episode_request"] == live["counters"]["requests_published"]
+    assert counts["/mh/decision"] == live["counters"]["decisions_published"] == live["iterations"]
+    assert counts["/mh/episode_result"] == counts["/mh/episode_request"] == len(results)
+    steps = sum(r.steps for r in results)
+    assert counts["/plant/state"] == counts["/policy/action"] == steps
+    assert counts["/plant/info"] == counts["/policy/layout"] == counts["/mh/run_info"] == 1
+    meta = json.loads(__import__("yaml").safe_load((bag / "metadata.yaml").read_text())
+                      ["rosbag2_bagfile_information"]["custom_data"]["snn_mh.recorder_counts"])
+    assert meta["dropped"] == {}
+    # every training episode result in the bag is a row of episodes.csv, and vice versa
+    rows = read_episodes_csv(out / "episodes.csv")
+    training = {(r.episode_id, r.seed, r.role, r.episode_return, r.steps) for r in results if r.role != "heldout"}
+    by_id = {r.episode_id: r for r in results}
+    assert len(rows) == len(training) == live["episodes"]
+    for row in rows:
+        match = [r for r in training if r[1] == int(row["seed"]) and r[2] == row["role"]
+                 and r[3] == float(row["return"]) and r[4] == int(row["steps"])]
+        assert match, row
+    assert all(by_id[e].status == "completed" for e in by_id)
+    # the mcap library reads the same file
+    from mcap.reader import make_reader
+    with open(bag / "bag.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        mcap_counts = Counter(channel.topic for _, channel, _ in reader.iter_messages())
+        schemas = {channel.topic: schema.name for schema, channel, _ in reader.iter_messages()}
+    assert mcap_counts == counts
+    assert schemas["/mh/episode_result"] == "std_msgs/msg/String"
+    # the report rebuilt from the bag alone is the live run's
+    live = assert_report_equals_live(out)
+    # and re-evaluation from the bag reproduces the held-out figure
+    figures = reeval(bag, list(range(10 ** 12, 10 ** 12 + live["eval_episodes"])))
+    assert figures["mean"] == pytest.approx(live["eval_mean_return"])
+
+
+def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
+    out = train(tmp_path, domain_id, "--storage", "sqlite3", "--record-steps", "0", env="Acrobot-v1",
+                episodes=40, seed=1)
+    bag = out / "bag"
+    assert (bag / "bag.db3").is_file()
+    types, hashes, counts, results = bag_counts(bag)
+    assert "/plant/state" not in types and "/policy/action" not in types
+    assert counts["/mh/episode_request"] == counts["/mh/episode_result"] > 0
+    assert_report_equals_live(out)
+
+
+PUBLISHER = r"""
+import json, sys, time, rclpy
+from std_msgs.msg import String, Int32
+from snn_mh_contract import contract as c
+rclpy.init()
+node = rclpy.create_node("flood")
+pub = node.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
+time.sleep(float(sys.argv[1]))
+late = node.create_publisher(Int32, "late_topic", 10)       # appears after the recorder started
+time.sleep(1.0)
+i = 0
+while True:
+    pub.publish(c.encode_json({"iteration": i}))
+    late.publish(Int32(data=i))
+    print(i, time.monotonic(), flush=True)
+    i += 1
+    time.sleep(0.005)
+"""
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage):
+    bag = tmp_path / "bag"
+    recorder = nodes.start("snn_mh_bag", "recorder_node", {"output_dir": str(bag), "storage": storage})
+    publisher = subprocess.Popen([sys.executable, "-c", PUBLISHER, "1.0"], env=nodes.env,
+                                 stdout=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while len(lines) < 600 and time.monotonic() < deadline:        # ~3 s of messages
+            lines.append(publisher.stdout.readline().split())
+        assert len(lines) == 600
+        recorder.send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        recorder.wait(10)
+    finally:
+        publisher.kill()
+        publisher.wait()
+    assert not (bag / "metadata.yaml").exists()
+    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_recover", nodes.env)), str(bag)],
+                          env=nodes.env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert (bag / "metadata.yaml").is_file()
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        topics = {x.topic for x in reader.connections}
+        got = [c.decode_json(reader.deserialize(raw, conn.msgtype))["iteration"] for conn, _, raw in
+               reader.messages(connections=[x for x in reader.connections if x.topic == "/mh/decision"])]
+    assert "/late_topic" in topics
+    assert got == list(range(len(got)))                     # a gap-free prefix of what was sent
+    sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
+    assert len(got) >= sent_before_last_second > 300        # at most the last second is lost
