@@ -1,5 +1,6 @@
 """Every node executable is where `ros2 run` looks for it, and starts from there."""
 import re
+import select
 import signal
 import subprocess
 import time
@@ -17,6 +18,19 @@ PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "snn_mh_contract", "snn_mh
 def console_scripts(package):
     text = (REPO / "ros_ws" / "src" / package / "setup.py").read_text()
     return re.findall(r"'(\w+) = [\w.]+:\w+'", text)
+
+
+def first_lines(proc, timeout):
+    """Lines the process prints until it has printed an [INFO] line (or timeout / exit)."""
+    lines, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline and not any(x.startswith("[INFO]") for x in lines):
+        ready, _, _ = select.select([proc.stdout], [], [], 0.2)
+        if ready:
+            line = proc.stdout.readline().decode()
+            if not line:
+                break
+            lines.append(line)
+    return lines
 
 
 EXECUTABLES = [(pkg, exe) for pkg in PACKAGES for exe in console_scripts(pkg)]
@@ -48,8 +62,8 @@ def test_ament_index_resolution_finds_lib_package_executable(package, executable
     proc = subprocess.Popen([str(path), "--ros-args", "--params-file", str(graph.default_params_file(package, env)),
                              *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
     try:
-        line = proc.stdout.readline().decode()
-        assert line.startswith("[INFO]"), line               # the node is up and logging
+        lines = first_lines(proc, timeout=15)
+        assert any(line.startswith("[INFO]") for line in lines), lines   # the node is up and logging
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=15)

@@ -3,6 +3,7 @@
 """
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from collections import Counter
@@ -11,6 +12,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS, ContractError
 
@@ -96,36 +98,50 @@ def run_node(node_factory, args=None, until_finished: bool = False) -> int:
 
     A ConfigError while constructing the node is reported on stderr and gives exit code 2.
     With until_finished, the node's `finished` Future ends the spin and its result (an int)
-    is the exit code.
+    is the exit code; a signal before that gives 130.
+
+    Signals are handled here rather than by rclpy's handler, which raises KeyboardInterrupt at
+    an arbitrary point (even inside a half-built executor).  Ours only records the signal --
+    it takes no lock, so it cannot deadlock with the interrupted code -- and the spin loop
+    below, whose wait is bounded, shuts down between two callbacks.
     """
-    rclpy.init(args=args)
+    received = []
+
+    def on_signal(signum, _frame):
+        received.append(signum)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
+    interrupted = 130 if until_finished else 0
     code = 0
     try:
         node = node_factory()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        if until_finished:
-            executor.spin_until_future_complete(node.finished)
-            code = node.finished.result() if node.finished.done() else 1
-        else:
-            executor.spin()
+        finished = getattr(node, "finished", None) if until_finished else None
+        # executor.spin() is this same loop; the timeout bounds how long a signal can wait
+        while not received and rclpy.ok() and not (finished is not None and finished.done()):
+            executor.spin_once(timeout_sec=0.2)
+        code = finished.result() if finished is not None and finished.done() else interrupted
     except ConfigError as exc:
         print(f"[ERROR] configuration error: {exc}", file=sys.stderr, flush=True)
         code = EXIT_CONFIG_ERROR
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0 if not until_finished else 130
+    except ExternalShutdownException:     # the context was shut down from elsewhere
+        code = interrupted
     except Exception:
-        # SIGTERM shuts the context down while a callback may still be publishing; the
-        # resulting "context is invalid" error is part of a clean shutdown, anything else is not.
-        if rclpy.ok():
+        if not received:
             raise
-        code = 0 if not until_finished else 130
+        code = interrupted                  # e.g. a wait interrupted by the signal
     finally:
-        if node is not None:
-            close = getattr(node, "close", None)
-            if close is not None:
-                close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            if node is not None:
+                close = getattr(node, "close", None)
+                if close is not None:
+                    close()
+                node.destroy_node()
+        finally:
+            rclpy.try_shutdown()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     return code
