@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -122,6 +123,9 @@ def main(argv=None) -> int:
           f"{time.monotonic() - started:.1f} s", flush=True)
     if args.record:
         print(f"[train] bag: {out / 'bag'} ({args.storage})", flush=True)
+        excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
+        subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(out / "bag")]
+                       + [a for t in excluded for a in ("--exclude", t)], env=env)
     print(f"[train] run folder: {out}", flush=True)
     return 0
 

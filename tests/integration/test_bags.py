@@ -71,8 +71,12 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     live = json.loads((out / "summary.json").read_text())
     # counts against what the nodes published: requests and decisions by the sampler's own
     # counters; every request got one result; one state and one action per step run
-    assert counts["/mh/episode_request"] == live["counters"]["requests_published"]
-    assert counts["/mh/decision"] == live["counters"]["decisions_published"] == live["iterations"]
+    assert counts["/mh/episode_request"] == live["counters"]["published.mh/episode_request"]
+    assert counts["/mh/decision"] == live["counters"]["published.mh/decision"] == live["iterations"]
+    check = bag_run.completeness(bag)                        # each node's own final counts
+    assert check["missing"] == 0 and set(check["topics"]) == {
+        "/plant/state", "/policy/action", "/mh/episode_request", "/mh/episode_result", "/mh/decision"}
+    assert all(v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items())
     assert counts["/mh/episode_result"] == counts["/mh/episode_request"] == len(results)
     steps = sum(r.steps for r in results)
     assert counts["/plant/state"] == counts["/policy/action"] == steps

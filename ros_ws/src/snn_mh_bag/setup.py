@@ -26,6 +26,7 @@ setup(
             'bag_report = snn_mh_bag.report:main_report',
             'bag_compare = snn_mh_bag.report:main_compare',
             'bag_reeval = snn_mh_bag.report:main_reeval',
+            'bag_check = snn_mh_bag.report:main_check',
         ],
     },
 )

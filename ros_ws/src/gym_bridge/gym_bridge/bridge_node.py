@@ -74,6 +74,7 @@ class GymBridge(Node):
         key = (req.episode_id, req.attempt)
         if key in self.finished:                 # the sampler missed our result: send it again
             self.result_pub.publish(self.finished[key])
+            self.counters.count("published.mh/episode_result")
             self.counters.count("results_resent")
             return
         if (self.current is not None and (self.current.episode_id, self.current.attempt) == key) or \
@@ -96,6 +97,7 @@ class GymBridge(Node):
         self.last_obs = obs
         req = self.current
         self.state_pub.publish(c.encode_states([c.StateRow(req.episode_id, req.attempt, self.step_index, obs)]))
+        self.counters.count("published.plant/state")
         self.state_sent_at = time.monotonic()
         self.resends = self.resends + 1 if resend else 0
 
@@ -138,6 +140,7 @@ class GymBridge(Node):
                                  truncated=out.truncated, seeded=True, plant="gym_bridge", reason=reason)
         msg = c.encode_result(result)
         self.result_pub.publish(msg)
+        self.counters.count("published.mh/episode_result")
         self.finished[(req.episode_id, req.attempt)] = msg
         if len(self.finished) > RESULT_CACHE_SIZE:
             self.finished.popitem(last=False)
@@ -157,6 +160,7 @@ class GymBridge(Node):
         self.finish(status="aborted", reason="action_timeout")
 
     def close(self):
+        self.counters.publish()          # final counters, for recorders and monitors
         self.runner.close()
 
 

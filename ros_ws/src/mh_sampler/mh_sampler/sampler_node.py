@@ -159,7 +159,7 @@ class MhSampler(Node):
         self.request_pub.publish(c.encode_request(c.EpisodeRequest(
             episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
             seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"], iteration=job.iteration)))
-        self.counters.count("requests_published")
+        self.counters.count("published.mh/episode_request")
         entry[2] = time.monotonic()
 
     def on_result(self, msg: String):
@@ -209,7 +209,7 @@ class MhSampler(Node):
                 "accepted": rec.accepted, "best_proposal_id": self.trainer.chain.best_proposal_id,
                 "best_score": self.trainer.chain.best_return if math.isfinite(self.trainer.chain.best_return)
                 else None, "best_found_at": self.trainer.best_found_at, "episodes": self.trainer.episodes_run}))
-            self.counters.count("decisions_published")
+            self.counters.count("published.mh/decision")
             if rec.iteration % 25 == 0:
                 self.get_logger().info(f"iteration {rec.iteration}: episodes {self.trainer.episodes_run}, "
                                        f"R'={rec.r_proposal:.1f} R={rec.r_current:.1f}, acceptance "
@@ -251,8 +251,11 @@ class MhSampler(Node):
             f"done: {summary['episodes']} training episodes, held-out mean {summary['eval_mean_return']:.1f} "
             f"over {summary['eval_episodes']} episodes, solved={summary['solved']}, episodes_to_solve="
             f"{summary['episodes_to_solve']}; run folder {os.path.abspath(self.output_dir)}")
-        self.counters.publish()
         self.finished.set_result(EXIT_OK)
+
+
+    def close(self):
+        self.counters.publish()          # final counters, for recorders and monitors
 
 
 def main(args=None):

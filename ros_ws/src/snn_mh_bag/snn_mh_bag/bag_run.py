@@ -150,6 +150,31 @@ def summary(run: BagRun) -> dict:
     }
 
 
+def completeness(bag: str | Path) -> dict:
+    """Recorded vs published message counts per topic.
+
+    Every node counts what it publishes (`published.<topic>` on /diagnostics, with a last
+    report when it shuts down); the recorder stops last, so the bag holds those final counts.
+    """
+    store = get_typestore(Stores.ROS2_JAZZY)
+    last = {}
+    with AnyReader([Path(bag)], default_typestore=store) as reader:
+        recorded = {x.topic: x.msgcount for x in reader.connections}
+        diag = [x for x in reader.connections if x.topic == c.TOPIC_DIAGNOSTICS]
+        for conn, _, raw in reader.messages(connections=diag):
+            for status in reader.deserialize(raw, conn.msgtype).status:
+                last[status.name] = {kv.key: kv.value for kv in status.values}
+    published = {}
+    for values in last.values():
+        for key, value in values.items():
+            if key.startswith("published."):
+                topic = "/" + key[len("published."):]
+                published[topic] = published.get(topic, 0) + int(value)
+    topics = {t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in sorted(published.items())}
+    missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
+    return {"topics": topics, "missing": missing}
+
+
 def best_params(run: BagRun) -> dict:
     """best_params.json content from the bag: the final best's theta as requested."""
     s = summary(run)

@@ -4,6 +4,7 @@
                                       wrote them) + acceptance.png, chain_trace.png, heldout_returns.png
     bag_compare BAG [BAG ...] --out compare.png
     bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
+    bag_check BAG                     recorded vs published message counts per topic
 """
 from __future__ import annotations
 
@@ -164,6 +165,19 @@ def main_report(argv=None):
     print(f"report of {args.bag}: {s['episodes']} episodes, held-out mean {s['eval_mean_return']}, "
           f"solved={s['solved']} -> {out}")
     return 0
+
+
+def main_check(argv=None):
+    ap = argparse.ArgumentParser(description="compare a bag's message counts with what the nodes published")
+    ap.add_argument("bag")
+    ap.add_argument("--exclude", action="append", default=[], help="topic left out on purpose")
+    args = ap.parse_args(argv)
+    check = bag_run.completeness(args.bag)
+    topics = {t: v for t, v in check["topics"].items() if t not in args.exclude}
+    missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
+    print(f"bag check {args.bag}: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in topics.items())
+          + f"; missing {missing}")
+    return 1 if missing else 0
 
 
 def main_compare(argv=None):

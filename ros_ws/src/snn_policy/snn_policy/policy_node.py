@@ -139,12 +139,17 @@ class SnnPolicy(Node):
             actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
         if actions:
             self.action_pub.publish(c.encode_actions(actions))
+            self.counters.count("published.policy/action")
 
     def expire_orphans(self):
         now = time.monotonic()
         for key in [k for k, (_, t) in self.orphans.items() if now - t > self.orphan_timeout_s]:
             del self.orphans[key]
             self.counters.drop("unknown_episode", f"no request for episode {key[0]} attempt {key[1]}")
+
+
+    def close(self):
+        self.counters.publish()          # final counters, for recorders and monitors
 
 
 def main(args=None):
