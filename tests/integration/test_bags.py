@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
-from std_msgs.msg import String
 
 import graph
 from conftest import REPO

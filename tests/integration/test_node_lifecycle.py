@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-import graph
 from conftest import REPO
 
 NODES = [("gym_bridge", "gym_bridge_node", 0), ("snn_policy", "snn_policy_node", 0),

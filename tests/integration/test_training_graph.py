@@ -4,15 +4,13 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from conftest import REPO
-from gym_bridge.episode_runner import EpisodeRunner, run_episode
 from mh_sampler.inprocess import train_inprocess
 from mh_sampler.run_folder import EPISODE_COLUMNS
 from mh_sampler.training import TrainConfig, heldout_seeds
-from snn_policy.lif import LifNetwork, LifShape
+from snn_mh_bag.report import reeval
 
 RUN_FILES = ("summary.json", "episodes.csv", "best_params.json", "reward_curve.png")
 SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "best_episode_return",
@@ -37,19 +35,6 @@ def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, timeout=
     return out, summary, rows
 
 
-def rerun_heldout(out, n):
-    """Re-run best_params.json in-process on the held-out seeds: what a user would do."""
-    params = json.loads((out / "best_params.json").read_text())
-    layout, settings = params["layout"], params["settings"]
-    shape = LifShape(layout["obs_dim"], layout["n_actions"])
-    runner = EpisodeRunner(params["env_id"])
-    returns = []
-    for seed in heldout_seeds(n):
-        net = LifNetwork(shape, params["theta"], sim_steps=settings["sim_steps"], input_scale=settings["input_scale"])
-        returns.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
-    return np.array(returns)
-
-
 def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
     out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 1, 400)
     for key in SUMMARY_KEYS:
@@ -60,8 +45,8 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
     assert list(rows[0].keys()) == list(EPISODE_COLUMNS)
     assert s["counters"]["dropped.total"] == 0
     # held-out figures are reproducible from best_params.json alone
-    heldout = rerun_heldout(out, s["eval_episodes"])
-    assert heldout.mean() == pytest.approx(s["eval_mean_return"]) and heldout.std() == pytest.approx(s["eval_std_return"])
+    heldout = reeval(out / "best_params.json", heldout_seeds(s["eval_episodes"]))
+    assert heldout["mean"] == pytest.approx(s["eval_mean_return"]) and heldout["std"] == pytest.approx(s["eval_std_return"])
     # the ROS graph ran exactly the chain the in-process core runs with the same seed and config
     ref = train_inprocess("CartPole-v1", 1, TrainConfig.from_flat(s["config"]))
     assert [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"]) for r in rows] == \

@@ -29,7 +29,6 @@ from mh_sampler.mh import MHChain, MHConfig
 
 TRAIN_SEED_STRIDE = 1_000_000
 HELDOUT_SEED_BASE = 10 ** 12
-ROLES = ("proposal", "current", "heldout")
 
 
 @dataclass(frozen=True)
@@ -139,11 +138,11 @@ class Trainer:
             self.train_seeds_used += 2 * K
         jobs = [self._job(proposal_id, "proposal", s, proposal, n) for s in seeds_p]
         jobs += [self._job(self.chain.current_proposal_id, "current", s, current, n) for s in seeds_c]
-        self._batch_context = ("train", proposal_id)
+        self._batch_context = ("train", proposal_id, None)
         return jobs
 
-    def _heldout_batch(self, proposal_id, theta, purpose) -> list[EpisodeJob]:
-        self._batch_context = (purpose, proposal_id)
+    def _heldout_batch(self, proposal_id, theta, purpose, found_at=None) -> list[EpisodeJob]:
+        self._batch_context = (purpose, proposal_id, found_at)
         return [self._job(proposal_id, "heldout", s, theta, self.chain.iteration)
                 for s in heldout_seeds(self.config.heldout_episodes)]
 
@@ -153,8 +152,7 @@ class Trainer:
             return []
         if self.heldout_queue:
             proposal_id, theta, found_at = self.heldout_queue.pop(0)
-            self._check_found_at = found_at
-            self._batch = self._heldout_batch(proposal_id, theta, "check")
+            self._batch = self._heldout_batch(proposal_id, theta, "check", found_at)
         elif self.phase == "train" and self._budget_left() and not (
                 self.config.stop_when_solved and self.episodes_to_solve is not None):
             self._batch = self._training_batch()
@@ -171,9 +169,6 @@ class Trainer:
         return self.episodes_run + 2 * self.config.evals_per_iteration <= self.config.episodes
 
     # -- results -------------------------------------------------------------------------
-    def job(self, episode_id: int) -> EpisodeJob | None:
-        return self.outstanding.get(episode_id)
-
     def record_result(self, episode_id: int, episode_return: float, steps: int) -> bool:
         """Store one episode's return; False if the id is not outstanding (caller counts it)."""
         if episode_id not in self.outstanding or not math.isfinite(episode_return):
@@ -186,7 +181,7 @@ class Trainer:
 
     def _complete_batch(self):
         batch, self._batch = self._batch, []
-        purpose, proposal_id = self._batch_context
+        purpose, proposal_id, found_at = self._batch_context
         returns = {j.episode_id: self.results.pop(j.episode_id) for j in batch}
         if purpose == "train":
             self._complete_training(batch, returns)
@@ -195,7 +190,7 @@ class Trainer:
             self.heldout_cache[proposal_id] = values
             if purpose == "check":
                 if self._passes(values) and self.episodes_to_solve is None:
-                    self.episodes_to_solve = self._check_found_at
+                    self.episodes_to_solve = found_at
             else:
                 self._finish(proposal_id, values)
 
