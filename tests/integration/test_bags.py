@@ -117,6 +117,15 @@ def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
     assert "/plant/state" not in types and "/policy/action" not in types
     assert counts["/mh/episode_request"] == counts["/mh/episode_result"] > 0
     assert_report_equals_live(out)
+    env = graph.workspace_env(domain_id)
+    compare = tmp_path / "compare.png"
+    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_compare", env)), str(bag), str(bag),
+                           "--out", str(compare)], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and compare.stat().st_size > 10_000, proc.stderr
+    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_reeval", env)), str(bag),
+                           "--seeds", "5:8"], env=env, capture_output=True, text=True, timeout=120)
+    figures = json.loads(proc.stdout)
+    assert figures["episodes"] == 3 and figures["env_id"] == "Acrobot-v1" and -500 <= figures["mean"] <= 0
 
 
 PUBLISHER = r"""
