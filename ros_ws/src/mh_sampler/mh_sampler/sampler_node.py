@@ -97,7 +97,8 @@ class MhSampler(Node):
         self.layout: dict | None = None
         self.trainer: Trainer | None = None
         self.to_send: deque = deque()
-        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at]
+        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted]
+        self.conflict = False                      # more than one plant or policy on our topics
         self.completed_ids: set[int] = set()
         self.started_at = time.monotonic()
         self.train_started_at = None
@@ -109,6 +110,18 @@ class MhSampler(Node):
     def on_plant_info(self, msg: String):
         plant = self.counters.decode(c.decode_plant_info, msg, "plant info")
         if plant is None:
+            return
+        if self.trainer is not None:
+            # a plant (re)started: a restarted one has lost its queue, so ask again for every
+            # episode in flight (a plant that still runs one ignores the duplicate request)
+            self.counters.count("plant_announcements")
+            if plant != self.plant:
+                self.get_logger().error(f"a different plant announced itself ({plant.env_id}, {plant.plant}); "
+                                        f"training continues with {self.plant.env_id}")
+                return
+            self.get_logger().warning("plant announced itself again; re-sending the episodes in flight")
+            for episode_id in list(self.in_flight):
+                self.send(episode_id)
             return
         self.plant = plant
         self.try_start()
@@ -143,14 +156,16 @@ class MhSampler(Node):
 
     # -- jobs <-> messages ----------------------------------------------------------------------
     def dispatch(self):
+        if self.finished.done():
+            return
         if not self.to_send and not self.in_flight:
             self.to_send.extend(self.trainer.next_jobs())
             if self.trainer.done:
                 self.complete()
                 return
-        while self.to_send and len(self.in_flight) < self.max_in_flight:
+        while self.to_send and len(self.in_flight) < self.max_in_flight and not self.conflict:
             job = self.to_send.popleft()
-            self.in_flight[job.episode_id] = [job, 0, 0.0]
+            self.in_flight[job.episode_id] = [job, 0, 0.0, False]
             self.send(job.episode_id)
 
     def send(self, episode_id: int):
@@ -172,6 +187,10 @@ class MhSampler(Node):
             self.counters.drop(reason, f"episode {res.episode_id} is not outstanding")
             return
         job, attempt = entry[0], entry[1]
+        if entry[3] or self.conflict:
+            self.counters.drop("graph_conflict", f"episode {res.episode_id} ran while several plants or "
+                                                 f"policies were publishing; it will be re-run")
+            return
         if (res.proposal_id, res.role, res.seed) != (job.proposal_id, job.role, job.seed):
             self.counters.drop("mismatched_result", f"episode {res.episode_id}: got proposal {res.proposal_id} "
                                f"{res.role} seed {res.seed}, asked proposal {job.proposal_id} {job.role} "
@@ -230,12 +249,36 @@ class MhSampler(Node):
                                         f"{self.startup_timeout_s:.0f} s; is the graph on this ROS_DOMAIN_ID?")
                 self.finished.set_result(EXIT_FAILED)
             return
+        self.check_graph()
         for episode_id, entry in list(self.in_flight.items()):
-            if now - entry[2] > self.episode_timeout_s:
+            if now - entry[2] > self.episode_timeout_s and not self.conflict:
                 self.counters.count("requests_resent")
                 self.get_logger().warning(f"no result for episode {episode_id} after "
                                           f"{self.episode_timeout_s:.0f} s; requesting it again")
                 self.send(episode_id)
+
+    def check_graph(self):
+        """Exactly one plant and one policy may serve this sampler; more would mix results."""
+        plants = self.count_publishers(self.resolve_topic_name(c.TOPIC_STATE))
+        policies = self.count_publishers(self.resolve_topic_name(c.TOPIC_ACTION))
+        conflict = plants > 1 or policies > 1
+        if conflict and not self.conflict:
+            self.counters.count("graph_conflicts")
+            self.get_logger().error(f"{plants} plants and {policies} policies publish on "
+                                    f"{c.TOPIC_STATE} / {c.TOPIC_ACTION}; pausing, and the episodes in flight "
+                                    f"will be re-run once one of each is left")
+            for entry in self.in_flight.values():
+                entry[3] = True
+        elif self.conflict and not conflict:
+            self.get_logger().info("one plant and one policy again; resuming")
+            for episode_id, entry in self.in_flight.items():
+                if entry[3]:
+                    entry[1] += 1                  # results of the tainted attempt become stale
+                    entry[3] = False
+                    self.send(episode_id)
+        self.conflict = conflict
+        if not conflict:
+            self.dispatch()
 
     def run_config(self) -> dict:
         return {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}

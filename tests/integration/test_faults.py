@@ -1,0 +1,82 @@
+"""Faults with real processes: a plant killed and restarted, a second policy or plant joining
+mid-run, and two trainings on different domains at once.  Each run must end with exactly the
+chain the in-process core computes for the same seed and config."""
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+from std_msgs.msg import String
+
+from conftest import REPO, new_domain_id
+from mh_sampler.inprocess import train_inprocess
+from mh_sampler.training import TrainConfig
+from snn_mh_contract import contract as c
+
+SAMPLER = {"episodes": 60, "heldout_episodes": 5, "stop_when_solved": False, "episode_timeout_s": 20.0}
+
+
+def rows_of(run):
+    with open(run / "episodes.csv") as fh:
+        return [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"])) for r in csv.DictReader(fh)]
+
+
+def assert_true_chain(run):
+    summary = json.loads((run / "summary.json").read_text())
+    ref = train_inprocess(summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"]))
+    assert rows_of(run) == [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
+    assert summary["eval_mean_return"] == pytest.approx(ref.final_eval["mean"])
+    return summary
+
+
+def start_graph(nodes, probe, run, seed):
+    results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.3, "max_state_resends": 1})
+    nodes.start("snn_policy", "snn_policy_node")
+    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": seed, "output_dir": str(run)})
+    return results
+
+
+def test_killed_plant_is_restarted_and_its_episode_rerun(nodes, probe, tmp_path):
+    run = tmp_path / "run"
+    results = start_graph(nodes, probe, run, seed=5)
+    probe.wait_for(lambda: len(results) >= 6, timeout=60, what="training under way")
+    nodes.kill("gym_bridge")                                  # SIGKILL mid-episode
+    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.3, "max_state_resends": 1},
+                name="gym_bridge_2")
+    assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
+    summary = assert_true_chain(run)
+    assert summary["counters"]["plant_announcements"] >= 1
+
+
+@pytest.mark.parametrize("second", ["snn_policy", "gym_bridge"])
+def test_second_policy_or_plant_is_detected_and_not_mixed_in(nodes, probe, tmp_path, second):
+    run = tmp_path / "run"
+    probe.watch_diagnostics()
+    results = start_graph(nodes, probe, run, seed=6)
+    probe.wait_for(lambda: len(results) >= 4, timeout=60, what="training under way")
+    exe = {"snn_policy": "snn_policy_node", "gym_bridge": "gym_bridge_node"}[second]
+    nodes.start(second, exe, name="intruder")
+    probe.wait_for(lambda: probe.counter("/mh_sampler", "graph_conflicts") >= 1, timeout=30,
+                   what="the sampler to notice two of a kind")
+    assert "pausing" in nodes.log("mh_sampler")
+    nodes.kill("intruder")
+    assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
+    summary = assert_true_chain(run)
+    assert summary["counters"]["graph_conflicts"] == 1
+
+
+def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
+    procs = []
+    for seed in (0, 2):
+        out = tmp_path / f"run{seed}"
+        procs.append((out, subprocess.Popen(
+            [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", str(seed), "--episodes", "60",
+             "--out", str(out), "--domain-id", str(new_domain_id()), "--record", "0",
+             "--sampler-param", "heldout_episodes:=10"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)))
+    for out, proc in procs:
+        log, _ = proc.communicate(timeout=400)
+        assert proc.returncode == 0, log.decode()[-3000:]
+        summary = assert_true_chain(out)
+        assert summary["counters"]["dropped.total"] == 0
