@@ -77,11 +77,16 @@ def main(argv=None) -> int:
     started = time.monotonic()
     try:
         subscribers = 2
+        bag = out / "bag"
+        for n in range(1, 1000):                 # a resumed run (same --out) records a new bag
+            if not bag.exists():
+                break
+            bag = out / f"bag.{n}"
         if args.record:
             recorder_log = logs / "recorder.log"
             with open(recorder_log, "w") as fh:
                 recorder.append(graph.start_node("snn_mh_bag", "recorder_node", env, ros_args(
-                    "snn_mh_bag", {"output_dir": str(out / "bag"), "storage": args.storage,
+                    "snn_mh_bag", {"output_dir": str(bag), "storage": args.storage,
                                    "record_steps": bool(args.record_steps)}, []), stdout=fh, stderr=fh))
             wait_for_line(recorder_log, "; ready", recorder[0])
             subscribers = 3                      # the sampler starts once the recorder listens too
@@ -121,9 +126,9 @@ def main(argv=None) -> int:
           f"(solved={s['solved']}, episodes_to_solve={s['episodes_to_solve']}), "
           f"{time.monotonic() - started:.1f} s", flush=True)
     if args.record:
-        print(f"[train] bag: {out / 'bag'} ({args.storage})", flush=True)
+        print(f"[train] bag: {bag} ({args.storage})", flush=True)
         excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
-        subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(out / "bag")]
+        subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(bag)]
                        + [a for t in excluded for a in ("--exclude", t)], env=env)
     print(f"[train] run folder: {out}", flush=True)
     return 0

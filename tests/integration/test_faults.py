@@ -80,3 +80,17 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
         assert proc.returncode == 0, log.decode()[-3000:]
         summary = assert_true_chain(out)
         assert summary["counters"]["dropped.total"] == 0
+
+
+def test_killed_sampler_resumes_from_its_checkpoint(nodes, probe, tmp_path):
+    run = tmp_path / "run"
+    results = start_graph(nodes, probe, run, seed=7)
+    probe.wait_for(lambda: len(results) >= 10, timeout=60, what="training under way")
+    nodes.kill("mh_sampler")                                  # SIGKILL: no chance to write anything
+    assert (run / "checkpoint.pkl").stat().st_size > 0 and not (run / "summary.json").exists()
+    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": 7, "output_dir": str(run)},
+                name="mh_sampler_2")
+    assert nodes.procs["mh_sampler_2"].wait(240) == 0, nodes.log("mh_sampler_2")
+    assert "resuming from" in nodes.log("mh_sampler_2")
+    summary = assert_true_chain(run)                          # the chain of an uninterrupted run
+    assert summary["counters"]["resumed"] == 1

@@ -94,3 +94,24 @@ def test_core_modules_do_not_import_rclpy():
     code = ("import sys; import snn_policy.lif, mh_sampler.mh, mh_sampler.training, mh_sampler.run_folder, "
             "gym_bridge.episode_runner; assert 'rclpy' not in sys.modules, 'rclpy imported'")
     subprocess.run([sys.executable, "-c", code], check=True, env={"PYTHONPATH": ":".join(sys.path)})
+
+
+def test_checkpoint_resume_gives_the_uninterrupted_chain(tmp_path):
+    cfg = TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=3)
+    whole = drive(Trainer(cfg, 3, 11, None))
+    path = str(tmp_path / "checkpoint.pkl")
+    t = Trainer(cfg, 3, 11, None)
+    for _ in range(5):                                   # five batches, then a "crash" mid-batch
+        for job in t.next_jobs():
+            t.record_result(job.episode_id, fake_return(job), 10)
+        t.save_checkpoint(path)
+    jobs = t.next_jobs()
+    t.record_result(jobs[0].episode_id, fake_return(jobs[0]), 10)
+    with pytest.raises(RuntimeError):
+        t.save_checkpoint(path)                          # never half-way through a batch
+    resumed = drive(Trainer.load_checkpoint(path, cfg, 3, 11))
+    assert [(r.episode, r.seed, r.episode_return, r.accepted) for r in resumed.rows] == \
+        [(r.episode, r.seed, r.episode_return, r.accepted) for r in whole.rows]
+    np.testing.assert_array_equal(resumed.chain.best_theta, whole.chain.best_theta)
+    with pytest.raises(ValueError):
+        Trainer.load_checkpoint(path, TrainConfig(episodes=61, evals_per_iteration=2, heldout_episodes=3), 3, 11)

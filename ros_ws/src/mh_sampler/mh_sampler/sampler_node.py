@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 import time
 from collections import deque
 
@@ -31,6 +32,7 @@ from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
 
 EXIT_OK, EXIT_FAILED = 0, 3
+CHECKPOINT_NAME = "checkpoint.pkl"
 
 
 class MhSampler(Node):
@@ -72,6 +74,7 @@ class MhSampler(Node):
         self.min_request_subscribers = d("min_request_subscribers", 2, "start only when this many nodes "
                                          "subscribe to mh/episode_request (plant + policy; +1 for a recorder)",
                                          lambda v: 0 <= v <= 10000, "0 <= min_request_subscribers <= 10000")
+        self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
         self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
@@ -146,13 +149,36 @@ class MhSampler(Node):
             self.params["reward_shift"] = float(steps + 1)
             self.train_config = TrainConfig.from_flat(self.params)
         self.params["reward_shift"] = self.train_config.mh.reward_shift
-        self.trainer = Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
+        self.trainer = self.new_or_resumed_trainer()
+        if self.trainer is None:
+            return
         self.run_info_pub.publish(c.encode_json({"seed": self.seed, "config": self.run_config(),
                                                  "transport": "ros2"}))
         self.train_started_at = time.monotonic()
         self.get_logger().info(f"training {self.plant.env_id} on plant {self.plant.plant}: "
                                f"{self.layout['n_params']} parameters, {self.layout['n_neurons']} neurons")
         self.dispatch()
+
+    def new_or_resumed_trainer(self):
+        path = os.path.join(self.output_dir, CHECKPOINT_NAME)
+        if not (self.resume and os.path.isfile(path)):
+            return Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
+        try:
+            trainer = Trainer.load_checkpoint(path, self.train_config, self.layout["n_params"], self.seed)
+        except (ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
+            self.get_logger().error(f"cannot resume from {path}: {exc}")
+            self.finished.set_result(EXIT_FAILED)
+            return None
+        self.decisions_sent = len(trainer.chain.history)
+        self.counters.count("resumed")
+        self.get_logger().warning(f"resuming from {path}: {trainer.episodes_run} training episodes, "
+                                  f"{trainer.chain.iteration} iterations, {trainer.chain.accepted_count} accepted")
+        return trainer
+
+    def checkpoint(self):
+        if self.trainer.between_batches and not self.trainer.done:
+            os.makedirs(self.output_dir, exist_ok=True)
+            self.trainer.save_checkpoint(os.path.join(self.output_dir, CHECKPOINT_NAME))
 
     # -- jobs <-> messages ----------------------------------------------------------------------
     def dispatch(self):
@@ -214,6 +240,7 @@ class MhSampler(Node):
         del self.in_flight[res.episode_id]
         self.completed_ids.add(res.episode_id)
         self.trainer.record_result(res.episode_id, res.episode_return, res.steps)
+        self.checkpoint()
         self.publish_decisions()
         self.dispatch()
 

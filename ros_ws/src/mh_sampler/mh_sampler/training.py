@@ -21,6 +21,8 @@ held-out seeds are 10^12 + i, i < heldout_episodes -- disjoint for every seed < 
 from __future__ import annotations
 
 import math
+import os
+import pickle
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +31,7 @@ from mh_sampler.mh import MHChain, MHConfig
 
 TRAIN_SEED_STRIDE = 1_000_000
 HELDOUT_SEED_BASE = 10 ** 12
+CHECKPOINT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -227,3 +230,33 @@ class Trainer:
     @property
     def done(self) -> bool:
         return self.phase == "done"
+
+    # -- checkpoints -------------------------------------------------------------------------
+    @property
+    def between_batches(self) -> bool:
+        """No episode outstanding: the whole state is in this object (chain, RNG, log)."""
+        return not self._batch
+
+    def save_checkpoint(self, path: str) -> None:
+        """Write the complete state atomically; only between batches, so a resumed run
+        re-issues exactly the batch that was in flight (same ids, seeds and parameters)."""
+        if not self.between_batches:
+            raise RuntimeError("checkpoint only between batches")
+        tmp = f"{path}.tmp"
+        with open(tmp, "wb") as fh:
+            pickle.dump({"version": CHECKPOINT_VERSION, "trainer": self}, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load_checkpoint(cls, path: str, config: "TrainConfig", n_params: int, seed: int) -> "Trainer":
+        """The saved trainer, after checking it belongs to this run (same config, size, seed)."""
+        with open(path, "rb") as fh:
+            saved = pickle.load(fh)
+        if not isinstance(saved, dict) or saved.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{path}: not a checkpoint of version {CHECKPOINT_VERSION}")
+        trainer = saved["trainer"]
+        if (trainer.config, trainer.seed, trainer.chain.theta.size) != (config, seed, n_params):
+            raise ValueError(f"{path} was written by a run with another config, seed or parameter count")
+        return trainer
