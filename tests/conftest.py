@@ -137,7 +137,7 @@ class Probe:
             with self.lock:
                 if predicate():
                     return
-            time.sleep(0.05)
+            time.sleep(0.01)
         raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
     def wait_for_subscribers(self, publisher, n: int = 1, timeout: float = 20.0):
