@@ -98,6 +98,11 @@ def main(argv=None) -> int:
         procs.append(graph.start_node("snn_policy", "snn_policy_node", env,
                                       ros_args("snn_policy", {}, args.policy_param),
                                       stdout=policy_log, stderr=policy_log))
+        if args.record:     # every message of the run must reach the bag: wait for the matches
+            needed = ["/plant/info", "/policy/layout", "/mh/episode_result"]
+            needed += ["/plant/state", "/policy/action"] if args.record_steps else []
+            for topic in needed:
+                wait_for_line(recorder_log, f"matched {topic}\n", recorder[0])
         sampler = graph.start_node("mh_sampler", "mh_sampler_node", env, ros_args(
             "mh_sampler", {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out),
                            "min_request_subscribers": subscribers}, args.sampler_param))

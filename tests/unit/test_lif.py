@@ -93,3 +93,27 @@ def test_batch_rows_are_independent_networks():
         a, c = single.step(obs[b:b + 1])
         assert a[0] == a_batch[b]
         np.testing.assert_allclose(c[0], c_batch[b])
+
+
+def test_device_model_quantizes_mismatches_and_adds_noise():
+    from snn_policy.lif import DeviceModel, quantize
+    W = np.array([[[0.4, -1.0, 0.9]]])
+    np.testing.assert_allclose(quantize(W, 3), [[[1 / 3, -1.0, 1.0]]])       # levels k/3, k = -3..3
+    shape = LifShape(4, 2)
+    theta = np.random.default_rng(2).normal(0, 1, shape.n_params)
+    ideal = LifNetwork(shape, theta)
+    chip = DeviceModel(mismatch_std=0.2, device_seed=5)
+    a, b = LifNetwork(shape, theta, device=chip), LifNetwork(shape, theta, device=chip)
+    np.testing.assert_array_equal(a.params.W_in, b.params.W_in)            # one device, one pattern
+    other = LifNetwork(shape, theta, device=DeviceModel(mismatch_std=0.2, device_seed=6))
+    assert not np.array_equal(a.params.W_in, other.params.W_in)
+    assert not np.allclose(a.params.mu, ideal.params.mu) and np.all((a.params.alpha > 0) & (a.params.alpha < 1))
+    noisy = [LifNetwork(shape, theta, sim_steps=4, device=DeviceModel(membrane_noise_std=0.5), noise_seed=s)
+             for s in (1, 1, 2)]
+    obs = np.ones((1, 4))
+    outs = [n.step(obs) and n.V.copy() for n in noisy]
+    np.testing.assert_array_equal(outs[0], outs[1])                        # seeded noise repeats
+    assert not np.array_equal(outs[0], outs[2])
+    for bad in (dict(weight_bits=1), dict(mismatch_std=-0.1), dict(membrane_noise_std=float("inf"))):
+        with pytest.raises(ValueError):
+            DeviceModel(**bad)

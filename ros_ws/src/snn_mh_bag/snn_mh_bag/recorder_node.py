@@ -101,6 +101,10 @@ class Recorder(Node):
                 continue
             self.subscribe(name, types[0])
         self.update_offered_qos()
+        for name, sub in self.subs.items():       # launchers wait for these lines before starting
+            if sub is not None and not sub["matched"] and sub["sub"].get_publisher_count() > 0:
+                sub["matched"] = True
+                self.get_logger().info(f"matched {name}")
 
     def publishers_of(self, name):
         return [p for p in self.get_publishers_info_by_topic(name) if p.node_name != self.get_name()]
@@ -124,9 +128,9 @@ class Recorder(Node):
                          reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
         events = SubscriptionEventCallbacks(message_lost=lambda info, n=name: self.on_lost(n, info))
-        self.subs[name] = {"type": msgtype, "registered": False, "pending": []}
-        self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data), qos, raw=True,
-                                 event_callbacks=events)
+        self.subs[name] = {"type": msgtype, "registered": False, "pending": [], "matched": False}
+        self.subs[name]["sub"] = self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data),
+                                                          qos, raw=True, event_callbacks=events)
         self.get_logger().info(f"recording {name} [{msgtype}]")
 
     def update_offered_qos(self):

@@ -131,27 +131,28 @@ def plot_compare(path, bags):
     plt.close(fig)
 
 
-def reeval(source: str | Path, seeds: list[int], env_id: str | None = None) -> dict:
+def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, device: dict | None = None) -> dict:
     """Run the best parameters (from a bag or best_params.json) in-process on the given seeds."""
     from gym_bridge.episode_runner import EpisodeRunner, run_episode
-    from snn_policy.lif import LifNetwork, LifShape
+    from snn_policy.lif import DeviceModel, LifNetwork, LifShape
 
     source = Path(source)
     params = json.loads(source.read_text()) if source.suffix == ".json" else bag_run.best_params(bag_run.load(source))
     layout, settings = params["layout"], params["settings"]
     shape = LifShape(layout["obs_dim"], layout["n_actions"])
     runner = EpisodeRunner(env_id or params["env_id"])
+    chip = DeviceModel(**(device if device is not None else settings.get("device", {})))
     returns = []
     for seed in seeds:
         net = LifNetwork(shape, params["theta"], sim_steps=settings.get("sim_steps", 8),
-                         input_scale=settings.get("input_scale", 1.0))
+                         input_scale=settings.get("input_scale", 1.0), device=chip, noise_seed=seed)
         returns.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
     runner.close()
     r = np.asarray(returns)
     threshold = runner.info["reward_threshold"]
     return {"env_id": runner.env_id, "proposal_id": params.get("proposal_id"), "episodes": int(r.size),
             "seeds": {"first": seeds[0], "last": seeds[-1]}, "mean": float(r.mean()), "std": float(r.std()),
-            "min": float(r.min()), "max": float(r.max()), "reward_threshold": threshold,
+            "min": float(r.min()), "max": float(r.max()), "reward_threshold": threshold, "device": chip.as_dict(),
             "solved": bool(threshold is not None and r.mean() >= threshold)}
 
 
@@ -201,8 +202,11 @@ def main_reeval(argv=None):
     ap.add_argument("--seeds", type=_seed_range, default=heldout_seeds(100), metavar="FIRST:STOP",
                     help="env seeds to run (default: the 100 held-out seeds)")
     ap.add_argument("--env", default=None, help="override the env id")
+    ap.add_argument("--device", default=None, metavar="JSON",
+                    help='run on another emulated chip, e.g. \'{"mismatch_std": 0.2, "device_seed": 3}\'')
     args = ap.parse_args(argv)
-    print(json.dumps(reeval(args.source, args.seeds, args.env), indent=2))
+    print(json.dumps(reeval(args.source, args.seeds, args.env, json.loads(args.device) if args.device else None),
+                     indent=2))
     return 0
 
 

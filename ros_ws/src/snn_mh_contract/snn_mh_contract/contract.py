@@ -44,8 +44,10 @@ CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 # State/action lockstep: one message in flight per episode; reliable so a loss costs a
-# retransmission, not an action timeout.  Small depth: old steps are worthless.
-STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8,
+# retransmission, not an action timeout.  The lockstep pair needs depth 1, but a reliable
+# KEEP_LAST writer drops what a slow reader (a recorder on a busy machine) has not yet
+# acknowledged once its history is full: 1000 lets a recorder lag ~0.2 s without a loss.
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,

@@ -6,3 +6,7 @@ snn_policy:
     input_scale: 1.0           # observation multiplier before W_in
     max_episodes: 64           # episodes whose parameters are kept at once
     orphan_timeout_s: 2.0      # s a state waits for its episode request before it is dropped
+    weight_bits: 0             # device emulation: signed N-bit weights (0 = exact)
+    mismatch_std: 0.0          # device emulation: relative fixed-pattern mismatch (per device_seed)
+    membrane_noise_std: 0.0    # device emulation: membrane noise per simulation step
+    device_seed: 0             # device emulation: which chip

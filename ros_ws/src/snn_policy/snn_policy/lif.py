@@ -119,16 +119,75 @@ def pack(shape: LifShape, W_in, W_lateral, alpha, mu) -> np.ndarray:
                            logit(np.broadcast_to(alpha, (A,))), np.log(np.broadcast_to(mu, (A,)))])
 
 
+@dataclass(frozen=True)
+class DeviceModel:
+    """Non-idealities of an analog neuromorphic chip running the network (all off by default).
+
+    weight_bits         W_in and W_lateral are programmed as signed N-bit levels (per matrix,
+                        scale = max|w| / (2^(N-1) - 1)); 0 = exact weights.
+    mismatch_std        fixed-pattern mismatch, drawn once per device (device_seed): every
+                        weight, threshold mu and decay alpha is multiplied by (1 + mismatch_std * n),
+                        n ~ N(0, 1) per synapse/neuron; alpha is kept in (0, 1), mu > 0.
+    membrane_noise_std  Gaussian noise added to every membrane potential at every simulation step.
+    """
+
+    weight_bits: int = 0
+    mismatch_std: float = 0.0
+    membrane_noise_std: float = 0.0
+    device_seed: int = 0
+
+    def __post_init__(self):
+        if not 0 <= self.weight_bits <= 32 or self.weight_bits == 1:
+            raise ValueError(f"weight_bits must be 0 (off) or 2..32, got {self.weight_bits}")
+        if not (0.0 <= self.mismatch_std < 1.0 and 0.0 <= self.membrane_noise_std < float("inf")):
+            raise ValueError("need 0 <= mismatch_std < 1 and a finite membrane_noise_std >= 0")
+
+    @property
+    def ideal(self) -> bool:
+        return self.weight_bits == 0 and self.mismatch_std == 0.0 and self.membrane_noise_std == 0.0
+
+    def apply(self, shape: LifShape, p: LifParams) -> LifParams:
+        W_in, W_lateral, alpha, mu = p.W_in, p.W_lateral, p.alpha, p.mu
+        if self.weight_bits:
+            W_in, W_lateral = quantize(W_in, self.weight_bits), quantize(W_lateral, self.weight_bits)
+        if self.mismatch_std:
+            rng = np.random.default_rng([self.device_seed, 0xC41F])   # the same chip every time
+            A, O = shape.n_actions, shape.obs_dim
+            gain = lambda *dims: 1.0 + self.mismatch_std * rng.standard_normal(dims)   # noqa: E731
+            W_in, W_lateral = W_in * gain(A, O), W_lateral * gain(A, A)
+            alpha = np.clip(alpha * gain(A), 1e-6, 1.0 - 1e-6)
+            mu = np.maximum(mu * gain(A), 1e-9)
+        return LifParams(W_in, W_lateral, alpha, mu)
+
+    def as_dict(self) -> dict:
+        return {"weight_bits": self.weight_bits, "mismatch_std": self.mismatch_std,
+                "membrane_noise_std": self.membrane_noise_std, "device_seed": self.device_seed}
+
+
+def quantize(W: np.ndarray, bits: int) -> np.ndarray:
+    """Round each (batch row's) matrix to 2^(bits-1) - 1 symmetric levels of its max |w|."""
+    levels = 2 ** (bits - 1) - 1
+    scale = np.abs(W).reshape(W.shape[0], -1).max(axis=1).reshape((-1,) + (1,) * (W.ndim - 1)) / levels
+    scale = np.where(scale > 0, scale, 1.0)
+    return np.round(W / scale) * scale
+
+
 class LifNetwork:
     """B independent LIF networks stepped together; membrane state persists within an episode."""
 
-    def __init__(self, shape: LifShape, theta, sim_steps: int = 8, input_scale=1.0):
+    def __init__(self, shape: LifShape, theta, sim_steps: int = 8, input_scale=1.0,
+                 device: DeviceModel | None = None, noise_seed: int = 0):
         if sim_steps < 1:
             raise ValueError(f"sim_steps must be >= 1, got {sim_steps}")
         self.shape = shape
         self.sim_steps = int(sim_steps)
         self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (shape.obs_dim,)).copy()
         self.params = unpack(shape, theta)
+        self.device = device or DeviceModel()
+        if not self.device.ideal:
+            self.params = self.device.apply(shape, self.params)
+        self.noise_std = self.device.membrane_noise_std
+        self.noise_rng = np.random.default_rng([self.device.device_seed, int(noise_seed)])
         self.batch = self.params.W_in.shape[0]
         self.V = np.zeros((self.batch, shape.n_actions))
         self.u = np.zeros((self.batch, shape.n_actions))
@@ -152,6 +211,8 @@ class LifNetwork:
         for _ in range(self.sim_steps):
             J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
             V = p.alpha * V + (1.0 - p.alpha) * J                  # V[m] = αV[m-1] + (1-α)J[m]
+            if self.noise_std:
+                V = V + self.noise_std * self.noise_rng.standard_normal(V.shape)
             fired = V >= p.mu
             u = fired.astype(np.float64)
             counts += u

@@ -22,8 +22,8 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import DropCounters, declare, run_node
-from snn_policy.lif import LifNetwork, LifShape
+from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+from snn_policy.lif import DeviceModel, LifNetwork, LifShape
 
 MAX_ORPHANS = 256
 READOUT = "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
@@ -50,6 +50,16 @@ class SnnPolicy(Node):
                                         "how long a state of a not-yet-requested episode is held",
                                         lambda v: 0.0 <= v <= 600.0, "0 <= orphan_timeout_s <= 600")
 
+        try:
+            self.device = DeviceModel(
+                weight_bits=declare(self, "weight_bits", 0, "program weights as signed N-bit levels (0 = exact)"),
+                mismatch_std=declare(self, "mismatch_std", 0.0, "relative fixed-pattern mismatch of weights, "
+                                     "thresholds and decays, drawn once per device_seed"),
+                membrane_noise_std=declare(self, "membrane_noise_std", 0.0, "membrane noise per simulation step"),
+                device_seed=declare(self, "device_seed", 0, "which emulated chip (mismatch pattern, noise stream)",
+                                    lambda v: v >= 0, ">= 0"))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
         self.counters = DropCounters(self, hardware_id="snn_policy")
         self.layout_pub = self.create_publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
         self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
@@ -76,7 +86,8 @@ class SnnPolicy(Node):
         self.episodes.clear()
         self.layout = shape.layout()
         self.layout["settings"] = {"sim_steps": self.sim_steps, "input_scale": self.input_scale,
-                                   "readout": READOUT, "membrane_state": "reset at episode start"}
+                                   "readout": READOUT, "membrane_state": "reset at episode start",
+                                   "device": self.device.as_dict()}
         self.layout_pub.publish(c.encode_layout(self.layout))
         self.get_logger().info(f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
                                f"{shape.n_params} parameters; layout announced")
@@ -93,7 +104,8 @@ class SnnPolicy(Node):
         if slot is not None and slot.attempt == req.attempt:
             return                                   # a re-sent request: keep the running network
         self.episodes[req.episode_id] = EpisodeSlot(req.attempt, LifNetwork(
-            self.shape, req.theta, sim_steps=self.sim_steps, input_scale=self.input_scale))
+            self.shape, req.theta, sim_steps=self.sim_steps, input_scale=self.input_scale,
+            device=self.device, noise_seed=req.seed))
         self.episodes.move_to_end(req.episode_id)
         while len(self.episodes) > self.max_episodes:
             self.episodes.popitem(last=False)
