@@ -34,6 +34,7 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
     ("gym_bridge", "gym_bridge_node", {"action_timeout_s": -1.0}, "action_timeout_s"),
     ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
     ("snn_policy", "snn_policy_node", {"input_scale": "nan"}, "input_scale"),
+    ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),
     ("mh_sampler", "mh_sampler_node", {"acceptance": "raw"}, "acceptance"),
     ("mh_sampler", "mh_sampler_node", {"proposal_std": 0.0}, "proposal_std"),
     ("mh_sampler", "mh_sampler_node", {"seed": "abc"}, "seed"),

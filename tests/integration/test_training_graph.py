@@ -61,3 +61,23 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
     assert s["best_score"] >= s["initial_return"] + 200          # averaged over >= 3 episodes
     assert s["eval_mean_return"] > s["initial_return"] + 200     # and it holds on held-out seeds
     assert s["eval_episodes"] == 20 and s["solved"] is False
+
+
+def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_id):
+    from snn_policy.lif import DeviceModel
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "3", "--episodes", "40",
+           "--out", str(out), "--domain-id", str(domain_id), "--record", "0",
+           "--sampler-param", "heldout_episodes:=10", "--sampler-param", "stop_when_solved:=false"]
+    for p in ("weight_bits:=6", "mismatch_std:=0.2", "membrane_noise_std:=0.05", "device_seed:=4"):
+        cmd += ["--policy-param", p]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    device = s["config"]["policy_settings"]["device"]
+    assert device == {"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05, "device_seed": 4}
+    ref = train_inprocess("CartPole-v1", 3, TrainConfig.from_flat(s["config"]), device=DeviceModel(**device))
+    with open(out / "episodes.csv") as fh:
+        rows = [(int(r["episode"]), float(r["return"])) for r in csv.DictReader(fh)]
+    assert rows == [(r.episode, r.episode_return) for r in ref.rows]
+    assert json.loads((out / "best_params.json").read_text())["settings"]["device"] == device
