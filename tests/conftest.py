@@ -32,6 +32,24 @@ def new_domain_id() -> int:
     return next(_domains) % 200 + 1
 
 
+def assert_true_chain(run: Path) -> dict:
+    """The run folder's episode log is exactly the chain the in-process core computes for the
+    same env, seed and config (nothing lost, mixed up or scored twice); returns its summary."""
+    import csv
+    import json
+
+    from mh_sampler.inprocess import train_inprocess
+    from mh_sampler.training import TrainConfig
+
+    summary = json.loads((run / "summary.json").read_text())
+    ref = train_inprocess(summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"]))
+    with open(run / "episodes.csv") as fh:
+        rows = [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"])) for r in csv.DictReader(fh)]
+    assert rows == [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
+    assert summary["eval_mean_return"] == pytest.approx(ref.final_eval["mean"])
+    return summary
+
+
 @pytest.fixture
 def domain_id():
     return new_domain_id()

@@ -4,8 +4,7 @@ import json
 import numpy as np
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
 
-from mh_sampler.inprocess import train_inprocess
-from mh_sampler.training import TrainConfig
+from conftest import assert_true_chain
 from snn_mh_contract import contract as c
 from snn_policy.lif import LifShape
 
@@ -118,17 +117,6 @@ def test_policy_drops_bad_states_and_requests_and_answers_each_state_once(nodes,
     assert nodes.alive("snn_policy")
 
 
-def rows_of(run):
-    import csv
-    with open(run / "episodes.csv") as fh:
-        return [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"])) for r in csv.DictReader(fh)]
-
-
-def reference_rows(summary):
-    ref = train_inprocess(summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"]))
-    return [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
-
-
 def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp_path):
     run = tmp_path / "run"
     # No policy yet (the probe announces its layout), so the first episodes stay outstanding
@@ -153,12 +141,11 @@ def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp
     forged.publish(json_msg({**json.loads(c.encode_result(true).data), "episode_return": float("nan")}))
     nodes.start("snn_policy", "snn_policy_node")
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
-    summary = json.loads((run / "summary.json").read_text())
+    summary = assert_true_chain(run)                        # no forged 500 got into the chain
     counters = summary["counters"]
     for key, n in {"dropped.malformed_json": 1, "dropped.unknown_episode": 1, "dropped.mismatched_result": 2,
                    "dropped.stale_attempt": 1, "dropped.non_finite": 1}.items():
         assert counters.get(key) == n, (key, counters)
-    assert rows_of(run) == reference_rows(summary)          # no forged 500 got into the chain
 
 
 def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_path):
@@ -177,6 +164,5 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
                    what="aborted episodes while no policy runs")
     nodes.start("snn_policy", "snn_policy_node", name="second_policy")
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
-    summary = json.loads((run / "summary.json").read_text())
+    summary = assert_true_chain(run)                        # aborted episodes re-run, same returns
     assert summary["counters"]["episodes_aborted"] >= 2 and summary["episodes"] == 60
-    assert rows_of(run) == reference_rows(summary)          # aborted episodes re-run, same returns

@@ -1,33 +1,16 @@
 """Faults with real processes: a plant killed and restarted, a second policy or plant joining
 mid-run, and two trainings on different domains at once.  Each run must end with exactly the
 chain the in-process core computes for the same seed and config."""
-import csv
-import json
 import subprocess
 import sys
 
 import pytest
 from std_msgs.msg import String
 
-from conftest import REPO, new_domain_id
-from mh_sampler.inprocess import train_inprocess
-from mh_sampler.training import TrainConfig
+from conftest import REPO, assert_true_chain, new_domain_id
 from snn_mh_contract import contract as c
 
 SAMPLER = {"episodes": 60, "heldout_episodes": 5, "stop_when_solved": False, "episode_timeout_s": 20.0}
-
-
-def rows_of(run):
-    with open(run / "episodes.csv") as fh:
-        return [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"])) for r in csv.DictReader(fh)]
-
-
-def assert_true_chain(run):
-    summary = json.loads((run / "summary.json").read_text())
-    ref = train_inprocess(summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"]))
-    assert rows_of(run) == [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
-    assert summary["eval_mean_return"] == pytest.approx(ref.final_eval["mean"])
-    return summary
 
 
 def start_graph(nodes, probe, run, seed):

@@ -66,7 +66,12 @@ def test_ament_index_resolution_finds_lib_package_executable(package, executable
         assert any(line.startswith("[INFO]") for line in lines), lines   # the node is up and logging
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=15)
+        try:
+            out, _ = proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()                                   # never leave a hung node behind
+            out, _ = proc.communicate()
+            raise AssertionError(f"{executable} ignored SIGINT: {out.decode()[-2000:]}")
     assert proc.returncode in (0, 130), out.decode()
 
 

@@ -20,4 +20,7 @@ mh_sampler:
     episode_timeout_s: 60.0      # re-request an episode whose result has not come after this long
     max_attempts: 5              # aborted runs of one episode before training fails
     max_in_flight: 2             # episode requests outstanding at once
+    conflict_timeout_s: 120.0    # give up if two plants or policies publish this long
+    resume: true                 # continue from output_dir/checkpoint.pkl if it exists
+    min_request_subscribers: 2   # plant + policy (+1 for a recorder)
     startup_timeout_s: 60.0      # wait this long for plant/info and policy/layout

@@ -74,6 +74,9 @@ class MhSampler(Node):
         self.min_request_subscribers = d("min_request_subscribers", 2, "start only when this many nodes "
                                          "subscribe to mh/episode_request (plant + policy; +1 for a recorder)",
                                          lambda v: 0 <= v <= 10000, "0 <= min_request_subscribers <= 10000")
+        self.conflict_timeout_s = d("conflict_timeout_s", 120.0, "give up if more than one plant or policy "
+                                    "publishes for this long (a SIGKILLed node stays in the graph until its "
+                                    "DDS lease expires, about 20 s)", finite_pos, "> 0")
         self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
@@ -102,6 +105,7 @@ class MhSampler(Node):
         self.to_send: deque = deque()
         self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted]
         self.conflict = False                      # more than one plant or policy on our topics
+        self.conflict_since = 0.0
         self.completed_ids: set[int] = set()
         self.started_at = time.monotonic()
         self.train_started_at = None
@@ -286,6 +290,8 @@ class MhSampler(Node):
 
     def check_graph(self):
         """Exactly one plant and one policy may serve this sampler; more would mix results."""
+        if self.finished.done():
+            return
         plants = self.count_publishers(self.resolve_topic_name(c.TOPIC_STATE))
         policies = self.count_publishers(self.resolve_topic_name(c.TOPIC_ACTION))
         conflict = plants > 1 or policies > 1
@@ -296,6 +302,12 @@ class MhSampler(Node):
                                     f"will be re-run once one of each is left")
             for entry in self.in_flight.values():
                 entry[3] = True
+            self.conflict_since = time.monotonic()
+        elif conflict and time.monotonic() - self.conflict_since > self.conflict_timeout_s:
+            self.get_logger().error(f"still {plants} plants and {policies} policies after "
+                                    f"{self.conflict_timeout_s:.0f} s; giving up (the checkpoint is kept)")
+            self.finished.set_result(EXIT_FAILED)
+            return
         elif self.conflict and not conflict:
             self.get_logger().info("one plant and one policy again; resuming")
             for episode_id, entry in self.in_flight.items():
