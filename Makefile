@@ -8,6 +8,10 @@ EPISODES  ?= 400
 OUT       ?= runs/$(ENV)-seed$(SEED)-$(shell date +%Y%m%d-%H%M%S)
 DOMAIN    ?=
 SAMPLER_PARAMS ?=
+BRIDGE    ?= gym
+TRANSPORT ?= ros2
+BATCH     ?= 1
+PLANT_PARAMS ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
 RECORD_STEPS ?= 1
@@ -34,14 +38,25 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 	    --log-base log build --build-base build --install-base install --event-handlers console_cohesion- summary-
 	@touch $@
 
+# TRANSPORT=ros2: the node graph (BRIDGE=gym|emulator, BATCH= episodes per plant round);
+# TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH= episodes at once).
 train: setup
+ifeq ($(TRANSPORT),inprocess)
+	$(call RUN_TOOL_OF,mh_sampler,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
+	    --out $(OUT) --batch-size $(BATCH) $(SAMPLER_PARAMS)
+else ifeq ($(TRANSPORT),ros2)
 	$(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
-	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) \
-	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p))
+	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(BATCH) \
+	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p))
+else
+	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2
+endif
 
 # Tools on bags (BAG=<run folder>/bag): rebuild the report, compare runs, re-run the best
 # parameters on seeds (SEEDS=FIRST:STOP, default the 100 held-out seeds), repair a killed bag.
-RUN_TOOL = . ros_ws/install/setup.sh && ros_ws/install/snn_mh_bag/lib/snn_mh_bag/$(1)
+RUN_TOOL_OF = . ros_ws/install/setup.sh && ros_ws/install/$(1)/lib/$(1)/$(2)
+RUN_TOOL = $(call RUN_TOOL_OF,snn_mh_bag,$(1))
 report: setup
 	$(call RUN_TOOL,bag_report) $(BAG)
 compare: setup

@@ -16,7 +16,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
-for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "mh_sampler", "snn_mh_bag"):
+for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler", "snn_mh_bag"):
     sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 
 # Every DDS participant of the test process stays on loopback.

@@ -1,5 +1,8 @@
 #!/usr/bin/env python3
-"""Run one training: gym_bridge, snn_policy and mh_sampler as three processes over DDS.
+"""Run one training: a plant, snn_policy and mh_sampler as three processes over DDS.
+
+The plant is gym_bridge (a Gymnasium env in lockstep, `--plant gym`) or the real-time
+cart-pole rig emulator (`--plant emulator`); sampler and policy are the same either way.
 
 This is what `make train` calls (a launch file would do the same on a full ROS install).
 It picks a ROS_DOMAIN_ID for the run, confines discovery to loopback, starts the nodes the
@@ -19,6 +22,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import graph  # noqa: E402
 
+# --plant choice -> (package, executable, log name); ros2 run <package> <executable>
+PLANTS = {"gym": ("gym_bridge", "gym_bridge_node", "gym_bridge"),
+          "emulator": ("rig_emulator", "cartpole_rig_node", "cartpole_rig")}
+
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -34,7 +41,12 @@ def parse_args(argv=None):
     ap.add_argument("--sampler-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra mh_sampler parameter (repeatable)")
     ap.add_argument("--policy-param", action="append", default=[], metavar="NAME:=VALUE")
-    ap.add_argument("--bridge-param", action="append", default=[], metavar="NAME:=VALUE")
+    ap.add_argument("--plant", default="gym", choices=sorted(PLANTS),
+                    help="gym: gym_bridge (lockstep simulator); emulator: rig_emulator's real-time cart-pole rig")
+    ap.add_argument("--batch", type=int, default=1,
+                    help="gym_bridge batch_size: episodes run in lockstep per state message (1 = one at a time)")
+    ap.add_argument("--plant-param", "--bridge-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="extra parameter of the plant node (repeatable)")
     return ap.parse_args(argv)
 
 
@@ -51,6 +63,14 @@ def wait_for_line(path: Path, text: str, proc, timeout: float = 30.0):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    plant_package, plant_executable, plant_name = PLANTS[args.plant]
+    plant_params = {"env_id": args.env, "batch_size": args.batch} if args.plant == "gym" else {}
+    if args.plant == "emulator" and args.batch != 1:
+        print("[train] the emulator is one rig: --batch must be 1", file=sys.stderr)
+        return 2
+    if args.plant == "emulator" and args.env != "CartPole-v1":
+        print(f"[train] the emulator is a cart-pole rig; it cannot run {args.env}", file=sys.stderr)
+        return 2
     out = Path(args.out).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -90,11 +110,11 @@ def main(argv=None) -> int:
                                    "record_steps": bool(args.record_steps)}, []), stdout=fh, stderr=fh))
             wait_for_line(recorder_log, "; ready", recorder[0])
             subscribers = 3                      # the sampler starts once the recorder listens too
-        bridge_log = open(logs / "gym_bridge.log", "w")
+        plant_log = open(logs / f"{plant_name}.log", "w")
         policy_log = open(logs / "snn_policy.log", "w")
-        procs.append(graph.start_node("gym_bridge", "gym_bridge_node", env,
-                                      ros_args("gym_bridge", {"env_id": args.env}, args.bridge_param),
-                                      stdout=bridge_log, stderr=bridge_log))
+        procs.append(graph.start_node(plant_package, plant_executable, env,
+                                      ros_args(plant_package, plant_params, args.plant_param),
+                                      stdout=plant_log, stderr=plant_log))
         procs.append(graph.start_node("snn_policy", "snn_policy_node", env,
                                       ros_args("snn_policy", {}, args.policy_param),
                                       stdout=policy_log, stderr=policy_log))
@@ -108,7 +128,7 @@ def main(argv=None) -> int:
                            "min_request_subscribers": subscribers}, args.sampler_param))
         procs.append(sampler)
         while sampler.poll() is None:
-            for p, name in zip(procs[:2], ("gym_bridge", "snn_policy")):
+            for p, name in zip(procs[:2], (plant_name, "snn_policy")):
                 if p.poll() is not None and not interrupted:
                     print(f"[train] {name} exited with {p.returncode}; see {logs / (name + '.log')}",
                           file=sys.stderr, flush=True)
@@ -126,7 +146,7 @@ def main(argv=None) -> int:
         print(f"[train] mh_sampler failed with exit code {code}; logs in {logs}", file=sys.stderr, flush=True)
         return code or 1
     s = json.loads(summary.read_text())
-    print(f"[train] {s['env_id']} seed {s['seed']}: {s['episodes']} episodes, {s['iterations']} iterations, "
+    print(f"[train] {s['env_id']} on {s['plant']}, seed {s['seed']}: {s['episodes']} episodes, {s['iterations']} iterations, "
           f"acceptance {s['acceptance_rate']:.2f}, held-out mean {s['eval_mean_return']:.1f} "
           f"(solved={s['solved']}, episodes_to_solve={s['episodes_to_solve']}), "
           f"{time.monotonic() - started:.1f} s", flush=True)

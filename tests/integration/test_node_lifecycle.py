@@ -11,7 +11,8 @@ import pytest
 
 from conftest import REPO
 
-NODES = [("gym_bridge", "gym_bridge_node", 0), ("snn_policy", "snn_policy_node", 0),
+NODES = [("gym_bridge", "gym_bridge_node", 0), ("rig_emulator", "cartpole_rig_node", 0),
+         ("snn_policy", "snn_policy_node", 0),
          ("mh_sampler", "mh_sampler_node", 130)]   # the sampler reports an unfinished run
 
 
@@ -32,6 +33,9 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
     ("gym_bridge", "gym_bridge_node", {"env_id": "NoSuchEnv-v9"}, "cannot create Gymnasium environment"),
     ("gym_bridge", "gym_bridge_node", {"env_id": "Pendulum-v1"}, "action space must be Discrete"),
     ("gym_bridge", "gym_bridge_node", {"action_timeout_s": -1.0}, "action_timeout_s"),
+    ("rig_emulator", "cartpole_rig_node", {"time_scale": 0.0}, "time_scale"),
+    ("rig_emulator", "cartpole_rig_node", {"physics_dt_s": 0.003}, "whole number of physics_dt_s"),
+    ("rig_emulator", "cartpole_rig_node", {"angle_noise_std_rad": -0.1}, "angle_noise_std_rad"),
     ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
     ("snn_policy", "snn_policy_node", {"input_scale": "nan"}, "input_scale"),
     ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),

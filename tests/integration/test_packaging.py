@@ -12,7 +12,7 @@ import pytest
 import graph
 from conftest import REPO
 
-PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "snn_mh_contract", "snn_mh_bag")
+PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "rig_emulator", "snn_mh_contract", "snn_mh_bag")
 
 
 def console_scripts(package):
@@ -42,7 +42,8 @@ def test_every_package_is_ament_python_format_3():
         assert root.get("format") == "3" and root.findtext("name") == pkg
         assert root.find("export").findtext("build_type") == "ament_python"
         assert (REPO / "ros_ws" / "src" / pkg / "resource" / pkg).is_file()
-    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge", "snn_mh_bag"}
+    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge", "rig_emulator",
+                                                  "snn_mh_bag"}
 
 
 @pytest.mark.parametrize("package,executable", EXECUTABLES)

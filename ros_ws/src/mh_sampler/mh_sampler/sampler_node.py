@@ -69,8 +69,9 @@ class MhSampler(Node):
                                    "this many seconds", finite_pos, "> 0")
         self.max_attempts = d("max_attempts", 5, "aborted runs of one episode before training fails",
                               lambda v: 1 <= v <= 1000, "1 <= max_attempts <= 1000")
-        self.max_in_flight = d("max_in_flight", 2, "episode requests outstanding at once",
-                               lambda v: 1 <= v <= 100000, "1 <= max_in_flight <= 100000")
+        self.max_in_flight = d("max_in_flight", 0, "episode requests outstanding at once (0: the plant's "
+                               "batch_size + 1, so it always has one queued)",
+                               lambda v: 0 <= v <= 100000, "0 <= max_in_flight <= 100000")
         self.min_request_subscribers = d("min_request_subscribers", 2, "start only when this many nodes "
                                          "subscribe to mh/episode_request (plant + policy; +1 for a recorder)",
                                          lambda v: 0 <= v <= 10000, "0 <= min_request_subscribers <= 10000")
@@ -193,7 +194,8 @@ class MhSampler(Node):
             if self.trainer.done:
                 self.complete()
                 return
-        while self.to_send and len(self.in_flight) < self.max_in_flight and not self.conflict:
+        limit = self.max_in_flight or self.plant.batch_size + 1
+        while self.to_send and len(self.in_flight) < limit and not self.conflict:
             job = self.to_send.popleft()
             self.in_flight[job.episode_id] = [job, 0, 0.0, False]
             self.send(job.episode_id)
@@ -243,6 +245,9 @@ class MhSampler(Node):
             return
         del self.in_flight[res.episode_id]
         self.completed_ids.add(res.episode_id)
+        self.counters.count("plant_deadline_misses", res.deadline_misses)   # realtime plants: late actions
+        if not res.seeded:
+            self.counters.count("unseeded_episodes")          # the plant could not apply the seed
         self.trainer.record_result(res.episode_id, res.episode_return, res.steps)
         self.checkpoint()
         self.publish_decisions()

@@ -33,6 +33,10 @@ TOPIC_DIAGNOSTICS = "/diagnostics"            # diagnostic_msgs/DiagnosticArray,
 
 ROLES = ("proposal", "current", "heldout")
 RESULT_STATUSES = ("completed", "aborted")
+# How a plant paces an episode: "lockstep" waits for the action answering each state (a
+# simulator); "realtime" steps every control period whether or not the action has arrived
+# (a rig), holding the last action when one is late.
+TIMINGS = ("lockstep", "realtime")
 
 # --- QoS profiles --------------------------------------------------------------------------
 # Announcements: a late joiner must still get the last one.
@@ -78,6 +82,10 @@ class PlantInfo:
     plant: str = "gym_bridge"
     seedable: bool = True
     contract_version: int = CONTRACT_VERSION
+    timing: str = "lockstep"                 # one of TIMINGS
+    control_period_s: float | None = None    # plant time per step (realtime plants)
+    batch_size: int = 1                      # episodes the plant runs at once (rows per state message)
+    details: dict = field(default_factory=dict)   # plant-specific settings, recorded in the run folder
 
 
 @dataclass
@@ -107,6 +115,8 @@ class EpisodeResult:
     seeded: bool = True
     plant: str = "gym_bridge"
     reason: str = ""
+    deadline_misses: int = 0                 # realtime plants: steps whose action came too late
+    initial_obs: list | None = None          # the observation of step 0 (what the reset produced)
 
 
 @dataclass
@@ -166,6 +176,16 @@ def _float_field(payload, name):
     return float(value)
 
 
+def _float_list_field(payload, name):
+    values = payload.get(name)
+    if not isinstance(values, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                               for x in values):
+        raise ContractError("bad_field", f"{name} must be a list of numbers")
+    if not all(math.isfinite(x) for x in values):
+        raise ContractError("non_finite", f"{name} contains NaN/inf")
+    return [float(x) for x in values]
+
+
 def _role_field(payload):
     role = payload.get("role")
     if role not in ROLES:
@@ -186,11 +206,22 @@ def decode_plant_info(msg: String) -> PlantInfo:
                          max_episode_steps=p.get("max_episode_steps"),
                          reward_threshold=p.get("reward_threshold"),
                          plant=str(p.get("plant", "unknown")), seedable=bool(p.get("seedable", True)),
-                         contract_version=int(p.get("contract_version", 0)))
+                         contract_version=int(p.get("contract_version", 0)),
+                         timing=p.get("timing", "lockstep"), control_period_s=p.get("control_period_s"),
+                         batch_size=_int_field(p, "batch_size", 1) if "batch_size" in p else 1,
+                         details=p.get("details") or {})
     except KeyError as exc:
         raise ContractError("bad_field", f"missing {exc}") from exc
     if info.contract_version != CONTRACT_VERSION:
         raise ContractError("bad_version", f"contract_version {info.contract_version} != {CONTRACT_VERSION}")
+    if info.timing not in TIMINGS:
+        raise ContractError("bad_field", f"timing must be one of {TIMINGS}, got {info.timing!r}")
+    if info.control_period_s is not None:
+        info.control_period_s = _float_field(p, "control_period_s")
+        if info.control_period_s <= 0:
+            raise ContractError("bad_field", f"control_period_s={info.control_period_s} must be > 0")
+    if not isinstance(info.details, dict):
+        raise ContractError("bad_field", "details must be an object")
     return info
 
 
@@ -251,7 +282,10 @@ def decode_result(msg: String) -> EpisodeResult:
                          steps=_int_field(p, "steps", 0), status=status,
                          terminated=bool(p.get("terminated", False)), truncated=bool(p.get("truncated", False)),
                          seeded=bool(p.get("seeded", True)), plant=str(p.get("plant", "unknown")),
-                         reason=str(p.get("reason", "")))
+                         reason=str(p.get("reason", "")),
+                         deadline_misses=_int_field(p, "deadline_misses", 0) if "deadline_misses" in p else 0,
+                         initial_obs=_float_list_field(p, "initial_obs") if p.get("initial_obs") is not None
+                         else None)
 
 
 def encode_json(payload: dict) -> String:

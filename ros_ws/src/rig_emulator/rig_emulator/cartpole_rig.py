@@ -1,0 +1,180 @@
+"""An emulated cart-pole test rig: CartPole-v1's mechanics behind a rig's sensors and motor.
+
+Plain numpy (no ROS): the rig node drives it from its control timer and the action topic,
+the tests drive it directly.  Batched over rigs (first axis B) like the rest of the cores;
+the node runs B = 1.
+
+Mechanics -- the cart-pole of Barto, Sutton & Anderson (1983) with the corrected equations
+of Florian (2007), the same constants as gymnasium.envs.classic_control.cartpole:
+
+    temp = (F + m_p l θ̇² sin θ) / (m_c + m_p)
+    θ̈    = (g sin θ − cos θ · temp) / (l (4/3 − m_p cos² θ / (m_c + m_p)))
+    ẍ    = temp − m_p l θ̈ cos θ / (m_c + m_p)
+
+integrated with semi-implicit Euler at physics_dt_s (1 ms), i.e. close to the continuous
+system, where Gymnasium takes one explicit Euler step of τ = 20 ms per action.
+
+What makes it a rig rather than a simulator, per control period T (0.02 s):
+  sensors   x and θ come from encoders: true value + Gaussian noise, quantised to the
+            encoder resolution.  ẋ and θ̇ are finite differences of successive readings
+            over T (what rig firmware reports), so they carry noise/T and quantisation/T.
+  actuator  action a commands F = +force_mag (a = 1) or −force_mag (a = 0); the force
+            changes actuation_delay_s after the command arrives (driver + motor).  Until
+            the first command of an episode the motor is off (F = 0); a missing command
+            holds the last force (zero-order hold).
+  limits    |x| > track_limit_m trips the end-of-track switch: an e-stop, and the episode
+            terminates.  |θ| > 12° terminates the episode, as in CartPole-v1.
+  reward    +1 for every control period of the episode including the terminating one,
+            truncated after max_episode_steps: the return CartPole-v1 defines.
+  resets    the rig homes the cart and sets the pole up by hand: the initial state is
+            U(±reset_range) per component and cannot be chosen -- it comes from the rng the
+            rig was built with (the node's is unseeded).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+N_STATE = 4                      # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
+N_ACTIONS = 2
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    control_period_s: float = 0.02          # T: one step of the episode [s]
+    physics_dt_s: float = 0.001             # integration step of the mechanics [s]
+    force_mag_n: float = 10.0               # motor force for either action [N]
+    actuation_delay_s: float = 0.005        # command arrival -> force at the cart [s]
+    position_noise_std_m: float = 0.0005    # cart position sensor noise (std) [m]
+    angle_noise_std_rad: float = 0.001      # pole angle sensor noise (std) [rad]
+    position_resolution_m: float = 0.0001   # linear encoder: one count [m]
+    angle_resolution_rad: float = 2 * math.pi / 4096    # 4096-count rotary encoder [rad]
+    track_limit_m: float = 2.4              # end-of-track switches at ±track_limit_m [m]
+    angle_limit_rad: float = 12 * 2 * math.pi / 360     # episode fails beyond ±12° [rad]
+    max_episode_steps: int = 500            # truncation, as CartPole-v1
+    reset_range: float = 0.05               # initial state ~ U(±reset_range) per component
+    gravity: float = 9.8                    # [m/s²]
+    cart_mass_kg: float = 1.0
+    pole_mass_kg: float = 0.1
+    pole_half_length_m: float = 0.5
+
+    def validate(self) -> "RigConfig":
+        positive = ("control_period_s", "physics_dt_s", "force_mag_n", "track_limit_m", "angle_limit_rad",
+                    "gravity", "cart_mass_kg", "pole_mass_kg", "pole_half_length_m")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} = {value!r} must be finite and > 0")
+        for name in ("actuation_delay_s", "position_noise_std_m", "angle_noise_std_rad",
+                     "position_resolution_m", "angle_resolution_rad", "reset_range"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} = {value!r} must be finite and >= 0")
+        if self.physics_dt_s > self.control_period_s:
+            raise ValueError("physics_dt_s must not exceed control_period_s")
+        if abs(self.control_period_s / self.physics_dt_s - round(self.control_period_s / self.physics_dt_s)) > 1e-9:
+            raise ValueError("control_period_s must be a whole number of physics_dt_s")
+        if self.actuation_delay_s > 10 * self.control_period_s:
+            raise ValueError("actuation_delay_s must be at most 10 control periods")
+        if self.max_episode_steps < 1:
+            raise ValueError("max_episode_steps must be >= 1")
+        return self
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RigStep:
+    obs: np.ndarray            # (B, 4) readings at the end of the period
+    reward: np.ndarray         # (B,)
+    terminated: np.ndarray     # (B,) pole fell or track limit
+    truncated: np.ndarray      # (B,) max_episode_steps reached
+    estop: np.ndarray          # (B,) the end-of-track switch tripped
+
+
+class CartPoleRig:
+    """B cart-pole rigs; `reset()`, then per period `command(...)` (0 or more times) and `advance()`."""
+
+    def __init__(self, config: RigConfig = RigConfig(), batch: int = 1, rng: np.random.Generator | None = None):
+        self.config = config.validate()
+        self.batch = int(batch)
+        self.rng = rng if rng is not None else np.random.default_rng()     # unseeded: a rig's reality
+        self.substeps = int(round(config.control_period_s / config.physics_dt_s))
+        self.state = np.zeros((self.batch, N_STATE))
+        self.force = np.zeros(self.batch)
+        self.pending: list[list[tuple[float, float]]] = [[] for _ in range(self.batch)]  # (due time, force)
+        self.time_s = 0.0                 # plant time at the start of the current period
+        self.steps = np.zeros(self.batch, dtype=np.int64)
+        self.last_reading = np.zeros((self.batch, 2))
+
+    # -- sensors ---------------------------------------------------------------------------
+    def _read_encoders(self, x, theta):
+        cfg = self.config
+        x = x + cfg.position_noise_std_m * self.rng.standard_normal(x.shape)
+        theta = theta + cfg.angle_noise_std_rad * self.rng.standard_normal(theta.shape)
+        if cfg.position_resolution_m > 0:
+            x = np.round(x / cfg.position_resolution_m) * cfg.position_resolution_m
+        if cfg.angle_resolution_rad > 0:
+            theta = np.round(theta / cfg.angle_resolution_rad) * cfg.angle_resolution_rad
+        return np.stack([x, theta], axis=1)
+
+    def _observe(self) -> np.ndarray:
+        reading = self._read_encoders(self.state[:, 0], self.state[:, 2])
+        rates = (reading - self.last_reading) / self.config.control_period_s
+        self.last_reading = reading
+        return np.stack([reading[:, 0], rates[:, 0], reading[:, 1], rates[:, 1]], axis=1)
+
+    # -- episode ---------------------------------------------------------------------------
+    def reset(self) -> np.ndarray:
+        """Home every rig; returns the first readings (B, 4).  The motor is off until commanded."""
+        r = self.config.reset_range
+        self.state = self.rng.uniform(-r, r, size=(self.batch, N_STATE))
+        self.force[:] = 0.0
+        self.pending = [[] for _ in range(self.batch)]
+        self.time_s = 0.0
+        self.steps[:] = 0
+        # the firmware's differentiator has one reading from a period before the release
+        period = self.config.control_period_s
+        self.last_reading = self._read_encoders(self.state[:, 0] - period * self.state[:, 1],
+                                                self.state[:, 2] - period * self.state[:, 3])
+        return self._observe()
+
+    def command(self, rig: int, action: int, arrival_s: float):
+        """Action `action` for rig `rig` arrived `arrival_s` into the current period (plant time)."""
+        if not 0 <= int(action) < N_ACTIONS:
+            raise ValueError(f"action {action} outside [0, {N_ACTIONS})")
+        force = self.config.force_mag_n if int(action) == 1 else -self.config.force_mag_n
+        due = self.time_s + max(0.0, float(arrival_s)) + self.config.actuation_delay_s
+        self.pending[rig].append((due, force))
+
+    def advance(self) -> RigStep:
+        """Integrate one control period, then read the sensors."""
+        cfg = self.config
+        total_mass = cfg.cart_mass_kg + cfg.pole_mass_kg
+        ml = cfg.pole_mass_kg * cfg.pole_half_length_m
+        dt = cfg.physics_dt_s
+        x, x_dot, theta, theta_dot = (self.state[:, i].copy() for i in range(N_STATE))
+        for k in range(self.substeps):
+            now = self.time_s + k * dt
+            for rig, queue in enumerate(self.pending):
+                while queue and queue[0][0] <= now + 1e-12:     # commands take effect in arrival order
+                    self.force[rig] = queue.pop(0)[1]
+            sin, cos = np.sin(theta), np.cos(theta)
+            temp = (self.force + ml * theta_dot ** 2 * sin) / total_mass
+            theta_acc = (cfg.gravity * sin - cos * temp) / (
+                cfg.pole_half_length_m * (4.0 / 3.0 - cfg.pole_mass_kg * cos ** 2 / total_mass))
+            x_acc = temp - ml * theta_acc * cos / total_mass
+            x_dot = x_dot + dt * x_acc            # semi-implicit Euler: velocities first
+            theta_dot = theta_dot + dt * theta_acc
+            x = x + dt * x_dot
+            theta = theta + dt * theta_dot
+        self.state = np.stack([x, x_dot, theta, theta_dot], axis=1)
+        self.time_s += cfg.control_period_s
+        self.steps += 1
+        estop = np.abs(x) > cfg.track_limit_m
+        terminated = estop | (np.abs(theta) > cfg.angle_limit_rad)
+        truncated = ~terminated & (self.steps >= cfg.max_episode_steps)
+        return RigStep(self._observe(), np.ones(self.batch), terminated, truncated, estop)

@@ -1,0 +1,105 @@
+#!/usr/bin/env python3
+"""Train the same seeds through gym_bridge (lockstep) and the real-time rig emulator, and
+print a markdown table of the results (the README's comparison).
+
+    .venv/bin/python tools/compare_plants.py --seeds 0 1 2 --time-scale 1 --out runs/compare
+
+Each run is tools/train_graph.py with the defaults of `make train` (recording off, so the
+two plants are compared on training alone).  The held-out evaluation runs on the plant the
+policy was trained on; the table also re-scores each emulator-trained policy on the
+Gymnasium held-out seeds and each bridge-trained policy on the rig (in-process, B = 1).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler"):
+    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
+
+import numpy as np  # noqa: E402
+
+from gym_bridge.episode_runner import EpisodeRunner, run_episode  # noqa: E402
+from mh_sampler.training import heldout_seeds  # noqa: E402
+from rig_emulator.cartpole_rig import CartPoleRig, RigConfig  # noqa: E402
+from snn_policy.lif import LifNetwork, LifShape  # noqa: E402
+
+
+def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, heldout: int) -> dict:
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--plant", plant, "--seed", str(seed),
+           "--episodes", str(episodes), "--out", str(out), "--record", "0",
+           "--sampler-param", f"heldout_episodes:={heldout}"]
+    if plant == "emulator":
+        cmd += ["--plant-param", f"time_scale:={time_scale}"]
+    subprocess.run(cmd, check=True)
+    return json.loads((out / "summary.json").read_text())
+
+
+def network(run: Path) -> LifNetwork:
+    best = json.loads((run / "best_params.json").read_text())
+    s = best["settings"]
+    return LifNetwork(LifShape(4, 2), best["theta"], sim_steps=s["sim_steps"], input_scale=s["input_scale"])
+
+
+def on_gymnasium(run: Path, n: int) -> float:
+    runner = EpisodeRunner("CartPole-v1")
+    returns = []
+    for seed in heldout_seeds(n):
+        net = network(run)
+        returns.append(run_episode(runner, lambda obs: int(net.step(obs[None, :])[0][0]), seed).episode_return)
+    return float(np.mean(returns))
+
+
+def on_rig(run: Path, n: int, seed: int = 12345) -> float:
+    """The rig at its defaults with every action on time (actions arrive 1 ms into the period)."""
+    rig = CartPoleRig(RigConfig(), rng=np.random.default_rng(seed))
+    returns = []
+    for _ in range(n):
+        net, obs, total = network(run), rig.reset(), 0.0
+        while True:
+            rig.command(0, int(net.step(obs)[0][0]), arrival_s=0.001)
+            out = rig.advance()
+            obs, total = out.obs, total + float(out.reward[0])
+            if out.terminated[0] or out.truncated[0]:
+                break
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--time-scale", type=float, default=1.0, help="the emulator's time_scale")
+    ap.add_argument("--episodes", type=int, default=400)
+    ap.add_argument("--heldout", type=int, default=100)
+    ap.add_argument("--out", default="runs/compare-plants")
+    args = ap.parse_args()
+    out = Path(args.out).resolve()
+    rows = []
+    for seed in args.seeds:
+        for plant in ("gym", "emulator"):
+            run = out / f"{plant}-seed{seed}"
+            s = train(plant, seed, run, args.time_scale, args.episodes, args.heldout)
+            other = on_rig(run, args.heldout) if plant == "gym" else on_gymnasium(run, args.heldout)
+            rows.append({"plant": s["plant"], "seed": seed, "episodes_to_solve": s["episodes_to_solve"],
+                         "episodes": s["episodes"], "heldout_mean": s["eval_mean_return"],
+                         "heldout_std": s["eval_std_return"], "other_plant_mean": other,
+                         "deadline_misses": s["counters"].get("plant_deadline_misses", 0),
+                         "wall_time_s": s["wall_time_s"]})
+    (out / "comparison.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | on the other plant | "
+          f"deadline misses | wall time |\n|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['plant']} | {r['seed']} | {r['episodes_to_solve'] or '— (not solved)'} | "
+              f"{r['heldout_mean']:.1f} ± {r['heldout_std']:.1f} | {r['other_plant_mean']:.1f} | "
+              f"{r['deadline_misses'] if r['plant'] != 'gym_bridge' else '—'} | {r['wall_time_s']:.0f} s |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
