@@ -35,3 +35,45 @@ def test_bad_env_ids_and_actions():
     with pytest.raises(ValueError):
         runner.step(2)
     assert np.all(np.isfinite(runner.obs))
+
+
+def test_numpy_cartpole_batch_is_gymnasium_bit_for_bit():
+    """The vectorised CartPole used for batches gives exactly gymnasium.make('CartPole-v1')'s
+    observations, returns, lengths and flags, seed by seed, whatever the batch composition."""
+    from gym_bridge.episode_runner import CartPoleBatch
+    rng = np.random.default_rng(11)
+    seeds = list(range(900, 940))
+    policies = {s: rng.integers(0, 2, size=600) if s % 2 else None for s in seeds}   # random or balancing
+    act = lambda s, k, obs: int(policies[s][k]) if policies[s] is not None else int(obs[2] + 0.5 * obs[3] > 0)
+    runner = EpisodeRunner("CartPole-v1")
+    want = {}
+    for s in seeds:
+        obs, k, trace = runner.begin(s), 0, []
+        while True:
+            trace.append(np.asarray(obs, dtype=np.float64))
+            out = runner.step(act(s, k, obs))
+            k += 1
+            if out.done:
+                want[s] = (trace, runner.outcome())
+                break
+            obs = out.obs
+    batch = CartPoleBatch(8)
+    queue, active, traces = list(seeds), {}, {}
+    while queue or active:
+        for slot in range(8):
+            if slot not in active and queue:
+                s = queue.pop(0)
+                active[slot] = [s, 0, batch.begin(slot, s)]
+                traces[s] = []
+        slots = sorted(active)
+        for slot in slots:
+            traces[active[slot][0]].append(active[slot][2])
+        obs, done = batch.step(slots, [act(active[sl][0], active[sl][1], active[sl][2]) for sl in slots])
+        for i, slot in enumerate(slots):
+            active[slot][1] += 1
+            active[slot][2] = obs[i]
+            if done[i]:
+                s = active.pop(slot)[0]
+                assert batch.outcome(slot) == want[s][1]
+                np.testing.assert_array_equal(np.array(traces[s]), np.array(want[s][0]))
+    assert set(traces) == set(seeds)

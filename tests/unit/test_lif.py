@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from snn_policy.lif import LifNetwork, LifShape, logit, pack, readout, unpack
+from snn_policy.lif import DeviceModel, LifNetwork, LifShape, logit, pack, readout, unpack
 
 
 def net_of(W_in, W_lat, alpha, mu, M):
@@ -117,3 +117,25 @@ def test_device_model_quantizes_mismatches_and_adds_noise():
     for bad in (dict(weight_bits=1), dict(mismatch_std=-0.1), dict(membrane_noise_std=float("inf"))):
         with pytest.raises(ValueError):
             DeviceModel(**bad)
+
+
+@pytest.mark.parametrize("device", [DeviceModel(), DeviceModel(weight_bits=6, mismatch_std=0.2,
+                                                              membrane_noise_std=0.05, device_seed=3)])
+def test_pool_steps_many_episodes_exactly_like_one_network_each(device):
+    """The vectorised pool (one call for every row of a batched state message) gives each
+    episode bit for bit what a network of its own gives, whichever slots step together."""
+    from snn_policy.lif import LifPool
+    shape = LifShape(4, 2)
+    rng = np.random.default_rng(8)
+    thetas = rng.standard_normal((5, shape.n_params))
+    singles = [LifNetwork(shape, thetas[i], sim_steps=8, device=device, noise_seed=100 + i) for i in range(5)]
+    pool = LifPool(shape, capacity=7, sim_steps=8, device=device)
+    slot_of = [6, 0, 3, 1, 5]
+    for i in range(5):
+        pool.load(slot_of[i], thetas[i], noise_seed=100 + i)
+    for step in range(30):
+        active = [i for i in range(5) if not (i == 2 and step % 3 == 0)]   # ragged: episode 2 skips steps
+        obs = rng.standard_normal((len(active), 4))
+        got = pool.step([slot_of[i] for i in active], obs)
+        want = [int(singles[i].step(obs[k][None, :])[0][0]) for k, i in enumerate(active)]
+        assert got.tolist() == want

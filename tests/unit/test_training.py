@@ -115,3 +115,17 @@ def test_checkpoint_resume_gives_the_uninterrupted_chain(tmp_path):
     np.testing.assert_array_equal(resumed.chain.best_theta, whole.chain.best_theta)
     with pytest.raises(ValueError):
         Trainer.load_checkpoint(path, TrainConfig(episodes=61, evals_per_iteration=2, heldout_episodes=3), 3, 11)
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])
+def test_inprocess_batches_give_the_one_at_a_time_chain(env_id):
+    """Episodes of one Trainer batch evaluated B at a time (ragged lengths, slots refilled as
+    episodes end) give exactly the chain of B = 1, and every env step is counted."""
+    from mh_sampler.inprocess import train_inprocess
+    config = TrainConfig(episodes=24, evals_per_iteration=3, heldout_episodes=10, stop_when_solved=False)
+    one = train_inprocess(env_id, 4, config, batch_size=1)
+    many = train_inprocess(env_id, 4, config, batch_size=16)
+    assert [(r.episode, r.seed, r.episode_return, r.steps) for r in one.rows] == \
+        [(r.episode, r.seed, r.episode_return, r.steps) for r in many.rows]
+    assert one.final_eval == many.final_eval
+    assert one.env_steps == many.env_steps >= sum(r.steps for r in one.rows)

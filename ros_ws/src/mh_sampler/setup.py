@@ -21,7 +21,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'mh_sampler_node = mh_sampler.sampler_node:main'
+            'mh_sampler_node = mh_sampler.sampler_node:main',
+            'train_inprocess = mh_sampler.inprocess:main',
         ],
     },
 )

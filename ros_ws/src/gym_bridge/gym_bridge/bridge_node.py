@@ -1,8 +1,11 @@
 """gym_bridge node: a Gymnasium environment as a plant of the MH-SNN training graph.
 
-Runs the episodes the sampler requests, one at a time in request order: resets the env
-with the requested seed, publishes each state, waits for the action that answers exactly
-that (episode, attempt, step), applies it, and at the end publishes the episode result.
+Runs the episodes the sampler requests, in request order, batch_size (default 1) at a time
+in lockstep: resets each env with its requested seed, publishes the states of every running
+episode in one message, waits for the actions that answer exactly those (episode, attempt,
+step), applies them, and publishes each episode's result when it ends.  An episode that ends
+frees its slot for the next queued one at the next round, so short episodes never hold up
+long ones and every return is its own env's.
 
     sub  mh/episode_request  (CONTROL_QOS)   queue an episode
     sub  policy/action       (STEP_QOS)      the action for the awaited state
@@ -18,15 +21,33 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict, deque
+from dataclasses import dataclass
 
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
-from gym_bridge.episode_runner import EnvSpecError, EpisodeRunner
+from gym_bridge.episode_runner import EnvSpecError, make_batch
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
 
 RESULT_CACHE_SIZE = 512
+
+
+@dataclass
+class Slot:
+    """One of the batch_size environment slots and the episode it runs."""
+    index: int
+    request: c.EpisodeRequest | None = None
+    step_index: int = 0
+    obs: object = None
+    initial_obs: list | None = None
+    awaiting: bool = False         # its latest state was published and awaits its action
+    sent_at: float = 0.0
+    resends: int = 0
+
+    @property
+    def key(self):
+        return (self.request.episode_id, self.request.attempt) if self.request is not None else None
 
 
 class GymBridge(Node):
@@ -41,11 +62,15 @@ class GymBridge(Node):
         self.max_state_resends = declare(self, "max_state_resends", 3,
                                          "re-sends of an unanswered state before the episode is aborted",
                                          lambda v: 0 <= v <= 1000, "0 <= max_state_resends <= 1000")
+        self.batch_size = declare(self, "batch_size", 1,
+                                  "environments run in lockstep, one state message for all (1 = the "
+                                  "contract a hardware rig speaks)", lambda v: 1 <= v <= 4096, "1 <= batch_size <= 4096")
         try:
-            self.runner = EpisodeRunner(env_id)
+            self.envs = make_batch(env_id, self.batch_size)    # CartPole-v1: one numpy step for all slots
         except EnvSpecError as exc:
             raise ConfigError(str(exc)) from exc
-        self.info = c.PlantInfo(plant="gym_bridge", **self.runner.info)
+        self.slots = [Slot(i) for i in range(self.batch_size)]
+        self.info = c.PlantInfo(plant="gym_bridge", batch_size=self.batch_size, **self.envs.info)
 
         self.counters = DropCounters(self, hardware_id=f"gym_bridge:{env_id}")
         self.info_pub = self.create_publisher(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
@@ -56,15 +81,12 @@ class GymBridge(Node):
         self.watchdog = self.create_timer(min(0.1, self.action_timeout_s / 4.0), self.on_watchdog)
 
         self.queue: deque[c.EpisodeRequest] = deque()
-        self.current: c.EpisodeRequest | None = None
-        self.step_index = 0
-        self.state_sent_at = 0.0
-        self.resends = 0
+        self.by_key: dict[tuple, Slot] = {}                        # running (episode_id, attempt) -> slot
         self.finished: OrderedDict[tuple, String] = OrderedDict()   # (episode_id, attempt) -> result
 
         self.info_pub.publish(c.encode_plant_info(self.info))
         self.get_logger().info(f"plant {env_id}: obs_dim={self.info.obs_dim} n_actions={self.info.n_actions} "
-                               f"threshold={self.info.reward_threshold}")
+                               f"threshold={self.info.reward_threshold} batch_size={self.batch_size}")
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
@@ -77,91 +99,115 @@ class GymBridge(Node):
             self.counters.count("published.mh/episode_result")
             self.counters.count("results_resent")
             return
-        if (self.current is not None and (self.current.episode_id, self.current.attempt) == key) or \
-                any((q.episode_id, q.attempt) == key for q in self.queue):
+        if key in self.by_key or any((q.episode_id, q.attempt) == key for q in self.queue):
             self.counters.count("duplicate_requests")
             return
         self.queue.append(req)
-        if self.current is None:
-            self.start_next()
+        self.advance_round()
 
-    def start_next(self):
-        self.current = self.queue.popleft() if self.queue else None
-        if self.current is None:
+    def advance_round(self):
+        """Lockstep over the batch: once no published state awaits its action, start queued
+        episodes in the free slots and publish every new state in one message."""
+        if any(slot.awaiting for slot in self.slots):
             return
-        self.step_index = 0
-        obs = self.runner.begin(self.current.seed)
-        self.publish_state(obs)
+        for slot in self.slots:
+            if slot.request is None and self.queue:
+                slot.request = self.queue.popleft()
+                slot.step_index = 0
+                slot.obs = self.envs.begin(slot.index, slot.request.seed)
+                slot.initial_obs = [float(x) for x in slot.obs]
+                self.by_key[slot.key] = slot
+        self.publish_states([slot for slot in self.slots if slot.request is not None])
 
-    def publish_state(self, obs, resend: bool = False):
-        self.last_obs = obs
-        req = self.current
-        self.state_pub.publish(c.encode_states([c.StateRow(req.episode_id, req.attempt, self.step_index, obs)]))
+    def publish_states(self, slots, resend: bool = False):
+        if not slots:
+            return
+        rows = [c.StateRow(s.request.episode_id, s.request.attempt, s.step_index, s.obs) for s in slots]
+        self.state_pub.publish(c.encode_states(rows))
         self.counters.count("published.plant/state")
-        self.state_sent_at = time.monotonic()
-        self.resends = self.resends + 1 if resend else 0
+        now = time.monotonic()
+        for slot in slots:
+            slot.awaiting, slot.sent_at = True, now
+            slot.resends = slot.resends + 1 if resend else 0
 
     # -- actions ---------------------------------------------------------------------------
     def on_action(self, msg: Int64MultiArray):
         rows = self.counters.decode(c.decode_actions, msg, "action")
         if rows is None:
             return
-        if len(rows) != 1:
-            self.counters.drop("wrong_size", f"action has {len(rows)} rows, this plant runs 1 episode")
+        if len(rows) > self.batch_size:
+            self.counters.drop("wrong_size", f"action has {len(rows)} rows, this plant runs {self.batch_size} "
+                                             f"episode(s) at once")
             return
-        row = rows[0]
-        req = self.current
-        if req is None:
-            self.counters.drop("stale_action", f"no episode running (action for episode {row.episode_id})")
-            return
-        if (row.episode_id, row.attempt, row.step) != (req.episode_id, req.attempt, self.step_index):
-            reason = "stale_action" if (row.episode_id, row.attempt) == (req.episode_id, req.attempt) \
-                and row.step < self.step_index else "mismatched_action"
-            self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), awaiting "
-                                       f"({req.episode_id},{req.attempt},{self.step_index})")
-            return
+        valid = [(slot, row.action) for row in rows if (slot := self.check(row)) is not None]
+        if valid:                                    # every answered slot in one env step
+            obs, done = self.envs.step([slot.index for slot, _ in valid], [a for _, a in valid])
+            self.counters.count("steps", len(valid))
+            for (slot, _), o, d in zip(valid, obs, done):
+                slot.awaiting = False
+                if d:
+                    self.finish(slot, status="completed")
+                else:
+                    slot.step_index += 1
+                    slot.obs = o
+        self.advance_round()
+
+    def check(self, row: c.ActionRow) -> Slot | None:
+        """The slot this action answers, or None after counting why it is dropped."""
+        slot = self.by_key.get((row.episode_id, row.attempt))
+        if slot is None:
+            reason = "stale_action" if (row.episode_id, row.attempt) in self.finished else "mismatched_action"
+            self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), no such episode running")
+            return None
+        if row.step != slot.step_index or not slot.awaiting:
+            reason = "stale_action" if row.step <= slot.step_index else "mismatched_action"
+            self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), awaiting step "
+                                       f"{slot.step_index}")
+            return None
         if not 0 <= row.action < self.info.n_actions:
             self.counters.drop("bad_action", f"action {row.action} outside [0, {self.info.n_actions})")
-            return
-        outcome = self.runner.step(row.action)
-        self.counters.count("steps")
-        if outcome.done:
-            self.finish(status="completed")
-        else:
-            self.step_index += 1
-            self.publish_state(outcome.obs)
+            return None
+        slot.awaiting = False                        # a second row for the same slot is now stale
+        return slot
 
-    def finish(self, status: str, reason: str = ""):
-        req, out = self.current, self.runner.outcome()
-        self.runner.abandon()
+    def finish(self, slot: Slot, status: str, reason: str = ""):
+        req, out = slot.request, self.envs.outcome(slot.index)
         result = c.EpisodeResult(episode_id=req.episode_id, attempt=req.attempt, proposal_id=req.proposal_id,
                                  role=req.role, seed=req.seed, episode_return=out.episode_return,
                                  steps=out.steps, status=status, terminated=out.terminated,
-                                 truncated=out.truncated, seeded=True, plant="gym_bridge", reason=reason)
+                                 truncated=out.truncated, seeded=True, plant="gym_bridge", reason=reason,
+                                 initial_obs=slot.initial_obs)
         msg = c.encode_result(result)
         self.result_pub.publish(msg)
         self.counters.count("published.mh/episode_result")
-        self.finished[(req.episode_id, req.attempt)] = msg
+        self.finished[slot.key] = msg
         if len(self.finished) > RESULT_CACHE_SIZE:
             self.finished.popitem(last=False)
         self.counters.count(f"episodes_{status}")
-        self.current = None
-        self.start_next()
+        del self.by_key[slot.key]
+        slot.request, slot.awaiting = None, False
 
     def on_watchdog(self):
-        if self.current is None or time.monotonic() - self.state_sent_at < self.action_timeout_s:
+        now = time.monotonic()
+        late = [s for s in self.slots if s.awaiting and now - s.sent_at >= self.action_timeout_s]
+        if not late:
             return
-        if self.resends < self.max_state_resends:
-            self.publish_state(self.last_obs, resend=True)
-            self.counters.count("states_resent")
-            return
-        self.get_logger().warning(f"episode {self.current.episode_id} attempt {self.current.attempt}: no action "
-                                  f"for step {self.step_index} after {self.resends} re-sends; aborting")
-        self.finish(status="aborted", reason="action_timeout")
+        resend = [s for s in late if s.resends < self.max_state_resends]
+        for slot in late:
+            if slot.resends >= self.max_state_resends:
+                self.get_logger().warning(f"episode {slot.request.episode_id} attempt {slot.request.attempt}: no "
+                                          f"action for step {slot.step_index} after {slot.resends} re-sends; aborting")
+                slot.awaiting = False
+                self.finish(slot, status="aborted", reason="action_timeout")
+        if resend:
+            self.publish_states(resend, resend=True)
+            self.counters.count("states_resent", len(resend))
+        else:
+            self.advance_round()
 
     def close(self):
         self.counters.publish()          # final counters, for recorders and monitors
-        self.runner.close()
+        self.envs.close()
 
 
 def main(args=None):

@@ -6,6 +6,7 @@ the undiscounted sum of the rewards of every step until `terminated` or `truncat
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,3 +119,110 @@ def run_episode(runner: EpisodeRunner, act, seed: int) -> EpisodeOutcome:
         if out.done:
             return runner.outcome()
         obs = out.obs
+
+
+# -- batches -------------------------------------------------------------------------------------
+class GymBatch:
+    """B slots, one Gymnasium env each: any env id; steps the slots one after the other."""
+
+    def __init__(self, env_id: str, batch_size: int):
+        self.runners = [EpisodeRunner(env_id) for _ in range(batch_size)]
+        self.info = self.runners[0].info
+
+    def begin(self, slot: int, seed: int) -> np.ndarray:
+        return self.runners[slot].begin(seed)
+
+    def step(self, slots, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Step the given slots; returns (obs (R, O), done (R,))."""
+        outs = [self.runners[s].step(int(a)) for s, a in zip(slots, actions)]
+        return np.stack([o.obs for o in outs]), np.array([o.done for o in outs])
+
+    def outcome(self, slot: int) -> EpisodeOutcome:
+        return self.runners[slot].outcome()
+
+    def close(self):
+        for runner in self.runners:
+            runner.close()
+
+
+class CartPoleBatch:
+    """B CartPole-v1 episodes in numpy arrays, bit for bit Gymnasium's CartPoleEnv + TimeLimit.
+
+    Same constants, same operations in the same order, elementwise over the batch (the tests
+    compare it with gymnasium.make("CartPole-v1") seed by seed):
+
+        temp  = (F + m_p l θ̇² sin θ) / (m_c + m_p)
+        θ̈     = (g sin θ − cos θ · temp) / (l (4/3 − m_p cos² θ / (m_c + m_p)))
+        ẍ     = temp − m_p l θ̈ cos θ / (m_c + m_p)
+        x ← x + τ ẋ,  ẋ ← ẋ + τ ẍ,  θ ← θ + τ θ̇,  θ̇ ← θ̇ + τ θ̈        (explicit Euler, τ = 0.02)
+
+    reset(seed) draws the state from U(−0.05, 0.05)^4 with Gymnasium's generator for that
+    seed; reward 1 per step including the terminating one; truncated at 500 steps.
+    Observations are float32 values, as Gymnasium returns them.
+    """
+
+    GRAVITY, MASSCART, MASSPOLE, LENGTH, FORCE_MAG, TAU = 9.8, 1.0, 0.1, 0.5, 10.0, 0.02
+    THETA_THRESHOLD = 12 * 2 * math.pi / 360
+    X_THRESHOLD = 2.4
+
+    def __init__(self, batch_size: int, max_episode_steps: int = 500):
+        self.info = {"env_id": "CartPole-v1", "obs_dim": 4, "n_actions": 2, "max_episode_steps": max_episode_steps,
+                     "reward_threshold": 475.0, "seedable": True}
+        self.max_episode_steps = max_episode_steps
+        self.state = np.zeros((batch_size, 4))
+        self.seeds = [0] * batch_size
+        self.returns = np.zeros(batch_size)
+        self.steps = np.zeros(batch_size, dtype=np.int64)
+        self.terminated = np.zeros(batch_size, dtype=bool)
+        self.truncated = np.zeros(batch_size, dtype=bool)
+        self.total_mass = self.MASSPOLE + self.MASSCART
+        self.polemass_length = self.MASSPOLE * self.LENGTH
+
+    def begin(self, slot: int, seed: int) -> np.ndarray:
+        self.state[slot] = np.random.default_rng(int(seed)).uniform(low=-0.05, high=0.05, size=(4,))
+        self.seeds[slot] = int(seed)
+        self.returns[slot], self.steps[slot] = 0.0, 0
+        self.terminated[slot] = self.truncated[slot] = False
+        return self.state[slot].astype(np.float32).astype(np.float64)
+
+    def step(self, slots, actions) -> tuple[np.ndarray, np.ndarray]:
+        slots = np.asarray(slots, dtype=np.intp)
+        actions = np.asarray(actions)
+        if np.any((actions != 0) & (actions != 1)):
+            raise ValueError("CartPole actions must be 0 or 1")
+        x, x_dot, theta, theta_dot = (self.state[slots, i] for i in range(4))
+        force = np.where(actions == 1, self.FORCE_MAG, -self.FORCE_MAG)
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        thetaacc = (self.GRAVITY * sintheta - costheta * temp) / (
+            self.LENGTH * (4.0 / 3.0 - self.MASSPOLE * np.square(costheta) / self.total_mass))
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        x = x + self.TAU * x_dot
+        x_dot = x_dot + self.TAU * xacc
+        theta = theta + self.TAU * theta_dot
+        theta_dot = theta_dot + self.TAU * thetaacc
+        new = np.stack([x, x_dot, theta, theta_dot], axis=1)
+        self.state[slots] = new
+        terminated = (x < -self.X_THRESHOLD) | (x > self.X_THRESHOLD) | \
+            (theta < -self.THETA_THRESHOLD) | (theta > self.THETA_THRESHOLD)
+        self.returns[slots] += 1.0
+        self.steps[slots] += 1
+        truncated = self.steps[slots] >= self.max_episode_steps
+        self.terminated[slots], self.truncated[slots] = terminated, truncated
+        return new.astype(np.float32).astype(np.float64), terminated | truncated
+
+    def outcome(self, slot: int) -> EpisodeOutcome:
+        return EpisodeOutcome(self.seeds[slot], float(self.returns[slot]), int(self.steps[slot]),
+                              bool(self.terminated[slot]), bool(self.truncated[slot]))
+
+    def close(self):
+        pass
+
+
+def make_batch(env_id: str, batch_size: int, vectorised: bool = True):
+    """A batch of `batch_size` episode slots: the numpy CartPole for CartPole-v1, else Gymnasium envs."""
+    if vectorised and env_id == "CartPole-v1":
+        make_env(env_id).close()              # same validation as every other id
+        return CartPoleBatch(batch_size)
+    return GymBatch(env_id, batch_size)

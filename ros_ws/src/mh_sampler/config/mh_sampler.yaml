@@ -19,7 +19,7 @@ mh_sampler:
     stop_when_solved: true       # end training once a held-out check passes
     episode_timeout_s: 60.0      # re-request an episode whose result has not come after this long
     max_attempts: 5              # aborted runs of one episode before training fails
-    max_in_flight: 2             # episode requests outstanding at once
+    max_in_flight: 0             # episode requests outstanding at once; 0 = plant batch_size + 1
     conflict_timeout_s: 120.0    # give up if two plants or policies publish this long
     resume: true                 # continue from output_dir/checkpoint.pkl if it exists
     min_request_subscribers: 2   # plant + policy (+1 for a recorder)

@@ -195,6 +195,9 @@ class MhSampler(Node):
                 self.complete()
                 return
         limit = self.max_in_flight or self.plant.batch_size + 1
+        policy_capacity = self.layout.get("settings", {}).get("max_episodes")
+        if isinstance(policy_capacity, int) and policy_capacity > 0:
+            limit = min(limit, policy_capacity)       # more would make the policy forget running episodes
         while self.to_send and len(self.in_flight) < limit and not self.conflict:
             job = self.to_send.popleft()
             self.in_flight[job.episode_id] = [job, 0, 0.0, False]

@@ -4,7 +4,7 @@ snn_policy:
   ros__parameters:
     sim_steps: 8               # LIF simulation steps M per environment step
     input_scale: 1.0           # observation multiplier before W_in
-    max_episodes: 64           # episodes whose parameters are kept at once
+    max_episodes: 1024         # episode networks kept at once (least recently active forgotten first)
     orphan_timeout_s: 2.0      # s a state waits for its episode request before it is dropped
     weight_bits: 0             # device emulation: signed N-bit weights (0 = exact)
     mismatch_std: 0.0          # device emulation: relative fixed-pattern mismatch (per device_seed)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 LAYOUT_KIND = "snn_policy/lif-1layer/v1"
+READOUT = "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
 
 
 def sigmoid(x):
@@ -164,6 +165,12 @@ class DeviceModel:
                 "membrane_noise_std": self.membrane_noise_std, "device_seed": self.device_seed}
 
 
+def policy_settings(sim_steps: int, input_scale, device: "DeviceModel") -> dict:
+    """The settings a policy announces with its layout (and best_params.json stores)."""
+    return {"sim_steps": int(sim_steps), "input_scale": input_scale, "readout": READOUT,
+            "membrane_state": "reset at episode start", "device": device.as_dict()}
+
+
 def quantize(W: np.ndarray, bits: int) -> np.ndarray:
     """Round each (batch row's) matrix to 2^(bits-1) - 1 symmetric levels of its max |w|."""
     levels = 2 ** (bits - 1) - 1
@@ -204,21 +211,79 @@ class LifNetwork:
     def step(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Run M LIF steps on obs (B, O); return (actions (B,), spike counts (B, A))."""
         s = np.asarray(obs, dtype=np.float64).reshape(self.batch, self.shape.obs_dim) * self.input_scale
+        noise = (lambda shape: self.noise_std * self.noise_rng.standard_normal(shape)) if self.noise_std else None
+        actions, counts, self.V, self.u = simulate(self.params, self.V, self.u, s, self.sim_steps, noise)
+        return actions, counts
+
+
+def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
+    """M = sim_steps LIF steps of B networks on the (scaled) observations s (B, O).
+
+    Returns (actions (B,), spike counts (B, A), V, u).  Every row is computed independently
+    of the others, bit for bit, whatever B is: a batch gives exactly the B = 1 results.
+    noise(shape) -> membrane noise added at every step (None: no noise).
+    """
+    drive = np.einsum("bao,bo->ba", p.W_in, s)          # W_in · s, constant over the M steps
+    counts = np.zeros_like(V)
+    for _ in range(sim_steps):
+        J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
+        V = p.alpha * V + (1.0 - p.alpha) * J                  # V[m] = αV[m-1] + (1-α)J[m]
+        if noise is not None:
+            V = V + noise(V.shape)
+        fired = V >= p.mu
+        u = fired.astype(np.float64)
+        counts += u
+        V = np.where(fired, 0.0, V)                            # reset to 0 after a spike
+    return readout(counts, V), counts, V, u
+
+
+class LifPool:
+    """The networks of many concurrent episodes in one set of arrays, stepped together.
+
+    Slot i holds one episode's network (its parameters and membrane state).  `step(slots,
+    obs)` advances only the given slots in one vectorised call, so a plant message with R
+    rows costs one call, whatever R; each slot's result equals a LifNetwork of its own.
+    """
+
+    def __init__(self, shape: LifShape, capacity: int, sim_steps: int = 8, input_scale=1.0,
+                 device: DeviceModel | None = None):
+        if sim_steps < 1 or capacity < 1:
+            raise ValueError(f"need sim_steps >= 1 and capacity >= 1, got {sim_steps}, {capacity}")
+        A, O = shape.n_actions, shape.obs_dim
+        self.shape, self.capacity, self.sim_steps = shape, int(capacity), int(sim_steps)
+        self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (O,)).copy()
+        self.device = device or DeviceModel()
+        self.params = LifParams(np.zeros((capacity, A, O)), np.zeros((capacity, A, A)),
+                                np.full((capacity, A), 0.5), np.ones((capacity, A)))
+        self.V = np.zeros((capacity, A))
+        self.u = np.zeros((capacity, A))
+        self.noise_rngs: list[np.random.Generator | None] = [None] * capacity
+
+    def load(self, slot: int, theta, noise_seed: int = 0):
+        """Program slot `slot` with theta (n_params,) and zero its membrane state."""
+        p = unpack(self.shape, theta)
+        if not self.device.ideal:
+            p = self.device.apply(self.shape, p)
+        for name in ("W_in", "W_lateral", "alpha", "mu"):
+            getattr(self.params, name)[slot] = getattr(p, name)[0]
+        self.V[slot] = 0.0
+        self.u[slot] = 0.0
+        self.noise_rngs[slot] = np.random.default_rng([self.device.device_seed, int(noise_seed)]) \
+            if self.device.membrane_noise_std else None
+
+    def step(self, slots, obs) -> np.ndarray:
+        """One environment step for the networks in `slots` (R,) on obs (R, O); actions (R,)."""
+        slots = np.asarray(slots, dtype=np.intp)
+        s = np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim) * self.input_scale
         p = self.params
-        drive = np.einsum("bao,bo->ba", p.W_in, s)          # W_in · s, constant over the M steps
-        counts = np.zeros_like(self.V)
-        V, u = self.V, self.u
-        for _ in range(self.sim_steps):
-            J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
-            V = p.alpha * V + (1.0 - p.alpha) * J                  # V[m] = αV[m-1] + (1-α)J[m]
-            if self.noise_std:
-                V = V + self.noise_std * self.noise_rng.standard_normal(V.shape)
-            fired = V >= p.mu
-            u = fired.astype(np.float64)
-            counts += u
-            V = np.where(fired, 0.0, V)                            # reset to 0 after a spike
-        self.V, self.u = V, u
-        return readout(counts, V), counts
+        sub = LifParams(p.W_in[slots], p.W_lateral[slots], p.alpha[slots], p.mu[slots])
+        noise = None
+        if self.device.membrane_noise_std:
+            std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in slots]
+            noise = lambda shape: std * np.stack([g.standard_normal(shape[1]) for g in rngs])  # noqa: E731
+        actions, _, V, u = simulate(sub, self.V[slots], self.u[slots], s, self.sim_steps, noise)
+        self.V[slots], self.u[slots] = V, u
+        return actions
 
 
 def readout(counts: np.ndarray, V: np.ndarray) -> np.ndarray:

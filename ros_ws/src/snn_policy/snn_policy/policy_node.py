@@ -7,7 +7,8 @@
     pub  policy/action       (STEP_QOS)      [episode_id, attempt, step, action]
 
 Every episode gets its own network (membrane state persists across the steps of that
-episode only).  Each action answers one specific state; a re-sent state gets the same
+episode only), a slot of one LifPool: a state message with R rows (a batched plant runs R
+episodes at once) is answered with one vectorised LIF call and one action message.  Each action answers one specific state; a re-sent state gets the same
 action again, a state for an episode whose request has not arrived yet is held briefly
 (the request and the first state travel on different topics), and anything else that
 does not fit is dropped and counted.
@@ -18,21 +19,21 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
-from snn_policy.lif import DeviceModel, LifNetwork, LifShape
+from snn_policy.lif import DeviceModel, LifPool, LifShape, policy_settings
 
 MAX_ORPHANS = 256
-READOUT = "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
 
 
 @dataclass
 class EpisodeSlot:
     attempt: int
-    net: LifNetwork
+    slot: int                 # row of the LifPool holding this episode's network
     last_step: int = -1
     last_action: int = -1
 
@@ -44,7 +45,9 @@ class SnnPolicy(Node):
                                  lambda v: 1 <= v <= 1000, "1 <= sim_steps <= 1000")
         self.input_scale = declare(self, "input_scale", 1.0, "factor applied to every observation before W_in",
                                    lambda v: v > 0.0 and v < float("inf"), "finite and > 0")
-        self.max_episodes = declare(self, "max_episodes", 64, "episodes whose parameters are kept at once",
+        self.max_episodes = declare(self, "max_episodes", 1024, "episodes whose networks are kept at once; "
+                                    "the least recently active is forgotten first (must exceed the episodes "
+                                    "in flight: a batched plant runs batch_size at once)",
                                     lambda v: 1 <= v <= 100000, "1 <= max_episodes <= 100000")
         self.orphan_timeout_s = declare(self, "orphan_timeout_s", 2.0,
                                         "how long a state of a not-yet-requested episode is held",
@@ -84,10 +87,12 @@ class SnnPolicy(Node):
             return
         self.shape = shape
         self.episodes.clear()
+        self.pool = LifPool(shape, self.max_episodes, sim_steps=self.sim_steps, input_scale=self.input_scale,
+                            device=self.device)
+        self.free_slots = list(range(self.max_episodes))
         self.layout = shape.layout()
-        self.layout["settings"] = {"sim_steps": self.sim_steps, "input_scale": self.input_scale,
-                                   "readout": READOUT, "membrane_state": "reset at episode start",
-                                   "device": self.device.as_dict()}
+        self.layout["settings"] = {**policy_settings(self.sim_steps, self.input_scale, self.device),
+                                   "max_episodes": self.max_episodes}
         self.layout_pub.publish(c.encode_layout(self.layout))
         self.get_logger().info(f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
                                f"{shape.n_params} parameters; layout announced")
@@ -103,12 +108,16 @@ class SnnPolicy(Node):
         slot = self.episodes.get(req.episode_id)
         if slot is not None and slot.attempt == req.attempt:
             return                                   # a re-sent request: keep the running network
-        self.episodes[req.episode_id] = EpisodeSlot(req.attempt, LifNetwork(
-            self.shape, req.theta, sim_steps=self.sim_steps, input_scale=self.input_scale,
-            device=self.device, noise_seed=req.seed))
+        if slot is not None:                         # a new attempt: reprogram the same slot
+            index = slot.slot
+        else:
+            if not self.free_slots:                  # forget the least recently requested episode
+                _, oldest = self.episodes.popitem(last=False)
+                self.free_slots.append(oldest.slot)
+            index = self.free_slots.pop()
+        self.pool.load(index, req.theta, noise_seed=req.seed)
+        self.episodes[req.episode_id] = EpisodeSlot(req.attempt, index)
         self.episodes.move_to_end(req.episode_id)
-        while len(self.episodes) > self.max_episodes:
-            self.episodes.popitem(last=False)
         held = self.orphans.pop((req.episode_id, req.attempt), None)
         if held is not None:
             self.answer([held[0]])
@@ -124,7 +133,8 @@ class SnnPolicy(Node):
         self.answer(rows)
 
     def answer(self, rows):
-        actions = []
+        actions: list[c.ActionRow | None] = []
+        to_step = []                                 # (index into actions, slot, obs) of new steps
         for row in rows:
             slot = self.episodes.get(row.episode_id)
             if slot is None or row.attempt > slot.attempt:
@@ -139,16 +149,24 @@ class SnnPolicy(Node):
                 continue
             if row.step == slot.last_step:           # plant re-sent the state: same answer again
                 self.counters.count("actions_resent")
+                actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
             elif row.step == slot.last_step + 1:
-                action, _ = slot.net.step(row.obs[None, :])
-                slot.last_step, slot.last_action = row.step, int(action[0])
-                self.counters.count("actions")
+                if any(other is slot for _, other, _ in to_step):
+                    self.counters.drop("duplicate_state", f"episode {row.episode_id} twice in one message")
+                    continue
+                to_step.append((len(actions), slot, row))
+                actions.append(None)
             else:
                 reason = "stale_state" if row.step < slot.last_step else "step_gap"
                 self.counters.drop(reason, f"episode {row.episode_id} step {row.step}, last answered "
                                            f"{slot.last_step}")
-                continue
-            actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
+        if to_step:                                  # every new state of the message in one call
+            chosen = self.pool.step([slot.slot for _, slot, _ in to_step], np.stack([r.obs for _, _, r in to_step]))
+            for (i, slot, row), action in zip(to_step, chosen.tolist()):
+                slot.last_step, slot.last_action = row.step, int(action)
+                self.episodes.move_to_end(row.episode_id)     # recently active: evicted last
+                actions[i] = c.ActionRow(row.episode_id, row.attempt, row.step, int(action))
+            self.counters.count("actions", len(to_step))
         if actions:
             self.action_pub.publish(c.encode_actions(actions))
             self.counters.count("published.policy/action")

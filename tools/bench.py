@@ -1,0 +1,303 @@
+#!/usr/bin/env python3
+"""`make bench`: the speed of the three-node graph against the in-process core, one run, one machine.
+
+Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
+`throughput.B64.ros_over_inprocess_ratio`, `roundtrip.p50_ms`) and <out>/results.md:
+
+  roundtrip      one state -> action -> back over DDS between this process (playing the
+                 plant) and a snn_policy process, p50/p99 over --roundtrips steps
+  throughput     env steps/s evaluating the same episodes (a good CartPole policy, ~500
+                 steps each, distinct seeds) through gym_bridge(batch_size=B) + snn_policy,
+                 driven by this process as the sampler, and in-process with BatchEvaluator(B)
+  solve          wall time to a held-out-solved CartPole policy (the run's wall_time_s:
+                 training + held-out evaluation), default config, seeds 0..4, over ROS and in-process
+  rss / cpu      peak RSS (VmHWM) and CPU share (CPU time / wall time) of each node process
+                 during the ROS solve runs
+
+Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST on its own ROS_DOMAIN_ID.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "mh_sampler"):
+    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+import numpy as np  # noqa: E402
+
+import graph  # noqa: E402
+from mh_sampler.inprocess import BatchEvaluator, train_inprocess  # noqa: E402
+from mh_sampler.training import EpisodeJob, TrainConfig  # noqa: E402
+
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+# -- helpers ------------------------------------------------------------------------------------
+class Client:
+    """An rclpy node in this process on its own context, spun by one executor in a thread."""
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node("bench_client", context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate, timeout: float):
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TimeoutError("benchmark peer did not answer")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def start(package, executable, env, params, log_dir: Path):
+    fh = open(log_dir / f"{executable}.log", "w")
+    return graph.start_node(package, executable, env, graph.param_args(params), stdout=fh, stderr=subprocess.STDOUT)
+
+
+def proc_stats(pid: int) -> tuple[float, float]:
+    """(peak RSS in MB, CPU seconds) of a live process."""
+    rss = 0.0
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                rss = int(line.split()[1]) / 1024.0
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return rss, (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def good_theta() -> np.ndarray:
+    """A CartPole policy that balances (in-process training, seed 0): ~500-step episodes."""
+    return np.asarray(train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).chain.best_theta)
+
+
+# -- figures --------------------------------------------------------------------------------------
+def roundtrip(n: int, log_dir: Path) -> dict:
+    from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
+    from snn_mh_contract import contract as c
+    domain = graph.pick_domain_id()
+    env = graph.workspace_env(domain)
+    env["ROS_LOG_DIR"] = str(log_dir / "ros")
+    policy = start("snn_policy", "snn_policy_node", env, {}, log_dir)
+    client = Client(domain)
+    try:
+        got, layouts = [], []
+        node = client.node
+        info = node.create_publisher(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
+        requests = node.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+        states = node.create_publisher(Float64MultiArray, c.TOPIC_STATE, c.STEP_QOS)
+        node.create_subscription(Int64MultiArray, c.TOPIC_ACTION, got.append, c.STEP_QOS)
+        node.create_subscription(String, c.TOPIC_POLICY_LAYOUT, layouts.append, c.LATCHED_QOS)
+        info.publish(c.encode_plant_info(c.PlantInfo("CartPole-v1", 4, 2, 500, 475.0, plant="bench")))
+        client.spin_until(lambda: layouts and requests.get_subscription_count() >= 1
+                          and states.get_subscription_count() >= 1, 30)
+        requests.publish(c.encode_request(c.EpisodeRequest(1, 0, 1, "proposal", 0, [0.1] * 16)))
+        obs = np.array([0.01, -0.02, 0.03, 0.04])
+        times = []
+        for step in range(n + 50):                      # the first 50 warm up
+            msg = c.encode_states([c.StateRow(1, 0, step, obs)])
+            want = step + 1
+            t0 = time.perf_counter()
+            states.publish(msg)
+            client.spin_until(lambda: len(got) >= want, 10)
+            times.append(time.perf_counter() - t0)
+        ms = np.array(times[50:]) * 1e3
+        return {"roundtrip.p50_ms": float(np.percentile(ms, 50)), "roundtrip.p99_ms": float(np.percentile(ms, 99)),
+                "roundtrip.mean_ms": float(ms.mean()), "roundtrip.samples": int(ms.size)}
+    finally:
+        client.close()
+        graph.stop([policy], signal.SIGINT)
+
+
+def jobs_for(theta, n: int) -> list[EpisodeJob]:
+    return [EpisodeJob(k + 1, 1, "proposal", 777_000 + k, theta, 1) for k in range(n)]
+
+
+def throughput_ros(theta, batch: int, episodes: int, log_dir: Path) -> tuple[float, dict]:
+    from std_msgs.msg import String
+    from snn_mh_contract import contract as c
+    domain = graph.pick_domain_id()
+    env = graph.workspace_env(domain)
+    env["ROS_LOG_DIR"] = str(log_dir / "ros")
+    procs = {"gym_bridge": start("gym_bridge", "gym_bridge_node", env, {"batch_size": batch}, log_dir),
+             "snn_policy": start("snn_policy", "snn_policy_node", env, {}, log_dir)}
+    client = Client(domain)
+    try:
+        node = client.node
+        results, infos = {}, []
+        requests = node.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+        node.create_subscription(String, c.TOPIC_PLANT_INFO, infos.append, c.LATCHED_QOS)
+
+        def on_result(msg):
+            r = c.decode_result(msg)
+            results[r.episode_id] = r
+        node.create_subscription(String, c.TOPIC_EPISODE_RESULT, on_result, c.CONTROL_QOS)
+        client.spin_until(lambda: infos and requests.get_subscription_count() >= 2, 30)
+        time.sleep(0.5)                                    # let the policy see plant/info and size itself
+        jobs = jobs_for(theta, episodes)
+        sent = 0
+        t0 = time.perf_counter()
+        while len(results) < len(jobs):
+            while sent < len(jobs) and sent - len(results) < batch + 1:     # the sampler's in-flight rule
+                j = jobs[sent]
+                requests.publish(c.encode_request(c.EpisodeRequest(j.episode_id, 0, 1, "proposal", j.seed,
+                                                                   j.theta.tolist())))
+                sent += 1
+            client.executor.spin_once(timeout_sec=0.05)
+        wall = time.perf_counter() - t0
+        steps = sum(r.steps for r in results.values())
+        assert all(r.status == "completed" for r in results.values())
+        stats = {name: proc_stats(p.pid) for name, p in procs.items()}
+        return steps / wall, {"steps": steps, "wall_s": wall, "procs": stats}
+    finally:
+        client.close()
+        graph.stop(list(procs.values()), signal.SIGINT)
+
+
+def throughput_inprocess(theta, batch: int, episodes: int) -> float:
+    evaluator = BatchEvaluator("CartPole-v1", batch)
+    try:
+        t0 = time.perf_counter()
+        evaluator.run(jobs_for(theta, episodes), lambda job, ret, steps: None)
+        return evaluator.steps / (time.perf_counter() - t0)
+    finally:
+        evaluator.close()
+
+
+def solve_ros(seed: int, batch: int, log_dir: Path) -> dict:
+    """One `make train`-equivalent run (recording off), with the node processes' RSS and CPU."""
+    domain = graph.pick_domain_id()
+    env = graph.workspace_env(domain)
+    env["ROS_LOG_DIR"] = str(log_dir / "ros")
+    out = log_dir / f"solve-ros-B{batch}-seed{seed}"
+    pfile = lambda pkg: ["--params-file", str(graph.default_params_file(pkg, env))]   # noqa: E731
+    procs = {}
+    for name, pkg, exe, params in (("gym_bridge", "gym_bridge", "gym_bridge_node", {"batch_size": batch}),
+                                   ("snn_policy", "snn_policy", "snn_policy_node", {}),
+                                   ("mh_sampler", "mh_sampler", "mh_sampler_node",
+                                    {"seed": seed, "output_dir": str(out)})):
+        fh = open(log_dir / f"{name}-B{batch}-seed{seed}.log", "w")
+        procs[name] = graph.start_node(pkg, exe, env, pfile(pkg) + graph.param_args(params), stdout=fh,
+                                       stderr=subprocess.STDOUT)
+    t0 = time.perf_counter()
+    stats = {}
+    try:
+        while procs["mh_sampler"].poll() is None:
+            for name, p in procs.items():
+                try:
+                    stats[name] = proc_stats(p.pid)
+                except OSError:
+                    pass
+            time.sleep(0.2)
+            if time.perf_counter() - t0 > 600:
+                raise TimeoutError(f"seed {seed} did not finish")
+        wall = time.perf_counter() - t0
+    finally:
+        graph.stop(list(procs.values()), signal.SIGINT)
+    s = json.loads((out / "summary.json").read_text())
+    return {"seed": seed, "solved": s["solved"], "wall_time_s": s["wall_time_s"], "process_wall_s": wall,
+            "episodes_to_solve": s["episodes_to_solve"],
+            "procs": {n: {"rss_mb": r, "cpu_share": cpu / wall} for n, (r, cpu) in stats.items()}}
+
+
+def solve_inprocess(seed: int, batch: int) -> dict:
+    t0 = time.perf_counter()
+    trainer = train_inprocess("CartPole-v1", seed, TrainConfig(), batch_size=batch)
+    return {"seed": seed, "solved": trainer.final_eval["solved"], "wall_time_s": time.perf_counter() - t0,
+            "episodes_to_solve": trainer.episodes_to_solve}
+
+
+# -- report ---------------------------------------------------------------------------------------------
+def markdown(r: dict) -> str:
+    lines = [f"Benchmark ({r['machine.cpus']} CPUs, Python {r['machine.python']}, {r['machine.date']})", "",
+             "| figure | over ROS | in-process | ROS / in-process |", "|---|---|---|---|",
+             f"| state→action round trip p50 / p99 | {r['roundtrip.p50_ms']:.3f} / {r['roundtrip.p99_ms']:.3f} ms "
+             f"| — | — |"]
+    for b in r["batches"]:
+        k = f"throughput.B{b}"
+        lines.append(f"| env steps/s at B={b} | {r[k + '.ros_steps_per_s']:,.0f} | {r[k + '.inprocess_steps_per_s']:,.0f} "
+                     f"| {r[k + '.ros_over_inprocess_ratio']:.1%} |")
+    for b in r["solve_batches"]:
+        k = f"solve.B{b}"
+        lines.append(f"| wall time to a solved CartPole, B={b}, median of {len(r['seeds'])} seeds "
+                     f"| {r[k + '.ros_median_s']:.1f} s ({r[k + '.ros_solved']}/{len(r['seeds'])} solved) "
+                     f"| {r[k + '.inprocess_median_s']:.2f} s ({r[k + '.inprocess_solved']}/{len(r['seeds'])} solved) "
+                     f"| {r[k + '.ros_median_s'] / r[k + '.inprocess_median_s']:.1f}× slower |")
+    for name in ("gym_bridge", "snn_policy", "mh_sampler"):
+        lines.append(f"| {name}: peak RSS / CPU share (solve runs, B={r['solve_batches'][-1]}) "
+                     f"| {r[f'rss_mb.{name}']:.0f} MB / {r[f'cpu_share.{name}']:.0%} | — | — |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="bench")
+    ap.add_argument("--roundtrips", type=int, default=2000)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--solve-batches", type=int, nargs="+", default=[1, 64])
+    args = ap.parse_args()
+    out = Path(args.out).resolve()
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    r = {"machine.cpus": os.cpu_count(), "machine.python": platform.python_version(),
+         "machine.date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "batches": args.batches,
+         "seeds": args.seeds, "solve_batches": args.solve_batches}
+    print("[bench] round trip ...", flush=True)
+    r.update(roundtrip(args.roundtrips, logs))
+    theta = good_theta()
+    for b in args.batches:
+        episodes = max(6, 2 * b)
+        print(f"[bench] throughput B={b} ({episodes} episodes) ...", flush=True)
+        ros, detail = throughput_ros(theta, b, episodes, logs)
+        inproc = throughput_inprocess(theta, b, episodes)
+        k = f"throughput.B{b}"
+        r.update({f"{k}.ros_steps_per_s": ros, f"{k}.inprocess_steps_per_s": inproc,
+                  f"{k}.ros_over_inprocess_ratio": ros / inproc, f"{k}.steps": detail["steps"]})
+        for name, (rss, cpu) in detail["procs"].items():
+            r[f"{k}.rss_mb.{name}"] = rss
+            r[f"{k}.cpu_share.{name}"] = cpu / detail["wall_s"]
+    for b in args.solve_batches:
+        print(f"[bench] time to solve, B={b}, seeds {args.seeds} ...", flush=True)
+        ros = [solve_ros(s, b, logs) for s in args.seeds]
+        inproc = [solve_inprocess(s, b) for s in args.seeds]
+        k = f"solve.B{b}"
+        r.update({f"{k}.ros_median_s": statistics.median(x["wall_time_s"] for x in ros),
+                  f"{k}.inprocess_median_s": statistics.median(x["wall_time_s"] for x in inproc),
+                  f"{k}.ros_solved": sum(x["solved"] for x in ros),
+                  f"{k}.inprocess_solved": sum(x["solved"] for x in inproc),
+                  f"{k}.ros_runs": ros, f"{k}.inprocess_runs": inproc})
+        for name in ("gym_bridge", "snn_policy", "mh_sampler"):
+            r[f"rss_mb.{name}"] = max(x["procs"][name]["rss_mb"] for x in ros)
+            r[f"cpu_share.{name}"] = statistics.median(x["procs"][name]["cpu_share"] for x in ros)
+    (out / "results.json").write_text(json.dumps(r, indent=2) + "\n")
+    (out / "results.md").write_text(markdown(r))
+    print(markdown(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
