@@ -24,7 +24,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test report compare reeval recover clean
+.PHONY: setup train test bench report compare reeval recover clean
 
 setup: $(BUILD_STAMP)
 
@@ -68,6 +68,10 @@ recover: setup
 
 test: setup
 	$(VPY) -m pytest tests $(PYTEST_ARGS)
+
+# Speed of the ROS graph against the in-process core (not part of `make test`): bench/results.{json,md}
+bench: setup
+	$(VPY) tools/bench.py --out bench
 
 clean:
 	rm -rf ros_ws/build ros_ws/install ros_ws/log

@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+import graph
 from conftest import REPO
 from mh_sampler.inprocess import train_inprocess
 from mh_sampler.run_folder import EPISODE_COLUMNS
@@ -52,6 +53,21 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
     assert [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"]) for r in rows] == \
         [(r.episode, r.role, r.seed, r.episode_return, str(int(r.accepted))) for r in ref.rows]
     assert ref.episodes_to_solve == s["episodes_to_solve"]
+    # TRANSPORT=inprocess: the installed train_inprocess writes the same run folder, at any batch size
+    env = graph.workspace_env(domain_id)
+    inproc = tmp_path / "inprocess"
+    exe = graph.resolve_executable("mh_sampler", "train_inprocess", env)
+    done = subprocess.run([str(exe), "--env", "CartPole-v1", "--seed", "1", "--episodes", "400", "--out",
+                           str(inproc), "--batch-size", "64"], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (inproc / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    si = json.loads((inproc / "summary.json").read_text())
+    assert si["transport"] == "inprocess" and si["config"]["batch_size"] == 64
+    for key in ("episodes", "iterations", "acceptance_rate", "eval_mean_return", "eval_std_return",
+                "episodes_to_solve", "best_proposal_id", "solved"):
+        assert si[key] == s[key], key
+    assert json.loads((inproc / "best_params.json").read_text())["theta"] == \
+        json.loads((out / "best_params.json").read_text())["theta"]
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
