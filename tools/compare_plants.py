@@ -92,7 +92,7 @@ def main() -> int:
                          "deadline_misses": s["counters"].get("plant_deadline_misses", 0),
                          "wall_time_s": s["wall_time_s"]})
     (out / "comparison.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | on the other plant | "
+    print("\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | on the other plant | "
           f"deadline misses | wall time |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['plant']} | {r['seed']} | {r['episodes_to_solve'] or '— (not solved)'} | "

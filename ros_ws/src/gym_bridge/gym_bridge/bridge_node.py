@@ -20,7 +20,6 @@ dead or restarted policy never stalls training nor scores a wrong return.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 from rclpy.node import Node
@@ -29,8 +28,7 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 from gym_bridge.episode_runner import EnvSpecError, make_batch
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
-
-RESULT_CACHE_SIZE = 512
+from snn_mh_contract.plant_support import EpisodeBook
 
 
 @dataclass
@@ -80,9 +78,8 @@ class GymBridge(Node):
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
         self.watchdog = self.create_timer(min(0.1, self.action_timeout_s / 4.0), self.on_watchdog)
 
-        self.queue: deque[c.EpisodeRequest] = deque()
+        self.book = EpisodeBook(self.counters, self.result_pub)    # request queue, result cache
         self.by_key: dict[tuple, Slot] = {}                        # running (episode_id, attempt) -> slot
-        self.finished: OrderedDict[tuple, String] = OrderedDict()   # (episode_id, attempt) -> result
 
         self.info_pub.publish(c.encode_plant_info(self.info))
         self.get_logger().info(f"plant {env_id}: obs_dim={self.info.obs_dim} n_actions={self.info.n_actions} "
@@ -90,20 +87,8 @@ class GymBridge(Node):
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
-        req = self.counters.decode(c.decode_request, msg, "episode request")
-        if req is None:
-            return
-        key = (req.episode_id, req.attempt)
-        if key in self.finished:                 # the sampler missed our result: send it again
-            self.result_pub.publish(self.finished[key])
-            self.counters.count("published.mh/episode_result")
-            self.counters.count("results_resent")
-            return
-        if key in self.by_key or any((q.episode_id, q.attempt) == key for q in self.queue):
-            self.counters.count("duplicate_requests")
-            return
-        self.queue.append(req)
-        self.advance_round()
+        if self.book.on_request(msg, lambda key: key in self.by_key):
+            self.advance_round()
 
     def advance_round(self):
         """Lockstep over the batch: once no published state awaits its action, start queued
@@ -111,8 +96,8 @@ class GymBridge(Node):
         if any(slot.awaiting for slot in self.slots):
             return
         for slot in self.slots:
-            if slot.request is None and self.queue:
-                slot.request = self.queue.popleft()
+            if slot.request is None and self.book.queue:
+                slot.request = self.book.next_request()
                 slot.step_index = 0
                 slot.obs = self.envs.begin(slot.index, slot.request.seed)
                 slot.initial_obs = [float(x) for x in slot.obs]
@@ -156,7 +141,7 @@ class GymBridge(Node):
         """The slot this action answers, or None after counting why it is dropped."""
         slot = self.by_key.get((row.episode_id, row.attempt))
         if slot is None:
-            reason = "stale_action" if (row.episode_id, row.attempt) in self.finished else "mismatched_action"
+            reason = "stale_action" if self.book.is_finished((row.episode_id, row.attempt)) else "mismatched_action"
             self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), no such episode running")
             return None
         if row.step != slot.step_index or not slot.awaiting:
@@ -177,13 +162,7 @@ class GymBridge(Node):
                                  steps=out.steps, status=status, terminated=out.terminated,
                                  truncated=out.truncated, seeded=True, plant="gym_bridge", reason=reason,
                                  initial_obs=slot.initial_obs)
-        msg = c.encode_result(result)
-        self.result_pub.publish(msg)
-        self.counters.count("published.mh/episode_result")
-        self.finished[slot.key] = msg
-        if len(self.finished) > RESULT_CACHE_SIZE:
-            self.finished.popitem(last=False)
-        self.counters.count(f"episodes_{status}")
+        self.book.publish_result(result)
         del self.by_key[slot.key]
         slot.request, slot.awaiting = None, False
 

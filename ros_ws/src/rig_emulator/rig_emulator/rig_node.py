@@ -24,7 +24,6 @@ scoring a return the policy did not earn.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict, deque
 
 import numpy as np
 from rclpy.node import Node
@@ -33,9 +32,9 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig, RigConfig
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+from snn_mh_contract.plant_support import EpisodeBook
 
 PLANT_NAME = "cartpole_rig"
-RESULT_CACHE_SIZE = 512
 # Parameter name -> (description with unit, check); defaults come from RigConfig.
 RIG_PARAMETERS = {
     "control_period_s": ("control period T, one step of an episode [s]", lambda v: 0.001 <= v <= 1.0),
@@ -96,9 +95,8 @@ class CartPoleRigNode(Node):
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
 
-        self.queue: deque[c.EpisodeRequest] = deque()
+        self.book = EpisodeBook(self.counters, self.result_pub)    # request queue, result cache
         self.current: c.EpisodeRequest | None = None
-        self.finished: OrderedDict[tuple, String] = OrderedDict()   # (episode_id, attempt) -> result
         self.step_index = 0
         self.answered = False                  # the latest state has its action
         self.holding = False                   # step 0 published, pole held until the first command
@@ -117,20 +115,8 @@ class CartPoleRigNode(Node):
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
-        req = self.counters.decode(c.decode_request, msg, "episode request")
-        if req is None:
-            return
-        key = (req.episode_id, req.attempt)
-        if key in self.finished:                 # the sampler missed our result: send it again
-            self.result_pub.publish(self.finished[key])
-            self.counters.count("published.mh/episode_result")
-            self.counters.count("results_resent")
-            return
-        if (self.current is not None and (self.current.episode_id, self.current.attempt) == key) or \
-                any((q.episode_id, q.attempt) == key for q in self.queue):
-            self.counters.count("duplicate_requests")
-            return
-        self.queue.append(req)
+        running = lambda key: self.current is not None and (self.current.episode_id, self.current.attempt) == key  # noqa: E731
+        self.book.on_request(msg, running)            # started by the control timer
 
     # -- the control period ----------------------------------------------------------------------
     def on_tick(self):
@@ -139,7 +125,7 @@ class CartPoleRigNode(Node):
             self.counters.count("tick_overruns")         # the emulated plant paused for a while
         self.tick_ns = now
         if self.current is None:
-            if self.queue and now >= self.ready_ns:
+            if self.book.queue and now >= self.ready_ns:
                 self.start_episode()
             return
         if self.holding:                               # no controller yet: the clock has not started
@@ -175,7 +161,7 @@ class CartPoleRigNode(Node):
         self.publish_state(out.obs[0])
 
     def start_episode(self):
-        self.current = self.queue.popleft()
+        self.current = self.book.next_request()
         self.step_index, self.episode_return, self.misses, self.misses_in_row = 0, 0.0, 0, 0
         obs = self.rig.reset()[0]
         self.initial_obs = [float(v) for v in obs]
@@ -232,13 +218,7 @@ class CartPoleRigNode(Node):
                                  steps=self.step_index + (1 if status == "completed" else 0), status=status,
                                  terminated=terminated, truncated=truncated, seeded=False, plant=PLANT_NAME,
                                  reason=reason, deadline_misses=self.misses, initial_obs=self.initial_obs)
-        msg = c.encode_result(result)
-        self.result_pub.publish(msg)
-        self.counters.count("published.mh/episode_result")
-        self.counters.count(f"episodes_{status}")
-        self.finished[(req.episode_id, req.attempt)] = msg
-        if len(self.finished) > RESULT_CACHE_SIZE:
-            self.finished.popitem(last=False)
+        self.book.publish_result(result)
         self.current, self.holding = None, False
         self.ready_ns = self.get_clock().now().nanoseconds + int(self.reset_duration_s / self.time_scale * 1e9)
 
