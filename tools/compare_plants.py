@@ -93,7 +93,7 @@ def main() -> int:
                          "wall_time_s": s["wall_time_s"]})
     (out / "comparison.json").write_text(json.dumps(rows, indent=2) + "\n")
     print("\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | on the other plant | "
-          f"deadline misses | wall time |\n|---|---|---|---|---|---|---|")
+          "deadline misses | wall time |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['plant']} | {r['seed']} | {r['episodes_to_solve'] or '— (not solved)'} | "
               f"{r['heldout_mean']:.1f} ± {r['heldout_std']:.1f} | {r['other_plant_mean']:.1f} | "
