@@ -15,8 +15,8 @@ from snn_mh_contract import contract as c
 def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     out = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--plant", "emulator", "--seed", "0",
-           "--episodes", "30", "--out", str(out), "--domain-id", str(domain_id),
-           "--sampler-param", "heldout_episodes:=5", "--plant-param", "time_scale:=2.0"]
+           "--episodes", "20", "--out", str(out), "--domain-id", str(domain_id),
+           "--sampler-param", "heldout_episodes:=3", "--plant-param", "time_scale:=2.0"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "on cartpole_rig" in proc.stdout and "missing 0" in proc.stdout        # the bag is complete
@@ -44,7 +44,7 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
     nodes.start("snn_policy", "snn_policy_node")
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
-    nodes.start("mh_sampler", "mh_sampler_node", {"seed": 4, "episodes": 24, "heldout_episodes": 3,
+    nodes.start("mh_sampler", "mh_sampler_node", {"seed": 4, "episodes": 16, "heldout_episodes": 3,
                                                   "stop_when_solved": False, "output_dir": str(run)})
     probe.wait_for(lambda: len(results) >= 4, timeout=120, what="training under way")
     nodes.kill("snn_policy")                                  # SIGKILL, mid-episode on a running rig

@@ -63,6 +63,7 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
     assert (inproc / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
     si = json.loads((inproc / "summary.json").read_text())
     assert si["transport"] == "inprocess" and si["config"]["batch_size"] == 64
+    assert si["counters"]["env_steps"] == s["counters"]["env_steps"]     # every env step counted, any batch
     for key in ("episodes", "iterations", "acceptance_rate", "eval_mean_return", "eval_std_return",
                 "episodes_to_solve", "best_proposal_id", "solved"):
         assert si[key] == s[key], key

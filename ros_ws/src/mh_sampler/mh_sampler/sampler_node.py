@@ -248,6 +248,7 @@ class MhSampler(Node):
             return
         del self.in_flight[res.episode_id]
         self.completed_ids.add(res.episode_id)
+        self.counters.count("env_steps", res.steps)                          # every scored episode's steps
         self.counters.count("plant_deadline_misses", res.deadline_misses)   # realtime plants: late actions
         if not res.seeded:
             self.counters.count("unseeded_episodes")          # the plant could not apply the seed
