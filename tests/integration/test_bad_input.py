@@ -153,6 +153,8 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
     probe.watch_diagnostics()
     nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.2, "max_state_resends": 1})
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
+    probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
     nodes.start("mh_sampler", "mh_sampler_node", {"seed": 4, "episodes": 60, "heldout_episodes": 5,
                                                   "stop_when_solved": False, "output_dir": str(run),
                                                   "max_attempts": 1000})

@@ -15,8 +15,10 @@ SAMPLER = {"episodes": 60, "heldout_episodes": 5, "stop_when_solved": False, "ep
 
 def start_graph(nodes, probe, run, seed):
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.3, "max_state_resends": 1})
     nodes.start("snn_policy", "snn_policy_node")
+    probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
     nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": seed, "output_dir": str(run)})
     return results
 
