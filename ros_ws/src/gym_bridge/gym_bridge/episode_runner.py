@@ -220,8 +220,15 @@ class CartPoleBatch:
         pass
 
 
-def make_batch(env_id: str, batch_size: int, vectorised: bool = True):
-    """A batch of `batch_size` episode slots: the numpy CartPole for CartPole-v1, else Gymnasium envs."""
+VECTORISED_FROM = 8      # below this many slots Gymnasium's scalar step is faster than numpy's
+
+
+def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None):
+    """A batch of `batch_size` episode slots: the numpy CartPole for CartPole-v1 (from
+    VECTORISED_FROM slots on, unless `vectorised` says otherwise), else Gymnasium envs.
+    Both give the same numbers bit for bit."""
+    if vectorised is None:
+        vectorised = batch_size >= VECTORISED_FROM
     if vectorised and env_id == "CartPole-v1":
         make_env(env_id).close()              # same validation as every other id
         return CartPoleBatch(batch_size)

@@ -225,9 +225,10 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
     """
     drive = np.einsum("bao,bo->ba", p.W_in, s)          # W_in · s, constant over the M steps
     counts = np.zeros_like(V)
+    leak = 1.0 - p.alpha
     for _ in range(sim_steps):
         J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
-        V = p.alpha * V + (1.0 - p.alpha) * J                  # V[m] = αV[m-1] + (1-α)J[m]
+        V = p.alpha * V + leak * J                             # V[m] = αV[m-1] + (1-α)J[m]
         if noise is not None:
             V = V + noise(V.shape)
         fired = V >= p.mu
@@ -276,10 +277,12 @@ class LifPool:
         slots = np.asarray(slots, dtype=np.intp)
         s = np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim) * self.input_scale
         p = self.params
+        if slots.size == 1:                  # one episode (a B = 1 plant): views, no gather
+            slots = slice(int(slots[0]), int(slots[0]) + 1)
         sub = LifParams(p.W_in[slots], p.W_lateral[slots], p.alpha[slots], p.mu[slots])
         noise = None
         if self.device.membrane_noise_std:
-            std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in slots]
+            std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in np.arange(self.capacity)[slots]]
             noise = lambda shape: std * np.stack([g.standard_normal(shape[1]) for g in rngs])  # noqa: E731
         actions, _, V, u = simulate(sub, self.V[slots], self.u[slots], s, self.sim_steps, noise)
         self.V[slots], self.u[slots] = V, u
