@@ -158,6 +158,7 @@ def throughput_ros(theta, batch: int, episodes: int, log_dir: Path) -> tuple[flo
         time.sleep(0.5)                                    # let the policy see plant/info and size itself
         jobs = jobs_for(theta, episodes)
         sent = 0
+        cpu0 = {name: proc_stats(p.pid)[1] for name, p in procs.items()}
         t0 = time.perf_counter()
         while len(results) < len(jobs):
             while sent < len(jobs) and sent - len(results) < batch + 1:     # the sampler's in-flight rule
@@ -169,7 +170,10 @@ def throughput_ros(theta, batch: int, episodes: int, log_dir: Path) -> tuple[flo
         wall = time.perf_counter() - t0
         steps = sum(r.steps for r in results.values())
         assert all(r.status == "completed" for r in results.values())
-        stats = {name: proc_stats(p.pid) for name, p in procs.items()}
+        stats = {}
+        for name, p in procs.items():                  # CPU time spent in the measured window only
+            rss, cpu = proc_stats(p.pid)
+            stats[name] = (rss, cpu - cpu0[name])
         return steps / wall, {"steps": steps, "wall_s": wall, "procs": stats}
     finally:
         client.close()
