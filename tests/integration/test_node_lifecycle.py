@@ -34,6 +34,7 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
     ("gym_bridge", "gym_bridge_node", {"env_id": "Pendulum-v1"}, "action space must be Discrete"),
     ("gym_bridge", "gym_bridge_node", {"action_timeout_s": -1.0}, "action_timeout_s"),
     ("rig_emulator", "cartpole_rig_node", {"time_scale": 0.0}, "time_scale"),
+    ("rig_emulator", "cartpole_rig_node", {"time_scale": 50.0}, "wall-clock period must be at least 1 ms"),
     ("rig_emulator", "cartpole_rig_node", {"physics_dt_s": 0.003}, "whole number of physics_dt_s"),
     ("rig_emulator", "cartpole_rig_node", {"angle_noise_std_rad": -0.1}, "angle_noise_std_rad"),
     ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),

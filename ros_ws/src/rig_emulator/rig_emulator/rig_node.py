@@ -80,6 +80,9 @@ class CartPoleRigNode(Node):
                                        lambda v: 0.0 < v <= 600.0, "0 < start_timeout_s <= 600")
         self.rig = CartPoleRig(self.config, batch=1)          # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
+        if self.wall_period_ns < 1_000_000:     # a Python timer cannot keep a sub-millisecond period
+            raise ConfigError(f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
+                              f"wall-clock period must be at least 1 ms")
         self.info = c.PlantInfo(
             env_id="CartPole-v1", obs_dim=N_STATE, n_actions=N_ACTIONS,
             max_episode_steps=self.config.max_episode_steps, reward_threshold=475.0, plant=PLANT_NAME,
