@@ -19,14 +19,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tools"))
-for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler"):
+for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler", "snn_mh_bag"):
     sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 
 import numpy as np  # noqa: E402
 
-from gym_bridge.episode_runner import EpisodeRunner, run_episode  # noqa: E402
 from mh_sampler.training import heldout_seeds  # noqa: E402
 from rig_emulator.cartpole_rig import CartPoleRig, RigConfig  # noqa: E402
+from snn_mh_bag.report import reeval  # noqa: E402
 from snn_policy.lif import LifNetwork, LifShape  # noqa: E402
 
 
@@ -47,12 +47,7 @@ def network(run: Path) -> LifNetwork:
 
 
 def on_gymnasium(run: Path, n: int) -> float:
-    runner = EpisodeRunner("CartPole-v1")
-    returns = []
-    for seed in heldout_seeds(n):
-        net = network(run)
-        returns.append(run_episode(runner, lambda obs: int(net.step(obs[None, :])[0][0]), seed).episode_return)
-    return float(np.mean(returns))
+    return reeval(run / "best_params.json", heldout_seeds(n), env_id="CartPole-v1")["mean"]
 
 
 def on_rig(run: Path, n: int, seed: int = 12345) -> float:

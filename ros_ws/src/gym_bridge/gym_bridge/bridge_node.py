@@ -176,7 +176,6 @@ class GymBridge(Node):
             if slot.resends >= self.max_state_resends:
                 self.get_logger().warning(f"episode {slot.request.episode_id} attempt {slot.request.attempt}: no "
                                           f"action for step {slot.step_index} after {slot.resends} re-sends; aborting")
-                slot.awaiting = False
                 self.finish(slot, status="aborted", reason="action_timeout")
         if resend:
             self.publish_states(resend, resend=True)

@@ -19,7 +19,7 @@ from collections import deque
 
 import numpy as np
 
-from gym_bridge.episode_runner import EnvSpecError, make_batch
+from gym_bridge.episode_runner import EnvSpecError, env_info, make_batch, make_env
 from mh_sampler.training import EpisodeJob, TrainConfig, Trainer
 from snn_mh_contract.contract import PlantInfo
 from snn_policy.lif import DeviceModel, LifPool, LifShape, policy_settings
@@ -122,9 +122,9 @@ def main(argv=None) -> int:
     try:
         if args.batch_size < 1:
             raise ValueError("--batch-size must be >= 1")
-        evaluator = BatchEvaluator(args.env, 1)
-        info = PlantInfo(plant="inprocess", **evaluator.info).__dict__
-        evaluator.close()
+        env = make_env(args.env)                     # validates the id, as the bridge does
+        info = PlantInfo(plant="inprocess", **env_info(env, args.env)).__dict__
+        env.close()
         shift = params.get("reward_shift", float("nan"))
         if isinstance(shift, str) or (isinstance(shift, float) and math.isnan(shift)):
             params["reward_shift"] = float((info["max_episode_steps"] or 0) + 1) \

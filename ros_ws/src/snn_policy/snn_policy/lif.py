@@ -277,15 +277,14 @@ class LifPool:
         slots = np.asarray(slots, dtype=np.intp)
         s = np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim) * self.input_scale
         p = self.params
-        if slots.size == 1:                  # one episode (a B = 1 plant): views, no gather
-            slots = slice(int(slots[0]), int(slots[0]) + 1)
-        sub = LifParams(p.W_in[slots], p.W_lateral[slots], p.alpha[slots], p.mu[slots])
+        rows = slice(int(slots[0]), int(slots[0]) + 1) if slots.size == 1 else slots   # one slot: views, no gather
+        sub = LifParams(p.W_in[rows], p.W_lateral[rows], p.alpha[rows], p.mu[rows])
         noise = None
         if self.device.membrane_noise_std:
-            std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in np.arange(self.capacity)[slots]]
+            std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in slots.tolist()]
             noise = lambda shape: std * np.stack([g.standard_normal(shape[1]) for g in rngs])  # noqa: E731
-        actions, _, V, u = simulate(sub, self.V[slots], self.u[slots], s, self.sim_steps, noise)
-        self.V[slots], self.u[slots] = V, u
+        actions, _, V, u = simulate(sub, self.V[rows], self.u[rows], s, self.sim_steps, noise)
+        self.V[rows], self.u[rows] = V, u
         return actions
 
 

@@ -8,8 +8,8 @@
 
 Every episode gets its own network (membrane state persists across the steps of that
 episode only), a slot of one LifPool: a state message with R rows (a batched plant runs R
-episodes at once) is answered with one vectorised LIF call and one action message.  Each action answers one specific state; a re-sent state gets the same
-action again, a state for an episode whose request has not arrived yet is held briefly
+episodes at once) is answered with one vectorised LIF call and one action message.  Each
+action answers one specific state; a re-sent state gets the same action again, a state for an episode whose request has not arrived yet is held briefly
 (the request and the first state travel on different topics), and anything else that
 does not fit is dropped and counted.
 """
@@ -111,7 +111,7 @@ class SnnPolicy(Node):
         if slot is not None:                         # a new attempt: reprogram the same slot
             index = slot.slot
         else:
-            if not self.free_slots:                  # forget the least recently requested episode
+            if not self.free_slots:                  # forget the least recently active episode
                 _, oldest = self.episodes.popitem(last=False)
                 self.free_slots.append(oldest.slot)
             index = self.free_slots.pop()
@@ -134,7 +134,8 @@ class SnnPolicy(Node):
 
     def answer(self, rows):
         actions: list[c.ActionRow | None] = []
-        to_step = []                                 # (index into actions, slot, obs) of new steps
+        to_step = []                                 # (index into actions, slot, row) of new steps
+        stepping = set()                             # episode ids in to_step
         for row in rows:
             slot = self.episodes.get(row.episode_id)
             if slot is None or row.attempt > slot.attempt:
@@ -151,9 +152,10 @@ class SnnPolicy(Node):
                 self.counters.count("actions_resent")
                 actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
             elif row.step == slot.last_step + 1:
-                if any(other is slot for _, other, _ in to_step):
+                if row.episode_id in stepping:
                     self.counters.drop("duplicate_state", f"episode {row.episode_id} twice in one message")
                     continue
+                stepping.add(row.episode_id)
                 to_step.append((len(actions), slot, row))
                 actions.append(None)
             else:
