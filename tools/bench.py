@@ -90,7 +90,7 @@ def proc_stats(pid: int) -> tuple[float, float]:
 
 def good_theta() -> np.ndarray:
     """A CartPole policy that balances (in-process training, seed 0): ~500-step episodes."""
-    return np.asarray(train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).chain.best_theta)
+    return np.asarray(train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).best_chain.best_theta)
 
 
 # -- figures --------------------------------------------------------------------------------------

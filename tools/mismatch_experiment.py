@@ -55,7 +55,7 @@ def main(argv=None):
         row = {"seed": seed,
                "ideal_trained.episodes_to_solve": ideal.episodes_to_solve,
                "ideal_trained.heldout_ideal": ideal.final_eval["mean"],
-               "ideal_trained.heldout_on_device": heldout(args.env, ideal.chain.best_theta, chip),
+               "ideal_trained.heldout_on_device": heldout(args.env, ideal.best_chain.best_theta, chip),
                "device_trained.episodes_to_solve": on_chip.episodes_to_solve,
                "device_trained.heldout_on_device": on_chip.final_eval["mean"]}
         rows.append(row)

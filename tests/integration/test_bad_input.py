@@ -121,14 +121,15 @@ def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp
     run = tmp_path / "run"
     # No policy yet (the probe announces its layout), so the first episodes stay outstanding
     # while forged results for them arrive; then the real policy joins and training runs.
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 1.0, "max_state_resends": 0})
+    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 1.0, "max_state_resends": 0,
+                                                  "batch_size": 4})        # a batched plant, two chains
     layout = probe.publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
     layout.publish(c.encode_layout({**LifShape(4, 2).layout(), "settings": {"sim_steps": 8, "input_scale": 1.0}}))
     seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
     forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     nodes.start("mh_sampler", "mh_sampler_node", {"seed": 3, "episodes": 40, "heldout_episodes": 10,
                                                   "stop_when_solved": False, "output_dir": str(run),
-                                                  "min_request_subscribers": 1})
+                                                  "min_request_subscribers": 1, "chains": 2})
     probe.wait_for(lambda: len(seen) >= 1, what="a request")
     probe.wait_for_subscribers(forged, 1)
     req = c.decode_request(seen[0])
@@ -151,7 +152,8 @@ def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp
 def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_path):
     run = tmp_path / "run"
     probe.watch_diagnostics()
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.2, "max_state_resends": 1})
+    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.2, "max_state_resends": 1,
+                                                  "batch_size": 4})
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")

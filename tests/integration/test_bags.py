@@ -109,8 +109,8 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
 
 
 def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
-    out = train(tmp_path, domain_id, "--storage", "sqlite3", "--record-steps", "0", env="Acrobot-v1",
-                episodes=40, seed=1)
+    out = train(tmp_path, domain_id, "--storage", "sqlite3", "--record-steps", "0", "--batch", "4",
+                env="Acrobot-v1", episodes=40, seed=1)
     bag = out / "bag"
     assert (bag / "bag.db3").is_file()
     types, hashes, counts, results = bag_counts(bag)

@@ -1,7 +1,7 @@
 """Batched evaluation over ROS: gym_bridge runs B episodes in lockstep with one state message
 per round, the policy answers all rows with one action message.  Episodes of different
-lengths share a batch without slowing or corrupting one another, and batched training gives
-exactly the chain of B = 1."""
+lengths share a batch without slowing or corrupting one another, and batched training of
+several chains at once gives exactly the in-process chains of B = 1."""
 import subprocess
 import sys
 import time
@@ -9,6 +9,7 @@ import time
 import numpy as np
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
+import graph
 from conftest import REPO, assert_true_chain
 from gym_bridge.episode_runner import EpisodeRunner, run_episode
 from snn_mh_contract import contract as c
@@ -67,16 +68,22 @@ def test_ragged_batch_keeps_every_episode_moving_and_exact(nodes, probe):
     assert first_with_5 == min(last_round[1], last_round[2]) + 1   # took the first slot that freed
 
 
-def test_batched_training_over_ros_is_the_b1_chain(tmp_path, domain_id):
+def test_two_chains_batched_over_ros_are_the_b1_chains(tmp_path, domain_id):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "2", "--episodes", "48",
-           "--out", str(out), "--domain-id", str(domain_id), "--record", "0",
-           "--plant-param", "batch_size:=8", "--sampler-param", "evals_per_iteration:=4",
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "2", "--episodes", "64",
+           "--out", str(out), "--domain-id", str(domain_id), "--record-steps", "0", "--plant-param", "batch_size:=8",
+           "--sampler-param", "chains:=2", "--sampler-param", "evals_per_iteration:=2",
            "--sampler-param", "heldout_episodes:=20", "--sampler-param", "stop_when_solved:=false"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = assert_true_chain(out)           # the in-process core, one episode at a time
     assert summary["config"]["plant"]["batch_size"] == 8 and summary["counters"]["dropped.total"] == 0
+    assert [(ch["seed"], ch["episodes"]) for ch in summary["chains"]] == [(2, 32), (3, 32)]
+    # the bag tools rebuild single-chain runs only: a clear refusal, not a traceback
+    env = graph.workspace_env(domain_id)
+    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_report", env)), str(out / "bag")],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "2 chains" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tmp_path):

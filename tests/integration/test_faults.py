@@ -1,6 +1,7 @@
 """Faults with real processes: a plant killed and restarted, a second policy or plant joining
-mid-run, and two trainings on different domains at once.  Each run must end with exactly the
-chain the in-process core computes for the same seed and config."""
+mid-run, a sampler killed and resumed, and two trainings on different domains at once (the
+plant kill and the resume with a batched plant and two chains).  Each run must end with
+exactly the chain the in-process core computes for the same seed and config."""
 import subprocess
 import sys
 
@@ -13,23 +14,29 @@ from snn_mh_contract import contract as c
 SAMPLER = {"episodes": 60, "heldout_episodes": 5, "stop_when_solved": False, "episode_timeout_s": 20.0}
 
 
-def start_graph(nodes, probe, run, seed):
+BATCHED = {"batch": 4, "chains": 2}
+
+
+def plant_params(batch):
+    return {"action_timeout_s": 0.3, "max_state_resends": 1, "batch_size": batch}
+
+
+def start_graph(nodes, probe, run, seed, batch=1, chains=1):
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.3, "max_state_resends": 1})
+    nodes.start("gym_bridge", "gym_bridge_node", plant_params(batch))
     nodes.start("snn_policy", "snn_policy_node")
     probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
-    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": seed, "output_dir": str(run)})
+    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": seed, "output_dir": str(run), "chains": chains})
     return results
 
 
 def test_killed_plant_is_restarted_and_its_episode_rerun(nodes, probe, tmp_path):
     run = tmp_path / "run"
-    results = start_graph(nodes, probe, run, seed=5)
+    results = start_graph(nodes, probe, run, seed=5, **BATCHED)
     probe.wait_for(lambda: len(results) >= 6, timeout=60, what="training under way")
-    nodes.kill("gym_bridge")                                  # SIGKILL mid-episode
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.3, "max_state_resends": 1},
-                name="gym_bridge_2")
+    nodes.kill("gym_bridge")                                  # SIGKILL mid-batch
+    nodes.start("gym_bridge", "gym_bridge_node", plant_params(BATCHED["batch"]), name="gym_bridge_2")
     assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)
     assert summary["counters"]["plant_announcements"] >= 1
@@ -69,12 +76,12 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
 
 def test_killed_sampler_resumes_from_its_checkpoint(nodes, probe, tmp_path):
     run = tmp_path / "run"
-    results = start_graph(nodes, probe, run, seed=7)
+    results = start_graph(nodes, probe, run, seed=7, **BATCHED)
     probe.wait_for(lambda: len(results) >= 10, timeout=60, what="training under way")
     nodes.kill("mh_sampler")                                  # SIGKILL: no chance to write anything
     assert (run / "checkpoint.pkl").stat().st_size > 0 and not (run / "summary.json").exists()
-    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": 7, "output_dir": str(run)},
-                name="mh_sampler_2")
+    nodes.start("mh_sampler", "mh_sampler_node", {**SAMPLER, "seed": 7, "output_dir": str(run),
+                                                  "chains": BATCHED["chains"]}, name="mh_sampler_2")
     assert nodes.procs["mh_sampler_2"].wait(240) == 0, nodes.log("mh_sampler_2")
     assert "resuming from" in nodes.log("mh_sampler_2")
     summary = assert_true_chain(run)                          # the chain of an uninterrupted run

@@ -1,4 +1,5 @@
-"""Trainer: episode accounting, seeds, result routing, held-out checks; and the no-ROS rule."""
+"""Trainer and ChainSet: episode accounting, seeds, result routing, held-out checks, several chains
+at once; and the no-ROS rule."""
 import random
 import subprocess
 import sys
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from mh_sampler.mh import MHConfig
-from mh_sampler.training import HELDOUT_SEED_BASE, TrainConfig, Trainer
+from mh_sampler.training import HELDOUT_SEED_BASE, TRAIN_SEED_STRIDE, ChainSet, TrainConfig, Trainer
 
 
 def fake_return(job):
@@ -83,11 +84,13 @@ def test_episodes_to_solve_and_final_eval_reuse():
 
 def test_config_validation():
     for bad in (dict(episodes=1), dict(episodes=3, evals_per_iteration=2), dict(evals_per_iteration=0),
-                dict(heldout_episodes=0)):
+                dict(heldout_episodes=0), dict(chains=0), dict(episodes=10, chains=6)):
         with pytest.raises(ValueError):
             TrainConfig(**bad)
     with pytest.raises(ValueError):
         Trainer(TrainConfig(), 3, -1, None)
+    with pytest.raises(ValueError):
+        ChainSet(TrainConfig(chains=3), 3, TRAIN_SEED_STRIDE - 2, None)      # chain 2 would need seed 10^6
 
 
 def test_core_modules_do_not_import_rclpy():
@@ -129,3 +132,82 @@ def test_inprocess_batches_give_the_one_at_a_time_chain(env_id):
         [(r.episode, r.seed, r.episode_return, r.steps) for r in many.rows]
     assert one.final_eval == many.final_eval
     assert one.env_steps == many.env_steps >= sum(r.steps for r in one.rows)
+
+
+def rows_of(trainer_rows, seed):
+    """(role, seed, return, steps, accepted) of the rows whose training seeds belong to `seed`."""
+    return [(r.role, r.seed, r.episode_return, r.steps, r.accepted) for r in trainer_rows
+            if r.seed // TRAIN_SEED_STRIDE == seed]
+
+
+def test_one_chain_set_is_the_trainer():
+    cfg = TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=4)
+    alone = drive(Trainer(cfg, 3, 5, 95.0))
+    chained = drive(ChainSet(cfg, 3, 5, 95.0))
+    as_tuple = lambda rows: [(r.episode, r.iteration, r.proposal_id, r.role, r.seed, r.episode_return,  # noqa: E731
+                              r.accepted) for r in rows]
+    assert as_tuple(chained.rows) == as_tuple(alone.rows)
+    assert chained.final_eval == alone.final_eval and chained.episodes_to_solve == alone.episodes_to_solve
+    assert [(d.iteration, d.proposal_id, d.record) for d in chained.decisions] == \
+        [(h.iteration, h.proposal_id, h) for h in alone.chain.history]
+
+
+def test_each_chain_is_the_single_chain_run_of_its_seed():
+    cfg = TrainConfig(episodes=90, evals_per_iteration=2, heldout_episodes=3, chains=3, stop_when_solved=False)
+    run = drive(ChainSet(cfg, 3, 7, None), shuffle=random.Random(1))
+    for c in range(3):
+        alone = drive(Trainer(TrainConfig(episodes=30, evals_per_iteration=2, heldout_episodes=3,
+                                          stop_when_solved=False), 3, 7 + c, None))
+        assert rows_of(run.rows, 7 + c) == rows_of(alone.rows, 7 + c)
+    assert run.episodes_run == len(run.rows) == 84 <= cfg.episodes          # 3 chains x 7 iterations x 4
+    assert [r.episode for r in run.rows] == list(range(1, 85))
+    assert len({(r.iteration, r.role, r.seed) for r in run.rows}) == 84
+    assert [d.iteration for d in run.decisions] == list(range(1, 22))       # one numbering for the run
+    assert len({d.proposal_id for d in run.decisions}) == 21                # run-wide proposal ids
+    assert len(run.final_eval["returns"]) == 3                             # only the leading chain's best
+
+
+def test_first_chain_to_pass_stops_the_run_and_is_its_best():
+    cfg = TrainConfig(episodes=1200, heldout_episodes=5, chains=4,
+                      mh=MHConfig(proposal_std=0.2, temperature=1.0, best_min_episodes=2))
+    run = drive(ChainSet(cfg, 3, 2, reward_threshold=95.0))
+    assert run.final_eval["solved"]
+    lead = run.leader()
+    solved_at = [s["solved_at"] for s in run.chain_summaries()]
+    assert solved_at[lead] == run.episodes_to_solve == min(x for x in solved_at if x is not None)
+    assert run.episodes_to_solve <= run.episodes_run < 1200
+    best_rows = [r for r in run.rows if r.proposal_id == run.final_eval["proposal_id"]]
+    assert best_rows and all(r.seed // TRAIN_SEED_STRIDE == 2 + lead for r in best_rows)
+    # the other chains trained only during the generation of the passing check
+    assert run.episodes_run - run.episodes_to_solve <= 2 * 3
+
+
+def test_chain_set_checkpoint_resume(tmp_path):
+    cfg = TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=3, chains=2)
+    whole = drive(ChainSet(cfg, 3, 11, None))
+    path = str(tmp_path / "checkpoint.pkl")
+    run = ChainSet(cfg, 3, 11, None)
+    for _ in range(3):
+        for job in run.next_jobs():
+            run.record_result(job.episode_id, fake_return(job), 10)
+        run.save_checkpoint(path)
+    jobs = run.next_jobs()
+    run.record_result(jobs[0].episode_id, fake_return(jobs[0]), 10)
+    with pytest.raises(RuntimeError):
+        run.save_checkpoint(path)
+    resumed = drive(ChainSet.load_checkpoint(path, cfg, 3, 11))
+    assert [(r.episode, r.seed, r.episode_return) for r in resumed.rows] == \
+        [(r.episode, r.seed, r.episode_return) for r in whole.rows]
+    with pytest.raises(ValueError):
+        Trainer.load_checkpoint(path, cfg, 3, 11)                           # a ChainSet, not a Trainer
+
+
+def test_inprocess_chains_in_one_batch():
+    """Four CartPole chains evaluated 8 episodes at a time: each is its own single-chain run."""
+    from mh_sampler.inprocess import train_inprocess
+    cfg = dict(evals_per_iteration=1, heldout_episodes=5, stop_when_solved=False)
+    run = train_inprocess("CartPole-v1", 3, TrainConfig(episodes=48, chains=4, **cfg), batch_size=8)
+    for c in range(4):
+        alone = train_inprocess("CartPole-v1", 3 + c, TrainConfig(episodes=12, **cfg))
+        assert rows_of(run.rows, 3 + c) == rows_of(alone.rows, 3 + c)
+    assert run.env_steps >= sum(r.steps for r in run.rows)

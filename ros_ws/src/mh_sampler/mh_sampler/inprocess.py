@@ -1,8 +1,8 @@
-"""The same training with no ROS at all: Trainer jobs run directly on the episode runners.
+"""The same training with no ROS at all: ChainSet jobs run directly on the episode runners.
 
 Same core as the three-node graph (mh_sampler.training, snn_policy.lif,
 gym_bridge.episode_runner), so the same seed and config give the same chain as over ROS with
-the lockstep gym_bridge, for any batch size: up to `batch_size` episodes of a Trainer batch
+the lockstep gym_bridge, for any batch size: up to `batch_size` episodes of a generation
 run at once (one vectorised LIF call per step for all of them, one env each), and a slot
 whose episode ends takes the next job at once.  This is the speed limit the ROS graph is
 measured against, and a fast path for users who only want the algorithm.
@@ -20,7 +20,7 @@ from collections import deque
 import numpy as np
 
 from gym_bridge.episode_runner import EnvSpecError, env_info, make_batch, make_env
-from mh_sampler.training import EpisodeJob, TrainConfig, Trainer
+from mh_sampler.training import ChainSet, EpisodeJob, TrainConfig
 from snn_mh_contract.contract import PlantInfo
 from snn_policy.lif import DeviceModel, LifPool, LifShape, policy_settings
 
@@ -62,10 +62,10 @@ class BatchEvaluator:
 
 def train_inprocess(env_id: str, seed: int, config: TrainConfig, sim_steps: int = 8,
                     input_scale: float = 1.0, device: DeviceModel | None = None,
-                    batch_size: int = 1) -> Trainer:
+                    batch_size: int = 1) -> ChainSet:
     evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, device)
     try:
-        trainer = Trainer(config, evaluator.shape.n_params, seed, evaluator.info["reward_threshold"])
+        trainer = ChainSet(config, evaluator.shape.n_params, seed, evaluator.info["reward_threshold"])
         while not trainer.done:
             evaluator.run(trainer.next_jobs(), lambda job, ret, steps: trainer.record_result(job.episode_id, ret, steps))
         trainer.env_steps = evaluator.steps

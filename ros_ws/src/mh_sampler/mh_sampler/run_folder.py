@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from mh_sampler.training import Trainer, heldout_seeds
+from mh_sampler.training import ChainSet, heldout_seeds
 
 EPISODE_COLUMNS = ("episode", "iteration", "proposal_id", "role", "seed", "return", "steps", "accepted")
 MOVING_AVERAGE_WIDTH = 50
@@ -29,7 +29,7 @@ def constrained_values(layout: dict, theta) -> dict:
     return out
 
 
-def summarize(trainer: Trainer, plant: dict, layout: dict, config: dict, wall_time_s: float,
+def summarize(trainer: ChainSet, plant: dict, layout: dict, config: dict, wall_time_s: float,
               transport: str, counters: dict | None = None) -> dict:
     final = trainer.final_eval
     rows = trainer.rows
@@ -39,10 +39,10 @@ def summarize(trainer: Trainer, plant: dict, layout: dict, config: dict, wall_ti
         "env_id": plant["env_id"],
         "seed": trainer.seed,
         "episodes": trainer.episodes_run,
-        "iterations": trainer.chain.iteration,
-        "acceptance_rate": trainer.chain.acceptance_rate,
+        "iterations": trainer.iterations,
+        "acceptance_rate": trainer.acceptance_rate,
         "best_episode_return": max((r.episode_return for r in rows), default=None),
-        "best_score": trainer.chain.best_return if math.isfinite(trainer.chain.best_return) else None,
+        "best_score": trainer.best_chain.best_return if math.isfinite(trainer.best_chain.best_return) else None,
         "best_proposal_id": final["proposal_id"],
         "best_found_at_episode": trainer.best_found_at,
         "initial_return": next((r.episode_return for r in rows if r.role == "current"), None),
@@ -61,18 +61,19 @@ def summarize(trainer: Trainer, plant: dict, layout: dict, config: dict, wall_ti
         "wall_time_s": wall_time_s,
         "transport": transport,
         "plant": plant.get("plant"),
-        "clamped_likelihoods": trainer.chain.clamped_likelihoods,
+        "clamped_likelihoods": trainer.clamped_likelihoods,
+        "chains": trainer.chain_summaries(),
         "counters": counters or {},
         "config": config,
     }
 
 
-def best_params(trainer: Trainer, plant: dict, layout: dict) -> dict:
-    theta = trainer.chain.best_theta
+def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
+    theta = trainer.best_chain.best_theta
     return {
         "env_id": plant["env_id"],
         "proposal_id": trainer.final_eval["proposal_id"],
-        "score": trainer.chain.best_return if math.isfinite(trainer.chain.best_return) else None,
+        "score": trainer.best_chain.best_return if math.isfinite(trainer.best_chain.best_return) else None,
         "layout": layout,
         "theta": [float(x) for x in theta],
         "values": constrained_values(layout, theta),
@@ -80,7 +81,7 @@ def best_params(trainer: Trainer, plant: dict, layout: dict) -> dict:
     }
 
 
-def write_run_folder(out_dir: str, summary: dict, trainer: Trainer, params: dict) -> None:
+def write_run_folder(out_dir: str, summary: dict, trainer: ChainSet, params: dict) -> None:
     os.makedirs(out_dir, exist_ok=True)
     _write_json(os.path.join(out_dir, "summary.json"), summary)
     _write_json(os.path.join(out_dir, "best_params.json"), params)

@@ -27,7 +27,7 @@ from std_msgs.msg import String
 
 from mh_sampler.mh import ACCEPTANCE_RULES, BEST_RULES, MHConfig
 from mh_sampler.run_folder import best_params, summarize, write_run_folder
-from mh_sampler.training import TrainConfig, Trainer
+from mh_sampler.training import TRAIN_SEED_STRIDE, ChainSet, TrainConfig
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
 
@@ -55,6 +55,8 @@ class MhSampler(Node):
         d("heldout_checks", T.heldout_checks, "score a new best on the held-out seeds once its training "
           "score reaches the threshold (gives episodes_to_solve)")
         d("stop_when_solved", T.stop_when_solved, "end training once a held-out check passes")
+        d("chains", T.chains, "independent chains run at once (chain c: seed + c, episodes // chains); "
+          "fills a batched plant", lambda v: 1 <= v <= 10000, "1 <= chains <= 10000")
         d("proposal_std", M.proposal_std, "std of the Gaussian proposal in theta space", finite_pos, "> 0")
         d("prior_std", M.prior_std, "std of the zero-mean Gaussian prior on theta", finite_pos, "> 0")
         d("acceptance", M.acceptance, "likelihood ratio: tempered exp((R'-R)/T) or shifted (R'+c)/(R+c)",
@@ -89,6 +91,8 @@ class MhSampler(Node):
                                                        else shift})
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
+        if self.seed + self.train_config.chains > TRAIN_SEED_STRIDE:
+            raise ConfigError(f"seed + chains must be <= {TRAIN_SEED_STRIDE} (chain c uses seed + c)")
 
         self.finished = Future()
         self.counters = DropCounters(self, hardware_id="mh_sampler")
@@ -102,7 +106,7 @@ class MhSampler(Node):
 
         self.plant: c.PlantInfo | None = None
         self.layout: dict | None = None
-        self.trainer: Trainer | None = None
+        self.trainer: ChainSet | None = None
         self.to_send: deque = deque()
         self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted]
         self.conflict = False                      # more than one plant or policy on our topics
@@ -167,17 +171,17 @@ class MhSampler(Node):
     def new_or_resumed_trainer(self):
         path = os.path.join(self.output_dir, CHECKPOINT_NAME)
         if not (self.resume and os.path.isfile(path)):
-            return Trainer(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
+            return ChainSet(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
         try:
-            trainer = Trainer.load_checkpoint(path, self.train_config, self.layout["n_params"], self.seed)
+            trainer = ChainSet.load_checkpoint(path, self.train_config, self.layout["n_params"], self.seed)
         except (ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
             self.get_logger().error(f"cannot resume from {path}: {exc}")
             self.finished.set_result(EXIT_FAILED)
             return None
-        self.decisions_sent = len(trainer.chain.history)
+        self.decisions_sent = len(trainer.decisions)
         self.counters.count("resumed")
         self.get_logger().warning(f"resuming from {path}: {trainer.episodes_run} training episodes, "
-                                  f"{trainer.chain.iteration} iterations, {trainer.chain.accepted_count} accepted")
+                                  f"{trainer.iterations} iterations, acceptance {trainer.acceptance_rate:.2f}")
         return trainer
 
     def checkpoint(self):
@@ -258,22 +262,22 @@ class MhSampler(Node):
         self.dispatch()
 
     def publish_decisions(self):
-        history = self.trainer.chain.history
-        while self.decisions_sent < len(history):
-            rec = history[self.decisions_sent]
+        decisions = self.trainer.decisions
+        while self.decisions_sent < len(decisions):
+            d = decisions[self.decisions_sent]
+            rec = d.record
             self.decisions_sent += 1
             self.decision_pub.publish(c.encode_json({
-                "iteration": rec.iteration, "proposal_id": rec.proposal_id, "r_proposal": rec.r_proposal,
-                "r_current": rec.r_current, "log_p": max(rec.log_p, -1e300), "u": rec.u,
-                "accepted": rec.accepted, "best_proposal_id": self.trainer.chain.best_proposal_id,
-                "best_score": self.trainer.chain.best_return if math.isfinite(self.trainer.chain.best_return)
-                else None, "best_found_at": self.trainer.best_found_at, "episodes": self.trainer.episodes_run}))
+                "iteration": d.iteration, "chain": d.chain, "proposal_id": d.proposal_id,
+                "r_proposal": rec.r_proposal, "r_current": rec.r_current, "log_p": max(rec.log_p, -1e300),
+                "u": rec.u, "accepted": rec.accepted, "best_proposal_id": d.best_proposal_id,
+                "best_score": d.best_score if math.isfinite(d.best_score) else None,
+                "best_found_at": d.best_found_at, "episodes": d.episodes}))
             self.counters.count("published.mh/decision")
-            if rec.iteration % 25 == 0:
-                self.get_logger().info(f"iteration {rec.iteration}: episodes {self.trainer.episodes_run}, "
+            if d.iteration % 25 == 0:
+                self.get_logger().info(f"iteration {d.iteration}: episodes {d.episodes}, "
                                        f"R'={rec.r_proposal:.1f} R={rec.r_current:.1f}, acceptance "
-                                       f"{self.trainer.chain.acceptance_rate:.2f}, best "
-                                       f"{self.trainer.chain.best_return:.1f}")
+                                       f"{self.trainer.acceptance_rate:.2f}, best {d.best_score:.1f}")
 
     def on_timer(self):
         now = time.monotonic()

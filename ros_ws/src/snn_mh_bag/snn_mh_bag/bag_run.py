@@ -97,10 +97,19 @@ def _rebuild_rows(run: BagRun):
                                        res.episode_return, res.steps, bool(run.decisions[req.iteration]["accepted"])))
 
 
+class MultiChainBag(ValueError):
+    """A bag of a chains > 1 run, whose summary the bag alone does not determine."""
+
+
 def summary(run: BagRun) -> dict:
     """The bag-determined part of summary.json (keys SUMMARY_KEYS)."""
     last = run.decisions[max(run.decisions)] if run.decisions else {}
     config = run.run_info.get("config", {})
+    if config.get("chains", 1) != 1:
+        # The run's best moves between chains on held-out checks, which no decision carries;
+        # the rows (episodes.csv) rebuild fine, the summary needs the run folder.
+        raise MultiChainBag(f"the bag holds a run of {config['chains']} chains; bag tools rebuild "
+                            f"single-chain runs only (that run's folder has its summary.json)")
     threshold = run.plant.get("reward_threshold")
     n_heldout = config.get("heldout_episodes", 100)
     best_id = last.get("best_proposal_id")

@@ -156,6 +156,18 @@ def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, devi
             "solved": bool(threshold is not None and r.mean() >= threshold)}
 
 
+def _single_chain_only(main):
+    """A bag of a chains > 1 run: a clear error and exit status 2, not a traceback."""
+    def wrapped(argv=None):
+        try:
+            return main(argv)
+        except bag_run.MultiChainBag as exc:
+            print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
+            return 2
+    return wrapped
+
+
+@_single_chain_only
 def main_report(argv=None):
     ap = argparse.ArgumentParser(description="rebuild a run's report from its bag alone")
     ap.add_argument("bag")
@@ -181,6 +193,7 @@ def main_check(argv=None):
     return 1 if missing else 0
 
 
+@_single_chain_only
 def main_compare(argv=None):
     ap = argparse.ArgumentParser(description="compare the reward curves of several runs from their bags")
     ap.add_argument("bags", nargs="+")
@@ -196,6 +209,7 @@ def _seed_range(text):
     return list(range(int(first), int(stop)))
 
 
+@_single_chain_only
 def main_reeval(argv=None):
     ap = argparse.ArgumentParser(description="re-run the best parameters of a bag or best_params.json")
     ap.add_argument("source", help="bag folder or best_params.json")
