@@ -10,6 +10,7 @@ namespace with `--ros-args -r __ns:=/worker1`.
 """
 from __future__ import annotations
 
+import array
 import json
 import math
 from dataclasses import asdict, dataclass, field
@@ -320,14 +321,12 @@ def _rows_of(msg, expected_cols: int | None, what: str) -> np.ndarray:
 
 def encode_states(rows: list[StateRow]) -> Float64MultiArray:
     """One message for B rows: [episode_id, attempt, step, obs_0 .. obs_{O-1}] each."""
-    obs_dim = len(rows[0].obs)
-    table = np.empty((len(rows), len(STATE_ID_FIELDS) + obs_dim))
-    for i, r in enumerate(rows):
-        table[i, 0:3] = (r.episode_id, r.attempt, r.step)
-        table[i, 3:] = r.obs
+    ids = np.array([(r.episode_id, r.attempt, r.step) for r in rows], dtype=np.float64)
+    table = np.hstack([ids, np.stack([r.obs for r in rows])])
     msg = Float64MultiArray()
-    _set_layout(msg, len(rows), table.shape[1], "episode_id,attempt,step,obs[%d]" % obs_dim)
-    msg.data = table.reshape(-1).tolist()
+    _set_layout(msg, len(rows), table.shape[1], "episode_id,attempt,step,obs[%d]" % (table.shape[1] - 3))
+    # array.array skips the generated setter's per-element type check (the hot path at large B)
+    msg.data = array.array("d", table.tobytes())
     return msg
 
 
@@ -338,13 +337,14 @@ def decode_states(msg: Float64MultiArray, obs_dim: int) -> list[StateRow]:
     ids = table[:, 0:3]
     if np.any(ids != np.floor(ids)) or np.any(ids < 0) or np.any(ids >= MAX_EXACT_INT):
         raise ContractError("bad_field", "episode_id/attempt/step must be non-negative integers")
-    return [StateRow(int(r[0]), int(r[1]), int(r[2]), r[3:].copy()) for r in table]
+    obs = table[:, 3:].copy()
+    return [StateRow(e, a, s, o) for (e, a, s), o in zip(ids.astype(np.int64).tolist(), obs)]
 
 
 def encode_actions(rows: list[ActionRow]) -> Int64MultiArray:
     msg = Int64MultiArray()
     _set_layout(msg, len(rows), len(ACTION_FIELDS), ",".join(ACTION_FIELDS))
-    msg.data = [int(v) for r in rows for v in (r.episode_id, r.attempt, r.step, r.action)]
+    msg.data = array.array("q", [int(v) for r in rows for v in (r.episode_id, r.attempt, r.step, r.action)])
     return msg
 
 
@@ -352,4 +352,4 @@ def decode_actions(msg: Int64MultiArray) -> list[ActionRow]:
     table = _rows_of(msg, len(ACTION_FIELDS), "action")
     if np.any(table[:, 0:3] < 0):
         raise ContractError("bad_field", "episode_id/attempt/step must be non-negative")
-    return [ActionRow(int(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in table]
+    return [ActionRow(*r) for r in table.tolist()]
