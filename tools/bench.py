@@ -10,7 +10,9 @@ Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
                  steps each, distinct seeds) through gym_bridge(batch_size=B) + snn_policy,
                  driven by this process as the sampler, and in-process with BatchEvaluator(B)
   solve          wall time to a held-out-solved CartPole policy (the run's wall_time_s:
-                 training + held-out evaluation), default config, seeds 0..4, over ROS and in-process
+                 training + held-out evaluation), default config, seeds 0..4, over ROS and in-process,
+                 for each --solve config: B (plant batch) or BxC (batch B, C chains at once,
+                 episodes counted over all chains)
   rss / cpu      peak RSS (VmHWM) and CPU share (CPU time / wall time) of each node process
                  during the ROS solve runs
 
@@ -190,19 +192,19 @@ def throughput_inprocess(theta, batch: int, episodes: int) -> float:
         evaluator.close()
 
 
-def solve_ros(seed: int, batch: int, log_dir: Path) -> dict:
+def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
     """One `make train`-equivalent run (recording off), with the node processes' RSS and CPU."""
     domain = graph.pick_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(log_dir / "ros")
-    out = log_dir / f"solve-ros-B{batch}-seed{seed}"
+    out = log_dir / f"solve-ros-B{batch}-chains{chains}-seed{seed}"
     pfile = lambda pkg: ["--params-file", str(graph.default_params_file(pkg, env))]   # noqa: E731
     procs = {}
     for name, pkg, exe, params in (("gym_bridge", "gym_bridge", "gym_bridge_node", {"batch_size": batch}),
                                    ("snn_policy", "snn_policy", "snn_policy_node", {}),
                                    ("mh_sampler", "mh_sampler", "mh_sampler_node",
-                                    {"seed": seed, "output_dir": str(out)})):
-        fh = open(log_dir / f"{name}-B{batch}-seed{seed}.log", "w")
+                                    {"seed": seed, "output_dir": str(out), "chains": chains})):
+        fh = open(log_dir / f"{name}-B{batch}-chains{chains}-seed{seed}.log", "w")
         procs[name] = graph.start_node(pkg, exe, env, pfile(pkg) + graph.param_args(params), stdout=fh,
                                        stderr=subprocess.STDOUT)
     t0 = time.perf_counter()
@@ -226,11 +228,21 @@ def solve_ros(seed: int, batch: int, log_dir: Path) -> dict:
             "procs": {n: {"rss_mb": r, "cpu_share": cpu / wall} for n, (r, cpu) in stats.items()}}
 
 
-def solve_inprocess(seed: int, batch: int) -> dict:
+def solve_inprocess(seed: int, batch: int, chains: int = 1) -> dict:
     t0 = time.perf_counter()
-    trainer = train_inprocess("CartPole-v1", seed, TrainConfig(), batch_size=batch)
+    trainer = train_inprocess("CartPole-v1", seed, TrainConfig(chains=chains), batch_size=batch)
     return {"seed": seed, "solved": trainer.final_eval["solved"], "wall_time_s": time.perf_counter() - t0,
             "episodes_to_solve": trainer.episodes_to_solve}
+
+
+def solve_config(spec: str) -> tuple[int, int]:
+    """"64" -> (64, 1); "8x4" -> batch 8 with 4 chains."""
+    batch, _, chains = spec.partition("x")
+    return int(batch), int(chains or 1)
+
+
+def solve_key(batch: int, chains: int) -> str:
+    return f"solve.B{batch}" + (f".chains{chains}" if chains > 1 else "")
 
 
 # -- report ---------------------------------------------------------------------------------------------
@@ -243,14 +255,18 @@ def markdown(r: dict) -> str:
         k = f"throughput.B{b}"
         lines.append(f"| env steps/s at B={b} | {r[k + '.ros_steps_per_s']:,.0f} | {r[k + '.inprocess_steps_per_s']:,.0f} "
                      f"| {r[k + '.ros_over_inprocess_ratio']:.1%} |")
-    for b in r["solve_batches"]:
-        k = f"solve.B{b}"
-        lines.append(f"| wall time to a solved CartPole, B={b}, median of {len(r['seeds'])} seeds "
-                     f"| {r[k + '.ros_median_s']:.1f} s ({r[k + '.ros_solved']}/{len(r['seeds'])} solved) "
-                     f"| {r[k + '.inprocess_median_s']:.2f} s ({r[k + '.inprocess_solved']}/{len(r['seeds'])} solved) "
+    for spec in r["solve_configs"]:
+        b, ch = solve_config(spec)
+        k, n = solve_key(b, ch), len(r["seeds"])
+        what = f"B={b}" + (f", {ch} chains" if ch > 1 else "")
+        lines.append(f"| wall time to a solved CartPole, {what}, median of {n} seeds "
+                     f"| {r[k + '.ros_median_s']:.1f} s ({r[k + '.ros_solved']}/{n} solved) "
+                     f"| {r[k + '.inprocess_median_s']:.2f} s ({r[k + '.inprocess_solved']}/{n} solved) "
                      f"| {r[k + '.ros_median_s'] / r[k + '.inprocess_median_s']:.1f}× slower |")
+        lines.append(f"| episodes to solve, {what}, median (solved runs) | {r[k + '.ros_median_episodes']} "
+                     f"| {r[k + '.inprocess_median_episodes']} | |")
     for name in ("gym_bridge", "snn_policy", "mh_sampler"):
-        lines.append(f"| {name}: peak RSS / CPU share (solve runs, B={r['solve_batches'][-1]}) "
+        lines.append(f"| {name}: peak RSS / CPU share (solve runs, {r['solve_configs'][-1]}) "
                      f"| {r[f'rss_mb.{name}']:.0f} MB / {r[f'cpu_share.{name}']:.0%} | — | — |")
     return "\n".join(lines) + "\n"
 
@@ -259,16 +275,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench")
     ap.add_argument("--roundtrips", type=int, default=2000)
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64, 256])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--solve-batches", type=int, nargs="+", default=[1, 64])
+    ap.add_argument("--solve", nargs="+", default=["1", "64", "8x4"], metavar="B[xCHAINS]",
+                    help="batch sizes (and chains) of the time-to-solve runs")
     args = ap.parse_args()
     out = Path(args.out).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     r = {"machine.cpus": os.cpu_count(), "machine.python": platform.python_version(),
          "machine.date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "batches": args.batches,
-         "seeds": args.seeds, "solve_batches": args.solve_batches}
+         "seeds": args.seeds, "solve_configs": args.solve}
     print("[bench] round trip ...", flush=True)
     r.update(roundtrip(args.roundtrips, logs))
     theta = good_theta()
@@ -283,15 +300,20 @@ def main() -> int:
         for name, (rss, cpu) in detail["procs"].items():
             r[f"{k}.rss_mb.{name}"] = rss
             r[f"{k}.cpu_share.{name}"] = cpu / detail["wall_s"]
-    for b in args.solve_batches:
-        print(f"[bench] time to solve, B={b}, seeds {args.seeds} ...", flush=True)
-        ros = [solve_ros(s, b, logs) for s in args.seeds]
-        inproc = [solve_inprocess(s, b) for s in args.seeds]
-        k = f"solve.B{b}"
+    for spec in args.solve:
+        b, ch = solve_config(spec)
+        print(f"[bench] time to solve, B={b}, {ch} chain(s), seeds {args.seeds} ...", flush=True)
+        ros = [solve_ros(s, b, logs, ch) for s in args.seeds]
+        inproc = [solve_inprocess(s, b, ch) for s in args.seeds]
+        k = solve_key(b, ch)
+        median_episodes = lambda runs: statistics.median([x["episodes_to_solve"] for x in runs  # noqa: E731
+                                                          if x["solved"]] or [None])
         r.update({f"{k}.ros_median_s": statistics.median(x["wall_time_s"] for x in ros),
                   f"{k}.inprocess_median_s": statistics.median(x["wall_time_s"] for x in inproc),
                   f"{k}.ros_solved": sum(x["solved"] for x in ros),
                   f"{k}.inprocess_solved": sum(x["solved"] for x in inproc),
+                  f"{k}.ros_median_episodes": median_episodes(ros),
+                  f"{k}.inprocess_median_episodes": median_episodes(inproc),
                   f"{k}.ros_runs": ros, f"{k}.inprocess_runs": inproc})
         for name in ("gym_bridge", "snn_policy", "mh_sampler"):
             r[f"rss_mb.{name}"] = max(x["procs"][name]["rss_mb"] for x in ros)

@@ -78,7 +78,7 @@ def test_two_chains_batched_over_ros_are_the_b1_chains(tmp_path, domain_id):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = assert_true_chain(out)           # the in-process core, one episode at a time
     assert summary["config"]["plant"]["batch_size"] == 8 and summary["counters"]["dropped.total"] == 0
-    assert [(ch["seed"], ch["episodes"]) for ch in summary["chains"]] == [(2, 32), (3, 32)]
+    assert [(ch["seed"], ch["episodes"]) for ch in summary["chains"]] == [(4, 32), (5, 32)]
     # the bag tools rebuild single-chain runs only: a clear refusal, not a traceback
     env = graph.workspace_env(domain_id)
     proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_report", env)), str(out / "bag")],

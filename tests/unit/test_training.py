@@ -90,7 +90,7 @@ def test_config_validation():
     with pytest.raises(ValueError):
         Trainer(TrainConfig(), 3, -1, None)
     with pytest.raises(ValueError):
-        ChainSet(TrainConfig(chains=3), 3, TRAIN_SEED_STRIDE - 2, None)      # chain 2 would need seed 10^6
+        ChainSet(TrainConfig(chains=3), 3, TRAIN_SEED_STRIDE // 3, None)     # chain 0 would need seed 10^6
 
 
 def test_core_modules_do_not_import_rclpy():
@@ -157,8 +157,8 @@ def test_each_chain_is_the_single_chain_run_of_its_seed():
     run = drive(ChainSet(cfg, 3, 7, None), shuffle=random.Random(1))
     for c in range(3):
         alone = drive(Trainer(TrainConfig(episodes=30, evals_per_iteration=2, heldout_episodes=3,
-                                          stop_when_solved=False), 3, 7 + c, None))
-        assert rows_of(run.rows, 7 + c) == rows_of(alone.rows, 7 + c)
+                                          stop_when_solved=False), 3, 21 + c, None))
+        assert rows_of(run.rows, 21 + c) == rows_of(alone.rows, 21 + c)
     assert run.episodes_run == len(run.rows) == 84 <= cfg.episodes          # 3 chains x 7 iterations x 4
     assert [r.episode for r in run.rows] == list(range(1, 85))
     assert len({(r.iteration, r.role, r.seed) for r in run.rows}) == 84
@@ -177,7 +177,7 @@ def test_first_chain_to_pass_stops_the_run_and_is_its_best():
     assert solved_at[lead] == run.episodes_to_solve == min(x for x in solved_at if x is not None)
     assert run.episodes_to_solve <= run.episodes_run < 1200
     best_rows = [r for r in run.rows if r.proposal_id == run.final_eval["proposal_id"]]
-    assert best_rows and all(r.seed // TRAIN_SEED_STRIDE == 2 + lead for r in best_rows)
+    assert best_rows and all(r.seed // TRAIN_SEED_STRIDE == 8 + lead for r in best_rows)
     # the other chains trained only during the generation of the passing check
     assert run.episodes_run - run.episodes_to_solve <= 2 * 3
 
@@ -208,6 +208,6 @@ def test_inprocess_chains_in_one_batch():
     cfg = dict(evals_per_iteration=1, heldout_episodes=5, stop_when_solved=False)
     run = train_inprocess("CartPole-v1", 3, TrainConfig(episodes=48, chains=4, **cfg), batch_size=8)
     for c in range(4):
-        alone = train_inprocess("CartPole-v1", 3 + c, TrainConfig(episodes=12, **cfg))
-        assert rows_of(run.rows, 3 + c) == rows_of(alone.rows, 3 + c)
+        alone = train_inprocess("CartPole-v1", 12 + c, TrainConfig(episodes=12, **cfg))
+        assert rows_of(run.rows, 12 + c) == rows_of(alone.rows, 12 + c)
     assert run.env_steps >= sum(r.steps for r in run.rows)

@@ -17,7 +17,7 @@ mh_sampler:
     heldout_episodes: 100        # held-out evaluation episodes (seeds 10^12 + i)
     heldout_checks: true         # check a new best on the held-out seeds once it reaches the threshold
     stop_when_solved: true       # end training once a held-out check passes
-    chains: 1                    # independent chains at once (chain c: seed + c, episodes // chains each)
+    chains: 1                    # independent chains at once (chain c: seed * chains + c, episodes // chains)
     episode_timeout_s: 60.0      # re-request an episode whose result has not come after this long
     max_attempts: 5              # aborted runs of one episode before training fails
     max_in_flight: 0             # episode requests outstanding at once; 0 = plant batch_size + 1

@@ -55,7 +55,7 @@ class MhSampler(Node):
         d("heldout_checks", T.heldout_checks, "score a new best on the held-out seeds once its training "
           "score reaches the threshold (gives episodes_to_solve)")
         d("stop_when_solved", T.stop_when_solved, "end training once a held-out check passes")
-        d("chains", T.chains, "independent chains run at once (chain c: seed + c, episodes // chains); "
+        d("chains", T.chains, "independent chains run at once (chain c: seed * chains + c, episodes // chains); "
           "fills a batched plant", lambda v: 1 <= v <= 10000, "1 <= chains <= 10000")
         d("proposal_std", M.proposal_std, "std of the Gaussian proposal in theta space", finite_pos, "> 0")
         d("prior_std", M.prior_std, "std of the zero-mean Gaussian prior on theta", finite_pos, "> 0")
@@ -91,8 +91,9 @@ class MhSampler(Node):
                                                        else shift})
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        if self.seed + self.train_config.chains > TRAIN_SEED_STRIDE:
-            raise ConfigError(f"seed + chains must be <= {TRAIN_SEED_STRIDE} (chain c uses seed + c)")
+        if self.seed >= TRAIN_SEED_STRIDE // self.train_config.chains:
+            raise ConfigError(f"seed must be < {TRAIN_SEED_STRIDE // self.train_config.chains} with "
+                              f"{self.train_config.chains} chains (chain c uses seed * chains + c)")
 
         self.finished = Future()
         self.counters = DropCounters(self, hardware_id="mh_sampler")

@@ -18,8 +18,8 @@ Phases:
 Seeds (documented in the README): training episode seeds are seed * 1_000_000 + k, k < 10^6;
 held-out seeds are 10^12 + i, i < heldout_episodes -- disjoint for every seed < 10^6.
 
-`ChainSet` runs `chains` independent Trainers at once (chain c has seed `seed + c` and
-`episodes // chains` of the budget), so a batched plant gets 2 * chains episodes per
+`ChainSet` runs `chains` independent Trainers at once (chain c has seed `seed * chains + c`
+and `episodes // chains` of the budget, so runs of different seeds share no chain), so a batched plant gets 2 * chains episodes per
 generation instead of 2.  It is what every front end drives; with chains = 1 it is exactly
 the single Trainer.  See the ChainSet docstring for numbering and the run-level best.
 """
@@ -100,6 +100,11 @@ class EpisodeRow:
 
 def train_seed(run_seed: int, k: int) -> int:
     return run_seed * TRAIN_SEED_STRIDE + k
+
+
+def chain_seed(run_seed: int, chains: int, c: int) -> int:
+    """Seed of chain c of a run: chains of different run seeds never coincide."""
+    return run_seed * chains + c
 
 
 def heldout_seeds(n: int) -> list[int]:
@@ -316,7 +321,7 @@ class ChainSet:
     Generations: next_jobs() hands out the next batch of every chain that still trains (or
     has a held-out check queued) and nothing more until all of them are back, so the run is
     deterministic whatever order the results arrive in.  Chain c is the single-chain run
-    of seed `seed + c` with `episodes // chains` episodes: its chain, seeds and returns are
+    of seed `seed * chains + c` with `episodes // chains` episodes: its chain, seeds and returns are
     exactly that run's, up to where the run stops.
 
     Numbering: episode ids, proposal ids and iterations are handed out in the order the jobs
@@ -333,12 +338,12 @@ class ChainSet:
     """
 
     def __init__(self, config: TrainConfig, n_params: int, seed: int, reward_threshold: float | None):
-        if not 0 <= seed <= TRAIN_SEED_STRIDE - config.chains:
-            raise ValueError(f"seed must be in [0, {TRAIN_SEED_STRIDE - config.chains}] with "
-                             f"{config.chains} chains (chain c uses seed + c), got {seed}")
+        if not 0 <= seed < TRAIN_SEED_STRIDE // config.chains:
+            raise ValueError(f"seed must be in [0, {TRAIN_SEED_STRIDE // config.chains}) with {config.chains} "
+                             f"chains (chain c uses seed * chains + c < {TRAIN_SEED_STRIDE}), got {seed}")
         self.config, self.seed, self.n_params = config, seed, n_params
         per_chain = replace(config, episodes=config.episodes // config.chains, chains=1)
-        self.trainers = [Trainer(per_chain, n_params, seed + c, reward_threshold) for c in range(config.chains)]
+        self.trainers = [Trainer(per_chain, n_params, chain_seed(seed, config.chains, c), reward_threshold) for c in range(config.chains)]
         self._proposal_ids = {(c, 0): c for c in range(config.chains)}    # (chain, own id) -> run id
         self._iterations: dict[tuple[int, int], int] = {}
         self._episodes_at = [{0: 0} for _ in self.trainers]   # chain's episodes_run -> run's, per generation
