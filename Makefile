@@ -11,6 +11,7 @@ SAMPLER_PARAMS ?=
 BRIDGE    ?= gym
 TRANSPORT ?= ros2
 BATCH     ?= 1
+WORKERS   ?=
 PLANT_PARAMS ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
@@ -24,7 +25,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test bench report compare reeval recover clean
+.PHONY: setup train test bench bench-workers report compare reeval recover clean
 
 setup: $(BUILD_STAMP)
 
@@ -48,7 +49,7 @@ else ifeq ($(TRANSPORT),ros2)
 	$(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
 	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(BATCH) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
-	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p))
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(if $(WORKERS),--workers $(WORKERS))
 else
 	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2
 endif
@@ -72,6 +73,10 @@ test: setup
 # Speed of the ROS graph against the in-process core (not part of `make test`): bench/results.{json,md}
 bench: setup
 	$(VPY) tools/bench.py --out bench
+
+# Throughput with 1, 2 and 4 worker pairs (same work, same episode log): bench/workers.{json,md}
+bench-workers: setup
+	$(VPY) tools/bench_workers.py --out bench
 
 clean:
 	rm -rf ros_ws/build ros_ws/install ros_ws/log

@@ -71,9 +71,11 @@ def _die_with_parent():
 
 
 def start_node(package: str, executable: str, env: dict, ros_args: list[str] = (), stdout=None,
-               stderr=None) -> subprocess.Popen:
+               stderr=None, prefix: list[str] = ()) -> subprocess.Popen:
+    """Start `ros2 run package executable --ros-args ...`; prefix (e.g. ["ip", "netns", "exec",
+    "h1"]) runs it through another command that execs it (same process)."""
     path = resolve_executable(package, executable, env)
-    cmd = [str(path)] + (["--ros-args", *ros_args] if ros_args else [])
+    cmd = [*prefix, str(path)] + (["--ros-args", *ros_args] if ros_args else [])
     return subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL,
                             start_new_session=True, preexec_fn=_die_with_parent)
 

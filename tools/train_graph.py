@@ -47,6 +47,9 @@ def parse_args(argv=None):
                     help="gym_bridge batch_size: episodes run in lockstep per state message (1 = one at a time)")
     ap.add_argument("--plant-param", "--bridge-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="extra parameter of the plant node (repeatable)")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="N >= 1: N policy + plant pairs in namespaces /w0 .. /w<N-1>, the sampler with "
+                         "workers:=auto; 0: one pair in the root namespace")
     return ap.parse_args(argv)
 
 
@@ -110,31 +113,46 @@ def main(argv=None) -> int:
                                    "record_steps": bool(args.record_steps)}, []), stdout=fh, stderr=fh))
             wait_for_line(recorder_log, "; ready", recorder[0])
             subscribers = 3                      # the sampler starts once the recorder listens too
-        plant_log = open(logs / f"{plant_name}.log", "w")
-        policy_log = open(logs / "snn_policy.log", "w")
-        procs.append(graph.start_node(plant_package, plant_executable, env,
-                                      ros_args(plant_package, plant_params, args.plant_param),
-                                      stdout=plant_log, stderr=plant_log))
-        procs.append(graph.start_node("snn_policy", "snn_policy_node", env,
-                                      ros_args("snn_policy", {}, args.policy_param),
-                                      stdout=policy_log, stderr=policy_log))
+        namespaces = [f"/w{i}" for i in range(args.workers)] or [""]
+        names = []
+        for ns in namespaces:            # one policy + plant pair per worker namespace
+            remap = ["-r", f"__ns:={ns}"] if ns else []
+            for package, executable, name, params, extra in (
+                    (plant_package, plant_executable, plant_name, plant_params, args.plant_param),
+                    ("snn_policy", "snn_policy_node", "snn_policy", {}, args.policy_param)):
+                log_name = f"{name}{ns.replace('/', '.')}"
+                log = open(logs / f"{log_name}.log", "w")
+                procs.append(graph.start_node(package, executable, env, ros_args(package, params, extra) + remap,
+                                              stdout=log, stderr=log))
+                names.append(log_name)
         if args.record:     # every message of the run must reach the bag: wait for the matches
-            needed = ["/plant/info", "/policy/layout", "/mh/episode_result"]
-            needed += ["/plant/state", "/policy/action"] if args.record_steps else []
-            for topic in needed:
-                wait_for_line(recorder_log, f"matched {topic}\n", recorder[0])
+            needed = ["plant/info", "policy/layout", "mh/episode_result"]
+            needed += ["plant/state", "policy/action"] if args.record_steps else []
+            for ns in namespaces:
+                for topic in needed:
+                    wait_for_line(recorder_log, f"matched {ns}/{topic}\n", recorder[0])
+        sampler_params = {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out),
+                          "min_request_subscribers": subscribers}
+        if args.workers:
+            sampler_params["workers"] = "auto"
         sampler = graph.start_node("mh_sampler", "mh_sampler_node", env, ros_args(
-            "mh_sampler", {"seed": args.seed, "episodes": args.episodes, "output_dir": str(out),
-                           "min_request_subscribers": subscribers}, args.sampler_param))
+            "mh_sampler", sampler_params, args.sampler_param))
+        workers = list(procs)
         procs.append(sampler)
         while sampler.poll() is None:
-            for p, name in zip(procs[:2], (plant_name, "snn_policy")):
-                if p.poll() is not None and not interrupted:
+            for p, name in zip(workers, names):
+                if p.poll() is not None and not interrupted and (not args.workers or
+                                                                 all(w.poll() is not None for w in workers)):
                     print(f"[train] {name} exited with {p.returncode}; see {logs / (name + '.log')}",
                           file=sys.stderr, flush=True)
                     graph.stop(procs, signal.SIGINT)
             time.sleep(0.2)
         code = sampler.returncode
+    except RuntimeError as exc:                  # a node died while starting, or we were interrupted
+        if not interrupted:
+            print(f"[train] {exc}", file=sys.stderr, flush=True)
+            return 1
+        code = 130
     finally:
         graph.stop(procs, signal.SIGINT)
         graph.stop(recorder, signal.SIGINT, timeout=30)     # last, so it has every message

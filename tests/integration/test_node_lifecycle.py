@@ -18,8 +18,8 @@ NODES = [("gym_bridge", "gym_bridge_node", 0), ("rig_emulator", "cartpole_rig_no
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_nodes_exit_cleanly_on_signal(nodes, sig):
-    for pkg, exe, _ in NODES:
-        nodes.start(pkg, exe)
+    for pkg, exe, _ in NODES:             # the sampler writes into the test's folder, not runs/
+        nodes.start(pkg, exe, {"output_dir": str(nodes.tmp_path / "run")} if pkg == "mh_sampler" else None)
     time.sleep(2.0)
     for pkg, exe, expected in NODES:
         proc = nodes.procs[pkg]

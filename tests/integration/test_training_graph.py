@@ -19,10 +19,10 @@ SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "
                 "episodes_to_solve", "n_neurons", "n_params", "wall_time_s", "transport", "config")
 
 
-def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, timeout=420):
+def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1, timeout=420):
     out = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--env", env_id, "--seed", str(seed),
-           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id)]
+           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id), "--batch", str(batch)]
     for p in sampler_params:
         cmd += ["--sampler-param", p]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -37,7 +37,7 @@ def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, timeout=
 
 
 def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
-    out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 1, 400)
+    out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 1, 400, batch=8)   # the chain of any batch size
     for key in SUMMARY_KEYS:
         assert key in s, key
     assert s["transport"] == "ros2" and s["env_id"] == "CartPole-v1" and (s["n_neurons"], s["n_params"]) == (6, 16)
@@ -72,7 +72,7 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
-    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20")
+    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20", batch=4)
     assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == 200
     assert s["initial_return"] == -500.0
     assert s["best_score"] >= s["initial_return"] + 200          # averaged over >= 3 episodes

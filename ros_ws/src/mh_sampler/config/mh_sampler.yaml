@@ -1,6 +1,6 @@
 # Parameters of mh_sampler_node (defaults shown).  Use with:
 #   ros2 run mh_sampler mh_sampler_node --ros-args --params-file <this file>
-mh_sampler:
+/**/mh_sampler:  # any namespace: worker pairs run in /<ns>
   ros__parameters:
     seed: 0                      # chain seed; training episode seeds are seed * 10^6 + k
     episodes: 400                # training budget in environment episodes (both roles counted)

@@ -93,7 +93,8 @@ def default_sampler_params() -> dict:
         path = os.path.join(prefix, "share", "mh_sampler", "config", "mh_sampler.yaml")
         if prefix and os.path.isfile(path):
             with open(path) as fh:
-                return dict(yaml.safe_load(fh)["mh_sampler"]["ros__parameters"])
+                nodes = yaml.safe_load(fh)        # keyed "/**/mh_sampler" (any namespace)
+                return dict(next(v for k, v in nodes.items() if k.split("/")[-1] == "mh_sampler")["ros__parameters"])
     return {}
 
 

@@ -6,6 +6,13 @@
     sub  mh/episode_result   (CONTROL_QOS)   the return of exactly one requested episode
     pub  mh/decision         (CONTROL_QOS)   accept/reject of every iteration
 
+Workers: by default one policy + plant pair in the node's own namespace.  With workers:=auto
+(or a list of namespaces) every namespace <ns> with a <ns>/plant/info topic is a worker pair
+(<ns>/plant/info, <ns>/policy/layout, <ns>/mh/episode_request, <ns>/mh/episode_result): each
+ready worker gets up to its capacity of episodes, workers may join at any time, and a worker
+whose plant or policy leaves the graph is lost -- its episodes in flight are re-run on the
+others under the next attempt number, so its late results are stale and nothing counts twice.
+
 The MH logic lives in mh_sampler.training / mh_sampler.mh; this node only moves jobs to
 messages and back.  Each request carries a unique episode_id; a result is used only if it
 names an outstanding episode_id with the same attempt, proposal_id, role and seed.  A result
@@ -33,6 +40,33 @@ from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run
 
 EXIT_OK, EXIT_FAILED = 0, 3
 CHECKPOINT_NAME = "checkpoint.pkl"
+
+
+class Worker:
+    """One policy + plant pair the sampler sends episodes to, in ROS namespace `ns` ("" = the
+    sampler's own namespace: relative topic names, the single-pair graph)."""
+
+    def __init__(self, node: "MhSampler", ns: str):
+        self.ns = ns
+        self.label = f"worker {ns}" if ns else "worker"
+        self.plant: c.PlantInfo | None = None
+        self.layout: dict | None = None
+        self.ready = False
+        self.refused = False
+        self.conflict = False                      # more than one plant or policy on its topics
+        self.conflict_since = 0.0
+        self.request_pub = node.create_publisher(String, self.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS)
+        node.create_subscription(String, self.topic(c.TOPIC_PLANT_INFO), lambda m: node.on_plant_info(self, m),
+                                 c.LATCHED_QOS)
+        node.create_subscription(String, self.topic(c.TOPIC_POLICY_LAYOUT), lambda m: node.on_layout(self, m),
+                                 c.LATCHED_QOS)
+        node.create_subscription(String, self.topic(c.TOPIC_EPISODE_RESULT), lambda m: node.on_result(self, m),
+                                 c.CONTROL_QOS)
+        self.state_topic = node.resolve_topic_name(self.topic(c.TOPIC_STATE))
+        self.action_topic = node.resolve_topic_name(self.topic(c.TOPIC_ACTION))
+
+    def topic(self, name: str) -> str:
+        return f"{self.ns}/{name}" if self.ns else name
 
 
 class MhSampler(Node):
@@ -80,6 +114,12 @@ class MhSampler(Node):
         self.conflict_timeout_s = d("conflict_timeout_s", 120.0, "give up if more than one plant or policy "
                                     "publishes for this long (a SIGKILLed node stays in the graph until its "
                                     "DDS lease expires, about 20 s)", finite_pos, "> 0")
+        self.workers_mode = d("workers", "", "where the policy + plant pairs are: '' = this node's own "
+                              "namespace (one pair); 'auto' = every namespace that publishes plant/info; or "
+                              "a comma-separated list of namespaces, e.g. /w0,/w1",
+                              lambda v: v in ("", "auto") or all(ns.strip().startswith("/") for ns in v.split(",")),
+                              "'', 'auto' or /ns1,/ns2,...")
+        self.last_discovery = 0.0
         self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
@@ -97,63 +137,147 @@ class MhSampler(Node):
 
         self.finished = Future()
         self.counters = DropCounters(self, hardware_id="mh_sampler")
-        self.request_pub = self.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
         self.decision_pub = self.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
         self.run_info_pub = self.create_publisher(String, c.TOPIC_RUN_INFO, c.LATCHED_QOS)
-        self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
-        self.create_subscription(String, c.TOPIC_POLICY_LAYOUT, self.on_layout, c.LATCHED_QOS)
-        self.create_subscription(String, c.TOPIC_EPISODE_RESULT, self.on_result, c.CONTROL_QOS)
         self.create_timer(0.25, self.on_timer)
 
-        self.plant: c.PlantInfo | None = None
+        self.plant: c.PlantInfo | None = None      # the run's plant and layout: every worker must match
         self.layout: dict | None = None
         self.trainer: ChainSet | None = None
         self.to_send: deque = deque()
-        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted]
-        self.conflict = False                      # more than one plant or policy on our topics
-        self.conflict_since = 0.0
+        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted, worker]
         self.completed_ids: set[int] = set()
         self.started_at = time.monotonic()
         self.train_started_at = None
         self.decisions_sent = 0
+        self.workers: dict[str, Worker] = {}
+        if self.workers_mode == "":
+            self.add_worker("")                    # the plant and policy in the sampler's own namespace
+        elif self.workers_mode != "auto":
+            for ns in self.workers_mode.split(","):
+                self.add_worker(ns.strip().rstrip("/"))
         self.get_logger().info(f"waiting for plant/info and policy/layout (seed={self.seed}, "
-                               f"budget={self.train_config.episodes} episodes, output_dir={self.output_dir})")
+                               f"budget={self.train_config.episodes} episodes, workers="
+                               f"{self.workers_mode or 'own namespace'}, output_dir={self.output_dir})")
 
-    # -- start-up ---------------------------------------------------------------------------
-    def on_plant_info(self, msg: String):
+    @property
+    def multi(self) -> bool:
+        return self.workers_mode != ""
+
+    # -- workers -----------------------------------------------------------------------------
+    def add_worker(self, ns: str) -> "Worker":
+        worker = self.workers[ns] = Worker(self, ns)
+        if self.multi:
+            self.get_logger().info(f"worker {ns}: found; waiting for its plant/info and policy/layout")
+        return worker
+
+    def discover_workers(self):
+        """workers:=auto -- every namespace with a plant/info topic is a worker."""
+        suffix = "/" + c.TOPIC_PLANT_INFO
+        for name, _types in self.get_topic_names_and_types():
+            if name.endswith(suffix):
+                ns = name[:-len(suffix)]
+                if ns not in self.workers and self.count_publishers(name) > 0:
+                    self.add_worker(ns)
+
+    def compatible(self, worker: "Worker") -> bool:
+        """Same env, sizes, plant kind and parameter layout as the run (batch sizes may differ)."""
+        same = lambda p: (p.env_id, p.obs_dim, p.n_actions, p.max_episode_steps, p.reward_threshold,  # noqa: E731
+                          p.plant, p.timing)
+        layout = lambda x: {k: v for k, v in x.items() if k != "settings"} | {  # noqa: E731
+            "settings": {k: v for k, v in x.get("settings", {}).items() if k != "max_episodes"}}
+        return same(worker.plant) == same(self.plant) and layout(worker.layout) == layout(self.layout)
+
+    def on_plant_info(self, worker: "Worker", msg: String):
         plant = self.counters.decode(c.decode_plant_info, msg, "plant info")
         if plant is None:
             return
-        if self.trainer is not None:
+        if worker.plant is not None and self.trainer is not None:
             # a plant (re)started: a restarted one has lost its queue, so ask again for every
             # episode in flight (a plant that still runs one ignores the duplicate request)
             self.counters.count("plant_announcements")
-            if plant != self.plant:
-                self.get_logger().error(f"a different plant announced itself ({plant.env_id}, {plant.plant}); "
-                                        f"training continues with {self.plant.env_id}")
+            if plant != worker.plant:
+                self.get_logger().error(f"{worker.label}: a different plant announced itself ({plant.env_id}, "
+                                        f"{plant.plant}); training continues with {self.plant.env_id}")
                 return
-            self.get_logger().warning("plant announced itself again; re-sending the episodes in flight")
-            for episode_id in list(self.in_flight):
+            self.get_logger().warning(f"{worker.label}: plant announced itself again; re-sending the "
+                                      f"episodes in flight")
+            for episode_id in [e for e, entry in self.in_flight.items() if entry[4] == worker.ns]:
                 self.send(episode_id)
             return
-        self.plant = plant
+        worker.plant = plant
         self.try_start()
 
-    def on_layout(self, msg: String):
+    def on_layout(self, worker: "Worker", msg: String):
         layout = self.counters.decode(c.decode_layout, msg, "policy layout")
         if layout is None:
             return
-        self.layout = layout
+        worker.layout = layout
+        if not self.multi and self.trainer is not None:
+            self.layout = layout                   # one pair: its policy's latest announcement is the run's
         self.try_start()
 
+    def update_workers(self):
+        """Which workers can take episodes now; a lost one's episodes go to the others."""
+        for worker in self.workers.values():
+            was_ready = worker.ready
+            worker.ready = self.worker_ready(worker)
+            if worker.ready and not was_ready and self.multi:
+                self.counters.count("workers_joined")
+                self.get_logger().info(f"{worker.label}: ready ({worker.plant.plant}, batch_size "
+                                       f"{worker.plant.batch_size})")
+            elif was_ready and not worker.ready and self.multi and not (worker.conflict or worker.refused):
+                self.worker_lost(worker)
+
+    def worker_ready(self, worker: "Worker") -> bool:
+        if worker.plant is None or worker.layout is None or worker.conflict:
+            return False
+        if (worker.layout["obs_dim"], worker.layout["n_actions"]) != (worker.plant.obs_dim, worker.plant.n_actions):
+            return False                           # its policy has not sized itself to its plant yet
+        if worker.request_pub.get_subscription_count() < self.min_request_subscribers:
+            return False
+        if self.multi and (self.count_publishers(worker.state_topic) == 0
+                           or self.count_publishers(worker.action_topic) == 0):
+            return False
+        if self.multi and self.plant is not None and not self.compatible(worker):
+            if not worker.refused:
+                worker.refused = True
+                self.counters.count("workers_refused")
+                self.get_logger().error(f"{worker.label}: plant {worker.plant.env_id}/{worker.plant.plant} or "
+                                        f"its policy layout differs from the run's ({self.plant.env_id}/"
+                                        f"{self.plant.plant}); not using it")
+            return False
+        worker.refused = False
+        return True
+
+    def worker_lost(self, worker: "Worker"):
+        """Its episodes in flight are re-run elsewhere under the next attempt, so a late result
+        from it is stale and nothing is counted twice."""
+        moved = [e for e, entry in self.in_flight.items() if entry[4] == worker.ns]
+        for episode_id in moved:
+            entry = self.in_flight[episode_id]
+            entry[1] += 1
+            entry[4] = None                        # unassigned: dispatch() gives it to another worker
+        self.counters.count("workers_lost")
+        self.counters.count("episodes_redispatched", len(moved))
+        self.get_logger().warning(f"{worker.label}: lost; {len(moved)} episode(s) in flight go to other workers")
+
+    def capacity(self, worker: "Worker") -> int:
+        limit = self.max_in_flight or worker.plant.batch_size + 1
+        policy_capacity = worker.layout.get("settings", {}).get("max_episodes")
+        if isinstance(policy_capacity, int) and policy_capacity > 0:
+            limit = min(limit, policy_capacity)    # more would make the policy forget running episodes
+        return limit
+
+    # -- start-up ---------------------------------------------------------------------------
     def try_start(self):
-        if self.trainer is not None or self.plant is None or self.layout is None:
+        if self.trainer is not None:
             return
-        if self.request_pub.get_subscription_count() < self.min_request_subscribers:
-            return                                  # on_timer tries again
-        if (self.layout["obs_dim"], self.layout["n_actions"]) != (self.plant.obs_dim, self.plant.n_actions):
-            self.get_logger().warning("policy layout does not match the plant yet; waiting")
-            return
+        self.update_workers()
+        ready = [w for w in self.workers.values() if w.ready]
+        if not ready:
+            return                                 # on_timer tries again
+        self.plant, self.layout = ready[0].plant, ready[0].layout
         if self.auto_shift and self.train_config.mh.acceptance == "shifted":
             steps = self.plant.max_episode_steps or 0
             self.params["reward_shift"] = float(steps + 1)
@@ -162,6 +286,7 @@ class MhSampler(Node):
         self.trainer = self.new_or_resumed_trainer()
         if self.trainer is None:
             return
+        self.update_workers()                      # the others are checked against the run's plant now
         self.run_info_pub.publish(c.encode_json({"seed": self.seed, "config": self.run_config(),
                                                  "transport": "ros2"}))
         self.train_started_at = time.monotonic()
@@ -192,6 +317,7 @@ class MhSampler(Node):
 
     # -- jobs <-> messages ----------------------------------------------------------------------
     def dispatch(self):
+        """Fill every ready worker up to its capacity: re-dispatched episodes first, then new ones."""
         if self.finished.done():
             return
         if not self.to_send and not self.in_flight:
@@ -199,25 +325,36 @@ class MhSampler(Node):
             if self.trainer.done:
                 self.complete()
                 return
-        limit = self.max_in_flight or self.plant.batch_size + 1
-        policy_capacity = self.layout.get("settings", {}).get("max_episodes")
-        if isinstance(policy_capacity, int) and policy_capacity > 0:
-            limit = min(limit, policy_capacity)       # more would make the policy forget running episodes
-        while self.to_send and len(self.in_flight) < limit and not self.conflict:
-            job = self.to_send.popleft()
-            self.in_flight[job.episode_id] = [job, 0, 0.0, False]
-            self.send(job.episode_id)
+        load = {ns: 0 for ns, w in self.workers.items() if w.ready}
+        for entry in self.in_flight.values():
+            if entry[4] in load:
+                load[entry[4]] += 1
+        free = lambda: [(self.capacity(self.workers[ns]) - n, ns) for ns, n in load.items()  # noqa: E731
+                        if n < self.capacity(self.workers[ns])]
+        unassigned = [e for e, entry in self.in_flight.items() if entry[4] is None]
+        while (unassigned or self.to_send) and (room := free()):
+            ns = max(room)[1]                      # the worker with the most room takes the next episode
+            if unassigned:
+                episode_id = unassigned.pop(0)
+            else:
+                job = self.to_send.popleft()
+                episode_id = job.episode_id
+                self.in_flight[episode_id] = [job, 0, 0.0, False, None]
+            self.in_flight[episode_id][4] = ns
+            load[ns] += 1
+            self.send(episode_id)
 
     def send(self, episode_id: int):
         entry = self.in_flight[episode_id]
-        job, attempt = entry[0], entry[1]
-        self.request_pub.publish(c.encode_request(c.EpisodeRequest(
+        job, attempt, worker = entry[0], entry[1], self.workers[entry[4]]
+        worker.request_pub.publish(c.encode_request(c.EpisodeRequest(
             episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
             seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"], iteration=job.iteration)))
-        self.counters.count("published.mh/episode_request")
+        self.counters.count(f"published.{worker.topic(c.TOPIC_EPISODE_REQUEST).lstrip('/')}")
         entry[2] = time.monotonic()
+        entry[3] = False
 
-    def on_result(self, msg: String):
+    def on_result(self, worker: "Worker", msg: String):
         res = self.counters.decode(c.decode_result, msg, "episode result")
         if res is None:
             return
@@ -227,7 +364,7 @@ class MhSampler(Node):
             self.counters.drop(reason, f"episode {res.episode_id} is not outstanding")
             return
         job, attempt = entry[0], entry[1]
-        if entry[3] or self.conflict:
+        if entry[3] or worker.conflict:
             self.counters.drop("graph_conflict", f"episode {res.episode_id} ran while several plants or "
                                                  f"policies were publishing; it will be re-run")
             return
@@ -236,9 +373,10 @@ class MhSampler(Node):
                                f"{res.role} seed {res.seed}, asked proposal {job.proposal_id} {job.role} "
                                f"seed {job.seed}")
             return
-        if res.attempt != attempt:
-            self.counters.drop("stale_attempt", f"episode {res.episode_id} attempt {res.attempt}, "
-                                                f"outstanding attempt {attempt}")
+        if res.attempt != attempt or entry[4] != worker.ns:
+            self.counters.drop("stale_attempt", f"episode {res.episode_id} attempt {res.attempt} from "
+                                                f"{worker.label}, outstanding attempt {attempt} on "
+                                                f"{self.workers[entry[4]].label if entry[4] is not None else 'none'}")
             return
         if res.status == "aborted":
             self.counters.count("episodes_aborted")
@@ -255,6 +393,8 @@ class MhSampler(Node):
         self.completed_ids.add(res.episode_id)
         self.counters.count("env_steps", res.steps)                          # every scored episode's steps
         self.counters.count("plant_deadline_misses", res.deadline_misses)   # realtime plants: late actions
+        if self.multi:
+            self.counters.count(f"results.{worker.ns}")
         if not res.seeded:
             self.counters.count("unseeded_episodes")          # the plant could not apply the seed
         self.trainer.record_result(res.episode_id, res.episode_return, res.steps)
@@ -282,59 +422,85 @@ class MhSampler(Node):
 
     def on_timer(self):
         now = time.monotonic()
+        if self.workers_mode == "auto" and now - self.last_discovery >= 1.0:
+            self.last_discovery = now
+            self.discover_workers()
         if self.trainer is None:
             self.try_start()
         if self.trainer is None:
             if now - self.started_at > self.startup_timeout_s and not self.finished.done():
-                missing = [n for n, v in (("plant/info", self.plant), ("policy/layout", self.layout)) if v is None]
-                if not missing:
-                    missing = [f"{self.min_request_subscribers} subscribers of mh/episode_request "
-                               f"(have {self.request_pub.get_subscription_count()})"]
-                self.get_logger().error(f"no {' and '.join(missing)} after "
-                                        f"{self.startup_timeout_s:.0f} s; is the graph on this ROS_DOMAIN_ID?")
+                self.get_logger().error(f"{self.startup_problem()} after {self.startup_timeout_s:.0f} s; "
+                                        f"is the graph on this ROS_DOMAIN_ID?")
                 self.finished.set_result(EXIT_FAILED)
             return
         self.check_graph()
         for episode_id, entry in list(self.in_flight.items()):
-            if now - entry[2] > self.episode_timeout_s and not self.conflict:
+            worker = self.workers.get(entry[4])
+            if worker is None or now - entry[2] <= self.episode_timeout_s or worker.conflict:
+                continue
+            others = [w for w in self.workers.values() if w.ready and w is not worker]
+            if others:                             # a silent worker (link down?): run it elsewhere
+                entry[1] += 1
+                entry[4] = None
+                self.counters.count("episodes_redispatched")
+                self.get_logger().warning(f"no result for episode {episode_id} from {worker.label} after "
+                                          f"{self.episode_timeout_s:.0f} s; running it on another worker")
+            else:
                 self.counters.count("requests_resent")
                 self.get_logger().warning(f"no result for episode {episode_id} after "
                                           f"{self.episode_timeout_s:.0f} s; requesting it again")
                 self.send(episode_id)
+        self.dispatch()
+
+    def startup_problem(self) -> str:
+        if not self.workers:
+            return "no worker (no namespace publishes plant/info)"
+        problems = []
+        for w in self.workers.values():
+            missing = [n for n, v in (("plant/info", w.plant), ("policy/layout", w.layout)) if v is None]
+            if not missing:
+                missing = [f"{self.min_request_subscribers} subscribers of {w.topic(c.TOPIC_EPISODE_REQUEST)} "
+                           f"(have {w.request_pub.get_subscription_count()})"]
+            problems.append(("" if not self.multi else f"{w.label}: ") + " and ".join(missing))
+        return "no " + "; ".join(problems)
 
     def check_graph(self):
-        """Exactly one plant and one policy may serve this sampler; more would mix results."""
+        """Exactly one plant and one policy may serve each worker; more would mix results."""
         if self.finished.done():
             return
-        plants = self.count_publishers(self.resolve_topic_name(c.TOPIC_STATE))
-        policies = self.count_publishers(self.resolve_topic_name(c.TOPIC_ACTION))
-        conflict = plants > 1 or policies > 1
-        if conflict and not self.conflict:
-            self.counters.count("graph_conflicts")
-            self.get_logger().error(f"{plants} plants and {policies} policies publish on "
-                                    f"{c.TOPIC_STATE} / {c.TOPIC_ACTION}; pausing, and the episodes in flight "
-                                    f"will be re-run once one of each is left")
-            for entry in self.in_flight.values():
-                entry[3] = True
-            self.conflict_since = time.monotonic()
-        elif conflict and time.monotonic() - self.conflict_since > self.conflict_timeout_s:
-            self.get_logger().error(f"still {plants} plants and {policies} policies after "
-                                    f"{self.conflict_timeout_s:.0f} s; giving up (the checkpoint is kept)")
-            self.finished.set_result(EXIT_FAILED)
-            return
-        elif self.conflict and not conflict:
-            self.get_logger().info("one plant and one policy again; resuming")
-            for episode_id, entry in self.in_flight.items():
-                if entry[3]:
-                    entry[1] += 1                  # results of the tainted attempt become stale
-                    entry[3] = False
-                    self.send(episode_id)
-        self.conflict = conflict
-        if not conflict:
-            self.dispatch()
+        for worker in self.workers.values():
+            plants = self.count_publishers(worker.state_topic)
+            policies = self.count_publishers(worker.action_topic)
+            conflict = plants > 1 or policies > 1
+            if conflict and not worker.conflict:
+                self.counters.count("graph_conflicts")
+                self.get_logger().error(f"{plants} plants and {policies} policies publish on "
+                                        f"{worker.state_topic} / {worker.action_topic}; pausing, and the "
+                                        f"episodes in flight will be re-run once one of each is left")
+                for entry in self.in_flight.values():
+                    if entry[4] == worker.ns:
+                        entry[3] = True
+                worker.conflict_since = time.monotonic()
+            elif conflict and time.monotonic() - worker.conflict_since > self.conflict_timeout_s:
+                self.get_logger().error(f"still {plants} plants and {policies} policies after "
+                                        f"{self.conflict_timeout_s:.0f} s; giving up (the checkpoint is kept)")
+                self.finished.set_result(EXIT_FAILED)
+                return
+            elif worker.conflict and not conflict:
+                self.get_logger().info(f"{worker.label}: one plant and one policy again; resuming")
+                for episode_id, entry in self.in_flight.items():
+                    if entry[3] and entry[4] == worker.ns:
+                        entry[1] += 1              # results of the tainted attempt become stale
+                        self.send(episode_id)
+            worker.conflict = conflict
+        self.update_workers()
+        self.dispatch()
 
     def run_config(self) -> dict:
-        return {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
+        config = {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
+        if self.multi:
+            config["worker_namespaces"] = sorted(self.workers)
+        return config
 
     # -- end ------------------------------------------------------------------------------------------
     def complete(self):

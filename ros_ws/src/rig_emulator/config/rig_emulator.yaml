@@ -1,6 +1,6 @@
 # Parameters of cartpole_rig_node (defaults shown).  Use with:
 #   ros2 run rig_emulator cartpole_rig_node --ros-args --params-file <this file>
-cartpole_rig:
+/**/cartpole_rig:  # any namespace: worker pairs run in /<ns>
   ros__parameters:
     control_period_s: 0.02              # control period T, one step of an episode [s]
     physics_dt_s: 0.001                 # integration step of the emulated mechanics [s]; T must be a multiple

@@ -1,6 +1,6 @@
 # Parameters of recorder_node (defaults shown).  Use with:
 #   ros2 run snn_mh_bag recorder_node --ros-args --params-file <this file> -p output_dir:=<new folder>
-recorder:
+/**/recorder:  # any namespace: worker pairs run in /<ns>
   ros__parameters:
     storage: mcap                # mcap (default) or sqlite3
     topics: [""]                 # glob patterns to record; empty = every topic

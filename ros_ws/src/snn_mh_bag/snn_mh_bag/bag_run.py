@@ -42,12 +42,18 @@ class BagRun:
     heldout_after: dict = field(default_factory=dict)  # proposal_id -> iterations done when checked
 
 
+def contract_topic(name: str) -> str | None:
+    """The contract topic a recorded topic is, in any namespace (/w0/mh/episode_request of a
+    worker pair is mh/episode_request), or None."""
+    return next((t for t in TOPICS if name == "/" + t or name.endswith("/" + t)), None)
+
+
 def _messages(bag: Path):
     store = get_typestore(Stores.ROS2_JAZZY)
     with AnyReader([Path(bag)], default_typestore=store) as reader:
-        conns = [x for x in reader.connections if x.topic.lstrip("/") in TOPICS]
+        conns = [x for x in reader.connections if contract_topic(x.topic) is not None]
         for conn, _stamp, raw in reader.messages(connections=conns):
-            yield conn.topic.lstrip("/"), reader.deserialize(raw, conn.msgtype)
+            yield contract_topic(conn.topic), reader.deserialize(raw, conn.msgtype)
 
 
 def load(bag: str | Path) -> BagRun:
@@ -174,10 +180,11 @@ def completeness(bag: str | Path) -> dict:
             for status in reader.deserialize(raw, conn.msgtype).status:
                 last[status.name] = {kv.key: kv.value for kv in status.values}
     published = {}
-    for values in last.values():
+    for node, values in last.items():
+        namespace = node.rsplit("/", 1)[0]        # nodes count their relative topic names
         for key, value in values.items():
             if key.startswith("published."):
-                topic = "/" + key[len("published."):]
+                topic = f"{namespace}/{key[len('published.'):]}"
                 published[topic] = published.get(topic, 0) + int(value)
     topics = {t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in sorted(published.items())}
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())

@@ -8,6 +8,14 @@ start so nothing of a run is missed while discovery settles.
 
 Every message the middleware reports lost (QoS "message lost" event) is counted in
 `dropped.message_lost` on /diagnostics, and the per-topic counts are written on close.
+
+The high-rate step topics (plant/state, policy/action, in any namespace) are not handed to
+the executor one message at a time: the recorder gets two messages per lockstep round where
+the plant and the policy get one each, and rclpy's per-callback cost would make it the
+slowest process of the graph, falling behind until the history overflows.  Their
+subscriptions live on a helper node that no executor spins; a timer takes everything queued
+every `drain_period_s` (stamped with the middleware's receive time), so each message costs a
+take, not an executor round.
 """
 from __future__ import annotations
 
@@ -16,6 +24,7 @@ import importlib
 import json
 import os
 
+import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -35,6 +44,11 @@ CONTRACT_TYPES = {
     c.TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
 }
 ALWAYS = [c.TOPIC_EPISODE_REQUEST, c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION]   # never excluded
+
+
+def is_topic(name: str, contract_topic: str) -> bool:
+    """A contract topic in any namespace (worker pairs live in /<ns>/plant/..., /<ns>/mh/...)."""
+    return name.endswith("/" + contract_topic)
 
 
 def message_class(msgtype: str):
@@ -68,7 +82,14 @@ class Recorder(Node):
                                       lambda v: 0.0 < v <= 60.0, "0 < flush_period_s <= 60")
         self.queue_depth = declare(self, "queue_depth", 1000, "subscription history depth per topic",
                                    lambda v: 1 <= v <= 1000000, "1 <= queue_depth <= 1000000")
+        self.drain_period_s = declare(self, "drain_period_s", 0.005, "take the queued step-topic messages "
+                                      "this often (their history must hold this much traffic)",
+                                      lambda v: 0.0 < v <= 1.0, "0 < drain_period_s <= 1")
         self.topics = [t for t in self.topics if t]
+        # never added to an executor: its subscriptions are drained by self.drain()
+        self.bulk = rclpy.create_node(f"{self.get_name()}_steps", namespace=self.get_namespace(),
+                                      context=self.context)
+        self.bulk_subs: dict[str, object] = {}
         self.counters = DropCounters(self, hardware_id="recorder")
         try:
             self.bag = BagWriter(self.output, storage)
@@ -81,12 +102,13 @@ class Recorder(Node):
                 self.subscribe(name, CONTRACT_TYPES[topic])
         self.create_timer(0.2, self.discover)
         self.create_timer(self.flush_period_s, self.bag.flush)
+        self.create_timer(self.drain_period_s, self.drain)
         self.get_logger().info(f"recording into {self.output} ({storage}); ready")
 
     def wanted(self, name: str) -> bool:
-        if name in [self.resolve_topic_name(t) for t in ALWAYS]:
+        if any(is_topic(name, t) for t in ALWAYS):
             return True
-        if not self.include_steps and name in [self.resolve_topic_name(t) for t in STEP_TOPICS]:
+        if not self.include_steps and any(is_topic(name, t) for t in STEP_TOPICS):
             return False
         if any(fnmatch.fnmatch(name, pat) for pat in self.exclude):
             return False
@@ -120,8 +142,7 @@ class Recorder(Node):
         offered = self.publishers_of(name)
         durable = bool(offered) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
                                         for p in offered)
-        if name == self.resolve_topic_name(c.TOPIC_PLANT_INFO) or name == self.resolve_topic_name(
-                c.TOPIC_POLICY_LAYOUT) or name == self.resolve_topic_name(c.TOPIC_RUN_INFO):
+        if any(is_topic(name, t) for t in (c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO)):
             durable = True
         reliable = not offered or all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in offered)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.queue_depth,
@@ -129,8 +150,12 @@ class Recorder(Node):
                          durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
         events = SubscriptionEventCallbacks(message_lost=lambda info, n=name: self.on_lost(n, info))
         self.subs[name] = {"type": msgtype, "registered": False, "pending": [], "matched": False}
-        self.subs[name]["sub"] = self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data),
-                                                          qos, raw=True, event_callbacks=events)
+        if any(is_topic(name, t) for t in STEP_TOPICS):
+            self.subs[name]["sub"] = self.bulk_subs[name] = self.bulk.create_subscription(
+                cls, name, lambda _data: None, qos, raw=True)
+        else:
+            self.subs[name]["sub"] = self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data),
+                                                              qos, raw=True, event_callbacks=events)
         self.get_logger().info(f"recording {name} [{msgtype}]")
 
     def update_offered_qos(self):
@@ -156,8 +181,17 @@ class Recorder(Node):
             self.bag.write(name, stamp, data)
         sub["pending"] = []
 
-    def on_message(self, name: str, data: bytes):
-        stamp = self.get_clock().now().nanoseconds
+    def drain(self):
+        """Take every queued message of the step topics (see the module docstring)."""
+        for name, sub in self.bulk_subs.items():
+            with sub.handle:
+                while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                    data, info = taken
+                    self.on_message(name, data, info["received_timestamp"])
+
+    def on_message(self, name: str, data: bytes, stamp: int | None = None):
+        if stamp is None:
+            stamp = self.get_clock().now().nanoseconds
         sub = self.subs[name]
         if not sub["registered"]:
             offered = self.publishers_of(name)
@@ -173,12 +207,14 @@ class Recorder(Node):
         self.counters.drops["message_lost"] += max(0, int(info.total_count_change) - 1)
 
     def close(self):
+        self.drain()                               # what arrived since the last drain
         for name, sub in self.subs.items():
             if sub is not None and not sub["registered"] and sub["pending"]:
                 self.register(name, sub, [])
         counts = {"per_topic": self.bag.counts, "dropped": dict(self.counters.drops)}
         self.bag.writer.set_custom_data("snn_mh.recorder_counts", json.dumps(counts))
         self.bag.close()
+        self.bulk.destroy_node()
         self.get_logger().info(f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}")
 
 

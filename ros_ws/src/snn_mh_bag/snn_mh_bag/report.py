@@ -183,10 +183,12 @@ def main_report(argv=None):
 def main_check(argv=None):
     ap = argparse.ArgumentParser(description="compare a bag's message counts with what the nodes published")
     ap.add_argument("bag")
-    ap.add_argument("--exclude", action="append", default=[], help="topic left out on purpose")
+    ap.add_argument("--exclude", action="append", default=[],
+                    help="topic left out on purpose (also matches it in any namespace)")
     args = ap.parse_args(argv)
     check = bag_run.completeness(args.bag)
-    topics = {t: v for t, v in check["topics"].items() if t not in args.exclude}
+    excluded = lambda t: any(t == x or t.endswith("/" + x.lstrip("/")) for x in args.exclude)   # noqa: E731
+    topics = {t: v for t, v in check["topics"].items() if not excluded(t)}   # in any worker namespace too
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
     print(f"bag check {args.bag}: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in topics.items())
           + f"; missing {missing}")

@@ -1,6 +1,6 @@
 # Parameters of snn_policy_node (defaults shown).  Use with:
 #   ros2 run snn_policy snn_policy_node --ros-args --params-file <this file>
-snn_policy:
+/**/snn_policy:  # any namespace: worker pairs run in /<ns>
   ros__parameters:
     sim_steps: 8               # LIF simulation steps M per environment step
     input_scale: 1.0           # observation multiplier before W_in
