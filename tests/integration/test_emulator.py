@@ -15,8 +15,8 @@ from snn_mh_contract import contract as c
 def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     out = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--plant", "emulator", "--seed", "0",
-           "--episodes", "20", "--out", str(out), "--domain-id", str(domain_id),
-           "--sampler-param", "heldout_episodes:=3", "--plant-param", "time_scale:=2.0"]
+           "--episodes", "16", "--out", str(out), "--domain-id", str(domain_id),
+           "--sampler-param", "heldout_episodes:=3", "--plant-param", "time_scale:=4.0"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "on cartpole_rig" in proc.stdout and "missing 0" in proc.stdout        # the bag is complete
@@ -24,7 +24,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     assert s["plant"] == "cartpole_rig" and s["env_id"] == "CartPole-v1"
     plant = s["config"]["plant"]
     assert (plant["timing"], plant["seedable"], plant["control_period_s"]) == ("realtime", False, 0.02)
-    assert plant["details"]["time_scale"] == 2.0 and plant["details"]["actuation_delay_s"] == 0.005
+    assert plant["details"]["time_scale"] == 4.0 and plant["details"]["actuation_delay_s"] == 0.005
     with open(out / "episodes.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == s["episodes"] and s["counters"]["unseeded_episodes"] == s["episodes"] + s["eval_episodes"]

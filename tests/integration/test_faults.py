@@ -2,6 +2,7 @@
 mid-run, a sampler killed and resumed, and two trainings on different domains at once (the
 plant kill and the resume with a batched plant and two chains).  Each run must end with
 exactly the chain the in-process core computes for the same seed and config."""
+import signal
 import subprocess
 import sys
 
@@ -53,7 +54,7 @@ def test_second_policy_or_plant_is_detected_and_not_mixed_in(nodes, probe, tmp_p
     probe.wait_for(lambda: probe.counter("/mh_sampler", "graph_conflicts") >= 1, timeout=30,
                    what="the sampler to notice two of a kind")
     assert "pausing" in nodes.log("mh_sampler")
-    nodes.kill("intruder")
+    nodes.kill("intruder", signal.SIGINT)    # leaves the graph at once (a SIGKILLed one lingers ~20 s)
     assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)
     assert summary["counters"]["graph_conflicts"] == 1

@@ -52,6 +52,7 @@ class Worker:
         self.plant: c.PlantInfo | None = None
         self.layout: dict | None = None
         self.ready = False
+        self.was_ready = False                     # it has been ready once
         self.refused = False
         self.conflict = False                      # more than one plant or policy on its topics
         self.conflict_since = 0.0
@@ -234,7 +235,12 @@ class MhSampler(Node):
             return False
         if (worker.layout["obs_dim"], worker.layout["n_actions"]) != (worker.plant.obs_dim, worker.plant.n_actions):
             return False                           # its policy has not sized itself to its plant yet
-        if worker.request_pub.get_subscription_count() < self.min_request_subscribers:
+        if worker.was_ready and not self.multi:
+            return True                            # the one pair: its requests go out whatever happens
+        # min_request_subscribers counts a recorder too: once it started, a pair only needs its
+        # plant and policy (a recorder that dies must not stop training)
+        needed = min(2, self.min_request_subscribers) if worker.was_ready else self.min_request_subscribers
+        if worker.request_pub.get_subscription_count() < needed:
             return False
         if self.multi and (self.count_publishers(worker.state_topic) == 0
                            or self.count_publishers(worker.action_topic) == 0):
@@ -248,6 +254,7 @@ class MhSampler(Node):
                                         f"{self.plant.plant}); not using it")
             return False
         worker.refused = False
+        worker.was_ready = True
         return True
 
     def worker_lost(self, worker: "Worker"):
