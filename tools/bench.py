@@ -277,7 +277,7 @@ def main() -> int:
     ap.add_argument("--roundtrips", type=int, default=2000)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64, 256])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--solve", nargs="+", default=["1", "64", "8x4"], metavar="B[xCHAINS]",
+    ap.add_argument("--solve", nargs="+", default=["64", "8x4"], metavar="B[xCHAINS]",
                     help="batch sizes (and chains) of the time-to-solve runs")
     args = ap.parse_args()
     out = Path(args.out).resolve()
