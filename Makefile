@@ -25,7 +25,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test bench bench-workers report compare reeval recover clean
+.PHONY: setup train test bench bench-workers report compare reeval recover clean study
 
 setup: $(BUILD_STAMP)
 
@@ -80,3 +80,18 @@ bench-workers: setup
 
 clean:
 	rm -rf ros_ws/build ros_ws/install ros_ws/log
+
+# Sample-efficiency study (issue #6; not part of `make test`): docs/results.{md,json}, docs/img/study_*.png.
+# Optional env .venv-study (requirements.txt + requirements-study.txt: torch CPU, SB3, cma).
+# Subsets: make study STUDY_ARGS="--seeds 5 --dqn-seeds 2 --envs CartPole-v1 --methods mh_default cmaes"
+STUDY_VENV ?= .venv-study
+STUDY_ARGS ?=
+STUDY_NICE ?= 10
+STUDY_STAMP := $(STUDY_VENV)/.deps-installed
+$(STUDY_STAMP): requirements.txt requirements-study.txt constraints.txt
+	@test -x $(STUDY_VENV)/bin/python || $(PYTHON) -m venv $(STUDY_VENV)
+	$(STUDY_VENV)/bin/python -m pip install --quiet --disable-pip-version-check \
+	    -r requirements.txt -r requirements-study.txt -c constraints.txt
+	@touch $@
+study: $(STUDY_STAMP)
+	nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)

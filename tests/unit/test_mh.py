@@ -112,3 +112,68 @@ def test_best_sample_mean_uses_reevaluations():
     assert chain.best_proposal_id is None                                  # nobody has 3 episodes yet
     chain.next_iteration(); chain.complete_iteration([0.0], [100.0])
     assert chain.best_proposal_id == 1 and chain.best_return == pytest.approx(700.0 / 3)
+
+
+# -- proposal options: independence proposals from the prior, adaptive scale, RAM -----------------
+def test_new_option_validation_and_defaults_keep_the_papers_proposal():
+    for bad in (dict(independence_prob=-0.1), dict(independence_prob=1.5), dict(adaptation="cma"),
+                dict(target_acceptance=0.0), dict(target_acceptance=1.0), dict(adaptation_exponent=0.5),
+                dict(adaptation_exponent=1.1)):
+        with pytest.raises(ValueError):
+            MHConfig(**bad)
+    assert (MHConfig().independence_prob, MHConfig().adaptation) == (0.2, "none")   # the project default
+    cfg = MHConfig(independence_prob=0.0)
+    # the paper's kernel: W' = W + N(0, sigma^2 I), then one u -- no extra draws for the options
+    chain = MHChain(cfg, np.zeros(3), seed=11)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        _, proposal, current = chain.next_iteration()
+        np.testing.assert_array_equal(proposal, current + rng.normal(0.0, cfg.proposal_std, 3))
+        rec = chain.complete_iteration([1.0], [1.0])
+        assert rec.u == rng.uniform()
+
+
+def test_independence_proposal_is_a_prior_draw_accepted_on_the_likelihood_ratio():
+    cfg = MHConfig(independence_prob=1.0, prior_std=2.0, temperature=10.0)
+    chain = MHChain(cfg, np.full(4, 50.0), seed=5)          # far from the prior's mass
+    rng = np.random.default_rng(5)
+    _, proposal, _ = chain.next_iteration()
+    assert rng.uniform() < 1.0                               # the kernel choice draws one uniform
+    np.testing.assert_array_equal(proposal, rng.normal(0.0, 2.0, 4))
+    rec = chain.complete_iteration([-20.0], [-10.0])
+    assert rec.log_p == pytest.approx(-1.0)                  # (R' - R) / T, no prior ratio
+    assert chain.independent_proposals == 1
+    mixed = run_chain(3, quadratic, iterations=300, independence_prob=0.3)
+    assert 40 < mixed.independent_proposals < 140
+
+
+def test_scale_adaptation_moves_towards_the_target_acceptance():
+    grow = MHChain(MHConfig(adaptation="scale", proposal_std=0.3), np.zeros(2), seed=1)
+    shrink = MHChain(MHConfig(adaptation="scale", proposal_std=0.3), np.zeros(2), seed=1)
+    for _ in range(30):
+        grow.next_iteration()
+        grow.complete_iteration([0.0], [0.0])                # p = prior ratio ~ 1: acceptance above a*
+        shrink.next_iteration()
+        shrink.complete_iteration([-1e6], [0.0])             # p ~ 0: acceptance below a*
+    assert grow.proposal_scale > 0.3 > shrink.proposal_scale
+    # eta_1 = min(1, d * 1^-g) = 1 -> log s_1 = log s_0 + (a_1 - a*) exactly
+    one = MHChain(MHConfig(adaptation="scale", proposal_std=0.3), np.zeros(2), seed=1)
+    one.next_iteration()
+    one.complete_iteration([-1e6], [0.0])
+    assert one.proposal_scale == pytest.approx(0.3 * math.exp(-0.234))
+
+
+def test_ram_adapts_a_cholesky_factor_along_the_proposed_directions():
+    chain = MHChain(MHConfig(adaptation="ram", proposal_std=0.5, independence_prob=0.0), np.zeros(3), seed=2)
+    np.testing.assert_array_equal(chain.proposal_chol, 0.5 * np.eye(3))
+    _, proposal, current = chain.next_iteration()
+    U = np.random.default_rng(2).standard_normal(3)
+    np.testing.assert_allclose(proposal, 0.5 * U)
+    chain.complete_iteration([-1e6], [0.0])                   # a = 0 < a*: shrink along U
+    S = chain.proposal_chol
+    v = U / np.linalg.norm(U)
+    expected = 0.25 * (np.eye(3) - 0.234 * np.outer(v, v))
+    np.testing.assert_allclose(S @ S.T, expected, atol=1e-12)
+    assert np.allclose(S, np.tril(S))
+    climbed = run_chain(0, quadratic, iterations=400, temperature=1.0, proposal_std=0.2, adaptation="ram")
+    assert quadratic(climbed.theta) > quadratic(climbed.theta0) + 10

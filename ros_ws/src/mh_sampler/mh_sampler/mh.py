@@ -33,6 +33,25 @@ Best tracking ("best" config):
         samples with >= best_min_episodes episodes the highest mean wins, more episodes
         breaking ties.  This uses only training episodes -- no held-out data.
 
+Proposal options (all off by default, which is the proposal above):
+
+    independence_prob = p_ind   with probability p_ind the proposal is instead an independent
+        draw from the prior, W' ~ P(W).  That kernel is accepted with the likelihood ratio
+        alone (its proposal density cancels the prior ratio: p = L1/L2, e.g. exp((R' - R)/T)).
+        Choosing the kernel before drawing, independently of the state, keeps the chain a
+        mixture of two Metropolis-Hastings kernels with the same target.  One extra uniform
+        draw per iteration decides the kernel.
+    adaptation = "scale"    the random-walk std adapts towards a target acceptance rate
+        a* = target_acceptance (0.234) by Robbins-Monro on its logarithm:
+            log s_{n+1} = log s_n + eta_n (a_n - a*),  a_n = min(1, p_n),
+            eta_n = min(1, d n^(-g)),  g = adaptation_exponent (2/3), d = len(theta)
+        (scalar version of Vihola 2012); s_0 = proposal_std.
+    adaptation = "ram"      Vihola's robust adaptive Metropolis: W' = W + S_n U, U ~ N(0, I),
+            S_{n+1} S_{n+1}^T = S_n (I + eta_n (a_n - a*) U U^T / |U|^2) S_n^T   (Cholesky),
+        S_0 = proposal_std I, same eta_n.  Neither adaptation step is taken on iterations that
+        used the independence kernel.  (Adaptation makes the chain inhomogeneous; eta_n -> 0
+        is Vihola's diminishing-adaptation condition.)
+
 Everything random comes from one numpy Generator seeded with `seed`: the same seed and the
 same returns give the same chain.
 """
@@ -45,18 +64,23 @@ import numpy as np
 
 ACCEPTANCE_RULES = ("tempered", "shifted")
 BEST_RULES = ("sample_mean", "proposal_return")
+ADAPTATIONS = ("none", "scale", "ram")
 TINY_LIKELIHOOD = 1e-300
 
 
 @dataclass(frozen=True)
 class MHConfig:
-    proposal_std: float = 0.3
+    proposal_std: float = 0.6          # chosen by the study of issue #6 (docs/results.md)
     prior_std: float = 1.0
     acceptance: str = "tempered"
     temperature: float = 10.0
     reward_shift: float = 0.0
     best: str = "sample_mean"
-    best_min_episodes: int = 3
+    best_min_episodes: int = 1
+    independence_prob: float = 0.2      # probability of an independent proposal from the prior
+    adaptation: str = "none"            # none | scale | ram (adaptive random-walk proposal)
+    target_acceptance: float = 0.234    # a* of the adaptation
+    adaptation_exponent: float = 2.0 / 3.0   # g in eta_n = min(1, d n^-g), 1/2 < g <= 1
 
     def __post_init__(self):
         if not self.proposal_std > 0 or not math.isfinite(self.proposal_std):
@@ -73,6 +97,14 @@ class MHConfig:
             raise ValueError(f"best_min_episodes must be >= 1, got {self.best_min_episodes}")
         if not math.isfinite(self.reward_shift):
             raise ValueError(f"reward_shift must be finite, got {self.reward_shift}")
+        if not 0.0 <= self.independence_prob <= 1.0:
+            raise ValueError(f"independence_prob must be in [0, 1], got {self.independence_prob}")
+        if self.adaptation not in ADAPTATIONS:
+            raise ValueError(f"adaptation must be one of {ADAPTATIONS}, got {self.adaptation!r}")
+        if not 0.0 < self.target_acceptance < 1.0:
+            raise ValueError(f"target_acceptance must be in (0, 1), got {self.target_acceptance}")
+        if not 0.5 < self.adaptation_exponent <= 1.0:
+            raise ValueError(f"adaptation_exponent must be in (0.5, 1], got {self.adaptation_exponent}")
 
 
 def log_prior(theta, prior_std: float) -> float:
@@ -83,7 +115,8 @@ def log_prior(theta, prior_std: float) -> float:
 
 def log_acceptance_ratio(config: MHConfig, r_proposal: float, r_current: float,
                          log_prior_proposal: float, log_prior_current: float) -> tuple[float, bool]:
-    """log p of the chosen rule, and whether a shifted likelihood had to be clamped."""
+    """log p of the chosen rule, and whether a shifted likelihood had to be clamped.
+    (For a proposal from the prior pass equal log priors: its ratio is the likelihood ratio.)"""
     log_prior_ratio = log_prior_proposal - log_prior_current
     if config.acceptance == "tempered":
         return (r_proposal - r_current) / config.temperature + log_prior_ratio, False
@@ -136,6 +169,10 @@ class MHChain:
         self.current_proposal_id = 0          # id 0 names the initial sample W_0
         self.rng = np.random.default_rng(self.seed)
         self._pending = None
+        self.proposal_scale = float(self.config.proposal_std)        # s_n ("scale" adaptation)
+        self.proposal_chol = (np.eye(self.theta.size) * self.config.proposal_std
+                              if self.config.adaptation == "ram" else None)   # S_n ("ram")
+        self.independent_proposals = 0
         # per held sample: proposal_id -> [theta, sum of returns, number of episodes]
         self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0]}
 
@@ -151,9 +188,38 @@ class MHChain:
             raise RuntimeError("previous iteration not completed")
         self.proposals_made += 1
         proposal_id = self.proposals_made
-        proposal = self.theta + self.rng.normal(0.0, self.config.proposal_std, self.theta.shape)
-        self._pending = (proposal_id, proposal)
+        cfg = self.config
+        independent = cfg.independence_prob > 0 and float(self.rng.uniform()) < cfg.independence_prob
+        U = None
+        if independent:
+            proposal = self.rng.normal(0.0, cfg.prior_std, self.theta.shape)
+        elif cfg.adaptation == "ram":
+            U = self.rng.standard_normal(self.theta.shape)
+            proposal = self.theta + self.proposal_chol @ U
+        elif cfg.adaptation == "scale":
+            proposal = self.theta + self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
+        else:
+            proposal = self.theta + self.rng.normal(0.0, cfg.proposal_std, self.theta.shape)
+        self._pending = (proposal_id, proposal, independent, U)
         return proposal_id, proposal.copy(), self.theta.copy()
+
+    def _adapt(self, log_p: float, U):
+        """One Robbins-Monro step of the proposal towards the target acceptance rate."""
+        cfg = self.config
+        d = self.theta.size
+        eta = min(1.0, d * self.iteration ** (-cfg.adaptation_exponent))
+        a = math.exp(min(0.0, log_p))
+        if cfg.adaptation == "scale":
+            self.proposal_scale = float(math.exp(math.log(self.proposal_scale) + eta * (a - cfg.target_acceptance)))
+            self.proposal_scale = min(max(self.proposal_scale, 1e-6), 1e6)
+        else:
+            S = self.proposal_chol
+            v = U / np.linalg.norm(U)
+            M = S @ (np.eye(d) + eta * (a - cfg.target_acceptance) * np.outer(v, v)) @ S.T
+            try:
+                self.proposal_chol = np.linalg.cholesky(0.5 * (M + M.T))
+            except np.linalg.LinAlgError:       # keep S_n if rounding broke positive definiteness
+                pass
 
     def complete_iteration(self, proposal_returns, current_returns) -> IterationRecord:
         """Apply Algorithm 1 lines 6-18 to the episode returns of the pending iteration.
@@ -167,18 +233,24 @@ class MHChain:
         if not (np.all(np.isfinite(proposal_returns)) and np.all(np.isfinite(current_returns))):
             raise ValueError("returns must be finite")
         r_proposal, r_current = float(proposal_returns.mean()), float(current_returns.mean())
-        proposal_id, proposal = self._pending
+        proposal_id, proposal, independent, U = self._pending
         self._pending = None
         self.iteration += 1
         stats = self.sample_stats[self.current_proposal_id]
         stats[1] += float(current_returns.sum())
         stats[2] += current_returns.size
-        log_p, clamped = log_acceptance_ratio(self.config, r_proposal, r_current,
-                                              log_prior(proposal, self.config.prior_std),
-                                              log_prior(self.theta, self.config.prior_std))
+        if independent:         # q(W') = P(W'): the prior ratio cancels against the proposal ratio
+            lp_proposal = lp_current = 0.0
+            self.independent_proposals += 1
+        else:
+            lp_proposal = log_prior(proposal, self.config.prior_std)
+            lp_current = log_prior(self.theta, self.config.prior_std)
+        log_p, clamped = log_acceptance_ratio(self.config, r_proposal, r_current, lp_proposal, lp_current)
         self.clamped_likelihoods += int(clamped)
         u = float(self.rng.uniform())
         accepted = accept(log_p, u)
+        if self.config.adaptation != "none" and not independent:
+            self._adapt(log_p, U)
         if accepted:
             self.theta = proposal
             self.current_proposal_id = proposal_id
