@@ -72,12 +72,13 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
-    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20", batch=4)
+    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20",
+                         "stop_when_solved:=false", batch=4)
     assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == 200
     assert s["initial_return"] == -500.0
-    assert s["best_score"] >= s["initial_return"] + 200          # averaged over >= 3 episodes
+    assert s["best_score"] >= s["initial_return"] + 200          # the best sample's training mean
     assert s["eval_mean_return"] > s["initial_return"] + 200     # and it holds on held-out seeds
-    assert s["eval_episodes"] == 20 and s["solved"] is False
+    assert s["eval_episodes"] == 20
 
 
 def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_id):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gym_bridge.episode_runner import EnvSpecError, EpisodeRunner, run_episode
+from gym_bridge.episode_runner import AcrobotBatch, EnvSpecError, EpisodeRunner, make_batch, run_episode
 
 
 def test_cartpole_episode_return_is_sum_of_rewards_and_seeded():
@@ -77,3 +77,32 @@ def test_numpy_cartpole_batch_is_gymnasium_bit_for_bit():
                 assert batch.outcome(slot) == want[s][1]
                 np.testing.assert_array_equal(np.array(traces[s]), np.array(want[s][0]))
     assert set(traces) == set(seeds)
+
+
+def test_acrobot_batch_is_gymnasiums_acrobot_bit_for_bit():
+    import gymnasium as gym
+
+    B, rng = 6, np.random.default_rng(3)
+    batch = AcrobotBatch(B)
+    envs = [gym.make("Acrobot-v1") for _ in range(B)]
+    for i in range(B):
+        obs, _ = envs[i].reset(seed=1000 + i)
+        np.testing.assert_array_equal(obs.astype(np.float64), batch.begin(i, 1000 + i))
+    active, steps = list(range(B)), 0
+    while active and steps < 2000:
+        actions = rng.integers(0, 3, len(active))
+        obs, done = batch.step(active, actions)
+        for j, (i, a) in enumerate(zip(active, actions)):
+            o, _, term, trunc, _ = envs[i].step(int(a))
+            np.testing.assert_array_equal(o.astype(np.float64), obs[j])
+            assert bool(term or trunc) == bool(done[j])
+            steps += 1
+        active = [i for j, i in enumerate(active) if not done[j]]
+    assert steps > 500
+
+
+def test_make_batch_vectorises_cartpole_and_acrobot_only():
+    assert type(make_batch("Acrobot-v1", 8)).__name__ == "AcrobotBatch"
+    assert type(make_batch("CartPole-v1", 8)).__name__ == "CartPoleBatch"
+    assert type(make_batch("MountainCar-v0", 8)).__name__ == "GymBatch"
+    assert type(make_batch("Acrobot-v1", 2)).__name__ == "GymBatch"       # below VECTORISED_FROM

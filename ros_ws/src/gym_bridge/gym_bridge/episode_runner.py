@@ -145,7 +145,34 @@ class GymBatch:
             runner.close()
 
 
-class CartPoleBatch:
+class NumpyBatch:
+    """Per-slot bookkeeping shared by the numpy env batches: B episode slots with a state row
+    each, their seeds, returns, step counts and end flags (TimeLimit's truncation included)."""
+
+    def __init__(self, info: dict, batch_size: int, state_dim: int):
+        self.info = dict(info, seedable=True)
+        self.max_episode_steps = info["max_episode_steps"]
+        self.state = np.zeros((batch_size, state_dim))
+        self.seeds = [0] * batch_size
+        self.returns = np.zeros(batch_size)
+        self.steps = np.zeros(batch_size, dtype=np.int64)
+        self.terminated = np.zeros(batch_size, dtype=bool)
+        self.truncated = np.zeros(batch_size, dtype=bool)
+
+    def _restart(self, slot: int, seed: int) -> None:
+        self.seeds[slot] = int(seed)
+        self.returns[slot], self.steps[slot] = 0.0, 0
+        self.terminated[slot] = self.truncated[slot] = False
+
+    def outcome(self, slot: int) -> EpisodeOutcome:
+        return EpisodeOutcome(self.seeds[slot], float(self.returns[slot]), int(self.steps[slot]),
+                              bool(self.terminated[slot]), bool(self.truncated[slot]))
+
+    def close(self):
+        pass
+
+
+class CartPoleBatch(NumpyBatch):
     """B CartPole-v1 episodes in numpy arrays, bit for bit Gymnasium's CartPoleEnv + TimeLimit.
 
     Same constants, same operations in the same order, elementwise over the batch (the tests
@@ -166,23 +193,14 @@ class CartPoleBatch:
     X_THRESHOLD = 2.4
 
     def __init__(self, batch_size: int, max_episode_steps: int = 500):
-        self.info = {"env_id": "CartPole-v1", "obs_dim": 4, "n_actions": 2, "max_episode_steps": max_episode_steps,
-                     "reward_threshold": 475.0, "seedable": True}
-        self.max_episode_steps = max_episode_steps
-        self.state = np.zeros((batch_size, 4))
-        self.seeds = [0] * batch_size
-        self.returns = np.zeros(batch_size)
-        self.steps = np.zeros(batch_size, dtype=np.int64)
-        self.terminated = np.zeros(batch_size, dtype=bool)
-        self.truncated = np.zeros(batch_size, dtype=bool)
+        super().__init__({"env_id": "CartPole-v1", "obs_dim": 4, "n_actions": 2,
+                          "max_episode_steps": max_episode_steps, "reward_threshold": 475.0}, batch_size, 4)
         self.total_mass = self.MASSPOLE + self.MASSCART
         self.polemass_length = self.MASSPOLE * self.LENGTH
 
     def begin(self, slot: int, seed: int) -> np.ndarray:
         self.state[slot] = np.random.default_rng(int(seed)).uniform(low=-0.05, high=0.05, size=(4,))
-        self.seeds[slot] = int(seed)
-        self.returns[slot], self.steps[slot] = 0.0, 0
-        self.terminated[slot] = self.truncated[slot] = False
+        self._restart(slot, seed)
         return self.state[slot].astype(np.float32).astype(np.float64)
 
     def step(self, slots, actions) -> tuple[np.ndarray, np.ndarray]:
@@ -212,24 +230,98 @@ class CartPoleBatch:
         self.terminated[slots], self.truncated[slots] = terminated, truncated
         return new.astype(np.float32).astype(np.float64), terminated | truncated
 
-    def outcome(self, slot: int) -> EpisodeOutcome:
-        return EpisodeOutcome(self.seeds[slot], float(self.returns[slot]), int(self.steps[slot]),
-                              bool(self.terminated[slot]), bool(self.truncated[slot]))
-
-    def close(self):
-        pass
-
 
 VECTORISED_FROM = 8      # below this many slots Gymnasium's scalar step is faster than numpy's
 
 
+class AcrobotBatch(NumpyBatch):
+    """B Acrobot-v1 episodes in numpy arrays: Gymnasium's AcrobotEnv ("book" dynamics, RK4 with
+    dt = 0.2, wrap/bound, float32 reset state and observations) + TimeLimit(500), elementwise over
+    the batch with the same operations in the same order.  tests/unit/test_episode_runner.py compares it
+    with gymnasium.make("Acrobot-v1") episode by episode."""
+
+    DT = 0.2
+    LINK_LENGTH_1, LINK_MASS_1, LINK_MASS_2 = 1.0, 1.0, 1.0
+    LINK_COM_POS_1, LINK_COM_POS_2, LINK_MOI = 0.5, 0.5, 1.0
+    MAX_VEL_1, MAX_VEL_2 = 4 * math.pi, 9 * math.pi
+    TORQUES = np.array([-1.0, 0.0, 1.0])
+
+    def __init__(self, batch_size: int, max_episode_steps: int = 500):
+        super().__init__({"env_id": "Acrobot-v1", "obs_dim": 6, "n_actions": 3,
+                          "max_episode_steps": max_episode_steps, "reward_threshold": -100.0}, batch_size, 4)
+
+    @staticmethod
+    def _obs(s):
+        return np.stack([np.cos(s[:, 0]), np.sin(s[:, 0]), np.cos(s[:, 1]), np.sin(s[:, 1]), s[:, 2], s[:, 3]],
+                        axis=1).astype(np.float32).astype(np.float64)
+
+    def begin(self, slot: int, seed: int) -> np.ndarray:
+        self.state[slot] = np.random.default_rng(int(seed)).uniform(low=-0.1, high=0.1, size=(4,)).astype(np.float32)
+        self._restart(slot, seed)
+        return self._obs(self.state[slot:slot + 1])[0]
+
+    @staticmethod
+    def _sq(x):
+        """x**2 as Gymnasium computes it on numpy scalars (C pow), which is not always x*x."""
+        return np.array([math.pow(v, 2) for v in x.tolist()])
+
+    def _dsdt(self, y):
+        m1, m2, l1 = self.LINK_MASS_1, self.LINK_MASS_2, self.LINK_LENGTH_1
+        lc1, lc2, I1, I2, g = self.LINK_COM_POS_1, self.LINK_COM_POS_2, self.LINK_MOI, self.LINK_MOI, 9.8
+        theta1, theta2, dtheta1, dtheta2, a = y[:, 0], y[:, 1], y[:, 2], y[:, 3], y[:, 4]
+        pi = math.pi
+        d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * np.cos(theta2)) + I1 + I2
+        d2 = m2 * (lc2**2 + l1 * lc2 * np.cos(theta2)) + I2
+        phi2 = m2 * lc2 * g * np.cos(theta1 + theta2 - pi / 2.0)
+        phi1 = (-m2 * l1 * lc2 * self._sq(dtheta2) * np.sin(theta2)
+                - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
+                + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - pi / 2)
+                + phi2)
+        ddtheta2 = (a + d2 / d1 * phi1 - m2 * l1 * lc2 * self._sq(dtheta1) * np.sin(theta2) - phi2) / (
+            m2 * lc2**2 + I2 - self._sq(d2) / d1)
+        ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
+        return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2, np.zeros_like(a)], axis=1)
+
+    def step(self, slots, actions) -> tuple[np.ndarray, np.ndarray]:
+        slots = np.asarray(slots, dtype=np.intp)
+        actions = np.asarray(actions)
+        if np.any((actions < 0) | (actions > 2)):
+            raise ValueError("Acrobot actions must be 0, 1 or 2")
+        y0 = np.concatenate([self.state[slots], self.TORQUES[actions][:, None]], axis=1)
+        dt = self.DT - 0
+        dt2 = dt / 2.0
+        k1 = self._dsdt(y0)
+        k2 = self._dsdt(y0 + dt2 * k1)
+        k3 = self._dsdt(y0 + dt2 * k2)
+        k4 = self._dsdt(y0 + dt * k3)
+        ns = (y0 + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))[:, :4]
+        pi = math.pi
+        for i in (0, 1):                      # wrap(x, -pi, pi), as Gymnasium's while loops
+            x = ns[:, i]
+            while np.any(x > pi):
+                x = np.where(x > pi, x - (pi - -pi), x)
+            while np.any(x < -pi):
+                x = np.where(x < -pi, x + (pi - -pi), x)
+            ns[:, i] = x
+        ns[:, 2] = np.minimum(np.maximum(ns[:, 2], -self.MAX_VEL_1), self.MAX_VEL_1)
+        ns[:, 3] = np.minimum(np.maximum(ns[:, 3], -self.MAX_VEL_2), self.MAX_VEL_2)
+        self.state[slots] = ns
+        terminated = -np.cos(ns[:, 0]) - np.cos(ns[:, 1] + ns[:, 0]) > 1.0
+        self.returns[slots] += np.where(terminated, 0.0, -1.0)
+        self.steps[slots] += 1
+        truncated = self.steps[slots] >= self.max_episode_steps
+        self.terminated[slots], self.truncated[slots] = terminated, truncated
+        return self._obs(ns), terminated | truncated
+
+
 def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None):
-    """A batch of `batch_size` episode slots: the numpy CartPole for CartPole-v1 (from
+    """A batch of `batch_size` episode slots: the numpy CartPole / Acrobot for those ids (from
     VECTORISED_FROM slots on, unless `vectorised` says otherwise), else Gymnasium envs.
     Both give the same numbers bit for bit."""
     if vectorised is None:
         vectorised = batch_size >= VECTORISED_FROM
-    if vectorised and env_id == "CartPole-v1":
+    numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)
+    if vectorised and numpy_batch is not None:
         make_env(env_id).close()              # same validation as every other id
-        return CartPoleBatch(batch_size)
+        return numpy_batch(batch_size)
     return GymBatch(env_id, batch_size)

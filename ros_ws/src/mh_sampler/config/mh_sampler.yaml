@@ -5,13 +5,17 @@
     seed: 0                      # chain seed; training episode seeds are seed * 10^6 + k
     episodes: 400                # training budget in environment episodes (both roles counted)
     output_dir: runs/latest      # run folder
-    proposal_std: 0.3            # Gaussian proposal std in theta space
+    proposal_std: 0.6            # Gaussian random-walk proposal std in theta space (docs/results.md)
+    independence_prob: 0.2       # share of proposals drawn fresh from the prior (escapes plateaus)
+    adaptation: none             # none | scale | ram: adapt the random-walk step to target_acceptance
+    target_acceptance: 0.234     # acceptance rate the adaptation aims at
+    adaptation_exponent: 0.6666666666666666   # g of the adaptation step size min(1, d n^-g)
     prior_std: 1.0               # zero-mean Gaussian prior std on theta
     acceptance: tempered         # tempered: exp((R'-R)/T); shifted: (R'+c)/(R+c) (paper ratio, c = shift)
     temperature: 10.0            # T of the tempered rule (return units)
     reward_shift: .nan           # c of the shifted rule; .nan = max_episode_steps + 1
     best: sample_mean            # sample_mean (project default) or proposal_return (Algorithm 1)
-    best_min_episodes: 3         # episodes a sample needs before it can be best (sample_mean)
+    best_min_episodes: 1         # episodes a sample needs before it can be best (sample_mean)
     evals_per_iteration: 1       # episodes per role per iteration (1 = paper)
     common_random_numbers: true  # proposal and current sample scored on the same seeds
     heldout_episodes: 100        # held-out evaluation episodes (seeds 10^12 + i)

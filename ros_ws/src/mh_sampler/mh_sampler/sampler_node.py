@@ -32,7 +32,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from mh_sampler.mh import ACCEPTANCE_RULES, BEST_RULES, MHConfig
+from mh_sampler.mh import ACCEPTANCE_RULES, ADAPTATIONS, BEST_RULES, MHConfig
 from mh_sampler.run_folder import best_params, summarize, write_run_folder
 from mh_sampler.training import TRAIN_SEED_STRIDE, ChainSet, TrainConfig
 from snn_mh_contract import contract as c
@@ -99,6 +99,15 @@ class MhSampler(Node):
         d("temperature", M.temperature, "T of the tempered rule, in return units", finite_pos, "> 0")
         shift = d("reward_shift", float("nan"), "c of the shifted rule; nan = max_episode_steps + 1",
                   lambda v: math.isnan(v) or math.isfinite(v), "finite or nan")
+        d("independence_prob", M.independence_prob, "probability that a proposal is a fresh draw from the "
+          "prior (accepted on the likelihood ratio alone) instead of a random-walk step",
+          lambda v: 0.0 <= v <= 1.0, "0 <= independence_prob <= 1")
+        d("adaptation", M.adaptation, "random-walk step adaptation: none, scale (Robbins-Monro on log sigma) "
+          "or ram (Vihola's robust adaptive Metropolis)", lambda v: v in ADAPTATIONS, f"one of {ADAPTATIONS}")
+        d("target_acceptance", M.target_acceptance, "acceptance rate the adaptation aims at",
+          lambda v: 0.0 < v < 1.0, "0 < target_acceptance < 1")
+        d("adaptation_exponent", M.adaptation_exponent, "g of the adaptation step size min(1, d n^-g)",
+          lambda v: 0.5 < v <= 1.0, "0.5 < adaptation_exponent <= 1")
         d("best", M.best, "best-parameter rule", lambda v: v in BEST_RULES, f"one of {BEST_RULES}")
         d("best_min_episodes", M.best_min_episodes, "episodes a sample needs before it can be best "
           "(sample_mean)", lambda v: 1 <= v <= 10000, "1 <= best_min_episodes <= 10000")

@@ -36,7 +36,7 @@ from mh_sampler.mh import IterationRecord, MHChain, MHConfig
 
 TRAIN_SEED_STRIDE = 1_000_000
 HELDOUT_SEED_BASE = 10 ** 12
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3
 
 
 @dataclass(frozen=True)
