@@ -8,7 +8,6 @@ Nothing leaves the namespaces the test creates (they have no other interface and
 route), and they are deleted afterwards, also when the test fails.  Skipped where network
 namespaces cannot be created (not root, no iproute2, or a sandbox that forbids them).
 """
-import json
 import os
 import shutil
 import subprocess
@@ -147,4 +146,4 @@ def test_worker_host_loses_its_link_and_training_still_finishes(hosts, tmp_path)
     assert summary["solved"], summary
     assert counters["results./w1"] > 0 and counters["results./w2"] > 0, counters   # h2 worked before the cut
     assert counters.get("episodes_redispatched", 0) >= 1, counters                 # its episodes ran on h1
-    assert json.loads((run / "summary.json").read_text())["config"]["worker_namespaces"] == ["/w1", "/w2"]
+    assert summary["worker_namespaces"] == ["/w1", "/w2"]

@@ -27,7 +27,7 @@ def test_two_worker_pairs_run_the_single_worker_chain_and_bag(tmp_path, domain_i
     assert counters["results./w0"] > 0 and counters["results./w1"] > 0          # both kept busy
     assert counters["results./w0"] + counters["results./w1"] >= summary["episodes"] + 12   # + held-out
     assert counters["workers_joined"] == 2 and counters["dropped.total"] == 0
-    assert summary["config"]["worker_namespaces"] == ["/w0", "/w1"]
+    assert summary["worker_namespaces"] == ["/w0", "/w1"]
     # the bag holds both workers' topics; the report rebuilt from it equals the live run
     report = tmp_path / "report"
     write_report(out / "bag", report)

@@ -513,16 +513,17 @@ class MhSampler(Node):
         self.dispatch()
 
     def run_config(self) -> dict:
-        config = {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
-        if self.multi:
-            config["worker_namespaces"] = sorted(self.workers)
-        return config
+        # what the run was started with (mh/run_info carries it too); the workers that served it
+        # are known only at the end: summary.json's worker_namespaces
+        return {**self.params, "policy_settings": self.layout.get("settings", {}), "plant": self.plant.__dict__}
 
     # -- end ------------------------------------------------------------------------------------------
     def complete(self):
         summary = summarize(self.trainer, self.plant.__dict__, self.layout, self.run_config(),
                             wall_time_s=time.monotonic() - self.train_started_at, transport="ros2",
                             counters=self.counters.snapshot())
+        if self.multi:
+            summary["worker_namespaces"] = sorted(self.workers)
         write_run_folder(self.output_dir, summary, self.trainer, best_params(self.trainer, self.plant.__dict__,
                                                                               self.layout))
         self.get_logger().info(
