@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import signal
 import statistics
 import subprocess
@@ -198,6 +199,7 @@ def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(log_dir / "ros")
     out = log_dir / f"solve-ros-B{batch}-chains{chains}-seed{seed}"
+    shutil.rmtree(out, ignore_errors=True)           # a previous bench's checkpoint would be resumed
     pfile = lambda pkg: ["--params-file", str(graph.default_params_file(pkg, env))]   # noqa: E731
     procs = {}
     for name, pkg, exe, params in (("gym_bridge", "gym_bridge", "gym_bridge_node", {"batch_size": batch}),
