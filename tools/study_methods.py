@@ -29,10 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mh_sampler.inprocess import BatchEvaluator
+from mh_sampler import training
 from mh_sampler.mh import MHChain, MHConfig
+from mh_sampler.training import train_seed          # the trainer's seed rule, one definition
 
-TRAIN_SEED_STRIDE = 1_000_000
-HELDOUT_SEED_BASE = 10 ** 12
 HELDOUT_EPISODES = 100
 CHECK_CHUNK = 25
 
@@ -47,12 +47,9 @@ PREVIOUS_DEFAULT_MH = dict(proposal_std=0.3, prior_std=1.0, acceptance="tempered
                            best="sample_mean", best_min_episodes=3, independence_prob=0.0)
 
 
-def train_seed(run_seed: int, k: int) -> int:
-    return run_seed * TRAIN_SEED_STRIDE + k
-
-
 def heldout_seeds(n: int | None = None) -> list[int]:
-    return [HELDOUT_SEED_BASE + i for i in range(HELDOUT_EPISODES if n is None else n)]
+    """The trainer's held-out seeds (10^12 + i), 100 unless told."""
+    return training.heldout_seeds(HELDOUT_EPISODES if n is None else n)
 
 
 def make_env_batch(env_id: str, batch_size: int):
