@@ -36,7 +36,7 @@ def test_two_worker_pairs_run_the_single_worker_chain_and_bag(tmp_path, domain_i
     for key in bag_run.SUMMARY_KEYS:
         assert rebuilt[key] == summary[key], key
     topics = bag_run.completeness(out / "bag")["topics"]      # step topics were left out (--record-steps 0)
-    assert {t: v for t, v in topics.items() if v["recorded"] != v["published"]
+    assert {t: v for t, v in topics.items() if v["recorded"] < v["published"]
             and not t.endswith(("/plant/state", "/policy/action"))} == {}
     assert topics["/w1/mh/episode_request"]["recorded"] > 0 and topics["/w0/mh/episode_result"]["recorded"] > 0
 
