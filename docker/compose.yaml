@@ -6,7 +6,8 @@
 #
 # Environment (all optional): ROS_DOMAIN_ID (default 42: pick one per run), ROS_AUTOMATIC_DISCOVERY_RANGE
 # (default SUBNET: the containers find each other on the compose network, nothing beyond it),
-# ENV_ID (default CartPole-v1), SEED (0), EPISODES (400), CHAINS (1), RUN (run folder name under the
+# ENV_ID (default CartPole-v1), SEED (0), EPISODES (400), CHAINS (1), MIN_WORKERS (1: start training once
+# this many worker pairs are ready; set it to the --scale count), RUN (run folder name under the
 # `runs` volume, default `run`; the bag goes to <run>/bag).  Hosts of a LAN: see README "Distributed".
 x-ros: &ros
   image: snn-mh:jazzy
@@ -25,7 +26,7 @@ services:
       ros2 run mh_sampler mh_sampler_node --ros-args
       --params-file /ws/install/mh_sampler/share/mh_sampler/config/mh_sampler.yaml
       -p workers:=auto -p min_request_subscribers:=3 -p seed:=${SEED:-0} -p episodes:=${EPISODES:-400}
-      -p chains:=${CHAINS:-1} -p output_dir:=/runs/${RUN:-run}
+      -p chains:=${CHAINS:-1} -p min_workers:=${MIN_WORKERS:-1} -p output_dir:=/runs/${RUN:-run}
     volumes:
       - runs:/runs
     depends_on: [recorder, worker]

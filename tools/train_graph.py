@@ -135,6 +135,7 @@ def main(argv=None) -> int:
                           "min_request_subscribers": subscribers}
         if args.workers:
             sampler_params["workers"] = "auto"
+            sampler_params["min_workers"] = args.workers   # every pair gets work from the first round
         sampler = graph.start_node("mh_sampler", "mh_sampler_node", env, ros_args(
             "mh_sampler", sampler_params, args.sampler_param))
         workers = list(procs)

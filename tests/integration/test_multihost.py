@@ -131,7 +131,7 @@ def test_worker_host_loses_its_link_and_training_still_finishes(hosts, tmp_path)
             start(h, "gym_bridge", "gym_bridge_node", {"action_timeout_s": 1.0}, ns)
             start(h, "snn_policy", "snn_policy_node", {}, ns)
         sampler = start("h0", "mh_sampler", "mh_sampler_node", {
-            "workers": "auto", "seed": 0, "episode_timeout_s": 5.0, "heldout_episodes": 50, "output_dir": str(run)})
+            "workers": "auto", "min_workers": 2, "seed": 0, "episode_timeout_s": 5.0, "heldout_episodes": 50, "output_dir": str(run)})
         log = logs["h0-mh_sampler_node"]
         wait_for_text(log, "worker /w1: ready", sampler, 60)
         wait_for_text(log, "worker /w2: ready", sampler, 60)

@@ -5,6 +5,7 @@ the in-process chain of the same seed and config."""
 import json
 import subprocess
 import sys
+import time
 
 from std_msgs.msg import String
 
@@ -67,6 +68,25 @@ def test_workers_join_and_leave_at_run_time(nodes, probe, tmp_path):
     assert counters["workers_joined"] == 2
     assert counters.get("episodes_redispatched", 0) >= 1, counters
     assert "running it on another worker" in nodes.log("mh_sampler") or "lost;" in nodes.log("mh_sampler")
+
+
+def test_sampler_waits_for_min_workers_then_uses_them_all(nodes, probe, tmp_path):
+    run = tmp_path / "run"
+    first = probe.collect(String, "/w0/mh/episode_request", c.CONTROL_QOS)
+    start_worker(nodes, "/w0")
+    nodes.start("mh_sampler", "mh_sampler_node", {
+        "workers": "auto", "min_workers": 2, "seed": 2, "episodes": 16, "heldout_episodes": 4,
+        "stop_when_solved": False, "output_dir": str(run)})
+    probe.wait_for(lambda: "1 of min_workers=2 workers ready; waiting" in nodes.log("mh_sampler"),
+                   timeout=60, what="the sampler to see the first worker")
+    time.sleep(2.0)
+    assert first == [], "training started with fewer than min_workers workers"
+    start_worker(nodes, "/w1")
+    assert nodes.procs["mh_sampler"].wait(120) == 0, nodes.log("mh_sampler")
+    summary = assert_true_chain(run)
+    counters = summary["counters"]
+    assert counters["results./w0"] > 0 and counters["results./w1"] > 0, counters
+    assert summary["worker_namespaces"] == ["/w0", "/w1"]
 
 
 def test_installed_parameter_files_apply_in_a_worker_namespace(nodes, probe, tmp_path):

@@ -28,4 +28,5 @@
     conflict_timeout_s: 120.0    # give up if two plants or policies publish this long
     resume: true                 # continue from output_dir/checkpoint.pkl if it exists
     min_request_subscribers: 2   # plant + policy (+1 for a recorder)
+    min_workers: 1               # workers:=auto or a list: start once this many pairs are ready
     startup_timeout_s: 60.0      # wait this long for plant/info and policy/layout

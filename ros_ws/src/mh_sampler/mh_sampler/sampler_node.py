@@ -129,7 +129,11 @@ class MhSampler(Node):
                               "a comma-separated list of namespaces, e.g. /w0,/w1",
                               lambda v: v in ("", "auto") or all(ns.strip().startswith("/") for ns in v.split(",")),
                               "'', 'auto' or /ns1,/ns2,...")
+        self.min_workers = d("min_workers", 1, "start training only once this many workers are ready "
+                             "(workers:=auto or a list); more may join later at any time",
+                             lambda v: 1 <= v <= 10000, "1 <= min_workers <= 10000")
         self.last_discovery = 0.0
+        self.ready_logged = 0
         self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
@@ -291,7 +295,10 @@ class MhSampler(Node):
             return
         self.update_workers()
         ready = [w for w in self.workers.values() if w.ready]
-        if not ready:
+        if self.multi and 0 < len(ready) < self.min_workers and len(ready) != self.ready_logged:
+            self.ready_logged = len(ready)
+            self.get_logger().info(f"{len(ready)} of min_workers={self.min_workers} workers ready; waiting")
+        if not ready or (self.multi and len(ready) < self.min_workers):
             return                                 # on_timer tries again
         self.plant, self.layout = ready[0].plant, ready[0].layout
         if self.auto_shift and self.train_config.mh.acceptance == "shifted":
@@ -471,6 +478,9 @@ class MhSampler(Node):
     def startup_problem(self) -> str:
         if not self.workers:
             return "no worker (no namespace publishes plant/info)"
+        ready = [w.ns for w in self.workers.values() if w.ready]
+        if ready and self.multi:
+            return f"only {len(ready)} of min_workers={self.min_workers} workers ready ({', '.join(ready)})"
         problems = []
         for w in self.workers.values():
             missing = [n for n, v in (("plant/info", w.plant), ("policy/layout", w.layout)) if v is None]
