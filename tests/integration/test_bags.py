@@ -14,7 +14,7 @@ from rosbags.typesys import Stores, get_typestore
 
 import graph
 from conftest import REPO
-from mh_sampler.run_folder import read_episodes_csv
+from mh_sampler.run_folder import read_episodes_csv, summarize
 from snn_mh_bag import bag_run
 from snn_mh_bag.report import reeval, write_report
 from snn_mh_contract import contract as c
@@ -52,6 +52,10 @@ def assert_report_equals_live(out: Path):
         assert rebuilt[key] == live[key], key
     for name in ("acceptance.png", "chain_trace.png", "heldout_returns.png"):
         assert (report / name).stat().st_size > 10_000
+    # the two ways of rebuilding agree: the single-chain rules and the replayed chain set
+    run = bag_run.load(out / "bag")
+    replayed = summarize(bag_run.replay(run), run.plant, run.layout, run.run_info["config"], 0.0, "ros2")
+    assert {k: replayed[k] for k in bag_run.SUMMARY_KEYS} == bag_run.summary(run)
     return live
 
 

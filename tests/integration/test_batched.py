@@ -2,16 +2,19 @@
 per round, the policy answers all rows with one action message.  Episodes of different
 lengths share a batch without slowing or corrupting one another, and batched training of
 several chains at once gives exactly the in-process chains of B = 1."""
+import json
 import subprocess
 import sys
 import time
 
 import numpy as np
+import pytest
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 import graph
 from conftest import REPO, assert_true_chain
 from gym_bridge.episode_runner import EpisodeRunner, run_episode
+from snn_mh_bag import bag_run
 from snn_mh_contract import contract as c
 
 ZEROS16 = [0.0] * 16
@@ -79,11 +82,28 @@ def test_two_chains_batched_over_ros_are_the_b1_chains(tmp_path, domain_id):
     summary = assert_true_chain(out)           # the in-process core, one episode at a time
     assert summary["config"]["plant"]["batch_size"] == 8 and summary["counters"]["dropped.total"] == 0
     assert [(ch["seed"], ch["episodes"]) for ch in summary["chains"]] == [(4, 32), (5, 32)]
-    # the bag tools rebuild single-chain runs only: a clear refusal, not a traceback
+    # bag_report rebuilds the run from the bag alone: the sampler's chain set replayed on its returns
     env = graph.workspace_env(domain_id)
-    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_report", env)), str(out / "bag")],
-                          env=env, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "2 chains" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    bag_report = str(graph.resolve_executable("snn_mh_bag", "bag_report", env))
+    report = tmp_path / "report"
+    proc = subprocess.run([bag_report, str(out / "bag"), "--out", str(report)], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    rebuilt = json.loads((report / "summary.json").read_text())
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == summary[key], key
+    assert json.loads((report / "best_params.json").read_text())["theta"] == \
+        json.loads((out / "best_params.json").read_text())["theta"]
+    # a bag that does not hold its whole run is refused, not rebuilt wrong
+    run = bag_run.load(out / "bag")
+    del run.scored[max(run.scored)]
+    with pytest.raises(bag_run.BagError, match="ends before"):
+        bag_run.summary(run)
+    run = bag_run.load(out / "bag")
+    run.requests[5].theta[0] += 1e-9
+    with pytest.raises(bag_run.BagError, match="not the bag's request"):
+        bag_run.summary(run)
 
 
 def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tmp_path):

@@ -16,8 +16,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from mh_sampler.run_folder import constrained_values
-from mh_sampler.training import EpisodeRow, heldout_seeds
+from mh_sampler.run_folder import constrained_values, summarize
+from mh_sampler.training import ChainSet, EpisodeRow, TrainConfig, heldout_seeds
 from snn_mh_contract import contract as c
 
 TOPICS = {c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO, c.TOPIC_EPISODE_REQUEST,
@@ -103,8 +103,38 @@ def _rebuild_rows(run: BagRun):
                                        res.episode_return, res.steps, bool(run.decisions[req.iteration]["accepted"])))
 
 
-class MultiChainBag(ValueError):
-    """A bag of a chains > 1 run, whose summary the bag alone does not determine."""
+class BagError(ValueError):
+    """The bag does not determine the run (the bag tools exit with status 2 and say why)."""
+
+
+def replay(run: BagRun) -> ChainSet:
+    """The sampler's own ChainSet, fed the bag's scored returns in the order it asks for them.
+
+    Used for runs of several chains, whose best can move to another chain on a held-out
+    check that no message announces: the chain set decides that again from the same returns.
+    Every job it issues must be the bag's request of that episode id (proposal, role, seed,
+    iteration and theta), so a bag of another config, a resumed run's later bag or a bag that
+    ends early is refused, never silently rebuilt wrong."""
+    config = run.run_info.get("config")
+    if not config or not run.layout or not run.plant:
+        raise BagError("the bag has no mh/run_info, policy/layout or plant/info message; it does not "
+                       "start with its run")
+    chains = ChainSet(TrainConfig.from_flat(config), run.layout["n_params"], run.run_info["seed"],
+                      run.plant.get("reward_threshold"))
+    while not chains.done:
+        jobs = chains.next_jobs()
+        if not jobs and not chains.done:
+            raise BagError("the chain set stalled while replaying the bag")
+        for job in jobs:
+            req, res = run.requests.get(job.episode_id), run.scored.get(job.episode_id)
+            if req is None or (req.proposal_id, req.role, req.seed, req.iteration) != (
+                    job.proposal_id, job.role, job.seed, job.iteration) or not np.array_equal(req.theta, job.theta):
+                raise BagError(f"episode {job.episode_id} of the replayed run is not the bag's request "
+                               f"(a bag of a resumed run holds only its later part)")
+            if res is None:
+                raise BagError(f"the bag ends before its run does: episode {job.episode_id} has no result")
+            chains.record_result(job.episode_id, res.episode_return, res.steps)
+    return chains
 
 
 def summary(run: BagRun) -> dict:
@@ -112,10 +142,8 @@ def summary(run: BagRun) -> dict:
     last = run.decisions[max(run.decisions)] if run.decisions else {}
     config = run.run_info.get("config", {})
     if config.get("chains", 1) != 1:
-        # The run's best moves between chains on held-out checks, which no decision carries;
-        # the rows (episodes.csv) rebuild fine, the summary needs the run folder.
-        raise MultiChainBag(f"the bag holds a run of {config['chains']} chains; bag tools rebuild "
-                            f"single-chain runs only (that run's folder has its summary.json)")
+        full = summarize(replay(run), run.plant, run.layout, config, wall_time_s=0.0, transport="ros2")
+        return {k: full[k] for k in SUMMARY_KEYS}
     threshold = run.plant.get("reward_threshold")
     n_heldout = config.get("heldout_episodes", 100)
     best_id = last.get("best_proposal_id")
@@ -203,12 +231,24 @@ def best_params(run: BagRun) -> dict:
             "settings": run.layout.get("settings", {})}
 
 
-def chain_trace(run: BagRun) -> tuple[np.ndarray, np.ndarray]:
-    """(iterations, theta of the current sample W_{n-1} scored in each iteration)."""
+def chain_of(run: BagRun, proposal_id: int) -> int:
+    """Which chain a proposal belongs to (the W_0 of chain c is proposal c)."""
+    d = next((d for d in run.decisions.values() if d["proposal_id"] == proposal_id), None)
+    return d.get("chain", 0) if d is not None else (proposal_id if proposal_id < run_chains(run) else 0)
+
+
+def run_chains(run: BagRun) -> int:
+    return int(run.run_info.get("config", {}).get("chains", 1))
+
+
+def chain_trace(run: BagRun, chain: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(iterations, theta of the current sample W_{n-1} scored in each iteration) of one chain."""
     its, thetas = [], []
     for eid in sorted(run.requests):
         req = run.requests[eid]
-        if req.role == "current" and req.iteration in run.decisions and (not its or its[-1] != req.iteration):
+        d = run.decisions.get(req.iteration)
+        if (req.role == "current" and d is not None and d.get("chain", 0) == chain
+                and (not its or its[-1] != req.iteration)):
             its.append(req.iteration)
             thetas.append(req.theta)
     return np.asarray(its), np.asarray(thetas)

@@ -40,7 +40,9 @@ def write_report(bag: str | Path, out: str | Path) -> dict:
     title = f"{s['env_id']} seed {s['seed']} (ros2)"
     plot_reward_curve(out / "reward_curve.png", [r.episode_return for r in run.rows], title)
     plot_acceptance(out / "acceptance.png", run, title)
-    plot_chain_trace(out / "chain_trace.png", run, title)
+    chain = bag_run.chain_of(run, s["best_proposal_id"])      # the chain of the run's best
+    plot_chain_trace(out / "chain_trace.png", run, title if bag_run.run_chains(run) == 1 else
+                     f"{title}, chain {chain} of {bag_run.run_chains(run)}", chain)
     plot_heldout(out / "heldout_returns.png", run, s, title)
     return s
 
@@ -63,10 +65,10 @@ def plot_acceptance(path, run, title):
     plt.close(fig)
 
 
-def plot_chain_trace(path, run, title):
-    """alpha, mu and weight norms of the chain's current sample along the iterations."""
+def plot_chain_trace(path, run, title, chain=0):
+    """alpha, mu and weight norms of one chain's current sample along the iterations."""
     plt = _plt()
-    its, thetas = bag_run.chain_trace(run)
+    its, thetas = bag_run.chain_trace(run, chain)
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), dpi=100, sharex=True)
     if len(its):
         values = [constrained_values(run.layout, t) for t in thetas]
@@ -156,18 +158,18 @@ def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, devi
             "solved": bool(threshold is not None and r.mean() >= threshold)}
 
 
-def _single_chain_only(main):
-    """A bag of a chains > 1 run: a clear error and exit status 2, not a traceback."""
+def _bag_errors_exit_2(main):
+    """A bag that does not determine its run: a clear error and exit status 2, not a traceback."""
     def wrapped(argv=None):
         try:
             return main(argv)
-        except bag_run.MultiChainBag as exc:
+        except bag_run.BagError as exc:
             print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
             return 2
     return wrapped
 
 
-@_single_chain_only
+@_bag_errors_exit_2
 def main_report(argv=None):
     ap = argparse.ArgumentParser(description="rebuild a run's report from its bag alone")
     ap.add_argument("bag")
@@ -195,7 +197,7 @@ def main_check(argv=None):
     return 1 if missing else 0
 
 
-@_single_chain_only
+@_bag_errors_exit_2
 def main_compare(argv=None):
     ap = argparse.ArgumentParser(description="compare the reward curves of several runs from their bags")
     ap.add_argument("bags", nargs="+")
@@ -211,7 +213,7 @@ def _seed_range(text):
     return list(range(int(first), int(stop)))
 
 
-@_single_chain_only
+@_bag_errors_exit_2
 def main_reeval(argv=None):
     ap = argparse.ArgumentParser(description="re-run the best parameters of a bag or best_params.json")
     ap.add_argument("source", help="bag folder or best_params.json")
