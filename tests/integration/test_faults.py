@@ -87,3 +87,4 @@ def test_killed_sampler_resumes_from_its_checkpoint(nodes, probe, tmp_path):
     assert "resuming from" in nodes.log("mh_sampler_2")
     summary = assert_true_chain(run)                          # the chain of an uninterrupted run
     assert summary["counters"]["resumed"] == 1
+    assert not (run / "checkpoint.pkl").exists()              # finished: nothing left to resume

@@ -26,7 +26,7 @@
     max_attempts: 5              # aborted runs of one episode before training fails
     max_in_flight: 0             # episode requests outstanding at once; 0 = plant batch_size + 1
     conflict_timeout_s: 120.0    # give up if two plants or policies publish this long
-    resume: true                 # continue from output_dir/checkpoint.pkl if it exists
+    resume: true                 # continue from output_dir/checkpoint.pkl if it exists (removed when a run finishes)
     min_request_subscribers: 2   # plant + policy (+1 for a recorder)
     min_workers: 1               # workers:=auto or a list: start once this many pairs are ready
     startup_timeout_s: 60.0      # wait this long for plant/info and policy/layout

@@ -134,7 +134,8 @@ class MhSampler(Node):
                              lambda v: 1 <= v <= 10000, "1 <= min_workers <= 10000")
         self.last_discovery = 0.0
         self.ready_logged = 0
-        self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists")
+        self.resume = d("resume", True, f"continue from output_dir/{CHECKPOINT_NAME} if it exists (an "
+                        f"unfinished run; a finished run removes it)")
         self.startup_timeout_s = d("startup_timeout_s", 60.0, "wait this long for plant/info and "
                                    "policy/layout", finite_pos, "> 0")
         self.params = {p: self.get_parameter(p).value for p in sorted(self._parameters)
@@ -320,6 +321,9 @@ class MhSampler(Node):
     def new_or_resumed_trainer(self):
         path = os.path.join(self.output_dir, CHECKPOINT_NAME)
         if not (self.resume and os.path.isfile(path)):
+            if os.path.isfile(os.path.join(self.output_dir, "summary.json")):
+                self.get_logger().warning(f"{self.output_dir} holds a finished run; training afresh "
+                                          f"replaces its files")
             return ChainSet(self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold)
         try:
             trainer = ChainSet.load_checkpoint(path, self.train_config, self.layout["n_params"], self.seed)
@@ -536,6 +540,10 @@ class MhSampler(Node):
             summary["worker_namespaces"] = sorted(self.workers)
         write_run_folder(self.output_dir, summary, self.trainer, best_params(self.trainer, self.plant.__dict__,
                                                                               self.layout))
+        try:        # the run is complete: nothing to resume (a new start trains afresh)
+            os.remove(os.path.join(self.output_dir, CHECKPOINT_NAME))
+        except FileNotFoundError:
+            pass
         self.get_logger().info(
             f"done: {summary['episodes']} training episodes, held-out mean {summary['eval_mean_return']:.1f} "
             f"over {summary['eval_episodes']} episodes, solved={summary['solved']}, episodes_to_solve="
