@@ -13,8 +13,9 @@ ready worker gets up to its capacity of episodes, workers may join at any time, 
 whose plant or policy leaves the graph is lost -- its episodes in flight are re-run on the
 others under the next attempt number, so its late results are stale and nothing counts twice.
 
-The MH logic lives in mh_sampler.training / mh_sampler.mh; this node only moves jobs to
-messages and back.  Each request carries a unique episode_id; a result is used only if it
+The MH logic lives in mh_sampler.training / mh_sampler.mh, the bookkeeping of which episode
+runs where under which attempt in mh_sampler.dispatch; this node only moves jobs to messages
+and back.  Each request carries a unique episode_id; a result is used only if it
 names an outstanding episode_id with the same attempt, proposal_id, role and seed.  A result
 that never comes is re-requested after episode_timeout_s; an aborted episode is re-run with
 the next attempt number (its partial return is never used).  The node exits when training
@@ -26,12 +27,12 @@ import math
 import os
 import pickle
 import time
-from collections import deque
 
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
+from mh_sampler.dispatch import ABORTED, USE, EpisodeLedger
 from mh_sampler.mh import ACCEPTANCE_RULES, ADAPTATIONS, BEST_RULES, MHConfig
 from mh_sampler.run_folder import best_params, summarize, write_run_folder
 from mh_sampler.training import TRAIN_SEED_STRIDE, ChainSet, TrainConfig
@@ -159,9 +160,7 @@ class MhSampler(Node):
         self.plant: c.PlantInfo | None = None      # the run's plant and layout: every worker must match
         self.layout: dict | None = None
         self.trainer: ChainSet | None = None
-        self.to_send: deque = deque()
-        self.in_flight: dict[int, list] = {}       # episode_id -> [job, attempt, sent_at, tainted, worker]
-        self.completed_ids: set[int] = set()
+        self.ledger = EpisodeLedger()              # which episode runs where, under which attempt
         self.started_at = time.monotonic()
         self.train_started_at = None
         self.decisions_sent = 0
@@ -217,7 +216,7 @@ class MhSampler(Node):
                 return
             self.get_logger().warning(f"{worker.label}: plant announced itself again; re-sending the "
                                       f"episodes in flight")
-            for episode_id in [e for e, entry in self.in_flight.items() if entry[4] == worker.ns]:
+            for episode_id in self.ledger.on_worker(worker.ns):
                 self.send(episode_id)
             return
         worker.plant = plant
@@ -274,11 +273,7 @@ class MhSampler(Node):
     def worker_lost(self, worker: "Worker"):
         """Its episodes in flight are re-run elsewhere under the next attempt, so a late result
         from it is stale and nothing is counted twice."""
-        moved = [e for e, entry in self.in_flight.items() if entry[4] == worker.ns]
-        for episode_id in moved:
-            entry = self.in_flight[episode_id]
-            entry[1] += 1
-            entry[4] = None                        # unassigned: dispatch() gives it to another worker
+        moved = self.ledger.release_worker(worker.ns)   # dispatch() gives them to other workers
         self.counters.count("workers_lost")
         self.counters.count("episodes_redispatched", len(moved))
         self.get_logger().warning(f"{worker.label}: lost; {len(moved)} episode(s) in flight go to other workers")
@@ -347,77 +342,43 @@ class MhSampler(Node):
         """Fill every ready worker up to its capacity: re-dispatched episodes first, then new ones."""
         if self.finished.done():
             return
-        if not self.to_send and not self.in_flight:
-            self.to_send.extend(self.trainer.next_jobs())
+        if self.ledger.idle:
+            self.ledger.queue(self.trainer.next_jobs())
             if self.trainer.done:
                 self.complete()
                 return
-        load = {ns: 0 for ns, w in self.workers.items() if w.ready}
-        for entry in self.in_flight.values():
-            if entry[4] in load:
-                load[entry[4]] += 1
-        free = lambda: [(self.capacity(self.workers[ns]) - n, ns) for ns, n in load.items()  # noqa: E731
-                        if n < self.capacity(self.workers[ns])]
-        unassigned = [e for e, entry in self.in_flight.items() if entry[4] is None]
-        while (unassigned or self.to_send) and (room := free()):
-            ns = max(room)[1]                      # the worker with the most room takes the next episode
-            if unassigned:
-                episode_id = unassigned.pop(0)
-            else:
-                job = self.to_send.popleft()
-                episode_id = job.episode_id
-                self.in_flight[episode_id] = [job, 0, 0.0, False, None]
-            self.in_flight[episode_id][4] = ns
-            load[ns] += 1
+        capacity = {ns: self.capacity(w) for ns, w in self.workers.items() if w.ready}
+        for episode_id in self.ledger.assign(capacity):
             self.send(episode_id)
 
     def send(self, episode_id: int):
-        entry = self.in_flight[episode_id]
-        job, attempt, worker = entry[0], entry[1], self.workers[entry[4]]
+        f = self.ledger.sent(episode_id, time.monotonic())
+        job, worker = f.job, self.workers[f.worker]
         worker.request_pub.publish(c.encode_request(c.EpisodeRequest(
-            episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
+            episode_id=job.episode_id, attempt=f.attempt, proposal_id=job.proposal_id, role=job.role,
             seed=job.seed, theta=job.theta.tolist(), layout_kind=self.layout["kind"], iteration=job.iteration)))
         self.counters.count(f"published.{worker.topic(c.TOPIC_EPISODE_REQUEST).lstrip('/')}")
-        entry[2] = time.monotonic()
-        entry[3] = False
 
     def on_result(self, worker: "Worker", msg: String):
         res = self.counters.decode(c.decode_result, msg, "episode result")
         if res is None:
             return
-        entry = self.in_flight.get(res.episode_id)
-        if entry is None:
-            reason = "duplicate_result" if res.episode_id in self.completed_ids else "unknown_episode"
-            self.counters.drop(reason, f"episode {res.episode_id} is not outstanding")
-            return
-        job, attempt = entry[0], entry[1]
-        if entry[3] or worker.conflict:
-            self.counters.drop("graph_conflict", f"episode {res.episode_id} ran while several plants or "
-                                                 f"policies were publishing; it will be re-run")
-            return
-        if (res.proposal_id, res.role, res.seed) != (job.proposal_id, job.role, job.seed):
-            self.counters.drop("mismatched_result", f"episode {res.episode_id}: got proposal {res.proposal_id} "
-                               f"{res.role} seed {res.seed}, asked proposal {job.proposal_id} {job.role} "
-                               f"seed {job.seed}")
-            return
-        if res.attempt != attempt or entry[4] != worker.ns:
-            self.counters.drop("stale_attempt", f"episode {res.episode_id} attempt {res.attempt} from "
-                                                f"{worker.label}, outstanding attempt {attempt} on "
-                                                f"{self.workers[entry[4]].label if entry[4] is not None else 'none'}")
-            return
-        if res.status == "aborted":
+        verdict, why = self.ledger.judge(res, worker.ns, worker_in_conflict=worker.conflict)
+        if verdict == ABORTED:
             self.counters.count("episodes_aborted")
-            if attempt + 1 >= self.max_attempts:
-                self.get_logger().error(f"episode {res.episode_id} aborted {attempt + 1} times "
+            if res.attempt + 1 >= self.max_attempts:
+                self.get_logger().error(f"episode {res.episode_id} aborted {res.attempt + 1} times "
                                         f"({res.reason}); giving up")
                 self.finished.set_result(EXIT_FAILED)
                 return
-            self.get_logger().warning(f"episode {res.episode_id} aborted by the plant ({res.reason}); re-running")
-            entry[1] = attempt + 1
+            self.get_logger().warning(f"{why}; re-running")
+            self.ledger.retry(res.episode_id)
             self.send(res.episode_id)
             return
-        del self.in_flight[res.episode_id]
-        self.completed_ids.add(res.episode_id)
+        if verdict != USE:
+            self.counters.drop(verdict, why)
+            return
+        self.ledger.complete(res.episode_id)
         self.counters.count("env_steps", res.steps)                          # every scored episode's steps
         self.counters.count("plant_deadline_misses", res.deadline_misses)   # realtime plants: late actions
         if self.multi:
@@ -461,14 +422,13 @@ class MhSampler(Node):
                 self.finished.set_result(EXIT_FAILED)
             return
         self.check_graph()
-        for episode_id, entry in list(self.in_flight.items()):
-            worker = self.workers.get(entry[4])
-            if worker is None or now - entry[2] <= self.episode_timeout_s or worker.conflict:
+        for episode_id in self.ledger.overdue(now, self.episode_timeout_s):
+            worker = self.workers[self.ledger.in_flight[episode_id].worker]
+            if worker.conflict:
                 continue
             others = [w for w in self.workers.values() if w.ready and w is not worker]
             if others:                             # a silent worker (link down?): run it elsewhere
-                entry[1] += 1
-                entry[4] = None
+                self.ledger.release(episode_id)
                 self.counters.count("episodes_redispatched")
                 self.get_logger().warning(f"no result for episode {episode_id} from {worker.label} after "
                                           f"{self.episode_timeout_s:.0f} s; running it on another worker")
@@ -507,9 +467,7 @@ class MhSampler(Node):
                 self.get_logger().error(f"{plants} plants and {policies} policies publish on "
                                         f"{worker.state_topic} / {worker.action_topic}; pausing, and the "
                                         f"episodes in flight will be re-run once one of each is left")
-                for entry in self.in_flight.values():
-                    if entry[4] == worker.ns:
-                        entry[3] = True
+                self.ledger.taint_worker(worker.ns)
                 worker.conflict_since = time.monotonic()
             elif conflict and time.monotonic() - worker.conflict_since > self.conflict_timeout_s:
                 self.get_logger().error(f"still {plants} plants and {policies} policies after "
@@ -518,10 +476,8 @@ class MhSampler(Node):
                 return
             elif worker.conflict and not conflict:
                 self.get_logger().info(f"{worker.label}: one plant and one policy again; resuming")
-                for episode_id, entry in self.in_flight.items():
-                    if entry[3] and entry[4] == worker.ns:
-                        entry[1] += 1              # results of the tainted attempt become stale
-                        self.send(episode_id)
+                for episode_id in self.ledger.retry_tainted(worker.ns):   # the tainted attempt is stale
+                    self.send(episode_id)
             worker.conflict = conflict
         self.update_workers()
         self.dispatch()

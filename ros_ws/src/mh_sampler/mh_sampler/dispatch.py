@@ -1,0 +1,144 @@
+"""Which episode runs on which worker, under which attempt: the sampler's bookkeeping, without ROS.
+
+The sampler node hands the trainer's jobs to an EpisodeLedger and asks it, at each turn,
+which episodes to send where; every result it takes is first judged by the ledger.  The
+rules (docs/topics.md, "Worker namespaces" and "Id rules"):
+
+* an episode is outstanding on one worker at a time; a worker gets at most its capacity, and
+  the worker with the most room takes the next episode (ties: the larger namespace name, so
+  the order is deterministic);
+* moving an episode to another worker (its worker was lost, or stayed silent too long) or
+  re-running it (aborted, or run while the graph was in conflict) bumps its attempt, so a late
+  result of the old attempt is stale and nothing is ever counted twice;
+* a result is used only if it names an outstanding episode, its attempt, proposal, role and
+  seed, and comes from the worker the episode is assigned to.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+from mh_sampler.training import EpisodeJob
+
+# verdicts of EpisodeLedger.judge(); the drop reasons are the sampler's dropped.<reason> counters
+USE, ABORTED = "use", "aborted"
+DROP_REASONS = ("unknown_episode", "duplicate_result", "graph_conflict", "mismatched_result", "stale_attempt")
+
+
+@dataclass
+class InFlight:
+    job: EpisodeJob
+    attempt: int = 0
+    sent_at: float = 0.0
+    tainted: bool = False            # ran while several plants or policies published: re-run it
+    worker: str | None = None        # namespace it is assigned to; None = waiting for a worker
+
+
+class EpisodeLedger:
+    def __init__(self):
+        self.queued: deque[EpisodeJob] = deque()     # issued by the trainer, not sent yet
+        self.in_flight: dict[int, InFlight] = {}     # episode_id -> its outstanding attempt
+        self.completed: set[int] = set()
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued or outstanding: time for the trainer's next batch."""
+        return not self.queued and not self.in_flight
+
+    def queue(self, jobs) -> None:
+        self.queued.extend(jobs)
+
+    def on_worker(self, ns: str) -> list[int]:
+        return [e for e, f in self.in_flight.items() if f.worker == ns]
+
+    def assign(self, capacity: dict[str, int]) -> list[int]:
+        """Fill the workers (namespace -> capacity, ready ones only): episodes that lost their
+        worker first, then queued ones.  Returns the episode ids to send, in order."""
+        load = dict.fromkeys(capacity, 0)
+        for f in self.in_flight.values():
+            if f.worker in load:
+                load[f.worker] += 1
+        unassigned = [e for e, f in self.in_flight.items() if f.worker is None]
+        to_send = []
+        while unassigned or self.queued:
+            room = [(capacity[ns] - n, ns) for ns, n in load.items() if n < capacity[ns]]
+            if not room:
+                break
+            ns = max(room)[1]
+            if unassigned:
+                episode_id = unassigned.pop(0)
+            else:
+                job = self.queued.popleft()
+                episode_id = job.episode_id
+                self.in_flight[episode_id] = InFlight(job)
+            self.in_flight[episode_id].worker = ns
+            load[ns] += 1
+            to_send.append(episode_id)
+        return to_send
+
+    def sent(self, episode_id: int, now: float) -> InFlight:
+        """Note a request going out (again): its clock restarts and it is clean."""
+        f = self.in_flight[episode_id]
+        f.sent_at, f.tainted = now, False
+        return f
+
+    def release(self, episode_id: int) -> None:
+        """Take the episode off its worker under the next attempt; assign() gives it to another."""
+        f = self.in_flight[episode_id]
+        f.attempt += 1
+        f.worker = None
+
+    def release_worker(self, ns: str) -> list[int]:
+        """A lost worker: every episode it holds goes back for another worker."""
+        moved = self.on_worker(ns)
+        for episode_id in moved:
+            self.release(episode_id)
+        return moved
+
+    def taint_worker(self, ns: str) -> None:
+        """Its topics have several plants or policies: results of what runs there now are unusable."""
+        for episode_id in self.on_worker(ns):
+            self.in_flight[episode_id].tainted = True
+
+    def retry_tainted(self, ns: str) -> list[int]:
+        """The conflict is over: re-run its tainted episodes under the next attempt (to re-send)."""
+        again = [e for e in self.on_worker(ns) if self.in_flight[e].tainted]
+        for episode_id in again:
+            self.in_flight[episode_id].attempt += 1
+        return again
+
+    def overdue(self, now: float, timeout_s: float) -> list[int]:
+        return [e for e, f in self.in_flight.items() if f.worker is not None and now - f.sent_at > timeout_s]
+
+    def judge(self, res, from_ns: str, worker_in_conflict: bool = False) -> tuple[str, str]:
+        """(verdict, why) for one decoded EpisodeResult from worker `from_ns`: USE, ABORTED (re-run
+        it under the next attempt: retry()) or one of DROP_REASONS."""
+        f = self.in_flight.get(res.episode_id)
+        if f is None:
+            reason = "duplicate_result" if res.episode_id in self.completed else "unknown_episode"
+            return reason, f"episode {res.episode_id} is not outstanding"
+        job = f.job
+        if f.tainted or worker_in_conflict:
+            return "graph_conflict", (f"episode {res.episode_id} ran while several plants or policies were "
+                                      f"publishing; it will be re-run")
+        if (res.proposal_id, res.role, res.seed) != (job.proposal_id, job.role, job.seed):
+            return "mismatched_result", (f"episode {res.episode_id}: got proposal {res.proposal_id} {res.role} "
+                                         f"seed {res.seed}, asked proposal {job.proposal_id} {job.role} seed {job.seed}")
+        if res.attempt != f.attempt or f.worker != from_ns:
+            return "stale_attempt", (f"episode {res.episode_id} attempt {res.attempt} from {from_ns or '/'}, "
+                                     f"outstanding attempt {f.attempt} on {f.worker or '/' if f.worker is not None else 'none'}")
+        if res.status == "aborted":
+            return ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
+        return USE, ""
+
+    def retry(self, episode_id: int) -> int:
+        """An aborted attempt: the same episode again under the next attempt (same worker).
+        Returns the attempts used so far."""
+        f = self.in_flight[episode_id]
+        f.attempt += 1
+        return f.attempt
+
+    def complete(self, episode_id: int) -> EpisodeJob:
+        f = self.in_flight.pop(episode_id)
+        self.completed.add(episode_id)
+        return f.job
