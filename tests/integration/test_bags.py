@@ -1,6 +1,7 @@
 """Bags of real training runs: readable by rosbags and by the mcap library, complete, and the
 report rebuilt from them equals what the live run wrote; SIGKILLed recorders are recovered."""
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -183,3 +184,50 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
     assert got == list(range(len(got)))                     # a gap-free prefix of what was sent
     sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
     assert len(got) >= sent_before_last_second > 300        # at most the last second is lost
+
+
+def sampler_pid(out: Path) -> int | None:
+    """The mh_sampler process writing into `out` (train_graph starts it with -p output_dir:=out)."""
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(a.endswith(b"/mh_sampler_node") for a in args) and f"output_dir:={out}".encode() in args:
+            return int(proc.name)
+    return None
+
+
+def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "5", "--episodes", "120",
+           "--out", str(out), "--domain-id", str(domain_id), "--record-steps", "0",
+           "--sampler-param", "heldout_episodes:=20", "--sampler-param", "stop_when_solved:=false"]
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (out / "checkpoint.pkl").exists():
+        time.sleep(0.1)
+    time.sleep(1.0)                                    # a few more generations
+    pid = sampler_pid(out)
+    assert pid is not None and not (out / "summary.json").exists(), "the run ended before it could be killed"
+    os.kill(pid, signal.SIGKILL)                       # no chance to write anything
+    assert first.wait(120) != 0
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=420)    # same --out: resumes
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    live = json.loads((out / "summary.json").read_text())
+    assert live["counters"]["resumed"] == 1 and (out / "bag.1" / "metadata.yaml").is_file()
+    # the later bag alone is not the run: refused with the reason
+    env = graph.workspace_env(domain_id)
+    bag_report = str(graph.resolve_executable("snn_mh_bag", "bag_report", env))
+    alone = subprocess.run([bag_report, str(out / "bag.1"), "--out", str(tmp_path / "alone")], env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 2 and "middle of its run" in alone.stderr and "Traceback" not in alone.stderr
+    # both bags together are: the report equals the live run folder
+    report = tmp_path / "report"
+    both = subprocess.run([bag_report, str(out / "bag"), str(out / "bag.1"), "--out", str(report)], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert both.returncode == 0, both.stderr
+    assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    rebuilt = json.loads((report / "summary.json").read_text())
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == live[key], key

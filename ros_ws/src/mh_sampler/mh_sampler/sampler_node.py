@@ -386,8 +386,10 @@ class MhSampler(Node):
         if not res.seeded:
             self.counters.count("unseeded_episodes")          # the plant could not apply the seed
         self.trainer.record_result(res.episode_id, res.episode_return, res.steps)
-        self.checkpoint()
+        # decisions go out before the checkpoint: killed in between, the resumed run publishes
+        # the same decision again (harmless for a bag), instead of never (a hole in the bag)
         self.publish_decisions()
+        self.checkpoint()
         self.dispatch()
 
     def publish_decisions(self):

@@ -48,18 +48,24 @@ def contract_topic(name: str) -> str | None:
     return next((t for t in TOPICS if name == "/" + t or name.endswith("/" + t)), None)
 
 
-def _messages(bag: Path):
+def bag_list(bags) -> list[Path]:
+    """One bag folder, or the bags of one run in order (a resumed run records bag, bag.1, ...)."""
+    return [Path(bags)] if isinstance(bags, (str, Path)) else [Path(b) for b in bags]
+
+
+def _messages(bags: list[Path]):
     store = get_typestore(Stores.ROS2_JAZZY)
-    with AnyReader([Path(bag)], default_typestore=store) as reader:
+    with AnyReader(bags, default_typestore=store) as reader:     # messages of all bags, in time order
         conns = [x for x in reader.connections if contract_topic(x.topic) is not None]
         for conn, _stamp, raw in reader.messages(connections=conns):
             yield contract_topic(conn.topic), reader.deserialize(raw, conn.msgtype)
 
 
-def load(bag: str | Path) -> BagRun:
+def load(bags) -> BagRun:
+    """The run recorded in one bag, or in the bags of one run (its resumed parts) together."""
     run = BagRun()
     results = []
-    for topic, msg in _messages(Path(bag)):
+    for topic, msg in _messages(bag_list(bags)):
         if topic == c.TOPIC_PLANT_INFO:
             run.plant = c.decode_plant_info(msg).__dict__
         elif topic == c.TOPIC_POLICY_LAYOUT:
@@ -137,8 +143,17 @@ def replay(run: BagRun) -> ChainSet:
     return chains
 
 
+def check_starts_with_its_run(run: BagRun) -> None:
+    """A resumed run records a new bag from where it resumed; that bag alone is not the run."""
+    first = min(run.requests, default=1)
+    if first != 1 or (run.decisions and min(run.decisions) != 1):
+        raise BagError(f"the bag starts in the middle of its run (its first request is episode {first}): "
+                       f"a resumed run records a new bag (bag.1, ...); pass all of its bags, in order")
+
+
 def summary(run: BagRun) -> dict:
     """The bag-determined part of summary.json (keys SUMMARY_KEYS)."""
+    check_starts_with_its_run(run)
     last = run.decisions[max(run.decisions)] if run.decisions else {}
     config = run.run_info.get("config", {})
     if config.get("chains", 1) != 1:

@@ -28,12 +28,13 @@ def _plt():
     return plt
 
 
-def write_report(bag: str | Path, out: str | Path) -> dict:
+def write_report(bag, out: str | Path) -> dict:
+    """The run folder's report from its bag alone (or from the bags of a resumed run, in order)."""
     run = bag_run.load(bag)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = bag_run.summary(run)
-    s["source"] = f"rebuilt from bag {Path(bag).resolve()}"
+    s["source"] = "rebuilt from bag " + ", ".join(str(b.resolve()) for b in bag_run.bag_list(bag))
     (out / "summary.json").write_text(json.dumps(s, indent=2, allow_nan=False) + "\n")
     (out / "best_params.json").write_text(json.dumps(bag_run.best_params(run), indent=2) + "\n")
     write_episodes_csv(out / "episodes.csv", run.rows)
@@ -138,8 +139,11 @@ def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, devi
     from gym_bridge.episode_runner import EpisodeRunner, run_episode
     from snn_policy.lif import DeviceModel, LifNetwork, LifShape
 
-    source = Path(source)
-    params = json.loads(source.read_text()) if source.suffix == ".json" else bag_run.best_params(bag_run.load(source))
+    sources = bag_run.bag_list(source)
+    if len(sources) == 1 and sources[0].suffix == ".json":
+        params = json.loads(sources[0].read_text())
+    else:
+        params = bag_run.best_params(bag_run.load(sources))
     layout, settings = params["layout"], params["settings"]
     shape = LifShape(layout["obs_dim"], layout["n_actions"])
     runner = EpisodeRunner(env_id or params["env_id"])
@@ -172,12 +176,12 @@ def _bag_errors_exit_2(main):
 @_bag_errors_exit_2
 def main_report(argv=None):
     ap = argparse.ArgumentParser(description="rebuild a run's report from its bag alone")
-    ap.add_argument("bag")
+    ap.add_argument("bag", nargs="+", help="bag folder; a resumed run's bags (bag bag.1 ...) in order")
     ap.add_argument("--out", help="output folder (default: <bag>/../report)")
     args = ap.parse_args(argv)
-    out = Path(args.out) if args.out else Path(args.bag).resolve().parent / "report"
+    out = Path(args.out) if args.out else Path(args.bag[0]).resolve().parent / "report"
     s = write_report(args.bag, out)
-    print(f"report of {args.bag}: {s['episodes']} episodes, held-out mean {s['eval_mean_return']}, "
+    print(f"report of {' '.join(args.bag)}: {s['episodes']} episodes, held-out mean {s['eval_mean_return']}, "
           f"solved={s['solved']} -> {out}")
     return 0
 
@@ -216,7 +220,7 @@ def _seed_range(text):
 @_bag_errors_exit_2
 def main_reeval(argv=None):
     ap = argparse.ArgumentParser(description="re-run the best parameters of a bag or best_params.json")
-    ap.add_argument("source", help="bag folder or best_params.json")
+    ap.add_argument("source", nargs="+", help="bag folder (a resumed run's bags in order) or best_params.json")
     ap.add_argument("--seeds", type=_seed_range, default=heldout_seeds(100), metavar="FIRST:STOP",
                     help="env seeds to run (default: the 100 held-out seeds)")
     ap.add_argument("--env", default=None, help="override the env id")
