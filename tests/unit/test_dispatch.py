@@ -100,3 +100,23 @@ def test_overdue_episodes_are_those_sent_longer_ago_than_the_timeout():
     assert ledger.overdue(now=72.5, timeout_s=60.0) == [2]
     with pytest.raises(KeyError):
         ledger.release(99)
+
+
+def test_a_worker_that_let_an_episode_time_out_gets_no_new_work_until_it_answers():
+    ledger = EpisodeLedger()
+    batch = jobs(6)
+    ledger.queue(batch[:2])
+    assert ledger.assign({"/w0": 1, "/w1": 1}) == [1, 2]
+    silent = ledger.in_flight[1].worker
+    other = "/w0" if silent == "/w1" else "/w1"
+    ledger.release(1, timed_out=True)                        # no result from it in time
+    ledger.queue(batch[2:4])
+    capacity = {"/w0": 3, "/w1": 3}
+    sent = ledger.assign(capacity)
+    assert sent == [1, 3] and {ledger.in_flight[e].worker for e in sent} == {other}
+    # a late (stale) result shows it is answering again: it gets work once more
+    assert ledger.judge(result(batch[0]), silent)[0] == "stale_attempt"
+    assert ledger.assign(capacity) == [4] and ledger.in_flight[4].worker == silent
+    # with only silent workers left, they are used anyway
+    ledger.release(4, timed_out=True)
+    assert ledger.assign({silent: 3}) == [4]

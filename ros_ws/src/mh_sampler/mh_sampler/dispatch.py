@@ -11,7 +11,9 @@ rules (docs/topics.md, "Worker namespaces" and "Id rules"):
   re-running it (aborted, or run while the graph was in conflict) bumps its attempt, so a late
   result of the old attempt is stale and nothing is ever counted twice;
 * a result is used only if it names an outstanding episode, its attempt, proposal, role and
-  seed, and comes from the worker the episode is assigned to.
+  seed, and comes from the worker the episode is assigned to;
+* a worker that let an episode time out is *silent*: it gets no new episodes while another
+  worker can take them, until any result from it shows it is answering again.
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ class EpisodeLedger:
         self.queued: deque[EpisodeJob] = deque()     # issued by the trainer, not sent yet
         self.in_flight: dict[int, InFlight] = {}     # episode_id -> its outstanding attempt
         self.completed: set[int] = set()
+        self.silent: set[str] = set()                # workers that let an episode time out
 
     @property
     def idle(self) -> bool:
@@ -54,6 +57,8 @@ class EpisodeLedger:
     def assign(self, capacity: dict[str, int]) -> list[int]:
         """Fill the workers (namespace -> capacity, ready ones only): episodes that lost their
         worker first, then queued ones.  Returns the episode ids to send, in order."""
+        answering = {ns: n for ns, n in capacity.items() if ns not in self.silent}
+        capacity = answering or capacity             # only silent workers left: use them anyway
         load = dict.fromkeys(capacity, 0)
         for f in self.in_flight.values():
             if f.worker in load:
@@ -82,9 +87,12 @@ class EpisodeLedger:
         f.sent_at, f.tainted = now, False
         return f
 
-    def release(self, episode_id: int) -> None:
-        """Take the episode off its worker under the next attempt; assign() gives it to another."""
+    def release(self, episode_id: int, timed_out: bool = False) -> None:
+        """Take the episode off its worker under the next attempt; assign() gives it to another.
+        timed_out: its worker stayed silent, so it gets no new episodes until it answers."""
         f = self.in_flight[episode_id]
+        if timed_out:
+            self.silent.add(f.worker)
         f.attempt += 1
         f.worker = None
 
@@ -93,6 +101,7 @@ class EpisodeLedger:
         moved = self.on_worker(ns)
         for episode_id in moved:
             self.release(episode_id)
+        self.silent.discard(ns)
         return moved
 
     def taint_worker(self, ns: str) -> None:
@@ -113,6 +122,7 @@ class EpisodeLedger:
     def judge(self, res, from_ns: str, worker_in_conflict: bool = False) -> tuple[str, str]:
         """(verdict, why) for one decoded EpisodeResult from worker `from_ns`: USE, ABORTED (re-run
         it under the next attempt: retry()) or one of DROP_REASONS."""
+        self.silent.discard(from_ns)                 # whatever it says, it is answering
         f = self.in_flight.get(res.episode_id)
         if f is None:
             reason = "duplicate_result" if res.episode_id in self.completed else "unknown_episode"

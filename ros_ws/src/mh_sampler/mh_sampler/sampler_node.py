@@ -216,6 +216,7 @@ class MhSampler(Node):
                 return
             self.get_logger().warning(f"{worker.label}: plant announced itself again; re-sending the "
                                       f"episodes in flight")
+            self.ledger.silent.discard(worker.ns)    # it is talking again
             for episode_id in self.ledger.on_worker(worker.ns):
                 self.send(episode_id)
             return
@@ -430,10 +431,11 @@ class MhSampler(Node):
                 continue
             others = [w for w in self.workers.values() if w.ready and w is not worker]
             if others:                             # a silent worker (link down?): run it elsewhere
-                self.ledger.release(episode_id)
+                self.ledger.release(episode_id, timed_out=True)
                 self.counters.count("episodes_redispatched")
                 self.get_logger().warning(f"no result for episode {episode_id} from {worker.label} after "
-                                          f"{self.episode_timeout_s:.0f} s; running it on another worker")
+                                          f"{self.episode_timeout_s:.0f} s; running it on another worker "
+                                          f"(and no new episodes for it until it answers)")
             else:
                 self.counters.count("requests_resent")
                 self.get_logger().warning(f"no result for episode {episode_id} after "
