@@ -104,6 +104,10 @@ class EpisodeLedger:
         self.silent.discard(ns)
         return moved
 
+    def heard_from(self, ns: str) -> None:
+        """Any message from a worker shows it answers: it is no longer silent."""
+        self.silent.discard(ns)
+
     def taint_worker(self, ns: str) -> None:
         """Its topics have several plants or policies: results of what runs there now are unusable."""
         for episode_id in self.on_worker(ns):
@@ -113,7 +117,7 @@ class EpisodeLedger:
         """The conflict is over: re-run its tainted episodes under the next attempt (to re-send)."""
         again = [e for e in self.on_worker(ns) if self.in_flight[e].tainted]
         for episode_id in again:
-            self.in_flight[episode_id].attempt += 1
+            self.retry(episode_id)
         return again
 
     def overdue(self, now: float, timeout_s: float) -> list[int]:
@@ -122,7 +126,7 @@ class EpisodeLedger:
     def judge(self, res, from_ns: str, worker_in_conflict: bool = False) -> tuple[str, str]:
         """(verdict, why) for one decoded EpisodeResult from worker `from_ns`: USE, ABORTED (re-run
         it under the next attempt: retry()) or one of DROP_REASONS."""
-        self.silent.discard(from_ns)                 # whatever it says, it is answering
+        self.heard_from(from_ns)                     # whatever it says, it is answering
         f = self.in_flight.get(res.episode_id)
         if f is None:
             reason = "duplicate_result" if res.episode_id in self.completed else "unknown_episode"
@@ -135,15 +139,16 @@ class EpisodeLedger:
             return "mismatched_result", (f"episode {res.episode_id}: got proposal {res.proposal_id} {res.role} "
                                          f"seed {res.seed}, asked proposal {job.proposal_id} {job.role} seed {job.seed}")
         if res.attempt != f.attempt or f.worker != from_ns:
+            on = "no worker" if f.worker is None else f.worker or "/"
             return "stale_attempt", (f"episode {res.episode_id} attempt {res.attempt} from {from_ns or '/'}, "
-                                     f"outstanding attempt {f.attempt} on {f.worker or '/' if f.worker is not None else 'none'}")
+                                     f"outstanding attempt {f.attempt} on {on}")
         if res.status == "aborted":
             return ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
         return USE, ""
 
     def retry(self, episode_id: int) -> int:
-        """An aborted attempt: the same episode again under the next attempt (same worker).
-        Returns the attempts used so far."""
+        """The same episode again under the next attempt, on the same worker (aborted, or run
+        during a graph conflict).  Returns the attempts used so far."""
         f = self.in_flight[episode_id]
         f.attempt += 1
         return f.attempt

@@ -216,7 +216,7 @@ class MhSampler(Node):
                 return
             self.get_logger().warning(f"{worker.label}: plant announced itself again; re-sending the "
                                       f"episodes in flight")
-            self.ledger.silent.discard(worker.ns)    # it is talking again
+            self.ledger.heard_from(worker.ns)
             for episode_id in self.ledger.on_worker(worker.ns):
                 self.send(episode_id)
             return

@@ -136,7 +136,7 @@ def replay(run: BagRun) -> ChainSet:
             if req is None or (req.proposal_id, req.role, req.seed, req.iteration) != (
                     job.proposal_id, job.role, job.seed, job.iteration) or not np.array_equal(req.theta, job.theta):
                 raise BagError(f"episode {job.episode_id} of the replayed run is not the bag's request "
-                               f"(a bag of a resumed run holds only its later part)")
+                               f"(a bag of another run, or altered)")
             if res is None:
                 raise BagError(f"the bag ends before its run does: episode {job.episode_id} has no result")
             chains.record_result(job.episode_id, res.episode_return, res.steps)
