@@ -25,7 +25,10 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test bench bench-workers report compare reeval recover clean study
+.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study
+
+# Commands that import the project's packages run in the sourced colcon workspace.
+WS := . ros_ws/install/setup.sh &&
 
 setup: $(BUILD_STAMP)
 
@@ -43,7 +46,7 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 # TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH= episodes at once).
 train: setup
 ifeq ($(TRANSPORT),inprocess)
-	$(call RUN_TOOL_OF,mh_sampler,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
+	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
 	    --out $(OUT) --batch-size $(BATCH) $(SAMPLER_PARAMS)
 else ifeq ($(TRANSPORT),ros2)
 	$(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
@@ -67,16 +70,28 @@ reeval: setup
 recover: setup
 	$(call RUN_TOOL,bag_recover) $(BAG)
 
-test: setup
-	$(VPY) -m pytest tests $(PYTEST_ARGS)
+# Everything CI checks: lint, then every test (real processes over DDS included).
+test: setup lint
+	$(WS) $(VPY) -m pytest tests $(PYTEST_ARGS)
+
+# The edit loop: lint and the unit tests only (no DDS, no node processes).
+check: setup lint
+	$(WS) $(VPY) -m pytest tests/unit -q $(PYTEST_ARGS)
+
+lint: $(DEPS_STAMP)
+	$(VPY) -m ruff check .
+
+# docs/parameters.md and config/<package>.yaml: every node's parameters, from the config dataclasses.
+params-doc: setup
+	$(WS) $(VPY) tools/param_table.py --out docs/parameters.md --yaml ros_ws/src
 
 # Speed of the ROS graph against the in-process core (not part of `make test`): bench/results.{json,md}
 bench: setup
-	$(VPY) tools/bench.py --out bench
+	$(WS) $(VPY) tools/bench.py --out bench
 
 # Throughput with 1, 2 and 4 worker pairs (same work, same episode log): bench/workers.{json,md}
 bench-workers: setup
-	$(VPY) tools/bench_workers.py --out bench
+	$(WS) $(VPY) tools/bench_workers.py --out bench
 
 clean:
 	rm -rf ros_ws/build ros_ws/install ros_ws/log
@@ -93,5 +108,5 @@ $(STUDY_STAMP): requirements.txt requirements-study.txt constraints.txt
 	$(STUDY_VENV)/bin/python -m pip install --quiet --disable-pip-version-check \
 	    -r requirements.txt -r requirements-study.txt -c constraints.txt
 	@touch $@
-study: $(STUDY_STAMP)
-	nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)
+study: $(STUDY_STAMP) setup
+	$(WS) nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)

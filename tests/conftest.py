@@ -1,5 +1,6 @@
 """Shared test fixtures: unique ROS domains, node processes started like `ros2 run`, and an
 in-test rclpy probe node that talks to them over real DDS on loopback."""
+
 from __future__ import annotations
 
 import itertools
@@ -7,7 +8,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -15,14 +15,11 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tools"))
-for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler", "snn_mh_bag"):
-    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 
 # Every DDS participant of the test process stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
-import graph  # noqa: E402
+import graph  # noqa: E402  (tools/, on pytest's pythonpath)
 
 _domains = itertools.count(random.SystemRandom().randint(0, 199))
 
@@ -38,13 +35,18 @@ def assert_true_chain(run: Path) -> dict:
     import csv
     import json
 
-    from mh_sampler.inprocess import train_inprocess
-    from mh_sampler.training import TrainConfig
+    from snn_mh_core.config import TrainConfig
+    from snn_mh_core.inprocess import train_inprocess
 
     summary = json.loads((run / "summary.json").read_text())
-    ref = train_inprocess(summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"]))
+    ref = train_inprocess(
+        summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"])
+    )
     with open(run / "episodes.csv") as fh:
-        rows = [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"])) for r in csv.DictReader(fh)]
+        rows = [
+            (int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]))
+            for r in csv.DictReader(fh)
+        ]
     assert rows == [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
     assert summary["eval_mean_return"] == pytest.approx(ref.final_eval["mean"])
     return summary
@@ -66,13 +68,25 @@ class NodeProcs:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
 
-    def start(self, package: str, executable: str, params: dict | None = None, name: str | None = None,
-              extra_args: list[str] = ()) -> subprocess.Popen:
+    def start(
+        self,
+        package: str,
+        executable: str,
+        params: dict | None = None,
+        name: str | None = None,
+        extra_args: list[str] = (),
+    ) -> subprocess.Popen:
         name = name or package
         log = self.tmp_path / f"{name}.log"
         fh = open(log, "w")
-        proc = graph.start_node(package, executable, self.env, graph.param_args(params or {}) + list(extra_args),
-                                stdout=fh, stderr=subprocess.STDOUT)
+        proc = graph.start_node(
+            package,
+            executable,
+            self.env,
+            graph.param_args(params or {}) + list(extra_args),
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
         self.procs[name], self.logs[name] = proc, log
         return proc
 
@@ -98,30 +112,15 @@ def nodes(domain_id, tmp_path):
     procs.stop_all()
 
 
-class Probe:
+class Probe(graph.InProcessNode):
     """An rclpy node inside the test process, on its own context and domain, spun by one
-    executor in a background thread."""
+    executor in a background thread; it collects messages and /diagnostics counters."""
 
     def __init__(self, domain_id: int):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.node = rclpy.create_node("test_probe", context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
+        super().__init__(domain_id, "test_probe", background=True)
         self.lock = threading.RLock()
         self.received: dict[str, list] = {}
         self.diagnostics: dict[str, dict] = {}
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self):
-        try:
-            self.executor.spin()
-        except Exception:   # context shut down at teardown
-            pass
 
     def publisher(self, msg_type, topic, qos):
         return self.node.create_publisher(msg_type, topic, qos)
@@ -132,17 +131,20 @@ class Probe:
         def cb(msg):
             with self.lock:
                 self.received[topic].append(msg)
+
         self.node.create_subscription(msg_type, topic, cb, qos, raw=raw)
         return self.received[topic]
 
     def watch_diagnostics(self):
         from diagnostic_msgs.msg import DiagnosticArray
+
         from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS
 
         def cb(msg):
             with self.lock:
                 for status in msg.status:
                     self.diagnostics[status.name] = {kv.key: kv.value for kv in status.values}
+
         self.node.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, cb, DIAGNOSTICS_QOS)
 
     def counter(self, node_name: str, key: str) -> int:
@@ -159,14 +161,9 @@ class Probe:
         raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
     def wait_for_subscribers(self, publisher, n: int = 1, timeout: float = 20.0):
-        self.wait_for(lambda: publisher.get_subscription_count() >= n, timeout, f"{n} subscriber(s)")
-
-    def close(self):
-        import rclpy
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-        self.thread.join(5)
+        self.wait_for(
+            lambda: publisher.get_subscription_count() >= n, timeout, f"{n} subscriber(s)"
+        )
 
 
 @pytest.fixture

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""`make bench`: the speed of the three-node graph against the in-process core, one run, one machine.
+"""`make bench`: the speed of the three-node graph against the in-process core, one run, one
+machine.
 
 Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
 `throughput.B64.ros_over_inprocess_ratio`, `roundtrip.p50_ms`) and <out>/results.md:
@@ -10,14 +11,15 @@ Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
                  steps each, distinct seeds) through gym_bridge(batch_size=B) + snn_policy,
                  driven by this process as the sampler, and in-process with BatchEvaluator(B)
   solve          wall time to a held-out-solved CartPole policy (the run's wall_time_s:
-                 training + held-out evaluation), default config, seeds 0..4, over ROS and in-process,
-                 for each --solve config: B (plant batch) or BxC (batch B, C chains at once,
-                 episodes counted over all chains)
+                 training + held-out evaluation), default config, seeds 0..4, over ROS and
+                 in-process, for each --solve config: B (plant batch) or BxC (batch B, C chains
+                 at once, episodes counted over all chains)
   rss / cpu      peak RSS (VmHWM) and CPU share (CPU time / wall time) of each node process
                  during the ROS solve runs
 
 Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST on its own ROS_DOMAIN_ID.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,50 +35,26 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tools"))
-for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "mh_sampler"):
-    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
+# E402: everything below is imported only after the environment above is set, on purpose
+import graph  # noqa: E402
 import numpy as np  # noqa: E402
 
-import graph  # noqa: E402
-from mh_sampler.inprocess import BatchEvaluator, train_inprocess  # noqa: E402
-from mh_sampler.training import EpisodeJob, TrainConfig  # noqa: E402
+from snn_mh_core.config import TrainConfig  # noqa: E402
+from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
+from snn_mh_core.inprocess import train_inprocess  # noqa: E402
+from snn_mh_core.trainer import EpisodeJob  # noqa: E402
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 # -- helpers ------------------------------------------------------------------------------------
-class Client:
-    """An rclpy node in this process on its own context, spun by one executor in a thread."""
-
-    def __init__(self, domain_id: int):
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        self.ctx = rclpy.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.node = rclpy.create_node("bench_client", context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
-        self.executor.add_node(self.node)
-
-    def spin_until(self, predicate, timeout: float):
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if time.monotonic() > deadline:
-                raise TimeoutError("benchmark peer did not answer")
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def close(self):
-        import rclpy
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-
-
 def start(package, executable, env, params, log_dir: Path):
     fh = open(log_dir / f"{executable}.log", "w")
-    return graph.start_node(package, executable, env, graph.param_args(params), stdout=fh, stderr=subprocess.STDOUT)
+    return graph.start_node(
+        package, executable, env, graph.param_args(params), stdout=fh, stderr=subprocess.STDOUT
+    )
 
 
 def proc_stats(pid: int) -> tuple[float, float]:
@@ -93,18 +71,22 @@ def proc_stats(pid: int) -> tuple[float, float]:
 
 def good_theta() -> np.ndarray:
     """A CartPole policy that balances (in-process training, seed 0): ~500-step episodes."""
-    return np.asarray(train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).best_chain.best_theta)
+    return np.asarray(
+        train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).best_chain.best_theta
+    )
 
 
 # -- figures --------------------------------------------------------------------------------------
 def roundtrip(n: int, log_dir: Path) -> dict:
     from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
+
     from snn_mh_contract import contract as c
+
     domain = graph.pick_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(log_dir / "ros")
     policy = start("snn_policy", "snn_policy_node", env, {}, log_dir)
-    client = Client(domain)
+    client = graph.InProcessNode(domain, "bench_client")
     try:
         got, layouts = [], []
         node = client.node
@@ -113,13 +95,21 @@ def roundtrip(n: int, log_dir: Path) -> dict:
         states = node.create_publisher(Float64MultiArray, c.TOPIC_STATE, c.STEP_QOS)
         node.create_subscription(Int64MultiArray, c.TOPIC_ACTION, got.append, c.STEP_QOS)
         node.create_subscription(String, c.TOPIC_POLICY_LAYOUT, layouts.append, c.LATCHED_QOS)
-        info.publish(c.encode_plant_info(c.PlantInfo("CartPole-v1", 4, 2, 500, 475.0, plant="bench")))
-        client.spin_until(lambda: layouts and requests.get_subscription_count() >= 1
-                          and states.get_subscription_count() >= 1, 30)
+        info.publish(
+            c.encode_plant_info(c.PlantInfo("CartPole-v1", 4, 2, 500, 475.0, plant="bench"))
+        )
+        client.spin_until(
+            lambda: (
+                layouts
+                and requests.get_subscription_count() >= 1
+                and states.get_subscription_count() >= 1
+            ),
+            30,
+        )
         requests.publish(c.encode_request(c.EpisodeRequest(1, 0, 1, "proposal", 0, [0.1] * 16)))
         obs = np.array([0.01, -0.02, 0.03, 0.04])
         times = []
-        for step in range(n + 50):                      # the first 50 warm up
+        for step in range(n + 50):  # the first 50 warm up
             msg = c.encode_states([c.StateRow(1, 0, step, obs)])
             want = step + 1
             t0 = time.perf_counter()
@@ -127,8 +117,12 @@ def roundtrip(n: int, log_dir: Path) -> dict:
             client.spin_until(lambda: len(got) >= want, 10)
             times.append(time.perf_counter() - t0)
         ms = np.array(times[50:]) * 1e3
-        return {"roundtrip.p50_ms": float(np.percentile(ms, 50)), "roundtrip.p99_ms": float(np.percentile(ms, 99)),
-                "roundtrip.mean_ms": float(ms.mean()), "roundtrip.samples": int(ms.size)}
+        return {
+            "roundtrip.p50_ms": float(np.percentile(ms, 50)),
+            "roundtrip.p99_ms": float(np.percentile(ms, 99)),
+            "roundtrip.mean_ms": float(ms.mean()),
+            "roundtrip.samples": int(ms.size),
+        }
     finally:
         client.close()
         graph.stop([policy], signal.SIGINT)
@@ -140,13 +134,17 @@ def jobs_for(theta, n: int) -> list[EpisodeJob]:
 
 def throughput_ros(theta, batch: int, episodes: int, log_dir: Path) -> tuple[float, dict]:
     from std_msgs.msg import String
+
     from snn_mh_contract import contract as c
+
     domain = graph.pick_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(log_dir / "ros")
-    procs = {"gym_bridge": start("gym_bridge", "gym_bridge_node", env, {"batch_size": batch}, log_dir),
-             "snn_policy": start("snn_policy", "snn_policy_node", env, {}, log_dir)}
-    client = Client(domain)
+    procs = {
+        "gym_bridge": start("gym_bridge", "gym_bridge_node", env, {"batch_size": batch}, log_dir),
+        "snn_policy": start("snn_policy", "snn_policy_node", env, {}, log_dir),
+    }
+    client = graph.InProcessNode(domain, "bench_client")
     try:
         node = client.node
         results, infos = {}, []
@@ -156,25 +154,31 @@ def throughput_ros(theta, batch: int, episodes: int, log_dir: Path) -> tuple[flo
         def on_result(msg):
             r = c.decode_result(msg)
             results[r.episode_id] = r
+
         node.create_subscription(String, c.TOPIC_EPISODE_RESULT, on_result, c.CONTROL_QOS)
         client.spin_until(lambda: infos and requests.get_subscription_count() >= 2, 30)
-        time.sleep(0.5)                                    # let the policy see plant/info and size itself
+        time.sleep(0.5)  # let the policy see plant/info and size itself
         jobs = jobs_for(theta, episodes)
         sent = 0
         cpu0 = {name: proc_stats(p.pid)[1] for name, p in procs.items()}
         t0 = time.perf_counter()
         while len(results) < len(jobs):
-            while sent < len(jobs) and sent - len(results) < batch + 1:     # the sampler's in-flight rule
+            while (
+                sent < len(jobs) and sent - len(results) < batch + 1
+            ):  # the sampler's in-flight rule
                 j = jobs[sent]
-                requests.publish(c.encode_request(c.EpisodeRequest(j.episode_id, 0, 1, "proposal", j.seed,
-                                                                   j.theta.tolist())))
+                requests.publish(
+                    c.encode_request(
+                        c.EpisodeRequest(j.episode_id, 0, 1, "proposal", j.seed, j.theta.tolist())
+                    )
+                )
                 sent += 1
             client.executor.spin_once(timeout_sec=0.05)
         wall = time.perf_counter() - t0
         steps = sum(r.steps for r in results.values())
         assert all(r.status == "completed" for r in results.values())
         stats = {}
-        for name, p in procs.items():                  # CPU time spent in the measured window only
+        for name, p in procs.items():  # CPU time spent in the measured window only
             rss, cpu = proc_stats(p.pid)
             stats[name] = (rss, cpu - cpu0[name])
         return steps / wall, {"steps": steps, "wall_s": wall, "procs": stats}
@@ -199,16 +203,28 @@ def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(log_dir / "ros")
     out = log_dir / f"solve-ros-B{batch}-chains{chains}-seed{seed}"
-    shutil.rmtree(out, ignore_errors=True)           # a previous bench's checkpoint would be resumed
-    pfile = lambda pkg: ["--params-file", str(graph.default_params_file(pkg, env))]   # noqa: E731
+    shutil.rmtree(out, ignore_errors=True)  # a previous bench's checkpoint would be resumed
+    pfile = lambda pkg: ["--params-file", str(graph.default_params_file(pkg, env))]  # noqa: E731
     procs = {}
-    for name, pkg, exe, params in (("gym_bridge", "gym_bridge", "gym_bridge_node", {"batch_size": batch}),
-                                   ("snn_policy", "snn_policy", "snn_policy_node", {}),
-                                   ("mh_sampler", "mh_sampler", "mh_sampler_node",
-                                    {"seed": seed, "output_dir": str(out), "chains": chains})):
+    for name, pkg, exe, params in (
+        ("gym_bridge", "gym_bridge", "gym_bridge_node", {"batch_size": batch}),
+        ("snn_policy", "snn_policy", "snn_policy_node", {}),
+        (
+            "mh_sampler",
+            "mh_sampler",
+            "mh_sampler_node",
+            {"seed": seed, "output_dir": str(out), "chains": chains},
+        ),
+    ):
         fh = open(log_dir / f"{name}-B{batch}-chains{chains}-seed{seed}.log", "w")
-        procs[name] = graph.start_node(pkg, exe, env, pfile(pkg) + graph.param_args(params), stdout=fh,
-                                       stderr=subprocess.STDOUT)
+        procs[name] = graph.start_node(
+            pkg,
+            exe,
+            env,
+            pfile(pkg) + graph.param_args(params),
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
     t0 = time.perf_counter()
     stats = {}
     try:
@@ -225,20 +241,29 @@ def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
     finally:
         graph.stop(list(procs.values()), signal.SIGINT)
     s = json.loads((out / "summary.json").read_text())
-    return {"seed": seed, "solved": s["solved"], "wall_time_s": s["wall_time_s"], "process_wall_s": wall,
-            "episodes_to_solve": s["episodes_to_solve"],
-            "procs": {n: {"rss_mb": r, "cpu_share": cpu / wall} for n, (r, cpu) in stats.items()}}
+    return {
+        "seed": seed,
+        "solved": s["solved"],
+        "wall_time_s": s["wall_time_s"],
+        "process_wall_s": wall,
+        "episodes_to_solve": s["episodes_to_solve"],
+        "procs": {n: {"rss_mb": r, "cpu_share": cpu / wall} for n, (r, cpu) in stats.items()},
+    }
 
 
 def solve_inprocess(seed: int, batch: int, chains: int = 1) -> dict:
     t0 = time.perf_counter()
     trainer = train_inprocess("CartPole-v1", seed, TrainConfig(chains=chains), batch_size=batch)
-    return {"seed": seed, "solved": trainer.final_eval["solved"], "wall_time_s": time.perf_counter() - t0,
-            "episodes_to_solve": trainer.episodes_to_solve}
+    return {
+        "seed": seed,
+        "solved": trainer.final_eval["solved"],
+        "wall_time_s": time.perf_counter() - t0,
+        "episodes_to_solve": trainer.episodes_to_solve,
+    }
 
 
 def solve_config(spec: str) -> tuple[int, int]:
-    """"64" -> (64, 1); "8x4" -> batch 8 with 4 chains."""
+    """ "64" -> (64, 1); "8x4" -> batch 8 with 4 chains."""
     batch, _, chains = spec.partition("x")
     return int(batch), int(chains or 1)
 
@@ -247,47 +272,71 @@ def solve_key(batch: int, chains: int) -> str:
     return f"solve.B{batch}" + (f".chains{chains}" if chains > 1 else "")
 
 
-# -- report ---------------------------------------------------------------------------------------------
+# -- report ----------------------------------------------------------------------------------------
 def markdown(r: dict) -> str:
-    lines = [f"Benchmark ({r['machine.cpus']} CPUs, Python {r['machine.python']}, {r['machine.date']})", "",
-             "| figure | over ROS | in-process | ROS / in-process |", "|---|---|---|---|",
-             f"| state→action round trip p50 / p99 | {r['roundtrip.p50_ms']:.3f} / {r['roundtrip.p99_ms']:.3f} ms "
-             f"| — | — |"]
+    lines = [
+        f"Benchmark ({r['machine.cpus']} CPUs, Python {r['machine.python']}, {r['machine.date']})",
+        "",
+        "| figure | over ROS | in-process | ROS / in-process |",
+        "|---|---|---|---|",
+        f"| state→action round trip p50 / p99 | {r['roundtrip.p50_ms']:.3f} / "
+        f"{r['roundtrip.p99_ms']:.3f} ms | — | — |",
+    ]
     for b in r["batches"]:
         k = f"throughput.B{b}"
-        lines.append(f"| env steps/s at B={b} | {r[k + '.ros_steps_per_s']:,.0f} | {r[k + '.inprocess_steps_per_s']:,.0f} "
-                     f"| {r[k + '.ros_over_inprocess_ratio']:.1%} |")
+        lines.append(
+            f"| env steps/s at B={b} | {r[k + '.ros_steps_per_s']:,.0f} | "
+            f"{r[k + '.inprocess_steps_per_s']:,.0f} | {r[k + '.ros_over_inprocess_ratio']:.1%} |"
+        )
     for spec in r["solve_configs"]:
         b, ch = solve_config(spec)
         k, n = solve_key(b, ch), len(r["seeds"])
         what = f"B={b}" + (f", {ch} chains" if ch > 1 else "")
-        lines.append(f"| wall time to a solved CartPole, {what}, median of {n} seeds "
-                     f"| {r[k + '.ros_median_s']:.1f} s ({r[k + '.ros_solved']}/{n} solved) "
-                     f"| {r[k + '.inprocess_median_s']:.2f} s ({r[k + '.inprocess_solved']}/{n} solved) "
-                     f"| {r[k + '.ros_median_s'] / r[k + '.inprocess_median_s']:.1f}× slower |")
-        lines.append(f"| episodes to solve, {what}, median (solved runs) | {r[k + '.ros_median_episodes']} "
-                     f"| {r[k + '.inprocess_median_episodes']} | |")
+        lines.append(
+            f"| wall time to a solved CartPole, {what}, median of {n} seeds "
+            f"| {r[k + '.ros_median_s']:.1f} s ({r[k + '.ros_solved']}/{n} solved) "
+            f"| {r[k + '.inprocess_median_s']:.2f} s ({r[k + '.inprocess_solved']}/{n} solved) "
+            f"| {r[k + '.ros_median_s'] / r[k + '.inprocess_median_s']:.1f}× slower |"
+        )
+        lines.append(
+            f"| episodes to solve, {what}, median (solved runs) | {r[k + '.ros_median_episodes']} "
+            f"| {r[k + '.inprocess_median_episodes']} | |"
+        )
     for name in ("gym_bridge", "snn_policy", "mh_sampler"):
-        lines.append(f"| {name}: peak RSS / CPU share (solve runs, {r['solve_configs'][-1]}) "
-                     f"| {r[f'rss_mb.{name}']:.0f} MB / {r[f'cpu_share.{name}']:.0%} | — | — |")
+        lines.append(
+            f"| {name}: peak RSS / CPU share (solve runs, {r['solve_configs'][-1]}) "
+            f"| {r[f'rss_mb.{name}']:.0f} MB / {r[f'cpu_share.{name}']:.0%} | — | — |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--out", default="bench")
     ap.add_argument("--roundtrips", type=int, default=2000)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64, 256])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--solve", nargs="+", default=["64", "8x4"], metavar="B[xCHAINS]",
-                    help="batch sizes (and chains) of the time-to-solve runs")
+    ap.add_argument(
+        "--solve",
+        nargs="+",
+        default=["64", "8x4"],
+        metavar="B[xCHAINS]",
+        help="batch sizes (and chains) of the time-to-solve runs",
+    )
     args = ap.parse_args()
     out = Path(args.out).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    r = {"machine.cpus": os.cpu_count(), "machine.python": platform.python_version(),
-         "machine.date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "batches": args.batches,
-         "seeds": args.seeds, "solve_configs": args.solve}
+    r = {
+        "machine.cpus": os.cpu_count(),
+        "machine.python": platform.python_version(),
+        "machine.date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "batches": args.batches,
+        "seeds": args.seeds,
+        "solve_configs": args.solve,
+    }
     print("[bench] round trip ...", flush=True)
     r.update(roundtrip(args.roundtrips, logs))
     theta = good_theta()
@@ -297,8 +346,14 @@ def main() -> int:
         ros, detail = throughput_ros(theta, b, episodes, logs)
         inproc = throughput_inprocess(theta, b, episodes)
         k = f"throughput.B{b}"
-        r.update({f"{k}.ros_steps_per_s": ros, f"{k}.inprocess_steps_per_s": inproc,
-                  f"{k}.ros_over_inprocess_ratio": ros / inproc, f"{k}.steps": detail["steps"]})
+        r.update(
+            {
+                f"{k}.ros_steps_per_s": ros,
+                f"{k}.inprocess_steps_per_s": inproc,
+                f"{k}.ros_over_inprocess_ratio": ros / inproc,
+                f"{k}.steps": detail["steps"],
+            }
+        )
         for name, (rss, cpu) in detail["procs"].items():
             r[f"{k}.rss_mb.{name}"] = rss
             r[f"{k}.cpu_share.{name}"] = cpu / detail["wall_s"]
@@ -308,15 +363,24 @@ def main() -> int:
         ros = [solve_ros(s, b, logs, ch) for s in args.seeds]
         inproc = [solve_inprocess(s, b, ch) for s in args.seeds]
         k = solve_key(b, ch)
-        median_episodes = lambda runs: statistics.median([x["episodes_to_solve"] for x in runs  # noqa: E731
-                                                          if x["solved"]] or [None])
-        r.update({f"{k}.ros_median_s": statistics.median(x["wall_time_s"] for x in ros),
-                  f"{k}.inprocess_median_s": statistics.median(x["wall_time_s"] for x in inproc),
-                  f"{k}.ros_solved": sum(x["solved"] for x in ros),
-                  f"{k}.inprocess_solved": sum(x["solved"] for x in inproc),
-                  f"{k}.ros_median_episodes": median_episodes(ros),
-                  f"{k}.inprocess_median_episodes": median_episodes(inproc),
-                  f"{k}.ros_runs": ros, f"{k}.inprocess_runs": inproc})
+
+        def median_episodes(runs):
+            return statistics.median(
+                [x["episodes_to_solve"] for x in runs if x["solved"]] or [None]
+            )
+
+        r.update(
+            {
+                f"{k}.ros_median_s": statistics.median(x["wall_time_s"] for x in ros),
+                f"{k}.inprocess_median_s": statistics.median(x["wall_time_s"] for x in inproc),
+                f"{k}.ros_solved": sum(x["solved"] for x in ros),
+                f"{k}.inprocess_solved": sum(x["solved"] for x in inproc),
+                f"{k}.ros_median_episodes": median_episodes(ros),
+                f"{k}.inprocess_median_episodes": median_episodes(inproc),
+                f"{k}.ros_runs": ros,
+                f"{k}.inprocess_runs": inproc,
+            }
+        )
         for name in ("gym_bridge", "snn_policy", "mh_sampler"):
             r[f"rss_mb.{name}"] = max(x["procs"][name]["rss_mb"] for x in ros)
             r[f"cpu_share.{name}"] = statistics.median(x["procs"][name]["cpu_share"] for x in ros)

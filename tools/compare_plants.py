@@ -9,6 +9,7 @@ two plants are compared on training alone).  The held-out evaluation runs on the
 policy was trained on; the table also re-scores each emulator-trained policy on the
 Gymnasium held-out seeds and each bridge-trained policy on the rig (in-process, B = 1).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,22 +19,32 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tools"))
-for pkg in ("snn_mh_contract", "snn_policy", "gym_bridge", "rig_emulator", "mh_sampler", "snn_mh_bag"):
-    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 
 import numpy as np  # noqa: E402
 
-from mh_sampler.training import heldout_seeds  # noqa: E402
 from rig_emulator.cartpole_rig import CartPoleRig, RigConfig  # noqa: E402
 from snn_mh_bag.report import reeval  # noqa: E402
-from snn_policy.lif import LifNetwork, LifShape  # noqa: E402
+from snn_mh_core.lif import LifNetwork, LifShape  # noqa: E402
+from snn_mh_core.seeds import heldout_seeds  # noqa: E402
 
 
 def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, heldout: int) -> dict:
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--plant", plant, "--seed", str(seed),
-           "--episodes", str(episodes), "--out", str(out), "--record", "0",
-           "--sampler-param", f"heldout_episodes:={heldout}"]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--plant",
+        plant,
+        "--seed",
+        str(seed),
+        "--episodes",
+        str(episodes),
+        "--out",
+        str(out),
+        "--record",
+        "0",
+        "--sampler-param",
+        f"heldout_episodes:={heldout}",
+    ]
     if plant == "emulator":
         cmd += ["--plant-param", f"time_scale:={time_scale}"]
     subprocess.run(cmd, check=True)
@@ -43,7 +54,9 @@ def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, he
 def network(run: Path) -> LifNetwork:
     best = json.loads((run / "best_params.json").read_text())
     s = best["settings"]
-    return LifNetwork(LifShape(4, 2), best["theta"], sim_steps=s["sim_steps"], input_scale=s["input_scale"])
+    return LifNetwork(
+        LifShape(4, 2), best["theta"], sim_steps=s["sim_steps"], input_scale=s["input_scale"]
+    )
 
 
 def on_gymnasium(run: Path, n: int) -> float:
@@ -67,7 +80,9 @@ def on_rig(run: Path, n: int, seed: int = 12345) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--time-scale", type=float, default=1.0, help="the emulator's time_scale")
     ap.add_argument("--episodes", type=int, default=400)
@@ -81,18 +96,31 @@ def main() -> int:
             run = out / f"{plant}-seed{seed}"
             s = train(plant, seed, run, args.time_scale, args.episodes, args.heldout)
             other = on_rig(run, args.heldout) if plant == "gym" else on_gymnasium(run, args.heldout)
-            rows.append({"plant": s["plant"], "seed": seed, "episodes_to_solve": s["episodes_to_solve"],
-                         "episodes": s["episodes"], "heldout_mean": s["eval_mean_return"],
-                         "heldout_std": s["eval_std_return"], "other_plant_mean": other,
-                         "deadline_misses": s["counters"].get("plant_deadline_misses", 0),
-                         "wall_time_s": s["wall_time_s"]})
+            rows.append(
+                {
+                    "plant": s["plant"],
+                    "seed": seed,
+                    "episodes_to_solve": s["episodes_to_solve"],
+                    "episodes": s["episodes"],
+                    "heldout_mean": s["eval_mean_return"],
+                    "heldout_std": s["eval_std_return"],
+                    "other_plant_mean": other,
+                    "deadline_misses": s["counters"].get("plant_deadline_misses", 0),
+                    "wall_time_s": s["wall_time_s"],
+                }
+            )
     (out / "comparison.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print("\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | on the other plant | "
-          "deadline misses | wall time |\n|---|---|---|---|---|---|---|")
+    print(
+        "\n| plant | seed | episodes to solve | held-out mean ± std (own plant) | "
+        "on the other plant | deadline misses | wall time |\n|---|---|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['plant']} | {r['seed']} | {r['episodes_to_solve'] or '— (not solved)'} | "
-              f"{r['heldout_mean']:.1f} ± {r['heldout_std']:.1f} | {r['other_plant_mean']:.1f} | "
-              f"{r['deadline_misses'] if r['plant'] != 'gym_bridge' else '—'} | {r['wall_time_s']:.0f} s |")
+        print(
+            f"| {r['plant']} | {r['seed']} | {r['episodes_to_solve'] or '— (not solved)'} | "
+            f"{r['heldout_mean']:.1f} ± {r['heldout_std']:.1f} | {r['other_plant_mean']:.1f} | "
+            f"{r['deadline_misses'] if r['plant'] != 'gym_bridge' else '—'} | "
+            f"{r['wall_time_s']:.0f} s |"
+        )
     return 0
 
 

@@ -6,6 +6,7 @@ does: find PKG's prefix through the ament index on AMENT_PREFIX_PATH and execute
 
 Every process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and an explicit ROS_DOMAIN_ID.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -23,17 +24,25 @@ PR_SET_PDEATHSIG = 1
 
 
 def workspace_env(domain_id: int, base: dict | None = None) -> dict:
-    """Environment of a sourced workspace (like `source install/setup.bash`) confined to loopback."""
+    """Environment of a sourced workspace (like `source install/setup.bash`) confined to
+    loopback."""
     env = dict(os.environ if base is None else base)
-    prefixes = sorted(p for p in INSTALL.iterdir() if (p / "share" / "ament_index").is_dir()) \
-        if INSTALL.is_dir() else []
+    prefixes = (
+        sorted(p for p in INSTALL.iterdir() if (p / "share" / "ament_index").is_dir())
+        if INSTALL.is_dir()
+        else []
+    )
     if not prefixes:
         raise RuntimeError(f"no colcon install under {INSTALL}; run `make setup` first")
     pyver = f"python{sys.version_info.major}.{sys.version_info.minor}"
     site = [str(p / "lib" / pyver / "site-packages") for p in prefixes]
-    env["AMENT_PREFIX_PATH"] = os.pathsep.join([str(p) for p in prefixes] +
-                                               [x for x in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if x])
-    env["PYTHONPATH"] = os.pathsep.join(site + [x for x in env.get("PYTHONPATH", "").split(os.pathsep) if x])
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(
+        [str(p) for p in prefixes]
+        + [x for x in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if x]
+    )
+    env["PYTHONPATH"] = os.pathsep.join(
+        site + [x for x in env.get("PYTHONPATH", "").split(os.pathsep) if x]
+    )
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(int(domain_id))
     env["PYTHONUNBUFFERED"] = "1"
@@ -43,7 +52,12 @@ def workspace_env(domain_id: int, base: dict | None = None) -> dict:
 def package_share(package: str, env: dict) -> Path:
     """`ros2 pkg prefix PKG`/share/PKG, through the same ament index lookup."""
     for prefix in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
-        if prefix and (Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / package).is_file():
+        if (
+            prefix
+            and (
+                Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / package
+            ).is_file()
+        ):
             return Path(prefix) / "share" / package
     raise FileNotFoundError(f"package {package!r} not found on AMENT_PREFIX_PATH")
 
@@ -70,14 +84,28 @@ def _die_with_parent():
         pass
 
 
-def start_node(package: str, executable: str, env: dict, ros_args: list[str] = (), stdout=None,
-               stderr=None, prefix: list[str] = ()) -> subprocess.Popen:
+def start_node(
+    package: str,
+    executable: str,
+    env: dict,
+    ros_args: list[str] = (),
+    stdout=None,
+    stderr=None,
+    prefix: list[str] = (),
+) -> subprocess.Popen:
     """Start `ros2 run package executable --ros-args ...`; prefix (e.g. ["ip", "netns", "exec",
     "h1"]) runs it through another command that execs it (same process)."""
     path = resolve_executable(package, executable, env)
     cmd = [*prefix, str(path)] + (["--ros-args", *ros_args] if ros_args else [])
-    return subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr, stdin=subprocess.DEVNULL,
-                            start_new_session=True, preexec_fn=_die_with_parent)
+    return subprocess.Popen(
+        cmd,
+        env=env,
+        stdout=stdout,
+        stderr=stderr,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+        preexec_fn=_die_with_parent,
+    )
 
 
 def param_args(params: dict) -> list[str]:
@@ -111,3 +139,65 @@ def pick_domain_id() -> int:
     if os.environ.get("ROS_DOMAIN_ID", "").strip():
         return int(os.environ["ROS_DOMAIN_ID"])
     return random.SystemRandom().randint(1, 200)
+
+
+def wait_for_line(path: Path, text: str, proc, timeout: float = 30.0) -> None:
+    """Wait until `text` appears in a node's log file; RuntimeError if the node exits first or
+    the text does not come within `timeout` (the error carries the log's tail)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in path.read_text():
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(
+                f"{path.stem} exited with {proc.returncode}: {path.read_text()[-2000:]}"
+            )
+        time.sleep(0.05)
+    raise RuntimeError(
+        f"{path.stem} not ready after {timeout} s (no {text.strip()!r} in its log): "
+        f"{path.read_text()[-2000:]}"
+    )
+
+
+class InProcessNode:
+    """An rclpy node inside this process, on its own context and domain, with one executor:
+    spun in a background thread (`background=True`) or in the foreground by spin_until()."""
+
+    def __init__(self, domain_id: int, name: str, background: bool = False):
+        import threading
+
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node(name, context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.thread = None
+        if background:
+            self.thread = threading.Thread(target=self._spin, daemon=True)
+            self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:  # context shut down at close()
+            pass
+
+    def spin_until(self, predicate, timeout: float, what: str = "the peer to answer"):
+        """Spin in this thread until predicate() holds; TimeoutError after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self):
+        import rclpy
+
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+        if self.thread is not None:
+            self.thread.join(5)

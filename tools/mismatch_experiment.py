@@ -6,27 +6,32 @@ For each seed: (a) train on the ideal network, evaluate on the 100 held-out seed
 network and on the device; (b) train on the device (every episode runs on it), evaluate on it.
 
     .venv/bin/python tools/mismatch_experiment.py [--seeds 0,1,2] [--episodes 400]
-        [--device '{"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05, "device_seed": 1}']
+        [--device '{"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05,
+                    "device_seed": 1}']
 """
+
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+import numpy as np
+
+from snn_mh_core.config import TrainConfig
+from snn_mh_core.episode_runner import EpisodeRunner, run_episode
+from snn_mh_core.inprocess import train_inprocess
+from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape
+from snn_mh_core.seeds import heldout_seeds
+
 REPO = Path(__file__).resolve().parents[1]
-for pkg in ("snn_policy", "gym_bridge", "mh_sampler"):
-    sys.path.insert(0, str(REPO / "ros_ws" / "src" / pkg))
 
-import numpy as np  # noqa: E402
-
-from gym_bridge.episode_runner import EpisodeRunner, run_episode  # noqa: E402
-from mh_sampler.inprocess import train_inprocess  # noqa: E402
-from mh_sampler.training import TrainConfig, heldout_seeds  # noqa: E402
-from snn_policy.lif import DeviceModel, LifNetwork, LifShape  # noqa: E402
-
-DEFAULT_DEVICE = {"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05, "device_seed": 1}
+DEFAULT_DEVICE = {
+    "weight_bits": 6,
+    "mismatch_std": 0.2,
+    "membrane_noise_std": 0.05,
+    "device_seed": 1,
+}
 
 
 def heldout(env_id, theta, device, n=100):
@@ -35,12 +40,16 @@ def heldout(env_id, theta, device, n=100):
     out = []
     for seed in heldout_seeds(n):
         net = LifNetwork(shape, theta, device=device, noise_seed=seed)
-        out.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
+        out.append(
+            run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return
+        )
     return float(np.mean(out))
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--env", default="CartPole-v1")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--episodes", type=int, default=400)
@@ -52,12 +61,14 @@ def main(argv=None):
     for seed in (int(s) for s in args.seeds.split(",")):
         ideal = train_inprocess(args.env, seed, cfg)
         on_chip = train_inprocess(args.env, seed, cfg, device=chip)
-        row = {"seed": seed,
-               "ideal_trained.episodes_to_solve": ideal.episodes_to_solve,
-               "ideal_trained.heldout_ideal": ideal.final_eval["mean"],
-               "ideal_trained.heldout_on_device": heldout(args.env, ideal.best_chain.best_theta, chip),
-               "device_trained.episodes_to_solve": on_chip.episodes_to_solve,
-               "device_trained.heldout_on_device": on_chip.final_eval["mean"]}
+        row = {
+            "seed": seed,
+            "ideal_trained.episodes_to_solve": ideal.episodes_to_solve,
+            "ideal_trained.heldout_ideal": ideal.final_eval["mean"],
+            "ideal_trained.heldout_on_device": heldout(args.env, ideal.best_chain.best_theta, chip),
+            "device_trained.episodes_to_solve": on_chip.episodes_to_solve,
+            "device_trained.heldout_on_device": on_chip.final_eval["mean"],
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
     print(json.dumps({"env": args.env, "device": chip.as_dict(), "rows": rows}, indent=2))

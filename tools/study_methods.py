@@ -20,42 +20,56 @@ Protocol (issue #6), applied identically to every method:
 * methods run their whole budget (no held-out information ever reaches a method); the final
   held-out mean is that of the parameters returned at the end of the budget.
 """
+
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mh_sampler.inprocess import BatchEvaluator
-from mh_sampler import training
-from mh_sampler.mh import MHChain, MHConfig
-from mh_sampler.training import train_seed          # the trainer's seed rule, one definition
+from snn_mh_core import seeds as seed_rules
+from snn_mh_core.episode_runner import make_batch
+from snn_mh_core.evaluator import BatchEvaluator
+from snn_mh_core.mh import MHChain, MHConfig
+from snn_mh_core.seeds import train_seed  # the trainer's seed rule, one definition
 
 HELDOUT_EPISODES = 100
 CHECK_CHUNK = 25
 
 ENVS = {
-    "CartPole-v1": {"budget": 400, "threshold": 475.0, "episode_max": 500.0, "shift": 0.0, "neurons": 6},
-    "Acrobot-v1": {"budget": 500, "threshold": -100.0, "episode_max": 0.0, "shift": 501.0, "neurons": 9},
+    "CartPole-v1": {
+        "budget": 400,
+        "threshold": 475.0,
+        "episode_max": 500.0,
+        "shift": 0.0,
+        "neurons": 6,
+    },
+    "Acrobot-v1": {
+        "budget": 500,
+        "threshold": -100.0,
+        "episode_max": 0.0,
+        "shift": 501.0,
+        "neurons": 9,
+    },
 }
 
 
 # make train's MH config before issue #6 (MHConfig's defaults then), pinned for the comparison
-PREVIOUS_DEFAULT_MH = dict(proposal_std=0.3, prior_std=1.0, acceptance="tempered", temperature=10.0,
-                           best="sample_mean", best_min_episodes=3, independence_prob=0.0)
+PREVIOUS_DEFAULT_MH = dict(
+    proposal_std=0.3,
+    prior_std=1.0,
+    acceptance="tempered",
+    temperature=10.0,
+    best="sample_mean",
+    best_min_episodes=3,
+    independence_prob=0.0,
+)
 
 
 def heldout_seeds(n: int | None = None) -> list[int]:
     """The trainer's held-out seeds (10^12 + i), 100 unless told."""
-    return training.heldout_seeds(HELDOUT_EPISODES if n is None else n)
-
-
-def make_env_batch(env_id: str, batch_size: int):
-    """The numpy batches (CartPole, Acrobot: bit-exact with Gymnasium), else Gymnasium envs."""
-    from gym_bridge.episode_runner import make_batch
-    return make_batch(env_id, batch_size, vectorised=True)
+    return seed_rules.heldout_seeds(HELDOUT_EPISODES if n is None else n)
 
 
 # -- the asynchronous engine ---------------------------------------------------------------------
@@ -68,6 +82,13 @@ class _Group:
         self.callback = callback
 
 
+class _Episode:
+    __slots__ = ("group", "index", "theta", "seed")
+
+    def __init__(self, group, index, theta, seed):
+        self.group, self.index, self.theta, self.seed = group, index, theta, seed
+
+
 class Engine:
     """Episodes of many independent runs in one BatchEvaluator (its LifPool and env slots).
 
@@ -75,45 +96,46 @@ class Engine:
     (it may submit more).  run() steps until no job is left."""
 
     def __init__(self, env_id: str, batch_size: int = 64, sim_steps: int = 8, input_scale=1.0):
-        self.evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale)
-        if env_id == "Acrobot-v1" or env_id == "CartPole-v1":
-            self.evaluator.envs.close()
-            self.evaluator.envs = make_env_batch(env_id, batch_size)
-        self.envs, self.pool, self.B = self.evaluator.envs, self.evaluator.pool, batch_size
+        # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium)
+        self.evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, vectorised=True)
         self.info = self.evaluator.info
         self.n_params = self.evaluator.shape.n_params
-        self.todo: deque = deque()
-        self.steps = 0
+        self._waiting: list[_Episode] = []  # submitted before run()
+        self._running = False
         self.episodes = 0
+
+    @property
+    def steps(self) -> int:
+        return self.evaluator.steps
 
     def submit(self, jobs, callback):
         group = _Group(len(jobs), callback)
         if not jobs:
             callback([])
             return
-        for i, (theta, seed) in enumerate(jobs):
-            self.todo.append((group, i, np.asarray(theta, dtype=np.float64), int(seed)))
+        episodes = [
+            _Episode(group, i, np.asarray(theta, dtype=np.float64), int(seed))
+            for i, (theta, seed) in enumerate(jobs)
+        ]
+        if self._running:
+            self.evaluator.submit(episodes)
+        else:
+            self._waiting += episodes
 
     def run(self):
-        active: dict[int, tuple] = {}
-        obs = np.zeros((self.B, self.evaluator.shape.obs_dim))
-        while self.todo or active:
-            for slot in range(self.B):
-                if slot not in active and self.todo:
-                    job = active[slot] = self.todo.popleft()
-                    self.pool.load(slot, job[2], noise_seed=job[3])
-                    obs[slot] = self.envs.begin(slot, job[3])
-            slots = np.array(sorted(active), dtype=np.intp)
-            actions = self.pool.step(slots, obs[slots])
-            obs[slots], done = self.envs.step(slots, actions)
-            self.steps += slots.size
-            for slot in slots[done].tolist():
-                group, i, _, _ = active.pop(slot)
-                group.returns[i] = self.envs.outcome(slot).episode_return
-                group.left -= 1
-                self.episodes += 1
-                if group.left == 0:
-                    group.callback(group.returns)
+        todo, self._waiting, self._running = self._waiting, [], True
+        try:
+            self.evaluator.run(todo, self._finished)
+        finally:
+            self._running = False
+
+    def _finished(self, episode: _Episode, episode_return: float, _steps: int):
+        group = episode.group
+        group.returns[episode.index] = episode_return
+        group.left -= 1
+        self.episodes += 1
+        if group.left == 0:
+            group.callback(group.returns)
 
     def close(self):
         self.evaluator.close()
@@ -123,6 +145,7 @@ class Engine:
 @dataclass
 class RunState:
     """What a method exposes: training episodes run, its then-best (key, theta), its curve."""
+
     episodes: int = 0
     best_key: object = None
     best_theta: np.ndarray | None = None
@@ -152,13 +175,18 @@ def mh_method(cfg: dict):
             state.train_returns.extend(returns)
             bid = chain.best_proposal_id if chain.best_proposal_id is not None else 0
             state.best_key, state.best_theta = bid, chain.best_theta
-        state.extra.update(acceptance_rate=chain.acceptance_rate, clamped=chain.clamped_likelihoods,
-                           final_proposal_std=float(getattr(chain, "proposal_scale", mh.proposal_std)))
+        state.extra.update(
+            acceptance_rate=chain.acceptance_rate,
+            clamped=chain.clamped_likelihoods,
+            final_proposal_std=float(getattr(chain, "proposal_scale", mh.proposal_std)),
+        )
+
     return gen
 
 
 def random_search_method(cfg: dict):
-    """theta ~ N(0, prior_std^2 I), each scored on `evals` episodes; best = highest mean (first wins)."""
+    """theta ~ N(0, prior_std^2 I), each scored on `evals` episodes; best = highest mean (first
+    wins)."""
     std, evals = float(cfg.get("prior_std", 1.0)), int(cfg.get("evals", 1))
 
     def gen(state, n_params, seed, budget):
@@ -173,6 +201,7 @@ def random_search_method(cfg: dict):
             if np.mean(returns) > best:
                 best = float(np.mean(returns))
                 state.best_key, state.best_theta = k, theta
+
     return gen
 
 
@@ -197,6 +226,7 @@ def hill_climber_method(cfg: dict):
             if np.mean(returns[:evals]) >= np.mean(returns[evals:]):
                 theta, key = prop, k
             state.best_key, state.best_theta = key, theta
+
     return gen
 
 
@@ -210,6 +240,7 @@ def cmaes_method(cfg: dict):
 
     def gen(state, n_params, seed, budget):
         import cma
+
         x0 = np.random.default_rng([seed, 0x5EED]).normal(0.0, prior_std, n_params)
         opts = {"seed": seed + 1, "verbose": -9, "verb_log": 0, "verb_disp": 0}
         if popsize:
@@ -225,11 +256,16 @@ def cmaes_method(cfg: dict):
             es.tell(xs, [-r for r in returns])
             gen_no += 1
             state.best_key, state.best_theta = gen_no, np.array(es.result.xfavorite)
+
     return gen
 
 
-METHOD_KINDS = {"mh": mh_method, "random_search": random_search_method, "hill_climber": hill_climber_method,
-                "cmaes": cmaes_method}
+METHOD_KINDS = {
+    "mh": mh_method,
+    "random_search": random_search_method,
+    "hill_climber": hill_climber_method,
+    "cmaes": cmaes_method,
+}
 
 
 # -- protocol: held-out checks of every distinct then-best ----------------------------------------
@@ -243,7 +279,7 @@ class HeldoutCheck:
         self.verdict: bool | None = None
 
     def chunk(self):
-        seeds = heldout_seeds()[self.next:self.next + CHECK_CHUNK]
+        seeds = heldout_seeds()[self.next : self.next + CHECK_CHUNK]
         self.next += len(seeds)
         return seeds
 
@@ -254,7 +290,9 @@ class HeldoutCheck:
         if n >= HELDOUT_EPISODES:
             self.verdict = float(np.mean(self.returns)) >= self.env["threshold"]
             return True
-        best_possible = (sum(self.returns) + self.env["episode_max"] * (HELDOUT_EPISODES - n)) / HELDOUT_EPISODES
+        best_possible = (
+            sum(self.returns) + self.env["episode_max"] * (HELDOUT_EPISODES - n)
+        ) / HELDOUT_EPISODES
         if not self.full and best_possible < self.env["threshold"]:
             self.verdict = False
             return True
@@ -268,11 +306,15 @@ class HeldoutCheck:
 class ProtocolRun:
     """One method on one env and seed, with its held-out checks, inside an Engine."""
 
-    def __init__(self, engine: Engine, env_id: str, method_gen, seed: int, budget: int, check_every_best=True):
+    def __init__(
+        self, engine: Engine, env_id: str, method_gen, seed: int, budget: int, check_every_best=True
+    ):
         self.engine, self.env_id, self.env = engine, env_id, ENVS[env_id]
         self.seed, self.budget = seed, budget
         self.state = RunState()
-        self.events: list[tuple[int, object]] = []     # (training episodes run, best key) when it changed
+        self.events: list[
+            tuple[int, object]
+        ] = []  # (training episodes run, best key) when it changed
         self.checks: dict[object, HeldoutCheck] = {}
         self.thetas: dict[object, np.ndarray] = {}
         self.passed_at: int | None = None
@@ -310,7 +352,8 @@ class ProtocolRun:
             if not check.add(returns):
                 self.engine.submit([(theta, s) for s in check.chunk()], on_chunk)
             elif not full and check.verdict:
-                self.passed_at = self.state.episodes     # no more checks needed for episodes_to_solve
+                self.passed_at = self.state.episodes  # no more checks needed for episodes_to_solve
+
         self.engine.submit([(theta, s) for s in check.chunk()], on_chunk)
         return check
 
@@ -318,7 +361,7 @@ class ProtocolRun:
         key = self.events[-1][1]
         done = self.checks.get(key)
         if done is not None and len(done.returns) >= HELDOUT_EPISODES:
-            self.final = done                           # that best was already run on all 100 seeds
+            self.final = done  # that best was already run on all 100 seeds
         else:
             self.final = self._start_check(key, full=True)
 
@@ -336,18 +379,33 @@ class ProtocolRun:
         final_mean = self.final.mean
         solved_final = bool(final_mean >= self.env["threshold"])
         tr = self.state.train_returns
-        return {"seed": self.seed, "episodes": self.state.episodes, "episodes_to_solve": ets,
-                "solved": ets is not None, "heldout_mean": final_mean,
-                "heldout_std": float(np.std(self.final.returns)), "final_solved": solved_final,
-                "best_train_episode": float(max(tr)) if tr else math.nan,
-                "first_train_episode_at_threshold": next((i + 1 for i, r in enumerate(tr)
-                                                          if r >= self.env["threshold"]), None),
-                "best_changes": len(self.events), "checks_run": len(self.checks),
-                "train_returns": [float(r) for r in tr], **self.state.extra}
+        return {
+            "seed": self.seed,
+            "episodes": self.state.episodes,
+            "episodes_to_solve": ets,
+            "solved": ets is not None,
+            "heldout_mean": final_mean,
+            "heldout_std": float(np.std(self.final.returns)),
+            "final_solved": solved_final,
+            "best_train_episode": float(max(tr)) if tr else math.nan,
+            "first_train_episode_at_threshold": next(
+                (i + 1 for i, r in enumerate(tr) if r >= self.env["threshold"]), None
+            ),
+            "best_changes": len(self.events),
+            "checks_run": len(self.checks),
+            "train_returns": [float(r) for r in tr],
+            **self.state.extra,
+        }
 
 
-def run_snn_method(env_id: str, method: dict, seeds, budget: int | None = None, batch_size: int = 64,
-                   input_scale=None) -> list[dict]:
+def run_snn_method(
+    env_id: str,
+    method: dict,
+    seeds,
+    budget: int | None = None,
+    batch_size: int = 64,
+    input_scale=None,
+) -> list[dict]:
     """All seeds of one SNN method on one env, together in one Engine."""
     budget = budget or ENVS[env_id]["budget"]
     scale = method.get("input_scale", 1.0) if input_scale is None else input_scale
@@ -369,34 +427,69 @@ def paper_config(env_id: str) -> dict:
     """Algorithm 1 as written: ratio R(W')/R(W_{n-1}) on shifted returns (c = 0 for CartPole, c =
     max_episode_steps + 1 = 501 for Acrobot), best = the proposal with the highest single return,
     one episode per role, independent episodes for W' and W_{n-1}; sigma 0.3, prior N(0, 1)."""
-    return {"kind": "mh", "common_random_numbers": False, "evals_per_iteration": 1,
-            "mh": MHConfig(proposal_std=0.3, prior_std=1.0, acceptance="shifted",
-                           reward_shift=ENVS[env_id]["shift"], best="proposal_return", independence_prob=0.0,
-                           best_min_episodes=3)}
+    return {
+        "kind": "mh",
+        "common_random_numbers": False,
+        "evals_per_iteration": 1,
+        "mh": MHConfig(
+            proposal_std=0.3,
+            prior_std=1.0,
+            acceptance="shifted",
+            reward_shift=ENVS[env_id]["shift"],
+            best="proposal_return",
+            independence_prob=0.0,
+            best_min_episodes=3,
+        ),
+    }
 
 
 def current_default_config(env_id: str) -> dict:
     """config/mh_sampler.yaml as it was before the study (tempered T=10, sample_mean best)."""
-    return {"kind": "mh", "common_random_numbers": True, "evals_per_iteration": 1, "mh": MHConfig(**PREVIOUS_DEFAULT_MH)}
+    return {
+        "kind": "mh",
+        "common_random_numbers": True,
+        "evals_per_iteration": 1,
+        "mh": MHConfig(**PREVIOUS_DEFAULT_MH),
+    }
 
 
 # -- Stable-Baselines3 DQN (optional: .venv-study only) -------------------------------------------
 # rl-baselines3-zoo hyperparams/dqn.yml (CartPole-v1 "almost tuned", Acrobot-v1 "tuned").
 ZOO_DQN = {
-    "CartPole-v1": dict(n_timesteps=5e4, learning_rate=2.3e-3, batch_size=64, buffer_size=100000,
-                        learning_starts=1000, gamma=0.99, target_update_interval=10, train_freq=256,
-                        gradient_steps=128, exploration_fraction=0.16, exploration_final_eps=0.04),
-    "Acrobot-v1": dict(n_timesteps=1e5, learning_rate=6.3e-4, batch_size=128, buffer_size=50000,
-                       learning_starts=0, gamma=0.99, target_update_interval=250, train_freq=4,
-                       gradient_steps=-1, exploration_fraction=0.12, exploration_final_eps=0.1),
+    "CartPole-v1": dict(
+        n_timesteps=5e4,
+        learning_rate=2.3e-3,
+        batch_size=64,
+        buffer_size=100000,
+        learning_starts=1000,
+        gamma=0.99,
+        target_update_interval=10,
+        train_freq=256,
+        gradient_steps=128,
+        exploration_fraction=0.16,
+        exploration_final_eps=0.04,
+    ),
+    "Acrobot-v1": dict(
+        n_timesteps=1e5,
+        learning_rate=6.3e-4,
+        batch_size=128,
+        buffer_size=50000,
+        learning_starts=0,
+        gamma=0.99,
+        target_update_interval=250,
+        train_freq=4,
+        gradient_steps=-1,
+        exploration_fraction=0.12,
+        exploration_final_eps=0.1,
+    ),
 }
-DQN_EVAL_EVERY = 10      # held-out check of the greedy policy every this many training episodes
+DQN_EVAL_EVERY = 10  # held-out check of the greedy policy every this many training episodes
 
 
 def evaluate_policy_heldout(env_id: str, act, seeds) -> list[float]:
     """Returns of the batch policy act(obs (R, O)) -> actions (R,) on the given seeds, all at once
     in the study's numpy env batch (the same envs and seeds as the SNN methods' held-out runs)."""
-    envs = make_env_batch(env_id, len(seeds))
+    envs = make_batch(env_id, len(seeds), vectorised=True)
     obs = np.stack([envs.begin(i, s) for i, s in enumerate(seeds)])
     active = np.arange(len(seeds))
     returns = [None] * len(seeds)
@@ -410,8 +503,14 @@ def evaluate_policy_heldout(env_id: str, act, seeds) -> list[float]:
     return returns
 
 
-def run_dqn(env_id: str, seed: int, net_arch, budget: int | None = None, eval_every: int | None = None,
-            heldout_n: int | None = None) -> dict:
+def run_dqn(
+    env_id: str,
+    seed: int,
+    net_arch,
+    budget: int | None = None,
+    eval_every: int | None = None,
+    heldout_n: int | None = None,
+) -> dict:
     """SB3 DQN with the zoo's hyperparameters and `net_arch`, trained for `budget` episodes
     (episode k on seed S*10^6 + k).  The exploration schedule is the zoo's in env steps
     (fraction rescaled to our step cap).  The greedy policy is evaluated on the held-out seeds
@@ -450,8 +549,15 @@ def run_dqn(env_id: str, seed: int, net_arch, budget: int | None = None, eval_ev
     env = Seeded(gym.make(env_id))
     max_steps = budget * env.spec.max_episode_steps
     zoo["exploration_fraction"] = zoo["exploration_fraction"] * zoo_steps / max_steps
-    model = DQN("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
-                policy_kwargs={"net_arch": list(net_arch)}, **zoo)
+    model = DQN(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        verbose=0,
+        device="cpu",
+        policy_kwargs={"net_arch": list(net_arch)},
+        **zoo,
+    )
     seeds = heldout_seeds(heldout_n)
 
     def act(obs):
@@ -474,11 +580,20 @@ def run_dqn(env_id: str, seed: int, net_arch, budget: int | None = None, eval_ev
         evals.append((env.episodes, float(np.mean(final))))
     ets = next((n for n, m in evals if m >= env_cfg["threshold"]), None)
     tr = env.returns
-    return {"seed": seed, "episodes": env.episodes, "episodes_to_solve": ets, "solved": ets is not None,
-            "heldout_mean": float(np.mean(final)), "heldout_std": float(np.std(final)),
-            "final_solved": bool(np.mean(final) >= env_cfg["threshold"]),
-            "best_train_episode": float(max(tr)) if tr else math.nan,
-            "first_train_episode_at_threshold": next((i + 1 for i, r in enumerate(tr)
-                                                      if r >= env_cfg["threshold"]), None),
-            "env_steps": int(model.num_timesteps), "eval_every": eval_every,
-            "heldout_curve": evals, "train_returns": [float(r) for r in tr]}
+    return {
+        "seed": seed,
+        "episodes": env.episodes,
+        "episodes_to_solve": ets,
+        "solved": ets is not None,
+        "heldout_mean": float(np.mean(final)),
+        "heldout_std": float(np.std(final)),
+        "final_solved": bool(np.mean(final) >= env_cfg["threshold"]),
+        "best_train_episode": float(max(tr)) if tr else math.nan,
+        "first_train_episode_at_threshold": next(
+            (i + 1 for i, r in enumerate(tr) if r >= env_cfg["threshold"]), None
+        ),
+        "env_steps": int(model.num_timesteps),
+        "eval_every": eval_every,
+        "heldout_curve": evals,
+        "train_returns": [float(r) for r in tr],
+    }

@@ -1,26 +1,30 @@
 """Malformed, stale and mismatched messages are dropped and counted; nodes keep running;
 lost messages and late nodes cost time, never a stall or a wrong return."""
+
 import json
+
 import numpy as np
+from conftest import assert_true_chain
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
 
-from conftest import assert_true_chain
 from snn_mh_contract import contract as c
-from snn_policy.lif import LifShape
+from snn_mh_core.lif import LifShape
 
 ZEROS16 = [0.0] * 16
 
 
 def json_msg(payload) -> String:
     m = String()
-    m.data = payload if isinstance(payload, str) else json.dumps(payload)   # json.dumps writes NaN
+    m.data = payload if isinstance(payload, str) else json.dumps(payload)  # json.dumps writes NaN
     return m
 
 
 def int_array(data, rows=1, cols=4) -> Int64MultiArray:
     m = Int64MultiArray()
-    m.layout.dim = [MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
-                    MultiArrayDimension(label="f", size=cols, stride=cols)]
+    m.layout.dim = [
+        MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
+        MultiArrayDimension(label="f", size=cols, stride=cols),
+    ]
     m.data = data
     return m
 
@@ -44,29 +48,46 @@ def test_bridge_applies_only_the_action_that_answers_the_state(nodes, probe):
     probe.wait_for(lambda: len(states) >= 1, what="first state")
     assert [(r.episode_id, r.attempt, r.step) for r in states_of(states)] == [(5, 0, 0)]
 
-    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 7)]))         # outside Discrete(2)
-    actions.publish(c.encode_actions([c.ActionRow(5, 0, 3, 0)]))         # answers no state sent
-    actions.publish(c.encode_actions([c.ActionRow(6, 0, 0, 0)]))         # another episode
-    actions.publish(int_array([5, 0, 0], cols=3))                        # wrong row size
-    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1), c.ActionRow(5, 0, 0, 1)]))   # 2 rows
-    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1)]))         # the right one
+    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 7)]))  # outside Discrete(2)
+    actions.publish(c.encode_actions([c.ActionRow(5, 0, 3, 0)]))  # answers no state sent
+    actions.publish(c.encode_actions([c.ActionRow(6, 0, 0, 0)]))  # another episode
+    actions.publish(int_array([5, 0, 0], cols=3))  # wrong row size
+    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1), c.ActionRow(5, 0, 0, 1)]))  # 2 rows
+    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1)]))  # the right one
     probe.wait_for(lambda: any(r.step == 1 for r in states_of(states)), what="state of step 1")
-    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1)]))         # duplicate: now stale
+    actions.publish(c.encode_actions([c.ActionRow(5, 0, 0, 1)]))  # duplicate: now stale
 
     # no more answers: the state is re-sent twice, then the episode is aborted, not scored
     probe.wait_for(lambda: len(results) >= 1, timeout=10, what="aborted result")
     res = c.decode_result(results[0])
-    assert (res.episode_id, res.status, res.reason, res.steps) == (5, "aborted", "action_timeout", 1)
+    assert (res.episode_id, res.status, res.reason, res.steps) == (
+        5,
+        "aborted",
+        "action_timeout",
+        1,
+    )
     assert sum(1 for r in states_of(states) if r.step == 1) == 3
 
-    requests.publish(c.encode_request(c.EpisodeRequest(5, 0, 1, "proposal", 123, ZEROS16)))   # re-request
+    requests.publish(
+        c.encode_request(c.EpisodeRequest(5, 0, 1, "proposal", 123, ZEROS16))
+    )  # re-request
     probe.wait_for(lambda: len(results) >= 2, what="re-sent result")
     assert c.decode_result(results[1]) == res
-    expected = {"dropped.bad_action": 1, "dropped.mismatched_action": 2, "dropped.wrong_size": 2,
-                "dropped.stale_action": 1, "dropped.malformed_json": 1, "states_resent": 2,
-                "episodes_aborted": 1, "results_resent": 1}
-    probe.wait_for(lambda: all(probe.counter("/gym_bridge", k) >= v for k, v in expected.items()),
-                   timeout=5, what=f"bridge counters {expected}")
+    expected = {
+        "dropped.bad_action": 1,
+        "dropped.mismatched_action": 2,
+        "dropped.wrong_size": 2,
+        "dropped.stale_action": 1,
+        "dropped.malformed_json": 1,
+        "states_resent": 2,
+        "episodes_aborted": 1,
+        "results_resent": 1,
+    }
+    probe.wait_for(
+        lambda: all(probe.counter("/gym_bridge", k) >= v for k, v in expected.items()),
+        timeout=5,
+        what=f"bridge counters {expected}",
+    )
     assert {k: probe.counter("/gym_bridge", k) for k in expected} == expected
     assert nodes.alive("gym_bridge")
 
@@ -86,9 +107,9 @@ def test_policy_drops_bad_states_and_requests_and_answers_each_state_once(nodes,
     probe.wait_for_subscribers(states)
 
     good = json.loads(c.encode_request(c.EpisodeRequest(1, 0, 1, "proposal", 0, ZEROS16)).data)
-    requests.publish(json_msg({**good, "theta": [0.0] * 15}))               # wrong size
-    requests.publish(json_msg({**good, "theta": [float("nan")] * 16}))      # NaN
-    requests.publish(json_msg({**good, "role": "oracle"}))                  # unknown role
+    requests.publish(json_msg({**good, "theta": [0.0] * 15}))  # wrong size
+    requests.publish(json_msg({**good, "theta": [float("nan")] * 16}))  # NaN
+    requests.publish(json_msg({**good, "role": "oracle"}))  # unknown role
     theta = np.random.default_rng(0).normal(0, 1, 16).tolist()
     requests.publish(c.encode_request(c.EpisodeRequest(1, 0, 1, "proposal", 0, theta)))
     obs = np.array([0.01, 0.2, -0.03, -0.3])
@@ -99,20 +120,34 @@ def test_policy_drops_bad_states_and_requests_and_answers_each_state_once(nodes,
 
     bad = c.encode_states([c.StateRow(1, 0, 1, obs)])
     bad.data = [1.0, 0.0, 1.0, float("nan"), 0.0, 0.0, 0.0]
-    states.publish(bad)                                                    # NaN observation
+    states.publish(bad)  # NaN observation
     short = c.encode_states([c.StateRow(1, 0, 1, obs[:3])])
-    states.publish(short)                                                  # 3 observations, not 4
-    states.publish(c.encode_states([c.StateRow(1, 0, 0, obs)]))            # re-sent: same answer again
-    states.publish(c.encode_states([c.StateRow(1, 0, 5, obs)]))            # skips steps 1..4
-    states.publish(c.encode_states([c.StateRow(99, 0, 0, obs)]))           # never requested
-    states.publish(c.encode_states([c.StateRow(1, 0, 1, obs)]))            # the real next state
+    states.publish(short)  # 3 observations, not 4
+    states.publish(c.encode_states([c.StateRow(1, 0, 0, obs)]))  # re-sent: same answer again
+    states.publish(c.encode_states([c.StateRow(1, 0, 5, obs)]))  # skips steps 1..4
+    states.publish(c.encode_states([c.StateRow(99, 0, 0, obs)]))  # never requested
+    states.publish(c.encode_states([c.StateRow(1, 0, 1, obs)]))  # the real next state
     probe.wait_for(lambda: len(acts) >= 3, what="answers")
     answered = [(a.episode_id, a.step, a.action) for m in acts for a in c.decode_actions(m)]
-    assert answered[:3] == [(1, 0, first[0].action), (1, 0, first[0].action), (1, 1, answered[2][2])]
-    expected = {"dropped.wrong_size": 2, "dropped.non_finite": 2, "dropped.bad_field": 1,
-                "dropped.step_gap": 1, "dropped.unknown_episode": 1, "actions_resent": 1, "actions": 2}
-    probe.wait_for(lambda: all(probe.counter("/snn_policy", k) >= v for k, v in expected.items()),
-                   timeout=5, what=f"policy counters {expected}")
+    assert answered[:3] == [
+        (1, 0, first[0].action),
+        (1, 0, first[0].action),
+        (1, 1, answered[2][2]),
+    ]
+    expected = {
+        "dropped.wrong_size": 2,
+        "dropped.non_finite": 2,
+        "dropped.bad_field": 1,
+        "dropped.step_gap": 1,
+        "dropped.unknown_episode": 1,
+        "actions_resent": 1,
+        "actions": 2,
+    }
+    probe.wait_for(
+        lambda: all(probe.counter("/snn_policy", k) >= v for k, v in expected.items()),
+        timeout=5,
+        what=f"policy counters {expected}",
+    )
     assert {k: probe.counter("/snn_policy", k) for k in expected} == expected
     assert nodes.alive("snn_policy")
 
@@ -121,52 +156,97 @@ def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp
     run = tmp_path / "run"
     # No policy yet (the probe announces its layout), so the first episodes stay outstanding
     # while forged results for them arrive; then the real policy joins and training runs.
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 1.0, "max_state_resends": 0,
-                                                  "batch_size": 4})        # a batched plant, two chains
+    nodes.start(
+        "gym_bridge",
+        "gym_bridge_node",
+        {"action_timeout_s": 1.0, "max_state_resends": 0, "batch_size": 4},
+    )  # a batched plant, two chains
     layout = probe.publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
-    layout.publish(c.encode_layout({**LifShape(4, 2).layout(), "settings": {"sim_steps": 8, "input_scale": 1.0}}))
+    layout.publish(
+        c.encode_layout(
+            {**LifShape(4, 2).layout(), "settings": {"sim_steps": 8, "input_scale": 1.0}}
+        )
+    )
     seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
     forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
-    nodes.start("mh_sampler", "mh_sampler_node", {"seed": 3, "episodes": 40, "heldout_episodes": 10,
-                                                  "stop_when_solved": False, "output_dir": str(run),
-                                                  "min_request_subscribers": 1, "chains": 2})
+    nodes.start(
+        "mh_sampler",
+        "mh_sampler_node",
+        {
+            "seed": 3,
+            "episodes": 40,
+            "heldout_episodes": 10,
+            "stop_when_solved": False,
+            "output_dir": str(run),
+            "min_request_subscribers": 1,
+            "chains": 2,
+        },
+    )
     probe.wait_for(lambda: len(seen) >= 1, what="a request")
     probe.wait_for_subscribers(forged, 1)
     req = c.decode_request(seen[0])
-    true = c.EpisodeResult(req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500)
+    true = c.EpisodeResult(
+        req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500
+    )
     forged.publish(json_msg("][ garbage"))
-    forged.publish(c.encode_result(c.EpisodeResult(10 ** 9, 0, 1, "proposal", 0, 500.0, 500)))
-    forged.publish(c.encode_result(c.EpisodeResult(**{**true.__dict__, "proposal_id": req.proposal_id + 1000})))
-    forged.publish(c.encode_result(c.EpisodeResult(**{**true.__dict__, "attempt": req.attempt + 7})))
+    forged.publish(c.encode_result(c.EpisodeResult(10**9, 0, 1, "proposal", 0, 500.0, 500)))
+    forged.publish(
+        c.encode_result(c.EpisodeResult(**{**true.__dict__, "proposal_id": req.proposal_id + 1000}))
+    )
+    forged.publish(
+        c.encode_result(c.EpisodeResult(**{**true.__dict__, "attempt": req.attempt + 7}))
+    )
     forged.publish(c.encode_result(c.EpisodeResult(**{**true.__dict__, "seed": req.seed + 1})))
-    forged.publish(json_msg({**json.loads(c.encode_result(true).data), "episode_return": float("nan")}))
+    forged.publish(
+        json_msg({**json.loads(c.encode_result(true).data), "episode_return": float("nan")})
+    )
     nodes.start("snn_policy", "snn_policy_node")
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
-    summary = assert_true_chain(run)                        # no forged 500 got into the chain
+    summary = assert_true_chain(run)  # no forged 500 got into the chain
     counters = summary["counters"]
-    for key, n in {"dropped.malformed_json": 1, "dropped.unknown_episode": 1, "dropped.mismatched_result": 2,
-                   "dropped.stale_attempt": 1, "dropped.non_finite": 1}.items():
+    for key, n in {
+        "dropped.malformed_json": 1,
+        "dropped.unknown_episode": 1,
+        "dropped.mismatched_result": 2,
+        "dropped.stale_attempt": 1,
+        "dropped.non_finite": 1,
+    }.items():
         assert counters.get(key) == n, (key, counters)
 
 
 def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_path):
     run = tmp_path / "run"
     probe.watch_diagnostics()
-    nodes.start("gym_bridge", "gym_bridge_node", {"action_timeout_s": 0.2, "max_state_resends": 1,
-                                                  "batch_size": 4})
+    nodes.start(
+        "gym_bridge",
+        "gym_bridge_node",
+        {"action_timeout_s": 0.2, "max_state_resends": 1, "batch_size": 4},
+    )
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
-    nodes.start("mh_sampler", "mh_sampler_node", {"seed": 4, "episodes": 60, "heldout_episodes": 5,
-                                                  "stop_when_solved": False, "output_dir": str(run),
-                                                  "max_attempts": 1000})
+    nodes.start(
+        "mh_sampler",
+        "mh_sampler_node",
+        {
+            "seed": 4,
+            "episodes": 60,
+            "heldout_episodes": 5,
+            "stop_when_solved": False,
+            "output_dir": str(run),
+            "max_attempts": 1000,
+        },
+    )
     # the sampler waits for a layout, so give it one policy, kill it, and let episodes time out
     nodes.start("snn_policy", "snn_policy_node", name="first_policy")
     probe.wait_for(lambda: len(results) >= 4, timeout=30, what="training to start")
     nodes.kill("first_policy")
-    probe.wait_for(lambda: probe.counter("/mh_sampler", "episodes_aborted") >= 2, timeout=30,
-                   what="aborted episodes while no policy runs")
+    probe.wait_for(
+        lambda: probe.counter("/mh_sampler", "episodes_aborted") >= 2,
+        timeout=30,
+        what="aborted episodes while no policy runs",
+    )
     nodes.start("snn_policy", "snn_policy_node", name="second_policy")
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
-    summary = assert_true_chain(run)                        # aborted episodes re-run, same returns
+    summary = assert_true_chain(run)  # aborted episodes re-run, same returns
     assert summary["counters"]["episodes_aborted"] >= 2 and summary["episodes"] == 60

@@ -1,5 +1,6 @@
 """Bags of real training runs: readable by rosbags and by the mcap library, complete, and the
 report rebuilt from them equals what the live run wrote; SIGKILLed recorders are recovered."""
+
 import json
 import os
 import signal
@@ -9,25 +10,39 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import graph
 import pytest
+from conftest import REPO
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-import graph
-from conftest import REPO
-from mh_sampler.run_folder import read_episodes_csv, summarize
 from snn_mh_bag import bag_run
 from snn_mh_bag.report import reeval, write_report
 from snn_mh_contract import contract as c
+from snn_mh_core.run_folder import read_episodes_csv, summarize
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
 def train(tmp_path, domain_id, *extra, seed=0, episodes=60, env="CartPole-v1"):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--env", env, "--seed", str(seed),
-           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id),
-           "--sampler-param", "heldout_episodes:=20", *extra]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--env",
+        env,
+        "--seed",
+        str(seed),
+        "--episodes",
+        str(episodes),
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--sampler-param",
+        "heldout_episodes:=20",
+        *extra,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=420)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out
@@ -38,8 +53,12 @@ def bag_counts(bag: Path):
         types = {x.topic: x.msgtype for x in reader.connections}
         hashes = {x.topic: x.digest for x in reader.connections}
         counts = Counter(conn.topic for conn, _, _ in reader.messages())
-        results = [c.decode_result(reader.deserialize(raw, conn.msgtype)) for conn, _, raw in
-                   reader.messages(connections=[x for x in reader.connections if x.topic == "/mh/episode_result"])]
+        results = [
+            c.decode_result(reader.deserialize(raw, conn.msgtype))
+            for conn, _, raw in reader.messages(
+                connections=[x for x in reader.connections if x.topic == "/mh/episode_result"]
+            )
+        ]
     return types, hashes, counts, results
 
 
@@ -55,7 +74,9 @@ def assert_report_equals_live(out: Path):
         assert (report / name).stat().st_size > 10_000
     # the two ways of rebuilding agree: the single-chain rules and the replayed chain set
     run = bag_run.load(out / "bag")
-    replayed = summarize(bag_run.replay(run), run.plant, run.layout, run.run_info["config"], 0.0, "ros2")
+    replayed = summarize(
+        bag_run.replay(run), run.plant, run.layout, run.run_info["config"], 0.0, "ros2"
+    )
     assert {k: replayed[k] for k in bag_run.SUMMARY_KEYS} == bag_run.summary(run)
     return live
 
@@ -70,36 +91,55 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     assert types["/policy/action"] == "std_msgs/msg/Int64MultiArray"
     assert types["/diagnostics"] == "diagnostic_msgs/msg/DiagnosticArray"
     assert "/rosout" not in types and "/parameter_events" not in types
-    for topic, msgtype in types.items():                      # the hash the publishers offered
+    for topic, msgtype in types.items():  # the hash the publishers offered
         assert hashes[topic] == TYPESTORE.hash_rihs01(msgtype), topic
     live = json.loads((out / "summary.json").read_text())
     # counts against what the nodes published: requests and decisions by the sampler's own
     # counters; every request got one result; one state and one action per step run
     assert counts["/mh/episode_request"] == live["counters"]["published.mh/episode_request"]
     assert counts["/mh/decision"] == live["counters"]["published.mh/decision"] == live["iterations"]
-    check = bag_run.completeness(bag)                        # each node's own final counts
+    check = bag_run.completeness(bag)  # each node's own final counts
     assert check["missing"] == 0 and set(check["topics"]) == {
-        "/plant/state", "/policy/action", "/mh/episode_request", "/mh/episode_result", "/mh/decision"}
+        "/plant/state",
+        "/policy/action",
+        "/mh/episode_request",
+        "/mh/episode_result",
+        "/mh/decision",
+    }
     assert all(v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items())
     assert counts["/mh/episode_result"] == counts["/mh/episode_request"] == len(results)
     steps = sum(r.steps for r in results)
     assert counts["/plant/state"] == counts["/policy/action"] == steps
     assert counts["/plant/info"] == counts["/policy/layout"] == counts["/mh/run_info"] == 1
-    meta = json.loads(__import__("yaml").safe_load((bag / "metadata.yaml").read_text())
-                      ["rosbag2_bagfile_information"]["custom_data"]["snn_mh.recorder_counts"])
+    meta = json.loads(
+        __import__("yaml").safe_load((bag / "metadata.yaml").read_text())[
+            "rosbag2_bagfile_information"
+        ]["custom_data"]["snn_mh.recorder_counts"]
+    )
     assert meta["dropped"] == {}
     # every training episode result in the bag is a row of episodes.csv, and vice versa
     rows = read_episodes_csv(out / "episodes.csv")
-    training = {(r.episode_id, r.seed, r.role, r.episode_return, r.steps) for r in results if r.role != "heldout"}
+    training = {
+        (r.episode_id, r.seed, r.role, r.episode_return, r.steps)
+        for r in results
+        if r.role != "heldout"
+    }
     by_id = {r.episode_id: r for r in results}
     assert len(rows) == len(training) == live["episodes"]
     for row in rows:
-        match = [r for r in training if r[1] == int(row["seed"]) and r[2] == row["role"]
-                 and r[3] == float(row["return"]) and r[4] == int(row["steps"])]
+        match = [
+            r
+            for r in training
+            if r[1] == int(row["seed"])
+            and r[2] == row["role"]
+            and r[3] == float(row["return"])
+            and r[4] == int(row["steps"])
+        ]
         assert match, row
     assert all(by_id[e].status == "completed" for e in by_id)
     # the mcap library reads the same file
     from mcap.reader import make_reader
+
     with open(bag / "bag.mcap", "rb") as fh:
         reader = make_reader(fh)
         mcap_counts = Counter(channel.topic for _, channel, _ in reader.iter_messages())
@@ -109,13 +149,24 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     # the report rebuilt from the bag alone is the live run's
     live = assert_report_equals_live(out)
     # and re-evaluation from the bag reproduces the held-out figure
-    figures = reeval(bag, list(range(10 ** 12, 10 ** 12 + live["eval_episodes"])))
+    figures = reeval(bag, list(range(10**12, 10**12 + live["eval_episodes"])))
     assert figures["mean"] == pytest.approx(live["eval_mean_return"])
 
 
 def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
-    out = train(tmp_path, domain_id, "--storage", "sqlite3", "--record-steps", "0", "--batch", "4",
-                env="Acrobot-v1", episodes=40, seed=1)
+    out = train(
+        tmp_path,
+        domain_id,
+        "--storage",
+        "sqlite3",
+        "--record-steps",
+        "0",
+        "--batch",
+        "4",
+        env="Acrobot-v1",
+        episodes=40,
+        seed=1,
+    )
     bag = out / "bag"
     assert (bag / "bag.db3").is_file()
     types, hashes, counts, results = bag_counts(bag)
@@ -124,13 +175,38 @@ def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
     assert_report_equals_live(out)
     env = graph.workspace_env(domain_id)
     compare = tmp_path / "compare.png"
-    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_compare", env)), str(bag), str(bag),
-                           "--out", str(compare)], env=env, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            str(graph.resolve_executable("snn_mh_bag", "bag_compare", env)),
+            str(bag),
+            str(bag),
+            "--out",
+            str(compare),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0 and compare.stat().st_size > 10_000, proc.stderr
-    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_reeval", env)), str(bag),
-                           "--seeds", "5:8"], env=env, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            str(graph.resolve_executable("snn_mh_bag", "bag_reeval", env)),
+            str(bag),
+            "--seeds",
+            "5:8",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     figures = json.loads(proc.stdout)
-    assert figures["episodes"] == 3 and figures["env_id"] == "Acrobot-v1" and -500 <= figures["mean"] <= 0
+    assert (
+        figures["episodes"] == 3
+        and figures["env_id"] == "Acrobot-v1"
+        and -500 <= figures["mean"] <= 0
+    )
 
 
 PUBLISHER = r"""
@@ -156,13 +232,16 @@ while True:
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage):
     bag = tmp_path / "bag"
-    recorder = nodes.start("snn_mh_bag", "recorder_node", {"output_dir": str(bag), "storage": storage})
-    publisher = subprocess.Popen([sys.executable, "-c", PUBLISHER, "1.0"], env=nodes.env,
-                                 stdout=subprocess.PIPE, text=True)
+    recorder = nodes.start(
+        "snn_mh_bag", "recorder_node", {"output_dir": str(bag), "storage": storage}
+    )
+    publisher = subprocess.Popen(
+        [sys.executable, "-c", PUBLISHER, "1.0"], env=nodes.env, stdout=subprocess.PIPE, text=True
+    )
     try:
         lines = []
         deadline = time.monotonic() + 60
-        while len(lines) < 600 and time.monotonic() < deadline:        # ~3 s of messages
+        while len(lines) < 600 and time.monotonic() < deadline:  # ~3 s of messages
             lines.append(publisher.stdout.readline().split())
         assert len(lines) == 600
         recorder.send_signal(signal.SIGKILL)
@@ -172,18 +251,27 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
         publisher.kill()
         publisher.wait()
     assert not (bag / "metadata.yaml").exists()
-    proc = subprocess.run([str(graph.resolve_executable("snn_mh_bag", "bag_recover", nodes.env)), str(bag)],
-                          env=nodes.env, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [str(graph.resolve_executable("snn_mh_bag", "bag_recover", nodes.env)), str(bag)],
+        env=nodes.env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     assert (bag / "metadata.yaml").is_file()
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
         topics = {x.topic for x in reader.connections}
-        got = [c.decode_json(reader.deserialize(raw, conn.msgtype))["iteration"] for conn, _, raw in
-               reader.messages(connections=[x for x in reader.connections if x.topic == "/mh/decision"])]
+        got = [
+            c.decode_json(reader.deserialize(raw, conn.msgtype))["iteration"]
+            for conn, _, raw in reader.messages(
+                connections=[x for x in reader.connections if x.topic == "/mh/decision"]
+            )
+        ]
     assert "/late_topic" in topics
-    assert got == list(range(len(got)))                     # a gap-free prefix of what was sent
+    assert got == list(range(len(got)))  # a gap-free prefix of what was sent
     sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
-    assert len(got) >= sent_before_last_second > 300        # at most the last second is lost
+    assert len(got) >= sent_before_last_second > 300  # at most the last second is lost
 
 
 def sampler_pid(out: Path) -> int | None:
@@ -193,39 +281,73 @@ def sampler_pid(out: Path) -> int | None:
             args = (proc / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if any(a.endswith(b"/mh_sampler_node") for a in args) and f"output_dir:={out}".encode() in args:
+        if (
+            any(a.endswith(b"/mh_sampler_node") for a in args)
+            and f"output_dir:={out}".encode() in args
+        ):
             return int(proc.name)
     return None
 
 
 def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "5", "--episodes", "120",
-           "--out", str(out), "--domain-id", str(domain_id), "--record-steps", "0",
-           "--sampler-param", "heldout_episodes:=20", "--sampler-param", "stop_when_solved:=false"]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--seed",
+        "5",
+        "--episodes",
+        "120",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--record-steps",
+        "0",
+        "--sampler-param",
+        "heldout_episodes:=20",
+        "--sampler-param",
+        "stop_when_solved:=false",
+    ]
     first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (out / "checkpoint.pkl").exists():
+    while time.monotonic() < deadline and not (out / "checkpoint.json").exists():
         time.sleep(0.1)
-    time.sleep(1.0)                                    # a few more generations
+    time.sleep(1.0)  # a few more generations
     pid = sampler_pid(out)
-    assert pid is not None and not (out / "summary.json").exists(), "the run ended before it could be killed"
-    os.kill(pid, signal.SIGKILL)                       # no chance to write anything
+    assert pid is not None and not (out / "summary.json").exists(), (
+        "the run ended before it could be killed"
+    )
+    os.kill(pid, signal.SIGKILL)  # no chance to write anything
     assert first.wait(120) != 0
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=420)    # same --out: resumes
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=420)  # same --out: resumes
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     live = json.loads((out / "summary.json").read_text())
     assert live["counters"]["resumed"] == 1 and (out / "bag.1" / "metadata.yaml").is_file()
     # the later bag alone is not the run: refused with the reason
     env = graph.workspace_env(domain_id)
     bag_report = str(graph.resolve_executable("snn_mh_bag", "bag_report", env))
-    alone = subprocess.run([bag_report, str(out / "bag.1"), "--out", str(tmp_path / "alone")], env=env,
-                           capture_output=True, text=True, timeout=120)
-    assert alone.returncode == 2 and "middle of its run" in alone.stderr and "Traceback" not in alone.stderr
+    alone = subprocess.run(
+        [bag_report, str(out / "bag.1"), "--out", str(tmp_path / "alone")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        alone.returncode == 2
+        and "middle of its run" in alone.stderr
+        and "Traceback" not in alone.stderr
+    )
     # both bags together are: the report equals the live run folder
     report = tmp_path / "report"
-    both = subprocess.run([bag_report, str(out / "bag"), str(out / "bag.1"), "--out", str(report)], env=env,
-                          capture_output=True, text=True, timeout=120)
+    both = subprocess.run(
+        [bag_report, str(out / "bag"), str(out / "bag.1"), "--out", str(report)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert both.returncode == 0, both.stderr
     assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
     rebuilt = json.loads((report / "summary.json").read_text())

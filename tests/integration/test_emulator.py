@@ -1,37 +1,60 @@
 """Training through the real-time cart-pole rig emulator instead of gym_bridge, with no change
 to sampler or policy; and a policy killed mid-episode on the rig."""
+
 import csv
 import json
 import subprocess
 import sys
 
+from conftest import REPO
 from std_msgs.msg import String
 
-from conftest import REPO
 from snn_mh_bag import bag_run
 from snn_mh_contract import contract as c
 
 
 def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--plant", "emulator", "--seed", "0",
-           "--episodes", "16", "--out", str(out), "--domain-id", str(domain_id),
-           "--sampler-param", "heldout_episodes:=3", "--plant-param", "time_scale:=4.0"]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--plant",
+        "emulator",
+        "--seed",
+        "0",
+        "--episodes",
+        "16",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--sampler-param",
+        "heldout_episodes:=3",
+        "--plant-param",
+        "time_scale:=4.0",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "on cartpole_rig" in proc.stdout and "missing 0" in proc.stdout        # the bag is complete
+    assert "on cartpole_rig" in proc.stdout and "missing 0" in proc.stdout  # the bag is complete
     s = json.loads((out / "summary.json").read_text())
     assert s["plant"] == "cartpole_rig" and s["env_id"] == "CartPole-v1"
     plant = s["config"]["plant"]
-    assert (plant["timing"], plant["seedable"], plant["control_period_s"]) == ("realtime", False, 0.02)
+    assert (plant["timing"], plant["seedable"], plant["control_period_s"]) == (
+        "realtime",
+        False,
+        0.02,
+    )
     assert plant["details"]["time_scale"] == 4.0 and plant["details"]["actuation_delay_s"] == 0.005
     with open(out / "episodes.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == s["episodes"] and s["counters"]["unseeded_episodes"] == s["episodes"] + s["eval_episodes"]
-    for r in rows:                       # +1 per control period: the return is the episode length
+    assert (
+        len(rows) == s["episodes"]
+        and s["counters"]["unseeded_episodes"] == s["episodes"] + s["eval_episodes"]
+    )
+    for r in rows:  # +1 per control period: the return is the episode length
         assert float(r["return"]) == int(r["steps"]) and 1 <= int(r["steps"]) <= 500
     assert s["counters"]["plant_deadline_misses"] >= 0
-    assert s["best_score"] > s["initial_return"]          # it learns through the rig
+    assert s["best_score"] > s["initial_return"]  # it learns through the rig
     # the bag alone still rebuilds the run, and knows the plant
     rebuilt = bag_run.load(out / "bag")
     assert rebuilt.plant["plant"] == "cartpole_rig"
@@ -44,10 +67,19 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
     nodes.start("snn_policy", "snn_policy_node")
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
-    nodes.start("mh_sampler", "mh_sampler_node", {"seed": 4, "episodes": 16, "heldout_episodes": 3,
-                                                  "stop_when_solved": False, "output_dir": str(run)})
+    nodes.start(
+        "mh_sampler",
+        "mh_sampler_node",
+        {
+            "seed": 4,
+            "episodes": 16,
+            "heldout_episodes": 3,
+            "stop_when_solved": False,
+            "output_dir": str(run),
+        },
+    )
     probe.wait_for(lambda: len(results) >= 4, timeout=120, what="training under way")
-    nodes.kill("snn_policy")                                  # SIGKILL, mid-episode on a running rig
+    nodes.kill("snn_policy")  # SIGKILL, mid-episode on a running rig
     nodes.start("snn_policy", "snn_policy_node", name="snn_policy_2")
     assert nodes.procs["mh_sampler"].wait(300) == 0, nodes.log("mh_sampler")
     decoded = [c.decode_result(m) for m in list(results)]
@@ -55,10 +87,13 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
     assert aborted and all(r.reason == "policy_timeout" for r in aborted)
     s = json.loads((run / "summary.json").read_text())
     # each abort was either re-run or dropped while the killed policy's ghost was still in the graph
-    assert s["counters"].get("episodes_aborted", 0) + s["counters"].get("dropped.graph_conflict", 0) >= 1
+    assert (
+        s["counters"].get("episodes_aborted", 0) + s["counters"].get("dropped.graph_conflict", 0)
+        >= 1
+    )
     with open(run / "episodes.csv") as fh:
         rows = {int(r["episode"]): r for r in csv.DictReader(fh)}
-    for r in aborted:                    # re-run, and scored with the re-run's full return
+    for r in aborted:  # re-run, and scored with the re-run's full return
         if r.role == "heldout":
             continue
         rerun = [x for x in decoded if x.episode_id == r.episode_id and x.status == "completed"]

@@ -8,15 +8,15 @@ Nothing leaves the namespaces the test creates (they have no other interface and
 route), and they are deleted afterwards, also when the test fails.  Skipped where network
 namespaces cannot be created (not root, no iproute2, or a sandbox that forbids them).
 """
+
 import os
 import shutil
 import subprocess
 import time
 import uuid
 
-import pytest
-
 import graph
+import pytest
 from conftest import assert_true_chain, new_domain_id
 
 SUBNET = "10.231.7"
@@ -41,7 +41,8 @@ def netns_unavailable() -> str | None:
 
 
 class Hosts:
-    """h0, h1, h2 with one interface each (eth0, 10.231.7.x/24) on a bridge in the switch namespace."""
+    """h0, h1, h2 with one interface each (eth0, 10.231.7.x/24) on a bridge in the switch
+    namespace."""
 
     def __init__(self):
         tag = uuid.uuid4().hex[:6]
@@ -61,10 +62,23 @@ class Hosts:
             self.created.append(ns)
             ip("-n", ns, "link", "set", "lo", "up")
             # both ends are made inside the namespaces: nothing ever appears in the root one
-            ip("-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", f"port_{h}", "netns", self.switch)
+            ip(
+                "-n",
+                ns,
+                "link",
+                "add",
+                "eth0",
+                "type",
+                "veth",
+                "peer",
+                "name",
+                f"port_{h}",
+                "netns",
+                self.switch,
+            )
             ip("-n", ns, "addr", "add", f"{SUBNET}.{octet}/24", "dev", "eth0")
             ip("-n", ns, "link", "set", "eth0", "up")
-            ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", "eth0")      # DDS discovery multicast
+            ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", "eth0")  # DDS discovery multicast
             ip("-n", self.switch, "link", "set", f"port_{h}", "master", "br0")
             ip("-n", self.switch, "link", "set", f"port_{h}", "up")
 
@@ -75,7 +89,7 @@ class Hosts:
         return ["ip", "netns", "exec", self.names[h]]
 
     def destroy(self):
-        for ns in reversed(self.created):          # deleting a namespace deletes its veth ends
+        for ns in reversed(self.created):  # deleting a namespace deletes its veth ends
             ip("netns", "del", ns, check=False)
         self.created.clear()
 
@@ -96,20 +110,10 @@ def hosts():
 
 def host_env(domain_id, tmp_path):
     env = graph.workspace_env(domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"     # only inside the namespaces made above
-    env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"        # hosts talk over the wire, not shared memory
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # only inside the namespaces made above
+    env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"  # hosts talk over the wire, not shared memory
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_logs")
     return env
-
-
-def wait_for_text(path, text, proc, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if text in path.read_text():
-            return
-        assert proc.poll() is None, path.read_text()[-3000:]
-        time.sleep(0.1)
-    raise AssertionError(f"no {text!r} in {path.name} after {timeout} s:\n{path.read_text()[-3000:]}")
 
 
 def test_worker_host_loses_its_link_and_training_still_finishes(hosts, tmp_path):
@@ -122,28 +126,50 @@ def test_worker_host_loses_its_link_and_training_still_finishes(hosts, tmp_path)
         logs[name] = tmp_path / f"{name}.log"
         remap = ["-r", f"__ns:={ns}"] if ns else []
         fh = open(logs[name], "w")
-        procs.append(graph.start_node(package, executable, env, graph.param_args(params) + remap, stdout=fh,
-                                      stderr=subprocess.STDOUT, prefix=hosts.prefix(h)))
+        procs.append(
+            graph.start_node(
+                package,
+                executable,
+                env,
+                graph.param_args(params) + remap,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                prefix=hosts.prefix(h),
+            )
+        )
         return procs[-1]
 
     try:
         for h, ns in (("h1", "/w1"), ("h2", "/w2")):
             start(h, "gym_bridge", "gym_bridge_node", {"action_timeout_s": 1.0}, ns)
             start(h, "snn_policy", "snn_policy_node", {}, ns)
-        sampler = start("h0", "mh_sampler", "mh_sampler_node", {
-            "workers": "auto", "min_workers": 2, "seed": 0, "episode_timeout_s": 5.0, "heldout_episodes": 50, "output_dir": str(run)})
+        sampler = start(
+            "h0",
+            "mh_sampler",
+            "mh_sampler_node",
+            {
+                "workers": "auto",
+                "min_workers": 2,
+                "seed": 0,
+                "episode_timeout_s": 5.0,
+                "heldout_episodes": 50,
+                "output_dir": str(run),
+            },
+        )
         log = logs["h0-mh_sampler_node"]
-        wait_for_text(log, "worker /w1: ready", sampler, 60)
-        wait_for_text(log, "worker /w2: ready", sampler, 60)
-        wait_for_text(log, "training CartPole-v1", sampler, 60)
-        time.sleep(2.0)                            # both hosts are running episodes now
+        graph.wait_for_line(log, "worker /w1: ready", sampler, 60)
+        graph.wait_for_line(log, "worker /w2: ready", sampler, 60)
+        graph.wait_for_line(log, "training CartPole-v1", sampler, 60)
+        time.sleep(2.0)  # both hosts are running episodes now
         hosts.pull_cable("h2")
         assert sampler.wait(300) == 0, log.read_text()[-3000:]
     finally:
         graph.stop(procs)
-    summary = assert_true_chain(run)               # nothing lost, nothing counted twice
+    summary = assert_true_chain(run)  # nothing lost, nothing counted twice
     counters = summary["counters"]
     assert summary["solved"], summary
-    assert counters["results./w1"] > 0 and counters["results./w2"] > 0, counters   # h2 worked before the cut
-    assert counters.get("episodes_redispatched", 0) >= 1, counters                 # its episodes ran on h1
+    assert counters["results./w1"] > 0 and counters["results./w2"] > 0, (
+        counters
+    )  # h2 worked before the cut
+    assert counters.get("episodes_redispatched", 0) >= 1, counters  # its episodes ran on h1
     assert summary["worker_namespaces"] == ["/w1", "/w2"]

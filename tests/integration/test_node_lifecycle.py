@@ -1,4 +1,5 @@
 """Parameter validation, clean exit on SIGINT/SIGTERM, no orphans after the launcher ends."""
+
 import os
 import signal
 import subprocess
@@ -8,18 +9,22 @@ import uuid
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO
 
-NODES = [("gym_bridge", "gym_bridge_node", 0), ("rig_emulator", "cartpole_rig_node", 0),
-         ("snn_policy", "snn_policy_node", 0),
-         ("mh_sampler", "mh_sampler_node", 130)]   # the sampler reports an unfinished run
+NODES = [
+    ("gym_bridge", "gym_bridge_node", 0),
+    ("rig_emulator", "cartpole_rig_node", 0),
+    ("snn_policy", "snn_policy_node", 0),
+    ("mh_sampler", "mh_sampler_node", 130),
+]  # the sampler reports an unfinished run
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_nodes_exit_cleanly_on_signal(nodes, sig):
-    for pkg, exe, _ in NODES:             # the sampler writes into the test's folder, not runs/
-        nodes.start(pkg, exe, {"output_dir": str(nodes.tmp_path / "run")} if pkg == "mh_sampler" else None)
+    for pkg, exe, _ in NODES:  # the sampler writes into the test's folder, not runs/
+        nodes.start(
+            pkg, exe, {"output_dir": str(nodes.tmp_path / "run")} if pkg == "mh_sampler" else None
+        )
     time.sleep(2.0)
     for pkg, exe, expected in NODES:
         proc = nodes.procs[pkg]
@@ -29,22 +34,45 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
         assert "Traceback" not in nodes.log(pkg)
 
 
-@pytest.mark.parametrize("pkg,exe,params,message", [
-    ("gym_bridge", "gym_bridge_node", {"env_id": "NoSuchEnv-v9"}, "cannot create Gymnasium environment"),
-    ("gym_bridge", "gym_bridge_node", {"env_id": "Pendulum-v1"}, "action space must be Discrete"),
-    ("gym_bridge", "gym_bridge_node", {"action_timeout_s": -1.0}, "action_timeout_s"),
-    ("rig_emulator", "cartpole_rig_node", {"time_scale": 0.0}, "time_scale"),
-    ("rig_emulator", "cartpole_rig_node", {"time_scale": 50.0}, "wall-clock period must be at least 1 ms"),
-    ("rig_emulator", "cartpole_rig_node", {"physics_dt_s": 0.003}, "whole number of physics_dt_s"),
-    ("rig_emulator", "cartpole_rig_node", {"angle_noise_std_rad": -0.1}, "angle_noise_std_rad"),
-    ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
-    ("snn_policy", "snn_policy_node", {"input_scale": "nan"}, "input_scale"),
-    ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),
-    ("mh_sampler", "mh_sampler_node", {"acceptance": "raw"}, "acceptance"),
-    ("mh_sampler", "mh_sampler_node", {"proposal_std": 0.0}, "proposal_std"),
-    ("mh_sampler", "mh_sampler_node", {"seed": "abc"}, "seed"),
-    ("mh_sampler", "mh_sampler_node", {"episodes": 1}, "episodes"),
-])
+@pytest.mark.parametrize(
+    "pkg,exe,params,message",
+    [
+        (
+            "gym_bridge",
+            "gym_bridge_node",
+            {"env_id": "NoSuchEnv-v9"},
+            "cannot create Gymnasium environment",
+        ),
+        (
+            "gym_bridge",
+            "gym_bridge_node",
+            {"env_id": "Pendulum-v1"},
+            "action space must be Discrete",
+        ),
+        ("gym_bridge", "gym_bridge_node", {"action_timeout_s": -1.0}, "action_timeout_s"),
+        ("rig_emulator", "cartpole_rig_node", {"time_scale": 0.0}, "time_scale"),
+        (
+            "rig_emulator",
+            "cartpole_rig_node",
+            {"time_scale": 50.0},
+            "wall-clock period must be at least 1 ms",
+        ),
+        (
+            "rig_emulator",
+            "cartpole_rig_node",
+            {"physics_dt_s": 0.003},
+            "whole number of physics_dt_s",
+        ),
+        ("rig_emulator", "cartpole_rig_node", {"angle_noise_std_rad": -0.1}, "angle_noise_std_rad"),
+        ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
+        ("snn_policy", "snn_policy_node", {"input_scale": "nan"}, "input_scale"),
+        ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),
+        ("mh_sampler", "mh_sampler_node", {"acceptance": "raw"}, "acceptance"),
+        ("mh_sampler", "mh_sampler_node", {"proposal_std": 0.0}, "proposal_std"),
+        ("mh_sampler", "mh_sampler_node", {"seed": "abc"}, "seed"),
+        ("mh_sampler", "mh_sampler_node", {"episodes": 1}, "episodes"),
+    ],
+)
 def test_bad_parameter_gives_clear_error_and_exit_2(nodes, pkg, exe, params, message):
     proc = nodes.start(pkg, exe, params)
     assert proc.wait(30) == 2
@@ -53,8 +81,11 @@ def test_bad_parameter_gives_clear_error_and_exit_2(nodes, pkg, exe, params, mes
 
 
 def test_sampler_without_a_graph_fails_clearly(nodes, tmp_path):
-    proc = nodes.start("mh_sampler", "mh_sampler_node", {"startup_timeout_s": 1.5,
-                                                         "output_dir": str(tmp_path / "run")})
+    proc = nodes.start(
+        "mh_sampler",
+        "mh_sampler_node",
+        {"startup_timeout_s": 1.5, "output_dir": str(tmp_path / "run")},
+    )
     assert proc.wait(30) == 3
     assert "no plant/info and policy/layout" in nodes.log("mh_sampler")
 
@@ -73,10 +104,23 @@ def processes_with_marker(marker: str) -> list[int]:
 
 def start_launcher(tmp_path, domain_id, marker):
     env = dict(os.environ, MH_TEST_MARKER=marker)
-    return subprocess.Popen([sys.executable, str(REPO / "tools" / "train_graph.py"), "--episodes", "2000",
-                             "--out", str(tmp_path / "run"), "--domain-id", str(domain_id),
-                             "--sampler-param", "stop_when_solved:=false"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            str(REPO / "tools" / "train_graph.py"),
+            "--episodes",
+            "2000",
+            "--out",
+            str(tmp_path / "run"),
+            "--domain-id",
+            str(domain_id),
+            "--sampler-param",
+            "stop_when_solved:=false",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
 
 
 def wait_for_training(tmp_path, timeout=30):
@@ -102,7 +146,7 @@ def test_interrupted_training_leaves_no_processes(tmp_path, domain_id, sig):
     marker = uuid.uuid4().hex
     launcher = start_launcher(tmp_path, domain_id, marker)
     wait_for_training(tmp_path)
-    assert len(processes_with_marker(marker)) >= 4          # launcher + three nodes
+    assert len(processes_with_marker(marker)) >= 4  # launcher + three nodes
     launcher.send_signal(sig)
     out, _ = launcher.communicate(timeout=30)
     assert launcher.returncode == 130, out.decode()
@@ -115,4 +159,4 @@ def test_killed_launcher_leaves_no_processes(tmp_path, domain_id):
     wait_for_training(tmp_path)
     launcher.kill()
     launcher.wait(10)
-    assert wait_gone(marker) == []                          # the kernel's parent-death signal
+    assert wait_gone(marker) == []  # the kernel's parent-death signal

@@ -1,4 +1,5 @@
 """Every node executable is where `ros2 run` looks for it, and starts from there."""
+
 import re
 import select
 import signal
@@ -7,12 +8,18 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import pytest
-
 import graph
+import pytest
 from conftest import REPO
 
-PACKAGES = ("mh_sampler", "snn_policy", "gym_bridge", "rig_emulator", "snn_mh_contract", "snn_mh_bag")
+PACKAGES = (
+    "mh_sampler",
+    "snn_policy",
+    "gym_bridge",
+    "rig_emulator",
+    "snn_mh_contract",
+    "snn_mh_bag",
+)
 
 
 def console_scripts(package):
@@ -42,35 +49,58 @@ def test_every_package_is_ament_python_format_3():
         assert root.get("format") == "3" and root.findtext("name") == pkg
         assert root.find("export").findtext("build_type") == "ament_python"
         assert (REPO / "ros_ws" / "src" / pkg / "resource" / pkg).is_file()
-    assert {pkg for pkg, _ in EXECUTABLES} == {"mh_sampler", "snn_policy", "gym_bridge", "rig_emulator",
-                                                  "snn_mh_bag"}
+    assert {pkg for pkg, _ in EXECUTABLES} == {
+        "mh_sampler",
+        "snn_policy",
+        "gym_bridge",
+        "rig_emulator",
+        "snn_mh_bag",
+    }
 
 
 @pytest.mark.parametrize("package,executable", EXECUTABLES)
-def test_ament_index_resolution_finds_lib_package_executable(package, executable, domain_id, tmp_path):
+def test_ament_index_resolution_finds_lib_package_executable(
+    package, executable, domain_id, tmp_path
+):
     env = graph.workspace_env(domain_id)
     path = graph.resolve_executable(package, executable, env)
-    prefix = next(Path(p) for p in env["AMENT_PREFIX_PATH"].split(":")
-                  if (Path(p) / "share/ament_index/resource_index/packages" / package).is_file())
+    prefix = next(
+        Path(p)
+        for p in env["AMENT_PREFIX_PATH"].split(":")
+        if (Path(p) / "share/ament_index/resource_index/packages" / package).is_file()
+    )
     assert path == prefix / "lib" / package / executable
     assert graph.default_params_file(package, env).is_file()
-    if not executable.endswith("_node"):                    # a command-line tool
-        proc = subprocess.run([str(path), "--help"], env=env, capture_output=True, text=True, timeout=60)
+    if not executable.endswith("_node"):  # a command-line tool
+        proc = subprocess.run(
+            [str(path), "--help"], env=env, capture_output=True, text=True, timeout=60
+        )
         assert proc.returncode == 0 and "usage:" in proc.stdout, proc.stderr
         return
     # start it exactly that way; it must come up (log its first line) and stop cleanly on SIGINT
     extra = ["-p", f"output_dir:={tmp_path / 'out'}"]
-    proc = subprocess.Popen([str(path), "--ros-args", "--params-file", str(graph.default_params_file(package, env)),
-                             *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [
+            str(path),
+            "--ros-args",
+            "--params-file",
+            str(graph.default_params_file(package, env)),
+            *extra,
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        cwd=tmp_path,
+    )
     try:
         lines = first_lines(proc, timeout=15)
-        assert any(line.startswith("[INFO]") for line in lines), lines   # the node is up and logging
+        assert any(line.startswith("[INFO]") for line in lines), lines  # the node is up and logging
     finally:
         proc.send_signal(signal.SIGINT)
         try:
             out, _ = proc.communicate(timeout=15)
         except subprocess.TimeoutExpired:
-            proc.kill()                                   # never leave a hung node behind
+            proc.kill()  # never leave a hung node behind
             out, _ = proc.communicate()
             raise AssertionError(f"{executable} ignored SIGINT: {out.decode()[-2000:]}")
     assert proc.returncode in (0, 130), out.decode()

@@ -1,28 +1,60 @@
 """End-to-end training through the three node processes over DDS on loopback."""
+
 import csv
 import json
 import subprocess
 import sys
 
-import pytest
-
 import graph
+import pytest
 from conftest import REPO
-from mh_sampler.inprocess import train_inprocess
-from mh_sampler.run_folder import EPISODE_COLUMNS
-from mh_sampler.training import TrainConfig, heldout_seeds
+
 from snn_mh_bag.report import reeval
+from snn_mh_core.config import TrainConfig
+from snn_mh_core.inprocess import train_inprocess
+from snn_mh_core.run_folder import EPISODE_COLUMNS
+from snn_mh_core.seeds import heldout_seeds
 
 RUN_FILES = ("summary.json", "episodes.csv", "best_params.json", "reward_curve.png")
-SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "best_episode_return",
-                "eval_episodes", "eval_mean_return", "eval_std_return", "eval_seeds", "solved",
-                "episodes_to_solve", "n_neurons", "n_params", "wall_time_s", "transport", "config")
+SUMMARY_KEYS = (
+    "env_id",
+    "seed",
+    "episodes",
+    "iterations",
+    "acceptance_rate",
+    "best_episode_return",
+    "eval_episodes",
+    "eval_mean_return",
+    "eval_std_return",
+    "eval_seeds",
+    "solved",
+    "episodes_to_solve",
+    "n_neurons",
+    "n_params",
+    "wall_time_s",
+    "transport",
+    "config",
+)
 
 
 def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1, timeout=420):
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--env", env_id, "--seed", str(seed),
-           "--episodes", str(episodes), "--out", str(out), "--domain-id", str(domain_id), "--batch", str(batch)]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--env",
+        env_id,
+        "--seed",
+        str(seed),
+        "--episodes",
+        str(episodes),
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--batch",
+        str(batch),
+    ]
     for p in sampler_params:
         cmd += ["--sampler-param", p]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -37,64 +69,135 @@ def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1,
 
 
 def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
-    out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 1, 400, batch=8)   # the chain of any batch size
+    out, s, rows = train(
+        tmp_path, domain_id, "CartPole-v1", 1, 400, batch=8
+    )  # the chain of any batch size
     for key in SUMMARY_KEYS:
         assert key in s, key
-    assert s["transport"] == "ros2" and s["env_id"] == "CartPole-v1" and (s["n_neurons"], s["n_params"]) == (6, 16)
+    assert (
+        s["transport"] == "ros2"
+        and s["env_id"] == "CartPole-v1"
+        and (s["n_neurons"], s["n_params"]) == (6, 16)
+    )
     assert s["solved"] is True and s["eval_mean_return"] >= 475 and s["eval_episodes"] == 100
     assert 0 < s["episodes_to_solve"] <= s["episodes"] == len(rows)
     assert list(rows[0].keys()) == list(EPISODE_COLUMNS)
     assert s["counters"]["dropped.total"] == 0
     # held-out figures are reproducible from best_params.json alone
     heldout = reeval(out / "best_params.json", heldout_seeds(s["eval_episodes"]))
-    assert heldout["mean"] == pytest.approx(s["eval_mean_return"]) and heldout["std"] == pytest.approx(s["eval_std_return"])
+    assert heldout["mean"] == pytest.approx(s["eval_mean_return"]) and heldout[
+        "std"
+    ] == pytest.approx(s["eval_std_return"])
     # the ROS graph ran exactly the chain the in-process core runs with the same seed and config
     ref = train_inprocess("CartPole-v1", 1, TrainConfig.from_flat(s["config"]))
-    assert [(int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"]) for r in rows] == \
-        [(r.episode, r.role, r.seed, r.episode_return, str(int(r.accepted))) for r in ref.rows]
+    assert [
+        (int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"])
+        for r in rows
+    ] == [(r.episode, r.role, r.seed, r.episode_return, str(int(r.accepted))) for r in ref.rows]
     assert ref.episodes_to_solve == s["episodes_to_solve"]
-    # TRANSPORT=inprocess: the installed train_inprocess writes the same run folder, at any batch size
+    # TRANSPORT=inprocess: the installed train_inprocess writes the same run folder, at any batch
+    # size
     env = graph.workspace_env(domain_id)
     inproc = tmp_path / "inprocess"
-    exe = graph.resolve_executable("mh_sampler", "train_inprocess", env)
-    done = subprocess.run([str(exe), "--env", "CartPole-v1", "--seed", "1", "--episodes", "400", "--out",
-                           str(inproc), "--batch-size", "64"], env=env, capture_output=True, text=True, timeout=300)
+    exe = graph.resolve_executable("snn_mh_core", "train_inprocess", env)
+    done = subprocess.run(
+        [
+            str(exe),
+            "--env",
+            "CartPole-v1",
+            "--seed",
+            "1",
+            "--episodes",
+            "400",
+            "--out",
+            str(inproc),
+            "--batch-size",
+            "64",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert (inproc / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
     si = json.loads((inproc / "summary.json").read_text())
     assert si["transport"] == "inprocess" and si["config"]["batch_size"] == 64
-    assert si["counters"]["env_steps"] == s["counters"]["env_steps"]     # every env step counted, any batch
-    for key in ("episodes", "iterations", "acceptance_rate", "eval_mean_return", "eval_std_return",
-                "episodes_to_solve", "best_proposal_id", "solved"):
+    assert (
+        si["counters"]["env_steps"] == s["counters"]["env_steps"]
+    )  # every env step counted, any batch
+    for key in (
+        "episodes",
+        "iterations",
+        "acceptance_rate",
+        "eval_mean_return",
+        "eval_std_return",
+        "episodes_to_solve",
+        "best_proposal_id",
+        "solved",
+    ):
         assert si[key] == s[key], key
-    assert json.loads((inproc / "best_params.json").read_text())["theta"] == \
-        json.loads((out / "best_params.json").read_text())["theta"]
+    assert (
+        json.loads((inproc / "best_params.json").read_text())["theta"]
+        == json.loads((out / "best_params.json").read_text())["theta"]
+    )
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
-    out, s, rows = train(tmp_path, domain_id, "Acrobot-v1", 0, 200, "heldout_episodes:=20",
-                         "stop_when_solved:=false", batch=4)
+    out, s, rows = train(
+        tmp_path,
+        domain_id,
+        "Acrobot-v1",
+        0,
+        200,
+        "heldout_episodes:=20",
+        "stop_when_solved:=false",
+        batch=4,
+    )
     assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == 200
     assert s["initial_return"] == -500.0
-    assert s["best_score"] >= s["initial_return"] + 200          # the best sample's training mean
-    assert s["eval_mean_return"] > s["initial_return"] + 200     # and it holds on held-out seeds
+    assert s["best_score"] >= s["initial_return"] + 200  # the best sample's training mean
+    assert s["eval_mean_return"] > s["initial_return"] + 200  # and it holds on held-out seeds
     assert s["eval_episodes"] == 20
 
 
 def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_id):
-    from snn_policy.lif import DeviceModel
+    from snn_mh_core.lif import DeviceModel
+
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train_graph.py"), "--seed", "3", "--episodes", "40",
-           "--out", str(out), "--domain-id", str(domain_id), "--record", "0",
-           "--sampler-param", "heldout_episodes:=10", "--sampler-param", "stop_when_solved:=false"]
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--seed",
+        "3",
+        "--episodes",
+        "40",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--record",
+        "0",
+        "--sampler-param",
+        "heldout_episodes:=10",
+        "--sampler-param",
+        "stop_when_solved:=false",
+    ]
     for p in ("weight_bits:=6", "mismatch_std:=0.2", "membrane_noise_std:=0.05", "device_seed:=4"):
         cmd += ["--policy-param", p]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     device = s["config"]["policy_settings"]["device"]
-    assert device == {"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05, "device_seed": 4}
-    ref = train_inprocess("CartPole-v1", 3, TrainConfig.from_flat(s["config"]), device=DeviceModel(**device))
+    assert device == {
+        "weight_bits": 6,
+        "mismatch_std": 0.2,
+        "membrane_noise_std": 0.05,
+        "device_seed": 4,
+    }
+    ref = train_inprocess(
+        "CartPole-v1", 3, TrainConfig.from_flat(s["config"]), device=DeviceModel(**device)
+    )
     with open(out / "episodes.csv") as fh:
         rows = [(int(r["episode"]), float(r["return"])) for r in csv.DictReader(fh)]
     assert rows == [(r.episode, r.episode_return) for r in ref.rows]

@@ -1,4 +1,5 @@
 """The codec: round trips, and every malformed input raises ContractError with a reason."""
+
 import json
 
 import numpy as np
@@ -6,11 +7,13 @@ import pytest
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
 
 from snn_mh_contract import contract as c
-from snn_policy.lif import LifShape
+from snn_mh_core.lif import LifShape
 
 
 def request(**kw):
-    base = dict(episode_id=3, attempt=1, proposal_id=2, role="proposal", seed=7, theta=[0.5, -1.0, 2.0])
+    base = dict(
+        episode_id=3, attempt=1, proposal_id=2, role="proposal", seed=7, theta=[0.5, -1.0, 2.0]
+    )
     base.update(kw)
     return c.EpisodeRequest(**base)
 
@@ -19,13 +22,24 @@ def test_request_and_result_round_trip():
     req = request(theta=[0.1, 1e-300, -3.25])
     back = c.decode_request(c.encode_request(req), n_params=3)
     assert back == req
-    res = c.EpisodeResult(episode_id=3, attempt=1, proposal_id=2, role="current", seed=7, episode_return=-123.5,
-                          steps=124, terminated=True)
+    res = c.EpisodeResult(
+        episode_id=3,
+        attempt=1,
+        proposal_id=2,
+        role="current",
+        seed=7,
+        episode_return=-123.5,
+        steps=124,
+        terminated=True,
+    )
     assert c.decode_result(c.encode_result(res)) == res
 
 
 def test_states_and_actions_round_trip_in_rows():
-    rows = [c.StateRow(10, 0, 4, np.array([0.1, -0.2, 0.3, 4.0])), c.StateRow(11, 2, 0, np.zeros(4))]
+    rows = [
+        c.StateRow(10, 0, 4, np.array([0.1, -0.2, 0.3, 4.0])),
+        c.StateRow(11, 2, 0, np.zeros(4)),
+    ]
     msg = c.encode_states(rows)
     assert [d.label for d in msg.layout.dim][0] == "rows" and msg.layout.dim[1].size == 7
     back = c.decode_states(msg, obs_dim=4)
@@ -36,7 +50,9 @@ def test_states_and_actions_round_trip_in_rows():
 
 
 def test_plant_info_and_layout_round_trip():
-    info = c.PlantInfo(env_id="CartPole-v1", obs_dim=4, n_actions=2, max_episode_steps=500, reward_threshold=475.0)
+    info = c.PlantInfo(
+        env_id="CartPole-v1", obs_dim=4, n_actions=2, max_episode_steps=500, reward_threshold=475.0
+    )
     assert c.decode_plant_info(c.encode_plant_info(info)) == info
     layout = LifShape(4, 2).layout()
     assert c.decode_layout(c.encode_layout(layout)) == layout
@@ -58,39 +74,70 @@ def test_malformed_json_messages():
     good = json.loads(c.encode_request(request()).data)
     assert reason(c.decode_request, json_msg("{not json")) == "malformed_json"
     assert reason(c.decode_request, json_msg("[1, 2]")) == "malformed_json"
-    assert reason(c.decode_request, json_msg(json.dumps({**good, "theta": [1.0, float("nan")]}))) == "non_finite"
+    assert (
+        reason(c.decode_request, json_msg(json.dumps({**good, "theta": [1.0, float("nan")]})))
+        == "non_finite"
+    )
     assert reason(c.decode_request, c.encode_request(request()), n_params=4) == "wrong_size"
     assert reason(c.decode_request, json_msg(json.dumps({**good, "role": "boss"}))) == "bad_field"
-    assert reason(c.decode_request, json_msg(json.dumps({**good, "episode_id": "3"}))) == "bad_field"
+    assert (
+        reason(c.decode_request, json_msg(json.dumps({**good, "episode_id": "3"}))) == "bad_field"
+    )
     assert reason(c.decode_request, json_msg(json.dumps({**good, "episode_id": 0}))) == "bad_field"
     assert reason(c.decode_request, json_msg(json.dumps({**good, "seed": True}))) == "bad_field"
     res = json.loads(c.encode_result(c.EpisodeResult(1, 0, 1, "proposal", 0, 1.0, 1)).data)
-    assert reason(c.decode_result, json_msg(json.dumps({**res, "episode_return": float("inf")}))) == "non_finite"
+    assert (
+        reason(c.decode_result, json_msg(json.dumps({**res, "episode_return": float("inf")})))
+        == "non_finite"
+    )
     assert reason(c.decode_result, json_msg(json.dumps({**res, "status": "maybe"}))) == "bad_field"
     info = json.loads(c.encode_plant_info(c.PlantInfo("X", 4, 2, None, None)).data)
-    assert reason(c.decode_plant_info, json_msg(json.dumps({**info, "contract_version": 99}))) == "bad_version"
+    assert (
+        reason(c.decode_plant_info, json_msg(json.dumps({**info, "contract_version": 99})))
+        == "bad_version"
+    )
     layout = LifShape(4, 2).layout()
     assert reason(c.decode_layout, json_msg(json.dumps({**layout, "n_params": 17}))) == "bad_layout"
 
 
 def array_msg(cls, rows, cols, data, offset=0):
     m = cls()
-    m.layout.dim = [MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
-                    MultiArrayDimension(label="f", size=cols, stride=cols)]
+    m.layout.dim = [
+        MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
+        MultiArrayDimension(label="f", size=cols, stride=cols),
+    ]
     m.layout.data_offset = offset
     m.data = data
     return m
 
 
 def test_malformed_state_and_action_arrays():
-    assert reason(c.decode_states, array_msg(Float64MultiArray, 1, 6, [0.0] * 6), obs_dim=4) == "wrong_size"
-    assert reason(c.decode_states, array_msg(Float64MultiArray, 2, 7, [0.0] * 7), obs_dim=4) == "wrong_size"
-    assert reason(c.decode_states, array_msg(Float64MultiArray, 1, 7, [1, 0, 0, 0, float("nan"), 0, 0]),
-                  obs_dim=4) == "non_finite"
-    assert reason(c.decode_states, array_msg(Float64MultiArray, 1, 7, [1.5, 0, 0, 0, 0, 0, 0]),
-                  obs_dim=4) == "bad_field"
-    assert reason(c.decode_states, array_msg(Float64MultiArray, 1, 7, [0.0] * 7, offset=1),
-                  obs_dim=4) == "bad_layout"
+    assert (
+        reason(c.decode_states, array_msg(Float64MultiArray, 1, 6, [0.0] * 6), obs_dim=4)
+        == "wrong_size"
+    )
+    assert (
+        reason(c.decode_states, array_msg(Float64MultiArray, 2, 7, [0.0] * 7), obs_dim=4)
+        == "wrong_size"
+    )
+    assert (
+        reason(
+            c.decode_states,
+            array_msg(Float64MultiArray, 1, 7, [1, 0, 0, 0, float("nan"), 0, 0]),
+            obs_dim=4,
+        )
+        == "non_finite"
+    )
+    assert (
+        reason(
+            c.decode_states, array_msg(Float64MultiArray, 1, 7, [1.5, 0, 0, 0, 0, 0, 0]), obs_dim=4
+        )
+        == "bad_field"
+    )
+    assert (
+        reason(c.decode_states, array_msg(Float64MultiArray, 1, 7, [0.0] * 7, offset=1), obs_dim=4)
+        == "bad_layout"
+    )
     assert reason(c.decode_states, Float64MultiArray(data=[0.0] * 7), obs_dim=4) == "bad_layout"
     assert reason(c.decode_actions, array_msg(Int64MultiArray, 1, 3, [1, 0, 0])) == "wrong_size"
     assert reason(c.decode_actions, array_msg(Int64MultiArray, 1, 4, [1, -1, 0, 0])) == "bad_field"

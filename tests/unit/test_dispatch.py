@@ -1,23 +1,38 @@
 """The sampler's episode bookkeeping (mh_sampler.dispatch), without ROS: who runs what under
 which attempt, and which results count.  The same rules run in the node; the integration tests
 (test_workers, test_faults, test_bad_input) drive them through real processes."""
+
 import numpy as np
 import pytest
 
-from mh_sampler.dispatch import ABORTED, DROP_REASONS, USE, EpisodeLedger
-from mh_sampler.training import EpisodeJob
+from mh_sampler.dispatch import DROP_REASONS, EpisodeLedger, Verdict
 from snn_mh_contract import contract as c
+from snn_mh_core.trainer import EpisodeJob
+
+USE, ABORTED = Verdict.USE, Verdict.ABORTED
 
 
 def jobs(n, start=1):
-    return [EpisodeJob(start + i, proposal_id=7, role="proposal", seed=100 + i, theta=np.zeros(3), iteration=4)
-            for i in range(n)]
+    return [
+        EpisodeJob(
+            start + i, proposal_id=7, role="proposal", seed=100 + i, theta=np.zeros(3), iteration=4
+        )
+        for i in range(n)
+    ]
 
 
 def result(job, attempt=0, status="completed", **override):
-    fields = dict(episode_id=job.episode_id, attempt=attempt, proposal_id=job.proposal_id, role=job.role,
-                  seed=job.seed, status=status, episode_return=12.0, steps=12, reason="" if status ==
-                  "completed" else "action_timeout")
+    fields = dict(
+        episode_id=job.episode_id,
+        attempt=attempt,
+        proposal_id=job.proposal_id,
+        role=job.role,
+        seed=job.seed,
+        status=status,
+        episode_return=12.0,
+        steps=12,
+        reason="" if status == "completed" else "action_timeout",
+    )
     fields.update(override)
     return c.EpisodeResult(**fields)
 
@@ -26,12 +41,12 @@ def test_workers_are_filled_most_room_first_up_to_capacity():
     ledger = EpisodeLedger()
     ledger.queue(jobs(7))
     sent = ledger.assign({"/w0": 2, "/w1": 4})
-    assert sent == [1, 2, 3, 4, 5, 6]                       # 6 places for 7 episodes
+    assert sent == [1, 2, 3, 4, 5, 6]  # 6 places for 7 episodes
     where = {e: ledger.in_flight[e].worker for e in sent}
     assert sorted(where.values()).count("/w1") == 4 and sorted(where.values()).count("/w0") == 2
-    assert where[1] == "/w1" and where[2] == "/w1"         # /w1 had most room until it had 2 left
+    assert where[1] == "/w1" and where[2] == "/w1"  # /w1 had most room until it had 2 left
     assert [j.episode_id for j in ledger.queued] == [7] and not ledger.idle
-    assert ledger.assign({"/w0": 2, "/w1": 4}) == []        # full: nothing more goes out
+    assert ledger.assign({"/w0": 2, "/w1": 4}) == []  # full: nothing more goes out
 
 
 def test_a_lost_workers_episodes_move_under_the_next_attempt_and_its_late_results_are_stale():
@@ -41,9 +56,11 @@ def test_a_lost_workers_episodes_move_under_the_next_attempt_and_its_late_result
     ledger.assign({"/w0": 3})
     moved = ledger.release_worker("/w0")
     assert moved == [1, 2, 3] and all(ledger.in_flight[e].attempt == 1 for e in moved)
-    assert ledger.assign({"/w1": 2}) == [1, 2]              # the ones that lost their worker go first
-    assert ledger.judge(result(batch[0]), "/w0")[0] == "stale_attempt"             # the old attempt
-    assert ledger.judge(result(batch[0], attempt=1), "/w0")[0] == "stale_attempt"  # not its worker now
+    assert ledger.assign({"/w1": 2}) == [1, 2]  # the ones that lost their worker go first
+    assert ledger.judge(result(batch[0]), "/w0")[0] == "stale_attempt"  # the old attempt
+    assert (
+        ledger.judge(result(batch[0], attempt=1), "/w0")[0] == "stale_attempt"
+    )  # not its worker now
     assert ledger.judge(result(batch[0], attempt=1), "/w1") == (USE, "")
     ledger.complete(1)
     assert ledger.judge(result(batch[0], attempt=1), "/w1")[0] == "duplicate_result"  # never twice
@@ -60,7 +77,12 @@ def test_results_that_do_not_match_the_request_are_dropped_with_their_reason():
         verdict, why = ledger.judge(result(job, **wrong), "")
         assert verdict == "mismatched_result" and f"episode {job.episode_id}" in why
     assert ledger.judge(result(job), "", worker_in_conflict=True)[0] == "graph_conflict"
-    assert set(DROP_REASONS) >= {"unknown_episode", "mismatched_result", "graph_conflict", "stale_attempt"}
+    assert set(DROP_REASONS) >= {
+        "unknown_episode",
+        "mismatched_result",
+        "graph_conflict",
+        "stale_attempt",
+    }
 
 
 def test_an_aborted_attempt_is_retried_and_only_the_retry_counts():
@@ -71,7 +93,9 @@ def test_an_aborted_attempt_is_retried_and_only_the_retry_counts():
     verdict, why = ledger.judge(result(job, status="aborted"), "")
     assert verdict == ABORTED and "action_timeout" in why
     assert ledger.retry(job.episode_id) == 1
-    assert ledger.judge(result(job, status="completed"), "")[0] == "stale_attempt"   # the aborted run's
+    assert (
+        ledger.judge(result(job, status="completed"), "")[0] == "stale_attempt"
+    )  # the aborted run's
     assert ledger.judge(result(job, attempt=1), "") == (USE, "")
     assert ledger.complete(job.episode_id) is job and ledger.idle
 
@@ -84,9 +108,9 @@ def test_episodes_run_during_a_graph_conflict_are_rerun_after_it():
     on_w0 = ledger.on_worker("/w0")
     ledger.taint_worker("/w0")
     assert ledger.judge(result(batch[on_w0[0] - 1]), "/w0")[0] == "graph_conflict"
-    assert ledger.retry_tainted("/w1") == []                 # the other worker was not affected
+    assert ledger.retry_tainted("/w1") == []  # the other worker was not affected
     assert ledger.retry_tainted("/w0") == on_w0
-    ledger.sent(on_w0[0], now=5.0)                           # re-sent: clean again, new attempt
+    ledger.sent(on_w0[0], now=5.0)  # re-sent: clean again, new attempt
     assert ledger.judge(result(batch[on_w0[0] - 1], attempt=1), "/w0") == (USE, "")
 
 
@@ -94,9 +118,9 @@ def test_overdue_episodes_are_those_sent_longer_ago_than_the_timeout():
     ledger = EpisodeLedger()
     ledger.queue(jobs(3))
     for e in ledger.assign({"/w0": 3}):
-        ledger.sent(e, now=10.0 + e)                         # sent at 11, 12, 13
+        ledger.sent(e, now=10.0 + e)  # sent at 11, 12, 13
     assert ledger.overdue(now=72.5, timeout_s=60.0) == [1, 2]
-    ledger.release(1)                                        # waiting for a worker: not overdue
+    ledger.release(1)  # waiting for a worker: not overdue
     assert ledger.overdue(now=72.5, timeout_s=60.0) == [2]
     with pytest.raises(KeyError):
         ledger.release(99)
@@ -109,7 +133,7 @@ def test_a_worker_that_let_an_episode_time_out_gets_no_new_work_until_it_answers
     assert ledger.assign({"/w0": 1, "/w1": 1}) == [1, 2]
     silent = ledger.in_flight[1].worker
     other = "/w0" if silent == "/w1" else "/w1"
-    ledger.release(1, timed_out=True)                        # no result from it in time
+    ledger.release(1, timed_out=True)  # no result from it in time
     ledger.queue(batch[2:4])
     capacity = {"/w0": 3, "/w1": 3}
     sent = ledger.assign(capacity)

@@ -1,8 +1,15 @@
 """Episode runner on real Gymnasium environments."""
+
 import numpy as np
 import pytest
 
-from gym_bridge.episode_runner import AcrobotBatch, EnvSpecError, EpisodeRunner, make_batch, run_episode
+from snn_mh_core.episode_runner import (
+    AcrobotBatch,
+    EnvSpecError,
+    EpisodeRunner,
+    make_batch,
+    run_episode,
+)
 
 
 def test_cartpole_episode_return_is_sum_of_rewards_and_seeded():
@@ -11,7 +18,7 @@ def test_cartpole_episode_return_is_sum_of_rewards_and_seeded():
     assert runner.info["reward_threshold"] == 475.0 and runner.info["max_episode_steps"] == 500
     a = run_episode(runner, lambda obs: 0, seed=3)
     b = run_episode(runner, lambda obs: 0, seed=3)
-    assert a == b and a.terminated and a.episode_return == a.steps        # +1 per step until it falls
+    assert a == b and a.terminated and a.episode_return == a.steps  # +1 per step until it falls
     balanced = run_episode(runner, lambda obs: int(obs[2] + 0.5 * obs[3] > 0), seed=3)
     assert balanced.steps > a.steps
 
@@ -30,7 +37,7 @@ def test_bad_env_ids_and_actions():
         EpisodeRunner("Pendulum-v1")
     runner = EpisodeRunner("CartPole-v1")
     with pytest.raises(RuntimeError):
-        runner.step(0)                                                    # no episode begun
+        runner.step(0)  # no episode begun
     runner.begin(0)
     with pytest.raises(ValueError):
         runner.step(2)
@@ -40,11 +47,17 @@ def test_bad_env_ids_and_actions():
 def test_numpy_cartpole_batch_is_gymnasium_bit_for_bit():
     """The vectorised CartPole used for batches gives exactly gymnasium.make('CartPole-v1')'s
     observations, returns, lengths and flags, seed by seed, whatever the batch composition."""
-    from gym_bridge.episode_runner import CartPoleBatch
+    from snn_mh_core.episode_runner import CartPoleBatch
+
     rng = np.random.default_rng(11)
     seeds = list(range(900, 940))
-    policies = {s: rng.integers(0, 2, size=600) if s % 2 else None for s in seeds}   # random or balancing
-    act = lambda s, k, obs: int(policies[s][k]) if policies[s] is not None else int(obs[2] + 0.5 * obs[3] > 0)
+    policies = {
+        s: rng.integers(0, 2, size=600) if s % 2 else None for s in seeds
+    }  # random or balancing
+
+    def act(s, k, obs):
+        return int(policies[s][k]) if policies[s] is not None else int(obs[2] + 0.5 * obs[3] > 0)
+
     runner = EpisodeRunner("CartPole-v1")
     want = {}
     for s in seeds:
@@ -68,7 +81,9 @@ def test_numpy_cartpole_batch_is_gymnasium_bit_for_bit():
         slots = sorted(active)
         for slot in slots:
             traces[active[slot][0]].append(active[slot][2])
-        obs, done = batch.step(slots, [act(active[sl][0], active[sl][1], active[sl][2]) for sl in slots])
+        obs, done = batch.step(
+            slots, [act(active[sl][0], active[sl][1], active[sl][2]) for sl in slots]
+        )
         for i, slot in enumerate(slots):
             active[slot][1] += 1
             active[slot][2] = obs[i]
@@ -105,4 +120,4 @@ def test_make_batch_vectorises_cartpole_and_acrobot_only():
     assert type(make_batch("Acrobot-v1", 8)).__name__ == "AcrobotBatch"
     assert type(make_batch("CartPole-v1", 8)).__name__ == "CartPoleBatch"
     assert type(make_batch("MountainCar-v0", 8)).__name__ == "GymBatch"
-    assert type(make_batch("Acrobot-v1", 2)).__name__ == "GymBatch"       # below VECTORISED_FROM
+    assert type(make_batch("Acrobot-v1", 2)).__name__ == "GymBatch"  # below VECTORISED_FROM

@@ -1,8 +1,9 @@
 """LIF equations against hand-computed values, readout tie-breaks, constraints, batching."""
+
 import numpy as np
 import pytest
 
-from snn_policy.lif import DeviceModel, LifNetwork, LifShape, logit, pack, readout, unpack
+from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape, logit, pack, readout, unpack
 
 
 def net_of(W_in, W_lat, alpha, mu, M):
@@ -13,7 +14,8 @@ def net_of(W_in, W_lat, alpha, mu, M):
 
 def test_integration_spike_and_reset_by_hand():
     # J = W_in s = [1.0, 0.5]; alpha = 0.5, mu = 0.6, no lateral weights.
-    # neuron 0: V1 = 0.5*0 + 0.5*1.0 = 0.5; V2 = 0.25 + 0.5 = 0.75 >= 0.6 -> spike, V2 <- 0; V3 = 0.5
+    # neuron 0: V1 = 0.5*0 + 0.5*1.0 = 0.5; V2 = 0.25 + 0.5 = 0.75 >= 0.6 -> spike, V2 <- 0;
+    #           V3 = 0.5
     # neuron 1: V1 = 0.25; V2 = 0.375; V3 = 0.4375 (never fires)
     net = net_of([[1.0], [0.5]], np.zeros((2, 2)), [0.5, 0.5], [0.6, 0.6], M=3)
     action, counts = net.step([[1.0]])
@@ -40,7 +42,7 @@ def test_membrane_state_persists_across_env_steps_until_reset():
     net = net_of([[1.0], [0.0]], np.zeros((2, 2)), [0.5, 0.5], [10.0, 10.0], M=1)
     net.step([[1.0]])
     net.step([[1.0]])
-    np.testing.assert_allclose(net.V[0, 0], 0.75)      # 0.5 -> 0.5*0.5 + 0.5 = 0.75
+    np.testing.assert_allclose(net.V[0, 0], 0.75)  # 0.5 -> 0.5*0.5 + 0.5 = 0.75
     net.reset()
     np.testing.assert_allclose(net.V, 0.0)
 
@@ -57,10 +59,12 @@ def test_constraint_transforms_and_round_trip():
     shape = LifShape(4, 2)
     assert (shape.n_neurons, shape.n_params) == (6, 16)
     assert LifShape(6, 3).n_neurons == 9
-    theta = np.random.default_rng(0).normal(0, 30, size=(5, shape.n_params))   # extreme values
+    theta = np.random.default_rng(0).normal(0, 30, size=(5, shape.n_params))  # extreme values
     p = unpack(shape, theta)
     assert np.all((p.alpha > 0) & (p.alpha < 1)) and np.all(p.mu > 0)
-    q = unpack(shape, pack(shape, [[1, 2, 3, 4], [5, 6, 7, 8]], [[0, 1], [1, 0]], [0.2, 0.9], [0.5, 3.0]))
+    q = unpack(
+        shape, pack(shape, [[1, 2, 3, 4], [5, 6, 7, 8]], [[0, 1], [1, 0]], [0.2, 0.9], [0.5, 3.0])
+    )
     np.testing.assert_allclose(q.alpha[0], [0.2, 0.9])
     np.testing.assert_allclose(q.mu[0], [0.5, 3.0])
     np.testing.assert_allclose(q.W_in[0], [[1, 2, 3, 4], [5, 6, 7, 8]])
@@ -90,51 +94,73 @@ def test_batch_rows_are_independent_networks():
     a_batch, c_batch = batched.step(obs)
     for b in range(8):
         single = LifNetwork(shape, thetas[b], sim_steps=5)
-        a, c = single.step(obs[b:b + 1])
+        a, c = single.step(obs[b : b + 1])
         assert a[0] == a_batch[b]
         np.testing.assert_allclose(c[0], c_batch[b])
 
 
 def test_device_model_quantizes_mismatches_and_adds_noise():
-    from snn_policy.lif import DeviceModel, quantize
+    from snn_mh_core.lif import DeviceModel, quantize
+
     W = np.array([[[0.4, -1.0, 0.9]]])
-    np.testing.assert_allclose(quantize(W, 3), [[[1 / 3, -1.0, 1.0]]])       # levels k/3, k = -3..3
+    np.testing.assert_allclose(quantize(W, 3), [[[1 / 3, -1.0, 1.0]]])  # levels k/3, k = -3..3
     shape = LifShape(4, 2)
     theta = np.random.default_rng(2).normal(0, 1, shape.n_params)
     ideal = LifNetwork(shape, theta)
     chip = DeviceModel(mismatch_std=0.2, device_seed=5)
     a, b = LifNetwork(shape, theta, device=chip), LifNetwork(shape, theta, device=chip)
-    np.testing.assert_array_equal(a.params.W_in, b.params.W_in)            # one device, one pattern
+    np.testing.assert_array_equal(a.params.W_in, b.params.W_in)  # one device, one pattern
     other = LifNetwork(shape, theta, device=DeviceModel(mismatch_std=0.2, device_seed=6))
     assert not np.array_equal(a.params.W_in, other.params.W_in)
-    assert not np.allclose(a.params.mu, ideal.params.mu) and np.all((a.params.alpha > 0) & (a.params.alpha < 1))
-    noisy = [LifNetwork(shape, theta, sim_steps=4, device=DeviceModel(membrane_noise_std=0.5), noise_seed=s)
-             for s in (1, 1, 2)]
+    assert not np.allclose(a.params.mu, ideal.params.mu) and np.all(
+        (a.params.alpha > 0) & (a.params.alpha < 1)
+    )
+    noisy = [
+        LifNetwork(
+            shape, theta, sim_steps=4, device=DeviceModel(membrane_noise_std=0.5), noise_seed=s
+        )
+        for s in (1, 1, 2)
+    ]
     obs = np.ones((1, 4))
     outs = [n.step(obs) and n.V.copy() for n in noisy]
-    np.testing.assert_array_equal(outs[0], outs[1])                        # seeded noise repeats
+    np.testing.assert_array_equal(outs[0], outs[1])  # seeded noise repeats
     assert not np.array_equal(outs[0], outs[2])
-    for bad in (dict(weight_bits=1), dict(mismatch_std=-0.1), dict(membrane_noise_std=float("inf"))):
+    for bad in (
+        dict(weight_bits=1),
+        dict(mismatch_std=-0.1),
+        dict(membrane_noise_std=float("inf")),
+    ):
         with pytest.raises(ValueError):
             DeviceModel(**bad)
 
 
-@pytest.mark.parametrize("device", [DeviceModel(), DeviceModel(weight_bits=6, mismatch_std=0.2,
-                                                              membrane_noise_std=0.05, device_seed=3)])
+@pytest.mark.parametrize(
+    "device",
+    [
+        DeviceModel(),
+        DeviceModel(weight_bits=6, mismatch_std=0.2, membrane_noise_std=0.05, device_seed=3),
+    ],
+)
 def test_pool_steps_many_episodes_exactly_like_one_network_each(device):
     """The vectorised pool (one call for every row of a batched state message) gives each
     episode bit for bit what a network of its own gives, whichever slots step together."""
-    from snn_policy.lif import LifPool
+    from snn_mh_core.lif import LifPool
+
     shape = LifShape(4, 2)
     rng = np.random.default_rng(8)
     thetas = rng.standard_normal((5, shape.n_params))
-    singles = [LifNetwork(shape, thetas[i], sim_steps=8, device=device, noise_seed=100 + i) for i in range(5)]
+    singles = [
+        LifNetwork(shape, thetas[i], sim_steps=8, device=device, noise_seed=100 + i)
+        for i in range(5)
+    ]
     pool = LifPool(shape, capacity=7, sim_steps=8, device=device)
     slot_of = [6, 0, 3, 1, 5]
     for i in range(5):
         pool.load(slot_of[i], thetas[i], noise_seed=100 + i)
     for step in range(30):
-        active = [i for i in range(5) if not (i == 2 and step % 3 == 0)]   # ragged: episode 2 skips steps
+        active = [
+            i for i in range(5) if not (i == 2 and step % 3 == 0)
+        ]  # ragged: episode 2 skips steps
         obs = rng.standard_normal((len(active), 4))
         got = pool.step([slot_of[i] for i in active], obs)
         want = [int(singles[i].step(obs[k][None, :])[0][0]) for k, i in enumerate(active)]

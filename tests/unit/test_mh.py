@@ -1,10 +1,11 @@
 """Acceptance rule (negative and equal returns, both forms), prior, seeding, best tracking."""
+
 import math
 
 import numpy as np
 import pytest
 
-from mh_sampler.mh import MHChain, MHConfig, accept, log_acceptance_ratio, log_prior
+from snn_mh_core.mh import MHChain, MHConfig, accept, log_acceptance_ratio, log_prior
 
 
 def ratio(config, r1, r2, lp1=0.0, lp2=0.0):
@@ -13,15 +14,15 @@ def ratio(config, r1, r2, lp1=0.0, lp2=0.0):
 
 def test_tempered_ratio_negative_and_equal_returns():
     cfg = MHConfig(acceptance="tempered", temperature=10.0)
-    assert ratio(cfg, -110.0, -100.0) == pytest.approx(math.exp(-1.0))      # worse by 10 -> e^-1
-    assert ratio(cfg, -90.0, -100.0) == pytest.approx(math.e)               # better -> p > 1
-    assert ratio(cfg, -500.0, -500.0) == pytest.approx(1.0)                 # equal -> always accepted
-    assert ratio(cfg, 30.0, 20.0) == pytest.approx(ratio(cfg, 1030.0, 1020.0))   # shift invariant
+    assert ratio(cfg, -110.0, -100.0) == pytest.approx(math.exp(-1.0))  # worse by 10 -> e^-1
+    assert ratio(cfg, -90.0, -100.0) == pytest.approx(math.e)  # better -> p > 1
+    assert ratio(cfg, -500.0, -500.0) == pytest.approx(1.0)  # equal -> always accepted
+    assert ratio(cfg, 30.0, 20.0) == pytest.approx(ratio(cfg, 1030.0, 1020.0))  # shift invariant
 
 
 def test_shifted_ratio_is_the_papers_ratio_on_shifted_returns():
     paper = MHConfig(acceptance="shifted", reward_shift=0.0)
-    assert ratio(paper, 50.0, 200.0) == pytest.approx(0.25)                 # R'/R exactly
+    assert ratio(paper, 50.0, 200.0) == pytest.approx(0.25)  # R'/R exactly
     acrobot = MHConfig(acceptance="shifted", reward_shift=501.0)
     assert ratio(acrobot, -300.0, -200.0) == pytest.approx(201.0 / 301.0)
     assert ratio(acrobot, -500.0, -500.0) == pytest.approx(1.0)
@@ -33,21 +34,30 @@ def test_shifted_ratio_is_the_papers_ratio_on_shifted_returns():
 def test_prior_ratio_enters_the_acceptance():
     cfg = MHConfig(prior_std=2.0, temperature=10.0)
     a, b = np.array([2.0, 0.0]), np.zeros(2)
-    assert log_prior(a, 2.0) - log_prior(b, 2.0) == pytest.approx(-0.5)     # -|a|^2 / (2 * 4)
-    assert ratio(cfg, 0.0, 0.0, log_prior(a, 2.0), log_prior(b, 2.0)) == pytest.approx(math.exp(-0.5))
+    assert log_prior(a, 2.0) - log_prior(b, 2.0) == pytest.approx(-0.5)  # -|a|^2 / (2 * 4)
+    assert ratio(cfg, 0.0, 0.0, log_prior(a, 2.0), log_prior(b, 2.0)) == pytest.approx(
+        math.exp(-0.5)
+    )
 
 
 def test_bernoulli_min_one_p():
-    assert accept(0.0, 0.999999)                       # p = 1: every u in [0, 1) accepts
-    assert accept(5.0, 0.999999)                       # p > 1 is capped at 1
+    assert accept(0.0, 0.999999)  # p = 1: every u in [0, 1) accepts
+    assert accept(5.0, 0.999999)  # p > 1 is capped at 1
     assert accept(math.log(0.3), 0.29) and not accept(math.log(0.3), 0.31)
     assert not accept(-math.inf, 0.0)
 
 
 def test_config_validation():
-    for bad in (dict(proposal_std=0), dict(prior_std=-1), dict(acceptance="raw"), dict(temperature=0),
-                dict(temperature=float("nan")), dict(best="last"), dict(best_min_episodes=0),
-                dict(reward_shift=float("inf"))):
+    for bad in (
+        dict(proposal_std=0),
+        dict(prior_std=-1),
+        dict(acceptance="raw"),
+        dict(temperature=0),
+        dict(temperature=float("nan")),
+        dict(best="last"),
+        dict(best_min_episodes=0),
+        dict(reward_shift=float("inf")),
+    ):
         with pytest.raises(ValueError):
             MHConfig(**bad)
 
@@ -82,7 +92,7 @@ def test_current_sample_is_rescored_every_iteration():
     _, proposal, current = chain.next_iteration()
     np.testing.assert_array_equal(current, chain.theta)
     with pytest.raises(RuntimeError):
-        chain.next_iteration()                          # must complete before the next proposal
+        chain.next_iteration()  # must complete before the next proposal
     chain.complete_iteration([1.0], [1.0])
     with pytest.raises(RuntimeError):
         chain.complete_iteration([1.0], [1.0])
@@ -99,29 +109,43 @@ def test_best_proposal_return_is_algorithm_1():
         pid, proposal, _ = chain.next_iteration()
         chain.complete_iteration([rp], [rc])
         best_ids.append(chain.best_proposal_id)
-    assert best_ids == [1, 1, 1, 4]                     # strictly greater replaces; ties do not
+    assert best_ids == [1, 1, 1, 4]  # strictly greater replaces; ties do not
     assert chain.best_return == 9.0
 
 
 def test_best_sample_mean_uses_reevaluations():
-    chain = MHChain.from_prior(MHConfig(best="sample_mean", best_min_episodes=3, temperature=1e-3), 2, 0)
+    chain = MHChain.from_prior(
+        MHConfig(best="sample_mean", best_min_episodes=3, temperature=1e-3), 2, 0
+    )
     # proposal 1 scores 500 once and is accepted; as the current sample it then scores 100, 100
-    chain.next_iteration(); chain.complete_iteration([500.0], [10.0])
+    chain.next_iteration()
+    chain.complete_iteration([500.0], [10.0])
     assert chain.current_proposal_id == 1
-    chain.next_iteration(); chain.complete_iteration([0.0], [100.0])      # rejected, 1 re-scored
-    assert chain.best_proposal_id is None                                  # nobody has 3 episodes yet
-    chain.next_iteration(); chain.complete_iteration([0.0], [100.0])
+    chain.next_iteration()
+    chain.complete_iteration([0.0], [100.0])  # rejected, 1 re-scored
+    assert chain.best_proposal_id is None  # nobody has 3 episodes yet
+    chain.next_iteration()
+    chain.complete_iteration([0.0], [100.0])
     assert chain.best_proposal_id == 1 and chain.best_return == pytest.approx(700.0 / 3)
 
 
 # -- proposal options: independence proposals from the prior, adaptive scale, RAM -----------------
 def test_new_option_validation_and_defaults_keep_the_papers_proposal():
-    for bad in (dict(independence_prob=-0.1), dict(independence_prob=1.5), dict(adaptation="cma"),
-                dict(target_acceptance=0.0), dict(target_acceptance=1.0), dict(adaptation_exponent=0.5),
-                dict(adaptation_exponent=1.1)):
+    for bad in (
+        dict(independence_prob=-0.1),
+        dict(independence_prob=1.5),
+        dict(adaptation="cma"),
+        dict(target_acceptance=0.0),
+        dict(target_acceptance=1.0),
+        dict(adaptation_exponent=0.5),
+        dict(adaptation_exponent=1.1),
+    ):
         with pytest.raises(ValueError):
             MHConfig(**bad)
-    assert (MHConfig().independence_prob, MHConfig().adaptation) == (0.2, "none")   # the project default
+    assert (MHConfig().independence_prob, MHConfig().adaptation) == (
+        0.2,
+        "none",
+    )  # the project default
     cfg = MHConfig(independence_prob=0.0)
     # the paper's kernel: W' = W + N(0, sigma^2 I), then one u -- no extra draws for the options
     chain = MHChain(cfg, np.zeros(3), seed=11)
@@ -135,13 +159,13 @@ def test_new_option_validation_and_defaults_keep_the_papers_proposal():
 
 def test_independence_proposal_is_a_prior_draw_accepted_on_the_likelihood_ratio():
     cfg = MHConfig(independence_prob=1.0, prior_std=2.0, temperature=10.0)
-    chain = MHChain(cfg, np.full(4, 50.0), seed=5)          # far from the prior's mass
+    chain = MHChain(cfg, np.full(4, 50.0), seed=5)  # far from the prior's mass
     rng = np.random.default_rng(5)
     _, proposal, _ = chain.next_iteration()
-    assert rng.uniform() < 1.0                               # the kernel choice draws one uniform
+    assert rng.uniform() < 1.0  # the kernel choice draws one uniform
     np.testing.assert_array_equal(proposal, rng.normal(0.0, 2.0, 4))
     rec = chain.complete_iteration([-20.0], [-10.0])
-    assert rec.log_p == pytest.approx(-1.0)                  # (R' - R) / T, no prior ratio
+    assert rec.log_p == pytest.approx(-1.0)  # (R' - R) / T, no prior ratio
     assert chain.independent_proposals == 1
     mixed = run_chain(3, quadratic, iterations=300, independence_prob=0.3)
     assert 40 < mixed.independent_proposals < 140
@@ -152,9 +176,9 @@ def test_scale_adaptation_moves_towards_the_target_acceptance():
     shrink = MHChain(MHConfig(adaptation="scale", proposal_std=0.3), np.zeros(2), seed=1)
     for _ in range(30):
         grow.next_iteration()
-        grow.complete_iteration([0.0], [0.0])                # p = prior ratio ~ 1: acceptance above a*
+        grow.complete_iteration([0.0], [0.0])  # p = prior ratio ~ 1: acceptance above a*
         shrink.next_iteration()
-        shrink.complete_iteration([-1e6], [0.0])             # p ~ 0: acceptance below a*
+        shrink.complete_iteration([-1e6], [0.0])  # p ~ 0: acceptance below a*
     assert grow.proposal_scale > 0.3 > shrink.proposal_scale
     # eta_1 = min(1, d * 1^-g) = 1 -> log s_1 = log s_0 + (a_1 - a*) exactly
     one = MHChain(MHConfig(adaptation="scale", proposal_std=0.3), np.zeros(2), seed=1)
@@ -164,16 +188,20 @@ def test_scale_adaptation_moves_towards_the_target_acceptance():
 
 
 def test_ram_adapts_a_cholesky_factor_along_the_proposed_directions():
-    chain = MHChain(MHConfig(adaptation="ram", proposal_std=0.5, independence_prob=0.0), np.zeros(3), seed=2)
+    chain = MHChain(
+        MHConfig(adaptation="ram", proposal_std=0.5, independence_prob=0.0), np.zeros(3), seed=2
+    )
     np.testing.assert_array_equal(chain.proposal_chol, 0.5 * np.eye(3))
     _, proposal, current = chain.next_iteration()
     U = np.random.default_rng(2).standard_normal(3)
     np.testing.assert_allclose(proposal, 0.5 * U)
-    chain.complete_iteration([-1e6], [0.0])                   # a = 0 < a*: shrink along U
+    chain.complete_iteration([-1e6], [0.0])  # a = 0 < a*: shrink along U
     S = chain.proposal_chol
     v = U / np.linalg.norm(U)
     expected = 0.25 * (np.eye(3) - 0.234 * np.outer(v, v))
     np.testing.assert_allclose(S @ S.T, expected, atol=1e-12)
     assert np.allclose(S, np.tril(S))
-    climbed = run_chain(0, quadratic, iterations=400, temperature=1.0, proposal_std=0.2, adaptation="ram")
+    climbed = run_chain(
+        0, quadratic, iterations=400, temperature=1.0, proposal_std=0.2, adaptation="ram"
+    )
     assert quadratic(climbed.theta) > quadratic(climbed.theta0) + 10

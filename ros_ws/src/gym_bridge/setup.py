@@ -2,26 +2,24 @@ from glob import glob
 
 from setuptools import find_packages, setup
 
-package_name = 'gym_bridge'
+package_name = "gym_bridge"
 
 setup(
     name=package_name,
-    version='0.1.0',
-    packages=find_packages(exclude=['test']),
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
     data_files=[
-        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
-        ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
-    install_requires=['setuptools'],
+    install_requires=["setuptools"],
     zip_safe=True,
-    maintainer='MH-SNN maintainers',
-    maintainer_email='maintainers@example.org',
-    description='Gymnasium plant bridge node: runs requested episodes in lockstep with the policy.',
-    license='Apache-2.0',
+    maintainer="MH-SNN maintainers",
+    maintainer_email="maintainers@example.org",
+    description="Gymnasium plant bridge node: runs requested episodes in lockstep with the policy.",
+    license="Apache-2.0",
     entry_points={
-        'console_scripts': [
-            'gym_bridge_node = gym_bridge.bridge_node:main'
-        ],
+        "console_scripts": ["gym_bridge_node = gym_bridge.bridge_node:main"],
     },
 )

@@ -2,26 +2,27 @@ from glob import glob
 
 from setuptools import find_packages, setup
 
-package_name = 'rig_emulator'
+package_name = "rig_emulator"
 
 setup(
     name=package_name,
-    version='0.1.0',
-    packages=find_packages(exclude=['test']),
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
     data_files=[
-        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
-        ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
-    install_requires=['setuptools'],
+    install_requires=["setuptools"],
     zip_safe=True,
-    maintainer='MH-SNN maintainers',
-    maintainer_email='maintainers@example.org',
-    description='Real-time cart-pole rig emulator: a hardware-like plant speaking the gym_bridge topic contract.',
-    license='Apache-2.0',
+    maintainer="MH-SNN maintainers",
+    maintainer_email="maintainers@example.org",
+    description=(
+        "Real-time cart-pole rig emulator: a hardware-like plant speaking the gym_bridge "
+        "topic contract."
+    ),
+    license="Apache-2.0",
     entry_points={
-        'console_scripts': [
-            'cartpole_rig_node = rig_emulator.rig_node:main'
-        ],
+        "console_scripts": ["cartpole_rig_node = rig_emulator.rig_node:main"],
     },
 )

@@ -10,10 +10,8 @@
   <depend>rclpy</depend>
   <depend>std_msgs</depend>
   <depend>diagnostic_msgs</depend>
+  <depend>snn_mh_core</depend>
   <depend>snn_mh_contract</depend>
-  <exec_depend>mh_sampler</exec_depend>
-  <exec_depend>snn_policy</exec_depend>
-  <exec_depend>gym_bridge</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- rosbags and mcap come from PyPI (requirements.txt); they have no rosdep keys -->

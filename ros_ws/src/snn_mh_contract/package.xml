@@ -11,6 +11,7 @@
   <depend>std_msgs</depend>
   <depend>diagnostic_msgs</depend>
   <depend>rcl_interfaces</depend>
+  <depend>snn_mh_core</depend>
   <exec_depend>python3-numpy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

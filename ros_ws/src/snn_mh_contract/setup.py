@@ -2,26 +2,26 @@ from glob import glob
 
 from setuptools import find_packages, setup
 
-package_name = 'snn_mh_contract'
+package_name = "snn_mh_contract"
 
 setup(
     name=package_name,
-    version='0.1.0',
-    packages=find_packages(exclude=['test']),
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
     data_files=[
-        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
-        ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
-    install_requires=['setuptools'],
+    install_requires=["setuptools"],
     zip_safe=True,
-    maintainer='MH-SNN maintainers',
-    maintainer_email='maintainers@example.org',
-    description='Topic contract (names, QoS, codec) and node support shared by the MH-SNN training graph.',
-    license='Apache-2.0',
+    maintainer="MH-SNN maintainers",
+    maintainer_email="maintainers@example.org",
+    description=(
+        "Topic contract (names, QoS, codec) and node support shared by the MH-SNN training graph."
+    ),
+    license="Apache-2.0",
     entry_points={
-        'console_scripts': [
-
-        ],
+        "console_scripts": [],
     },
 )

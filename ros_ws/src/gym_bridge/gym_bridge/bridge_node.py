@@ -17,6 +17,7 @@ A state that gets no valid action within action_timeout_s is re-sent (max_state_
 times), then the episode is aborted and reported as such: the sampler re-requests it, so a
 dead or restarted policy never stalls training nor scores a wrong return.
 """
+
 from __future__ import annotations
 
 import time
@@ -25,21 +26,23 @@ from dataclasses import dataclass
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
-from gym_bridge.episode_runner import EnvSpecError, make_batch
+from gym_bridge.settings import PARAMETERS, BridgeSettings
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+from snn_mh_contract.node_support import ConfigError, DropCounters, declare_table, run_node
 from snn_mh_contract.plant_support import EpisodeBook
+from snn_mh_core.episode_runner import EnvSpecError, make_batch
 
 
 @dataclass
 class Slot:
     """One of the batch_size environment slots and the episode it runs."""
+
     index: int
     request: c.EpisodeRequest | None = None
     step_index: int = 0
     obs: object = None
     initial_obs: list | None = None
-    awaiting: bool = False         # its latest state was published and awaits its action
+    awaiting: bool = False  # its latest state was published and awaits its action
     sent_at: float = 0.0
     resends: int = 0
 
@@ -51,20 +54,18 @@ class Slot:
 class GymBridge(Node):
     def __init__(self):
         super().__init__("gym_bridge")
-        env_id = declare(self, "env_id", "CartPole-v1",
-                         "Gymnasium environment id (1-D Box observation, Discrete actions)",
-                         lambda v: bool(v.strip()), "non-empty Gymnasium id")
-        self.action_timeout_s = declare(self, "action_timeout_s", 1.0,
-                                        "seconds to wait for the action answering a state before re-sending it",
-                                        lambda v: 0.0 < v <= 600.0, "0 < action_timeout_s <= 600")
-        self.max_state_resends = declare(self, "max_state_resends", 3,
-                                         "re-sends of an unanswered state before the episode is aborted",
-                                         lambda v: 0 <= v <= 1000, "0 <= max_state_resends <= 1000")
-        self.batch_size = declare(self, "batch_size", 1,
-                                  "environments run in lockstep, one state message for all (1 = the "
-                                  "contract a hardware rig speaks)", lambda v: 1 <= v <= 4096, "1 <= batch_size <= 4096")
         try:
-            self.envs = make_batch(env_id, self.batch_size)    # CartPole-v1: one numpy step for all slots
+            settings = BridgeSettings(**declare_table(self, PARAMETERS))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        env_id = settings.env_id
+        self.action_timeout_s = settings.action_timeout_s
+        self.max_state_resends = settings.max_state_resends
+        self.batch_size = settings.batch_size
+        try:
+            self.envs = make_batch(
+                env_id, self.batch_size
+            )  # CartPole-v1: one numpy step for all slots
         except EnvSpecError as exc:
             raise ConfigError(str(exc)) from exc
         self.slots = [Slot(i) for i in range(self.batch_size)]
@@ -78,12 +79,14 @@ class GymBridge(Node):
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
         self.watchdog = self.create_timer(min(0.1, self.action_timeout_s / 4.0), self.on_watchdog)
 
-        self.book = EpisodeBook(self.counters, self.result_pub)    # request queue, result cache
-        self.by_key: dict[tuple, Slot] = {}                        # running (episode_id, attempt) -> slot
+        self.book = EpisodeBook(self.counters, self.result_pub)  # request queue, result cache
+        self.by_key: dict[tuple, Slot] = {}  # running (episode_id, attempt) -> slot
 
         self.info_pub.publish(c.encode_plant_info(self.info))
-        self.get_logger().info(f"plant {env_id}: obs_dim={self.info.obs_dim} n_actions={self.info.n_actions} "
-                               f"threshold={self.info.reward_threshold} batch_size={self.batch_size}")
+        self.get_logger().info(
+            f"plant {env_id}: obs_dim={self.info.obs_dim} n_actions={self.info.n_actions} "
+            f"threshold={self.info.reward_threshold} batch_size={self.batch_size}"
+        )
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
@@ -107,7 +110,9 @@ class GymBridge(Node):
     def publish_states(self, slots, resend: bool = False):
         if not slots:
             return
-        rows = [c.StateRow(s.request.episode_id, s.request.attempt, s.step_index, s.obs) for s in slots]
+        rows = [
+            c.StateRow(s.request.episode_id, s.request.attempt, s.step_index, s.obs) for s in slots
+        ]
         self.state_pub.publish(c.encode_states(rows))
         self.counters.count("published.plant/state")
         now = time.monotonic()
@@ -121,11 +126,14 @@ class GymBridge(Node):
         if rows is None:
             return
         if len(rows) > self.batch_size:
-            self.counters.drop("wrong_size", f"action has {len(rows)} rows, this plant runs {self.batch_size} "
-                                             f"episode(s) at once")
+            self.counters.drop(
+                "wrong_size",
+                f"action has {len(rows)} rows, this plant runs {self.batch_size} "
+                f"episode(s) at once",
+            )
             return
         valid = [(slot, row.action) for row in rows if (slot := self.check(row)) is not None]
-        if valid:                                    # every answered slot in one env step
+        if valid:  # every answered slot in one env step
             obs, done = self.envs.step([slot.index for slot, _ in valid], [a for _, a in valid])
             self.counters.count("steps", len(valid))
             for (slot, _), o, d in zip(valid, obs, done):
@@ -141,27 +149,48 @@ class GymBridge(Node):
         """The slot this action answers, or None after counting why it is dropped."""
         slot = self.by_key.get((row.episode_id, row.attempt))
         if slot is None:
-            reason = "stale_action" if self.book.is_finished((row.episode_id, row.attempt)) else "mismatched_action"
-            self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), no such episode running")
+            reason = (
+                "stale_action"
+                if self.book.is_finished((row.episode_id, row.attempt))
+                else "mismatched_action"
+            )
+            self.counters.drop(
+                reason, f"got ({row.episode_id},{row.attempt},{row.step}), no such episode running"
+            )
             return None
         if row.step != slot.step_index or not slot.awaiting:
             reason = "stale_action" if row.step <= slot.step_index else "mismatched_action"
-            self.counters.drop(reason, f"got ({row.episode_id},{row.attempt},{row.step}), awaiting step "
-                                       f"{slot.step_index}")
+            self.counters.drop(
+                reason,
+                f"got ({row.episode_id},{row.attempt},{row.step}), awaiting step {slot.step_index}",
+            )
             return None
         if not 0 <= row.action < self.info.n_actions:
-            self.counters.drop("bad_action", f"action {row.action} outside [0, {self.info.n_actions})")
+            self.counters.drop(
+                "bad_action", f"action {row.action} outside [0, {self.info.n_actions})"
+            )
             return None
-        slot.awaiting = False                        # a second row for the same slot is now stale
+        slot.awaiting = False  # a second row for the same slot is now stale
         return slot
 
     def finish(self, slot: Slot, status: str, reason: str = ""):
         req, out = slot.request, self.envs.outcome(slot.index)
-        result = c.EpisodeResult(episode_id=req.episode_id, attempt=req.attempt, proposal_id=req.proposal_id,
-                                 role=req.role, seed=req.seed, episode_return=out.episode_return,
-                                 steps=out.steps, status=status, terminated=out.terminated,
-                                 truncated=out.truncated, seeded=True, plant="gym_bridge", reason=reason,
-                                 initial_obs=slot.initial_obs)
+        result = c.EpisodeResult(
+            episode_id=req.episode_id,
+            attempt=req.attempt,
+            proposal_id=req.proposal_id,
+            role=req.role,
+            seed=req.seed,
+            episode_return=out.episode_return,
+            steps=out.steps,
+            status=status,
+            terminated=out.terminated,
+            truncated=out.truncated,
+            seeded=True,
+            plant="gym_bridge",
+            reason=reason,
+            initial_obs=slot.initial_obs,
+        )
         self.book.publish_result(result)
         del self.by_key[slot.key]
         slot.request, slot.awaiting = None, False
@@ -174,8 +203,10 @@ class GymBridge(Node):
         resend = [s for s in late if s.resends < self.max_state_resends]
         for slot in late:
             if slot.resends >= self.max_state_resends:
-                self.get_logger().warning(f"episode {slot.request.episode_id} attempt {slot.request.attempt}: no "
-                                          f"action for step {slot.step_index} after {slot.resends} re-sends; aborting")
+                self.get_logger().warning(
+                    f"episode {slot.request.episode_id} attempt {slot.request.attempt}: no "
+                    f"action for step {slot.step_index} after {slot.resends} re-sends; aborting"
+                )
                 self.finish(slot, status="aborted", reason="action_timeout")
         if resend:
             self.publish_states(resend, resend=True)
@@ -184,7 +215,7 @@ class GymBridge(Node):
             self.advance_round()
 
     def close(self):
-        self.counters.publish()          # final counters, for recorders and monitors
+        self.counters.publish()  # final counters, for recorders and monitors
         self.envs.close()
 
 

@@ -15,16 +15,29 @@ rules (docs/topics.md, "Worker namespaces" and "Id rules"):
 * a worker that let an episode time out is *silent*: it gets no new episodes while another
   worker can take them, until any result from it shows it is answering again.
 """
+
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from enum import StrEnum
 
-from mh_sampler.training import EpisodeJob
+from snn_mh_core.trainer import EpisodeJob
 
-# verdicts of EpisodeLedger.judge(); the drop reasons are the sampler's dropped.<reason> counters
-USE, ABORTED = "use", "aborted"
-DROP_REASONS = ("unknown_episode", "duplicate_result", "graph_conflict", "mismatched_result", "stale_attempt")
+
+class Verdict(StrEnum):
+    """EpisodeLedger.judge()'s answer; a drop's value is the sampler's dropped.<reason> counter."""
+
+    USE = "use"
+    ABORTED = "aborted"  # re-run it under the next attempt: retry()
+    UNKNOWN_EPISODE = "unknown_episode"
+    DUPLICATE_RESULT = "duplicate_result"
+    GRAPH_CONFLICT = "graph_conflict"
+    MISMATCHED_RESULT = "mismatched_result"
+    STALE_ATTEMPT = "stale_attempt"
+
+
+DROP_REASONS = tuple(v.value for v in Verdict if v not in (Verdict.USE, Verdict.ABORTED))
 
 
 @dataclass
@@ -32,16 +45,16 @@ class InFlight:
     job: EpisodeJob
     attempt: int = 0
     sent_at: float = 0.0
-    tainted: bool = False            # ran while several plants or policies published: re-run it
-    worker: str | None = None        # namespace it is assigned to; None = waiting for a worker
+    tainted: bool = False  # ran while several plants or policies published: re-run it
+    worker: str | None = None  # namespace it is assigned to; None = waiting for a worker
 
 
 class EpisodeLedger:
     def __init__(self):
-        self.queued: deque[EpisodeJob] = deque()     # issued by the trainer, not sent yet
-        self.in_flight: dict[int, InFlight] = {}     # episode_id -> its outstanding attempt
+        self.queued: deque[EpisodeJob] = deque()  # issued by the trainer, not sent yet
+        self.in_flight: dict[int, InFlight] = {}  # episode_id -> its outstanding attempt
         self.completed: set[int] = set()
-        self.silent: set[str] = set()                # workers that let an episode time out
+        self.silent: set[str] = set()  # workers that let an episode time out
 
     @property
     def idle(self) -> bool:
@@ -58,7 +71,7 @@ class EpisodeLedger:
         """Fill the workers (namespace -> capacity, ready ones only): episodes that lost their
         worker first, then queued ones.  Returns the episode ids to send, in order."""
         answering = {ns: n for ns, n in capacity.items() if ns not in self.silent}
-        capacity = answering or capacity             # only silent workers left: use them anyway
+        capacity = answering or capacity  # only silent workers left: use them anyway
         load = dict.fromkeys(capacity, 0)
         for f in self.in_flight.values():
             if f.worker in load:
@@ -109,7 +122,8 @@ class EpisodeLedger:
         self.silent.discard(ns)
 
     def taint_worker(self, ns: str) -> None:
-        """Its topics have several plants or policies: results of what runs there now are unusable."""
+        """Its topics have several plants or policies: results of what runs there now are
+        unusable."""
         for episode_id in self.on_worker(ns):
             self.in_flight[episode_id].tainted = True
 
@@ -121,30 +135,43 @@ class EpisodeLedger:
         return again
 
     def overdue(self, now: float, timeout_s: float) -> list[int]:
-        return [e for e, f in self.in_flight.items() if f.worker is not None and now - f.sent_at > timeout_s]
+        return [
+            e
+            for e, f in self.in_flight.items()
+            if f.worker is not None and now - f.sent_at > timeout_s
+        ]
 
     def judge(self, res, from_ns: str, worker_in_conflict: bool = False) -> tuple[str, str]:
-        """(verdict, why) for one decoded EpisodeResult from worker `from_ns`: USE, ABORTED (re-run
-        it under the next attempt: retry()) or one of DROP_REASONS."""
-        self.heard_from(from_ns)                     # whatever it says, it is answering
+        """(verdict, why) for one decoded EpisodeResult from worker `from_ns`."""
+        self.heard_from(from_ns)  # whatever it says, it is answering
         f = self.in_flight.get(res.episode_id)
         if f is None:
-            reason = "duplicate_result" if res.episode_id in self.completed else "unknown_episode"
+            reason = (
+                Verdict.DUPLICATE_RESULT
+                if res.episode_id in self.completed
+                else Verdict.UNKNOWN_EPISODE
+            )
             return reason, f"episode {res.episode_id} is not outstanding"
         job = f.job
         if f.tainted or worker_in_conflict:
-            return "graph_conflict", (f"episode {res.episode_id} ran while several plants or policies were "
-                                      f"publishing; it will be re-run")
+            return Verdict.GRAPH_CONFLICT, (
+                f"episode {res.episode_id} ran while several plants or policies were "
+                f"publishing; it will be re-run"
+            )
         if (res.proposal_id, res.role, res.seed) != (job.proposal_id, job.role, job.seed):
-            return "mismatched_result", (f"episode {res.episode_id}: got proposal {res.proposal_id} {res.role} "
-                                         f"seed {res.seed}, asked proposal {job.proposal_id} {job.role} seed {job.seed}")
+            return Verdict.MISMATCHED_RESULT, (
+                f"episode {res.episode_id}: got proposal {res.proposal_id} {res.role} "
+                f"seed {res.seed}, asked proposal {job.proposal_id} {job.role} seed {job.seed}"
+            )
         if res.attempt != f.attempt or f.worker != from_ns:
             on = "no worker" if f.worker is None else f.worker or "/"
-            return "stale_attempt", (f"episode {res.episode_id} attempt {res.attempt} from {from_ns or '/'}, "
-                                     f"outstanding attempt {f.attempt} on {on}")
+            return Verdict.STALE_ATTEMPT, (
+                f"episode {res.episode_id} attempt {res.attempt} from {from_ns or '/'}, "
+                f"outstanding attempt {f.attempt} on {on}"
+            )
         if res.status == "aborted":
-            return ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
-        return USE, ""
+            return Verdict.ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
+        return Verdict.USE, ""
 
     def retry(self, episode_id: int) -> int:
         """The same episode again under the next attempt, on the same worker (aborted, or run

@@ -30,6 +30,7 @@ What makes it a rig rather than a simulator, per control period T (0.02 s):
             U(±reset_range) per component and cannot be chosen -- it comes from the rng the
             rig was built with (the node's is unseeded).
 """
+
 from __future__ import annotations
 
 import math
@@ -37,44 +38,65 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-N_STATE = 4                      # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
+N_STATE = 4  # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
 N_ACTIONS = 2
 
 
 @dataclass(frozen=True)
 class RigConfig:
-    control_period_s: float = 0.02          # T: one step of the episode [s]
-    physics_dt_s: float = 0.001             # integration step of the mechanics [s]
-    force_mag_n: float = 10.0               # motor force for either action [N]
-    actuation_delay_s: float = 0.005        # command arrival -> force at the cart [s]
-    position_noise_std_m: float = 0.0005    # cart position sensor noise (std) [m]
-    angle_noise_std_rad: float = 0.001      # pole angle sensor noise (std) [rad]
-    position_resolution_m: float = 0.0001   # linear encoder: one count [m]
-    angle_resolution_rad: float = 2 * math.pi / 4096    # 4096-count rotary encoder [rad]
-    track_limit_m: float = 2.4              # end-of-track switches at ±track_limit_m [m]
-    angle_limit_rad: float = 12 * 2 * math.pi / 360     # episode fails beyond ±12° [rad]
-    max_episode_steps: int = 500            # truncation, as CartPole-v1
-    reset_range: float = 0.05               # initial state ~ U(±reset_range) per component
-    gravity: float = 9.8                    # [m/s²]
+    control_period_s: float = 0.02  # T: one step of the episode [s]
+    physics_dt_s: float = 0.001  # integration step of the mechanics [s]
+    force_mag_n: float = 10.0  # motor force for either action [N]
+    actuation_delay_s: float = 0.005  # command arrival -> force at the cart [s]
+    position_noise_std_m: float = 0.0005  # cart position sensor noise (std) [m]
+    angle_noise_std_rad: float = 0.001  # pole angle sensor noise (std) [rad]
+    position_resolution_m: float = 0.0001  # linear encoder: one count [m]
+    angle_resolution_rad: float = 2 * math.pi / 4096  # 4096-count rotary encoder [rad]
+    track_limit_m: float = 2.4  # end-of-track switches at ±track_limit_m [m]
+    angle_limit_rad: float = 12 * 2 * math.pi / 360  # episode fails beyond ±12° [rad]
+    max_episode_steps: int = 500  # truncation, as CartPole-v1
+    reset_range: float = 0.05  # initial state ~ U(±reset_range) per component
+    gravity: float = 9.8  # [m/s²]
     cart_mass_kg: float = 1.0
     pole_mass_kg: float = 0.1
     pole_half_length_m: float = 0.5
 
     def validate(self) -> "RigConfig":
-        positive = ("control_period_s", "physics_dt_s", "force_mag_n", "track_limit_m", "angle_limit_rad",
-                    "gravity", "cart_mass_kg", "pole_mass_kg", "pole_half_length_m")
+        positive = (
+            "control_period_s",
+            "physics_dt_s",
+            "force_mag_n",
+            "track_limit_m",
+            "angle_limit_rad",
+            "gravity",
+            "cart_mass_kg",
+            "pole_mass_kg",
+            "pole_half_length_m",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r} must be finite and > 0")
-        for name in ("actuation_delay_s", "position_noise_std_m", "angle_noise_std_rad",
-                     "position_resolution_m", "angle_resolution_rad", "reset_range"):
+        for name in (
+            "actuation_delay_s",
+            "position_noise_std_m",
+            "angle_noise_std_rad",
+            "position_resolution_m",
+            "angle_resolution_rad",
+            "reset_range",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} = {value!r} must be finite and >= 0")
         if self.physics_dt_s > self.control_period_s:
             raise ValueError("physics_dt_s must not exceed control_period_s")
-        if abs(self.control_period_s / self.physics_dt_s - round(self.control_period_s / self.physics_dt_s)) > 1e-9:
+        if (
+            abs(
+                self.control_period_s / self.physics_dt_s
+                - round(self.control_period_s / self.physics_dt_s)
+            )
+            > 1e-9
+        ):
             raise ValueError("control_period_s must be a whole number of physics_dt_s")
         if self.actuation_delay_s > 10 * self.control_period_s:
             raise ValueError("actuation_delay_s must be at most 10 control periods")
@@ -88,25 +110,33 @@ class RigConfig:
 
 @dataclass
 class RigStep:
-    obs: np.ndarray            # (B, 4) readings at the end of the period
-    reward: np.ndarray         # (B,)
-    terminated: np.ndarray     # (B,) pole fell or track limit
-    truncated: np.ndarray      # (B,) max_episode_steps reached
-    estop: np.ndarray          # (B,) the end-of-track switch tripped
+    obs: np.ndarray  # (B, 4) readings at the end of the period
+    reward: np.ndarray  # (B,)
+    terminated: np.ndarray  # (B,) pole fell or track limit
+    truncated: np.ndarray  # (B,) max_episode_steps reached
+    estop: np.ndarray  # (B,) the end-of-track switch tripped
 
 
 class CartPoleRig:
-    """B cart-pole rigs; `reset()`, then per period `command(...)` (0 or more times) and `advance()`."""
+    """B cart-pole rigs; `reset()`, then per period `command(...)` (0 or more times) and
+    `advance()`."""
 
-    def __init__(self, config: RigConfig = RigConfig(), batch: int = 1, rng: np.random.Generator | None = None):
+    def __init__(
+        self,
+        config: RigConfig = RigConfig(),
+        batch: int = 1,
+        rng: np.random.Generator | None = None,
+    ):
         self.config = config.validate()
         self.batch = int(batch)
-        self.rng = rng if rng is not None else np.random.default_rng()     # unseeded: a rig's reality
+        self.rng = rng if rng is not None else np.random.default_rng()  # unseeded: a rig's reality
         self.substeps = int(round(config.control_period_s / config.physics_dt_s))
         self.state = np.zeros((self.batch, N_STATE))
         self.force = np.zeros(self.batch)
-        self.pending: list[list[tuple[float, float]]] = [[] for _ in range(self.batch)]  # (due time, force)
-        self.time_s = 0.0                 # plant time at the start of the current period
+        self.pending: list[list[tuple[float, float]]] = [
+            [] for _ in range(self.batch)
+        ]  # (due time, force)
+        self.time_s = 0.0  # plant time at the start of the current period
         self.steps = np.zeros(self.batch, dtype=np.int64)
         self.last_reading = np.zeros((self.batch, 2))
 
@@ -138,12 +168,15 @@ class CartPoleRig:
         self.steps[:] = 0
         # the firmware's differentiator has one reading from a period before the release
         period = self.config.control_period_s
-        self.last_reading = self._read_encoders(self.state[:, 0] - period * self.state[:, 1],
-                                                self.state[:, 2] - period * self.state[:, 3])
+        self.last_reading = self._read_encoders(
+            self.state[:, 0] - period * self.state[:, 1],
+            self.state[:, 2] - period * self.state[:, 3],
+        )
         return self._observe()
 
     def command(self, rig: int, action: int, arrival_s: float):
-        """Action `action` for rig `rig` arrived `arrival_s` into the current period (plant time)."""
+        """Action `action` for rig `rig` arrived `arrival_s` into the current period (plant
+        time)."""
         if not 0 <= int(action) < N_ACTIONS:
             raise ValueError(f"action {action} outside [0, {N_ACTIONS})")
         force = self.config.force_mag_n if int(action) == 1 else -self.config.force_mag_n
@@ -160,14 +193,15 @@ class CartPoleRig:
         for k in range(self.substeps):
             now = self.time_s + k * dt
             for rig, queue in enumerate(self.pending):
-                while queue and queue[0][0] <= now + 1e-12:     # commands take effect in arrival order
+                while queue and queue[0][0] <= now + 1e-12:  # commands take effect in arrival order
                     self.force[rig] = queue.pop(0)[1]
             sin, cos = np.sin(theta), np.cos(theta)
-            temp = (self.force + ml * theta_dot ** 2 * sin) / total_mass
+            temp = (self.force + ml * theta_dot**2 * sin) / total_mass
             theta_acc = (cfg.gravity * sin - cos * temp) / (
-                cfg.pole_half_length_m * (4.0 / 3.0 - cfg.pole_mass_kg * cos ** 2 / total_mass))
+                cfg.pole_half_length_m * (4.0 / 3.0 - cfg.pole_mass_kg * cos**2 / total_mass)
+            )
             x_acc = temp - ml * theta_acc * cos / total_mass
-            x_dot = x_dot + dt * x_acc            # semi-implicit Euler: velocities first
+            x_dot = x_dot + dt * x_acc  # semi-implicit Euler: velocities first
             theta_dot = theta_dot + dt * theta_acc
             x = x + dt * x_dot
             theta = theta + dt * theta_dot

@@ -21,6 +21,7 @@ force is held.  After max_consecutive_misses misses in a row the policy is taken
 the episode is aborted (reason policy_timeout) so the sampler re-runs it rather than
 scoring a return the policy did not earn.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,19 +38,45 @@ from snn_mh_contract.plant_support import EpisodeBook
 PLANT_NAME = "cartpole_rig"
 # Parameter name -> (description with unit, check); defaults come from RigConfig.
 RIG_PARAMETERS = {
-    "control_period_s": ("control period T, one step of an episode [s]", lambda v: 0.001 <= v <= 1.0),
-    "physics_dt_s": ("integration step of the emulated mechanics [s]; T must be a multiple", lambda v: v > 0),
+    "control_period_s": (
+        "control period T, one step of an episode [s]",
+        lambda v: 0.001 <= v <= 1.0,
+    ),
+    "physics_dt_s": (
+        "integration step of the emulated mechanics [s]; T must be a multiple",
+        lambda v: v > 0,
+    ),
     "force_mag_n": ("motor force of either action [N]", lambda v: 0 < v <= 1000),
-    "actuation_delay_s": ("delay from command arrival to force at the cart [s]", lambda v: 0 <= v <= 1.0),
-    "position_noise_std_m": ("cart position sensor noise, standard deviation [m]", lambda v: 0 <= v <= 1.0),
-    "angle_noise_std_rad": ("pole angle sensor noise, standard deviation [rad]", lambda v: 0 <= v <= 1.0),
-    "position_resolution_m": ("linear encoder resolution, one count [m] (0: exact)", lambda v: 0 <= v <= 1.0),
-    "angle_resolution_rad": ("rotary encoder resolution, one count [rad] (0: exact)", lambda v: 0 <= v <= 1.0),
-    "track_limit_m": ("end-of-track switches at ± this cart position [m]: e-stop", lambda v: 0 < v <= 100),
+    "actuation_delay_s": (
+        "delay from command arrival to force at the cart [s]",
+        lambda v: 0 <= v <= 1.0,
+    ),
+    "position_noise_std_m": (
+        "cart position sensor noise, standard deviation [m]",
+        lambda v: 0 <= v <= 1.0,
+    ),
+    "angle_noise_std_rad": (
+        "pole angle sensor noise, standard deviation [rad]",
+        lambda v: 0 <= v <= 1.0,
+    ),
+    "position_resolution_m": (
+        "linear encoder resolution, one count [m] (0: exact)",
+        lambda v: 0 <= v <= 1.0,
+    ),
+    "angle_resolution_rad": (
+        "rotary encoder resolution, one count [rad] (0: exact)",
+        lambda v: 0 <= v <= 1.0,
+    ),
+    "track_limit_m": (
+        "end-of-track switches at ± this cart position [m]: e-stop",
+        lambda v: 0 < v <= 100,
+    ),
     "angle_limit_rad": ("episode fails beyond ± this pole angle [rad]", lambda v: 0 < v <= math.pi),
     "max_episode_steps": ("steps after which an episode is truncated", lambda v: 1 <= v <= 10**7),
-    "reset_range": ("initial state ~ U(± this) per component after homing [m, m/s, rad, rad/s]",
-                    lambda v: 0 <= v <= 0.2),
+    "reset_range": (
+        "initial state ~ U(± this) per component after homing [m, m/s, rad, rad/s]",
+        lambda v: 0 <= v <= 0.2,
+    ),
 }
 
 
@@ -59,37 +86,76 @@ class CartPoleRigNode(Node):
         defaults = RigConfig()
         values = {}
         for name, (description, check) in RIG_PARAMETERS.items():
-            values[name] = declare(self, name, getattr(defaults, name), description, check,
-                                   f"see the description of {name}")
+            values[name] = declare(
+                self,
+                name,
+                getattr(defaults, name),
+                description,
+                check,
+                f"see the description of {name}",
+            )
         try:
             self.config = RigConfig(**values).validate()
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        self.time_scale = declare(self, "time_scale", 1.0, "plant seconds per wall-clock second (1 = real time)",
-                                  lambda v: 0.01 <= v <= 100.0, "0.01 <= time_scale <= 100")
+        self.time_scale = declare(
+            self,
+            "time_scale",
+            1.0,
+            "plant seconds per wall-clock second (1 = real time)",
+            lambda v: 0.01 <= v <= 100.0,
+            "0.01 <= time_scale <= 100",
+        )
         self.max_consecutive_misses = declare(
-            self, "max_consecutive_misses", 10,
+            self,
+            "max_consecutive_misses",
+            10,
             "missed deadlines in a row after which the episode is aborted (policy gone)",
-            lambda v: 1 <= v <= 100000, "1 <= max_consecutive_misses <= 100000")
-        self.reset_duration_s = declare(self, "reset_duration_s", 0.2,
-                                        "homing time between episodes [s of plant time]",
-                                        lambda v: 0.0 <= v <= 60.0, "0 <= reset_duration_s <= 60")
-        self.start_timeout_s = declare(self, "start_timeout_s", 5.0,
-                                       "how long the rig holds the pole for the controller's first command "
-                                       "before aborting the episode [s, wall clock]",
-                                       lambda v: 0.0 < v <= 600.0, "0 < start_timeout_s <= 600")
-        self.rig = CartPoleRig(self.config, batch=1)          # unseeded: resets are the rig's own
+            lambda v: 1 <= v <= 100000,
+            "1 <= max_consecutive_misses <= 100000",
+        )
+        self.reset_duration_s = declare(
+            self,
+            "reset_duration_s",
+            0.2,
+            "homing time between episodes [s of plant time]",
+            lambda v: 0.0 <= v <= 60.0,
+            "0 <= reset_duration_s <= 60",
+        )
+        self.start_timeout_s = declare(
+            self,
+            "start_timeout_s",
+            5.0,
+            "how long the rig holds the pole for the controller's first command "
+            "before aborting the episode [s, wall clock]",
+            lambda v: 0.0 < v <= 600.0,
+            "0 < start_timeout_s <= 600",
+        )
+        self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
-        if self.wall_period_ns < 1_000_000:     # a Python timer cannot keep a sub-millisecond period
-            raise ConfigError(f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
-                              f"wall-clock period must be at least 1 ms")
+        if self.wall_period_ns < 1_000_000:  # a Python timer cannot keep a sub-millisecond period
+            raise ConfigError(
+                f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
+                f"wall-clock period must be at least 1 ms"
+            )
         self.info = c.PlantInfo(
-            env_id="CartPole-v1", obs_dim=N_STATE, n_actions=N_ACTIONS,
-            max_episode_steps=self.config.max_episode_steps, reward_threshold=475.0, plant=PLANT_NAME,
-            seedable=False, timing="realtime", control_period_s=self.config.control_period_s,
-            details={**self.config.as_dict(), "time_scale": self.time_scale,
-                     "max_consecutive_misses": self.max_consecutive_misses,
-                     "reset_duration_s": self.reset_duration_s, "start_timeout_s": self.start_timeout_s})
+            env_id="CartPole-v1",
+            obs_dim=N_STATE,
+            n_actions=N_ACTIONS,
+            max_episode_steps=self.config.max_episode_steps,
+            reward_threshold=475.0,
+            plant=PLANT_NAME,
+            seedable=False,
+            timing="realtime",
+            control_period_s=self.config.control_period_s,
+            details={
+                **self.config.as_dict(),
+                "time_scale": self.time_scale,
+                "max_consecutive_misses": self.max_consecutive_misses,
+                "reset_duration_s": self.reset_duration_s,
+                "start_timeout_s": self.start_timeout_s,
+            },
+        )
 
         self.counters = DropCounters(self, hardware_id=PLANT_NAME)
         self.info_pub = self.create_publisher(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
@@ -98,43 +164,51 @@ class CartPoleRigNode(Node):
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
 
-        self.book = EpisodeBook(self.counters, self.result_pub)    # request queue, result cache
+        self.book = EpisodeBook(self.counters, self.result_pub)  # request queue, result cache
         self.current: c.EpisodeRequest | None = None
         self.step_index = 0
-        self.answered = False                  # the latest state has its action
-        self.holding = False                   # step 0 published, pole held until the first command
+        self.answered = False  # the latest state has its action
+        self.holding = False  # step 0 published, pole held until the first command
         self.held_since_ns = self.last_publish_ns = 0
         self.episode_return = 0.0
         self.misses = 0
         self.misses_in_row = 0
         self.initial_obs: list | None = None
         self.tick_ns = self.get_clock().now().nanoseconds
-        self.ready_ns = self.tick_ns           # homing done; the next episode may start
+        self.ready_ns = self.tick_ns  # homing done; the next episode may start
         self.control_timer = self.create_timer(self.wall_period_ns / 1e9, self.on_tick)
 
         self.info_pub.publish(c.encode_plant_info(self.info))
-        self.get_logger().info(f"cart-pole rig: T={self.config.control_period_s} s, time_scale={self.time_scale}, "
-                               f"actuation delay {self.config.actuation_delay_s} s, resets unseeded")
+        self.get_logger().info(
+            f"cart-pole rig: T={self.config.control_period_s} s, time_scale={self.time_scale}, "
+            f"actuation delay {self.config.actuation_delay_s} s, resets unseeded"
+        )
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
-        running = lambda key: self.current is not None and (self.current.episode_id, self.current.attempt) == key  # noqa: E731
-        self.book.on_request(msg, running)            # started by the control timer
+        def running(key):
+            return (
+                self.current is not None and (self.current.episode_id, self.current.attempt) == key
+            )
+
+        self.book.on_request(msg, running)  # started by the control timer
 
     # -- the control period ----------------------------------------------------------------------
     def on_tick(self):
         now = self.get_clock().now().nanoseconds
         if now - self.tick_ns > 1.5 * self.wall_period_ns and self.current is not None:
-            self.counters.count("tick_overruns")         # the emulated plant paused for a while
+            self.counters.count("tick_overruns")  # the emulated plant paused for a while
         self.tick_ns = now
         if self.current is None:
             if self.book.queue and now >= self.ready_ns:
                 self.start_episode()
             return
-        if self.holding:                               # no controller yet: the clock has not started
+        if self.holding:  # no controller yet: the clock has not started
             if now - self.held_since_ns > self.start_timeout_s * 1e9:
-                self.get_logger().warning(f"episode {self.current.episode_id} attempt {self.current.attempt}: no "
-                                          f"first command after {self.start_timeout_s} s; aborting")
+                self.get_logger().warning(
+                    f"episode {self.current.episode_id} attempt {self.current.attempt}: no "
+                    f"first command after {self.start_timeout_s} s; aborting"
+                )
                 self.finish("aborted", terminated=False, truncated=False, reason="policy_timeout")
             elif now - self.last_publish_ns >= 0.25e9:
                 self.publish_state(np.asarray(self.initial_obs))
@@ -142,14 +216,15 @@ class CartPoleRigNode(Node):
             return
         if self.answered:
             self.misses_in_row = 0
-        else:                                          # zero-order hold: the last force stays on
+        else:  # zero-order hold: the last force stays on
             self.misses += 1
             self.misses_in_row += 1
             self.counters.count("deadline_misses")
             if self.misses_in_row >= self.max_consecutive_misses:
                 self.get_logger().warning(
-                    f"episode {self.current.episode_id} attempt {self.current.attempt}: no action for "
-                    f"{self.misses_in_row} periods; aborting")
+                    f"episode {self.current.episode_id} attempt {self.current.attempt}: "
+                    f"no action for {self.misses_in_row} periods; aborting"
+                )
                 self.finish("aborted", terminated=False, truncated=False, reason="policy_timeout")
                 return
         out = self.rig.advance()
@@ -158,7 +233,9 @@ class CartPoleRigNode(Node):
         if out.estop[0]:
             self.counters.count("estops")
         if out.terminated[0] or out.truncated[0]:
-            self.finish("completed", terminated=bool(out.terminated[0]), truncated=bool(out.truncated[0]))
+            self.finish(
+                "completed", terminated=bool(out.terminated[0]), truncated=bool(out.truncated[0])
+            )
             return
         self.step_index += 1
         self.publish_state(out.obs[0])
@@ -173,7 +250,9 @@ class CartPoleRigNode(Node):
 
     def publish_state(self, obs: np.ndarray):
         req = self.current
-        self.state_pub.publish(c.encode_states([c.StateRow(req.episode_id, req.attempt, self.step_index, obs)]))
+        self.state_pub.publish(
+            c.encode_states([c.StateRow(req.episode_id, req.attempt, self.step_index, obs)])
+        )
         self.counters.count("published.plant/state")
         self.answered = False
         self.last_publish_ns = self.get_clock().now().nanoseconds
@@ -185,48 +264,73 @@ class CartPoleRigNode(Node):
         if rows is None:
             return
         if len(rows) != 1:
-            self.counters.drop("wrong_size", f"action has {len(rows)} rows, this plant runs 1 episode")
+            self.counters.drop(
+                "wrong_size", f"action has {len(rows)} rows, this plant runs 1 episode"
+            )
             return
         row, req = rows[0], self.current
         if req is None:
-            self.counters.drop("stale_action", f"no episode running (action for episode {row.episode_id})")
+            self.counters.drop(
+                "stale_action", f"no episode running (action for episode {row.episode_id})"
+            )
             return
         same_episode = (row.episode_id, row.attempt) == (req.episode_id, req.attempt)
         if not same_episode or row.step > self.step_index:
-            self.counters.drop("mismatched_action", f"got ({row.episode_id},{row.attempt},{row.step}), latest "
-                                                    f"state ({req.episode_id},{req.attempt},{self.step_index})")
+            self.counters.drop(
+                "mismatched_action",
+                f"got ({row.episode_id},{row.attempt},{row.step}), latest "
+                f"state ({req.episode_id},{req.attempt},{self.step_index})",
+            )
             return
-        if row.step < self.step_index:       # its deadline has passed (counted as a miss at the tick)
-            self.counters.drop("stale_action", f"action for step {row.step} arrived during step {self.step_index}")
+        if row.step < self.step_index:  # its deadline has passed (counted as a miss at the tick)
+            self.counters.drop(
+                "stale_action", f"action for step {row.step} arrived during step {self.step_index}"
+            )
             return
-        if self.answered:                    # the answer to a re-sent step 0: already applied
+        if self.answered:  # the answer to a re-sent step 0: already applied
             self.counters.count("duplicate_actions")
             return
         if not 0 <= row.action < N_ACTIONS:
             self.counters.drop("bad_action", f"action {row.action} outside [0, {N_ACTIONS})")
             return
-        if self.holding:               # release the pole: the first period starts now, with this command
+        if self.holding:  # release the pole: the first period starts now, with this command
             self.holding = False
             self.control_timer.reset()
             self.tick_ns = arrived_ns
-        arrival_s = max(0, arrived_ns - self.tick_ns) / 1e9 * self.time_scale    # plant time into the period
+        arrival_s = (
+            max(0, arrived_ns - self.tick_ns) / 1e9 * self.time_scale
+        )  # plant time into the period
         self.rig.command(0, row.action, arrival_s)
         self.answered = True
         self.counters.count("actions")
 
     def finish(self, status: str, terminated: bool, truncated: bool, reason: str = ""):
         req = self.current
-        result = c.EpisodeResult(episode_id=req.episode_id, attempt=req.attempt, proposal_id=req.proposal_id,
-                                 role=req.role, seed=req.seed, episode_return=self.episode_return,
-                                 steps=self.step_index + (1 if status == "completed" else 0), status=status,
-                                 terminated=terminated, truncated=truncated, seeded=False, plant=PLANT_NAME,
-                                 reason=reason, deadline_misses=self.misses, initial_obs=self.initial_obs)
+        result = c.EpisodeResult(
+            episode_id=req.episode_id,
+            attempt=req.attempt,
+            proposal_id=req.proposal_id,
+            role=req.role,
+            seed=req.seed,
+            episode_return=self.episode_return,
+            steps=self.step_index + (1 if status == "completed" else 0),
+            status=status,
+            terminated=terminated,
+            truncated=truncated,
+            seeded=False,
+            plant=PLANT_NAME,
+            reason=reason,
+            deadline_misses=self.misses,
+            initial_obs=self.initial_obs,
+        )
         self.book.publish_result(result)
         self.current, self.holding = None, False
-        self.ready_ns = self.get_clock().now().nanoseconds + int(self.reset_duration_s / self.time_scale * 1e9)
+        self.ready_ns = self.get_clock().now().nanoseconds + int(
+            self.reset_duration_s / self.time_scale * 1e9
+        )
 
     def close(self):
-        self.counters.publish()          # final counters, for recorders and monitors
+        self.counters.publish()  # final counters, for recorders and monitors
 
 
 def main(args=None):

@@ -6,6 +6,7 @@ the sampler's own rules: a result counts only if it completes the latest attempt
 requested episode and names that request's proposal, role and seed; training rows are the
 scored proposal/current episodes of iterations that have a decision, in episode-id order.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,17 +17,46 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from mh_sampler.run_folder import constrained_values, summarize
-from mh_sampler.training import ChainSet, EpisodeRow, TrainConfig, heldout_seeds
 from snn_mh_contract import contract as c
+from snn_mh_core.chains import ChainSet
+from snn_mh_core.config import TrainConfig
+from snn_mh_core.run_folder import constrained_values, summarize
+from snn_mh_core.seeds import heldout_seeds
+from snn_mh_core.trainer import EpisodeRow
 
-TOPICS = {c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO, c.TOPIC_EPISODE_REQUEST,
-          c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION}
+TOPICS = {
+    c.TOPIC_PLANT_INFO,
+    c.TOPIC_POLICY_LAYOUT,
+    c.TOPIC_RUN_INFO,
+    c.TOPIC_EPISODE_REQUEST,
+    c.TOPIC_EPISODE_RESULT,
+    c.TOPIC_DECISION,
+}
 # summary.json keys that the bag determines (everything but wall time, transport, counters)
-SUMMARY_KEYS = ("env_id", "seed", "episodes", "iterations", "acceptance_rate", "best_episode_return",
-                "best_score", "best_proposal_id", "best_found_at_episode", "initial_return", "eval_episodes",
-                "eval_mean_return", "eval_std_return", "eval_seeds", "train_seeds", "reward_threshold", "solved",
-                "episodes_to_solve", "n_neurons", "n_params", "plant", "config")
+SUMMARY_KEYS = (
+    "env_id",
+    "seed",
+    "episodes",
+    "iterations",
+    "acceptance_rate",
+    "best_episode_return",
+    "best_score",
+    "best_proposal_id",
+    "best_found_at_episode",
+    "initial_return",
+    "eval_episodes",
+    "eval_mean_return",
+    "eval_std_return",
+    "eval_seeds",
+    "train_seeds",
+    "reward_threshold",
+    "solved",
+    "episodes_to_solve",
+    "n_neurons",
+    "n_params",
+    "plant",
+    "config",
+)
 
 
 @dataclass
@@ -34,11 +64,11 @@ class BagRun:
     plant: dict = field(default_factory=dict)
     layout: dict = field(default_factory=dict)
     run_info: dict = field(default_factory=dict)
-    requests: dict = field(default_factory=dict)      # episode_id -> latest EpisodeRequest
-    scored: dict = field(default_factory=dict)        # episode_id -> EpisodeResult used
-    decisions: dict = field(default_factory=dict)     # iteration -> decision
+    requests: dict = field(default_factory=dict)  # episode_id -> latest EpisodeRequest
+    scored: dict = field(default_factory=dict)  # episode_id -> EpisodeResult used
+    decisions: dict = field(default_factory=dict)  # iteration -> decision
     rows: list = field(default_factory=list)
-    heldout: dict = field(default_factory=dict)       # proposal_id -> [returns] in episode order
+    heldout: dict = field(default_factory=dict)  # proposal_id -> [returns] in episode order
     heldout_after: dict = field(default_factory=dict)  # proposal_id -> iterations done when checked
 
 
@@ -55,7 +85,7 @@ def bag_list(bags) -> list[Path]:
 
 def _messages(bags: list[Path]):
     store = get_typestore(Stores.ROS2_JAZZY)
-    with AnyReader(bags, default_typestore=store) as reader:     # messages of all bags, in time order
+    with AnyReader(bags, default_typestore=store) as reader:  # messages of all bags, in time order
         conns = [x for x in reader.connections if contract_topic(x.topic) is not None]
         for conn, _stamp, raw in reader.messages(connections=conns):
             yield contract_topic(conn.topic), reader.deserialize(raw, conn.msgtype)
@@ -84,12 +114,16 @@ def load(bags) -> BagRun:
             try:
                 results.append(c.decode_result(msg))
             except c.ContractError:
-                pass                                   # the sampler dropped it too
+                pass  # the sampler dropped it too
     for res in results:
         req = run.requests.get(res.episode_id)
-        if (req is None or res.episode_id in run.scored or res.status != "completed"
-                or (res.attempt, res.proposal_id, res.role, res.seed) !=
-                (req.attempt, req.proposal_id, req.role, req.seed)):
+        if (
+            req is None
+            or res.episode_id in run.scored
+            or res.status != "completed"
+            or (res.attempt, res.proposal_id, res.role, res.seed)
+            != (req.attempt, req.proposal_id, req.role, req.seed)
+        ):
             continue
         run.scored[res.episode_id] = res
     _rebuild_rows(run)
@@ -105,8 +139,18 @@ def _rebuild_rows(run: BagRun):
             run.heldout_after.setdefault(req.proposal_id, req.iteration)
         elif req.iteration in run.decisions:
             episode += 1
-            run.rows.append(EpisodeRow(episode, req.iteration, req.proposal_id, req.role, req.seed,
-                                       res.episode_return, res.steps, bool(run.decisions[req.iteration]["accepted"])))
+            run.rows.append(
+                EpisodeRow(
+                    episode,
+                    req.iteration,
+                    req.proposal_id,
+                    req.role,
+                    req.seed,
+                    res.episode_return,
+                    res.steps,
+                    bool(run.decisions[req.iteration]["accepted"]),
+                )
+            )
 
 
 class BagError(ValueError):
@@ -123,22 +167,36 @@ def replay(run: BagRun) -> ChainSet:
     ends early is refused, never silently rebuilt wrong."""
     config = run.run_info.get("config")
     if not config or not run.layout or not run.plant:
-        raise BagError("the bag has no mh/run_info, policy/layout or plant/info message; it does not "
-                       "start with its run")
-    chains = ChainSet(TrainConfig.from_flat(config), run.layout["n_params"], run.run_info["seed"],
-                      run.plant.get("reward_threshold"))
+        raise BagError(
+            "the bag has no mh/run_info, policy/layout or plant/info message; it does not "
+            "start with its run"
+        )
+    chains = ChainSet(
+        TrainConfig.from_flat(config),
+        run.layout["n_params"],
+        run.run_info["seed"],
+        run.plant.get("reward_threshold"),
+    )
     while not chains.done:
         jobs = chains.next_jobs()
         if not jobs and not chains.done:
             raise BagError("the chain set stalled while replaying the bag")
         for job in jobs:
             req, res = run.requests.get(job.episode_id), run.scored.get(job.episode_id)
-            if req is None or (req.proposal_id, req.role, req.seed, req.iteration) != (
-                    job.proposal_id, job.role, job.seed, job.iteration) or not np.array_equal(req.theta, job.theta):
-                raise BagError(f"episode {job.episode_id} of the replayed run is not the bag's request "
-                               f"(a bag of another run, or altered)")
+            if (
+                req is None
+                or (req.proposal_id, req.role, req.seed, req.iteration)
+                != (job.proposal_id, job.role, job.seed, job.iteration)
+                or not np.array_equal(req.theta, job.theta)
+            ):
+                raise BagError(
+                    f"episode {job.episode_id} of the replayed run is not the bag's request "
+                    f"(a bag of another run, or altered)"
+                )
             if res is None:
-                raise BagError(f"the bag ends before its run does: episode {job.episode_id} has no result")
+                raise BagError(
+                    f"the bag ends before its run does: episode {job.episode_id} has no result"
+                )
             chains.record_result(job.episode_id, res.episode_return, res.steps)
     return chains
 
@@ -147,8 +205,10 @@ def check_starts_with_its_run(run: BagRun) -> None:
     """A resumed run records a new bag from where it resumed; that bag alone is not the run."""
     first = min(run.requests, default=1)
     if first != 1 or (run.decisions and min(run.decisions) != 1):
-        raise BagError(f"the bag starts in the middle of its run (its first request is episode {first}): "
-                       f"a resumed run records a new bag (bag.1, ...); pass all of its bags, in order")
+        raise BagError(
+            f"the bag starts in the middle of its run (its first request is episode {first}): "
+            f"a resumed run records a new bag (bag.1, ...); pass all of its bags, in order"
+        )
 
 
 def summary(run: BagRun) -> dict:
@@ -157,14 +217,16 @@ def summary(run: BagRun) -> dict:
     last = run.decisions[max(run.decisions)] if run.decisions else {}
     config = run.run_info.get("config", {})
     if config.get("chains", 1) != 1:
-        full = summarize(replay(run), run.plant, run.layout, config, wall_time_s=0.0, transport="ros2")
+        full = summarize(
+            replay(run), run.plant, run.layout, config, wall_time_s=0.0, transport="ros2"
+        )
         return {k: full[k] for k in SUMMARY_KEYS}
     threshold = run.plant.get("reward_threshold")
     n_heldout = config.get("heldout_episodes", 100)
     best_id = last.get("best_proposal_id")
     best_id = 0 if best_id is None else best_id
     final = np.asarray(run.heldout.get(best_id, []), dtype=np.float64)
-    passes = lambda v: threshold is not None and len(v) > 0 and float(np.mean(v)) >= threshold   # noqa: E731
+    passes = lambda v: threshold is not None and len(v) > 0 and float(np.mean(v)) >= threshold  # noqa: E731
     # The trainer's rule: the first held-out run that passes (a check, or the final evaluation)
     # fixes episodes_to_solve at the training episodes run when that sample became best, which
     # the decision of the iteration after which it was queued carries.
@@ -194,10 +256,17 @@ def summary(run: BagRun) -> dict:
         "eval_episodes": int(final.size),
         "eval_mean_return": float(final.mean()) if final.size else None,
         "eval_std_return": float(final.std()) if final.size else None,
-        "eval_seeds": {"first": heldout_seeds(n_heldout)[0], "last": heldout_seeds(n_heldout)[-1],
-                       "count": n_heldout, "rule": "10**12 + i for i in range(count)"},
-        "train_seeds": {"first": min(seeds, default=None), "last": max(seeds, default=None),
-                        "rule": "seed * 10**6 + k"},
+        "eval_seeds": {
+            "first": heldout_seeds(n_heldout)[0],
+            "last": heldout_seeds(n_heldout)[-1],
+            "count": n_heldout,
+            "rule": "10**12 + i for i in range(count)",
+        },
+        "train_seeds": {
+            "first": min(seeds, default=None),
+            "last": max(seeds, default=None),
+            "rule": "seed * 10**6 + k",
+        },
         "reward_threshold": threshold,
         "solved": bool(passes(final)),
         "episodes_to_solve": episodes_to_solve,
@@ -224,12 +293,14 @@ def completeness(bag: str | Path) -> dict:
                 last[status.name] = {kv.key: kv.value for kv in status.values}
     published = {}
     for node, values in last.items():
-        namespace = node.rsplit("/", 1)[0]        # nodes count their relative topic names
+        namespace = node.rsplit("/", 1)[0]  # nodes count their relative topic names
         for key, value in values.items():
             if key.startswith("published."):
-                topic = f"{namespace}/{key[len('published.'):]}"
+                topic = f"{namespace}/{key[len('published.') :]}"
                 published[topic] = published.get(topic, 0) + int(value)
-    topics = {t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in sorted(published.items())}
+    topics = {
+        t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in sorted(published.items())
+    }
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
     return {"topics": topics, "missing": missing}
 
@@ -240,16 +311,27 @@ def best_params(run: BagRun) -> dict:
     pid = s["best_proposal_id"]
     reqs = [r for e, r in sorted(run.requests.items()) if r.proposal_id == pid]
     theta = reqs[0].theta
-    return {"env_id": s["env_id"], "proposal_id": pid,
-            "score": s["best_score"] if s["best_score"] is None or math.isfinite(s["best_score"]) else None,
-            "layout": run.layout, "theta": theta, "values": constrained_values(run.layout, theta),
-            "settings": run.layout.get("settings", {})}
+    return {
+        "env_id": s["env_id"],
+        "proposal_id": pid,
+        "score": s["best_score"]
+        if s["best_score"] is None or math.isfinite(s["best_score"])
+        else None,
+        "layout": run.layout,
+        "theta": theta,
+        "values": constrained_values(run.layout, theta),
+        "settings": run.layout.get("settings", {}),
+    }
 
 
 def chain_of(run: BagRun, proposal_id: int) -> int:
     """Which chain a proposal belongs to (the W_0 of chain c is proposal c)."""
     d = next((d for d in run.decisions.values() if d["proposal_id"] == proposal_id), None)
-    return d.get("chain", 0) if d is not None else (proposal_id if proposal_id < run_chains(run) else 0)
+    return (
+        d.get("chain", 0)
+        if d is not None
+        else (proposal_id if proposal_id < run_chains(run) else 0)
+    )
 
 
 def run_chains(run: BagRun) -> int:
@@ -262,8 +344,12 @@ def chain_trace(run: BagRun, chain: int = 0) -> tuple[np.ndarray, np.ndarray]:
     for eid in sorted(run.requests):
         req = run.requests[eid]
         d = run.decisions.get(req.iteration)
-        if (req.role == "current" and d is not None and d.get("chain", 0) == chain
-                and (not its or its[-1] != req.iteration)):
+        if (
+            req.role == "current"
+            and d is not None
+            and d.get("chain", 0) == chain
+            and (not its or its[-1] != req.iteration)
+        ):
             its.append(req.iteration)
             thetas.append(req.theta)
     return np.asarray(its), np.asarray(thetas)

@@ -8,6 +8,7 @@ inserts in an open transaction until close(). `flush()` closes the pending MCAP 
 the transaction and fsyncs, so a SIGKILLed recorder loses at most what arrived since the last
 flush (the recorder flushes every `flush_period_s`); `snn_mh_bag.recover` then rebuilds the bag.
 """
+
 from __future__ import annotations
 
 import os
@@ -17,7 +18,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
-BAG_VERSION = 9          # ROS 2 Jazzy
+BAG_VERSION = 9  # ROS 2 Jazzy
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
@@ -40,8 +41,9 @@ class BagWriter:
         """
         msgdef, _ = TYPESTORE.generate_msgdef(msgtype, ros_version=2)
         rihs01 = type_hash or TYPESTORE.hash_rihs01(msgtype)
-        self.connections[topic] = self.writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs01,
-                                                             offered_qos_profiles=offered_qos)
+        self.connections[topic] = self.writer.add_connection(
+            topic, msgtype, msgdef=msgdef, rihs01=rihs01, offered_qos_profiles=offered_qos
+        )
         self.counts[topic] = 0
 
     def has_topic(self, topic: str) -> bool:

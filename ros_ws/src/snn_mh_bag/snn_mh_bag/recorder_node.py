@@ -17,6 +17,7 @@ subscriptions live on a helper node that no executor spins; a timer takes everyt
 every `drain_period_s` (stamped with the middleware's receive time), so each message costs a
 take, not an executor round.
 """
+
 from __future__ import annotations
 
 import fnmatch
@@ -28,7 +29,14 @@ import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 
 from snn_mh_bag.bag_writer import STORAGES, BagWriter
 from snn_mh_contract import contract as c
@@ -37,13 +45,17 @@ from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run
 DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
 STEP_TOPICS = [c.TOPIC_STATE, c.TOPIC_ACTION]
 CONTRACT_TYPES = {
-    c.TOPIC_PLANT_INFO: "std_msgs/msg/String", c.TOPIC_POLICY_LAYOUT: "std_msgs/msg/String",
-    c.TOPIC_EPISODE_REQUEST: "std_msgs/msg/String", c.TOPIC_EPISODE_RESULT: "std_msgs/msg/String",
-    c.TOPIC_DECISION: "std_msgs/msg/String", c.TOPIC_RUN_INFO: "std_msgs/msg/String",
-    c.TOPIC_STATE: "std_msgs/msg/Float64MultiArray", c.TOPIC_ACTION: "std_msgs/msg/Int64MultiArray",
+    c.TOPIC_PLANT_INFO: "std_msgs/msg/String",
+    c.TOPIC_POLICY_LAYOUT: "std_msgs/msg/String",
+    c.TOPIC_EPISODE_REQUEST: "std_msgs/msg/String",
+    c.TOPIC_EPISODE_RESULT: "std_msgs/msg/String",
+    c.TOPIC_DECISION: "std_msgs/msg/String",
+    c.TOPIC_RUN_INFO: "std_msgs/msg/String",
+    c.TOPIC_STATE: "std_msgs/msg/Float64MultiArray",
+    c.TOPIC_ACTION: "std_msgs/msg/Int64MultiArray",
     c.TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
 }
-ALWAYS = [c.TOPIC_EPISODE_REQUEST, c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION]   # never excluded
+ALWAYS = [c.TOPIC_EPISODE_REQUEST, c.TOPIC_EPISODE_RESULT, c.TOPIC_DECISION]  # never excluded
 
 
 def is_topic(name: str, contract_topic: str) -> bool:
@@ -57,38 +69,76 @@ def message_class(msgtype: str):
 
 
 def to_bag_qos(profile) -> Qos:
-    t = lambda d: QosTime(int(d.nanoseconds // 10 ** 9), int(d.nanoseconds % 10 ** 9))   # noqa: E731
-    return Qos(history=QosHistory(int(profile.history)), depth=int(profile.depth),
-               reliability=QosReliability(int(profile.reliability)),
-               durability=QosDurability(int(profile.durability)),
-               deadline=t(profile.deadline), lifespan=t(profile.lifespan),
-               liveliness=QosLiveliness(int(profile.liveliness)),
-               liveliness_lease_duration=t(profile.liveliness_lease_duration),
-               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
+    t = lambda d: QosTime(int(d.nanoseconds // 10**9), int(d.nanoseconds % 10**9))  # noqa: E731
+    return Qos(
+        history=QosHistory(int(profile.history)),
+        depth=int(profile.depth),
+        reliability=QosReliability(int(profile.reliability)),
+        durability=QosDurability(int(profile.durability)),
+        deadline=t(profile.deadline),
+        lifespan=t(profile.lifespan),
+        liveliness=QosLiveliness(int(profile.liveliness)),
+        liveliness_lease_duration=t(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
 
 
 class Recorder(Node):
     def __init__(self):
         super().__init__("recorder")
-        self.output = declare(self, "output_dir", "bag", "bag folder to create (must not exist)",
-                              lambda v: bool(v.strip()) and not os.path.exists(v), "a path that does not exist")
-        storage = declare(self, "storage", "mcap", "rosbag2 storage: mcap or sqlite3",
-                          lambda v: v in STORAGES, f"one of {sorted(STORAGES)}")
+        self.output = declare(
+            self,
+            "output_dir",
+            "bag",
+            "bag folder to create (must not exist)",
+            lambda v: bool(v.strip()) and not os.path.exists(v),
+            "a path that does not exist",
+        )
+        storage = declare(
+            self,
+            "storage",
+            "mcap",
+            "rosbag2 storage: mcap or sqlite3",
+            lambda v: v in STORAGES,
+            f"one of {sorted(STORAGES)}",
+        )
         self.topics = declare(self, "topics", [""], "topics to record (glob patterns); empty = all")
-        self.exclude = declare(self, "exclude_topics", DEFAULT_EXCLUDE, "topics never recorded (globs)")
-        self.include_steps = declare(self, "record_steps", True,
-                                     "record the high-rate plant/state and policy/action topics")
-        self.flush_period_s = declare(self, "flush_period_s", 0.5, "make the bag durable this often",
-                                      lambda v: 0.0 < v <= 60.0, "0 < flush_period_s <= 60")
-        self.queue_depth = declare(self, "queue_depth", 1000, "subscription history depth per topic",
-                                   lambda v: 1 <= v <= 1000000, "1 <= queue_depth <= 1000000")
-        self.drain_period_s = declare(self, "drain_period_s", 0.005, "take the queued step-topic messages "
-                                      "this often (their history must hold this much traffic)",
-                                      lambda v: 0.0 < v <= 1.0, "0 < drain_period_s <= 1")
+        self.exclude = declare(
+            self, "exclude_topics", DEFAULT_EXCLUDE, "topics never recorded (globs)"
+        )
+        self.include_steps = declare(
+            self, "record_steps", True, "record the high-rate plant/state and policy/action topics"
+        )
+        self.flush_period_s = declare(
+            self,
+            "flush_period_s",
+            0.5,
+            "make the bag durable this often",
+            lambda v: 0.0 < v <= 60.0,
+            "0 < flush_period_s <= 60",
+        )
+        self.queue_depth = declare(
+            self,
+            "queue_depth",
+            1000,
+            "subscription history depth per topic",
+            lambda v: 1 <= v <= 1000000,
+            "1 <= queue_depth <= 1000000",
+        )
+        self.drain_period_s = declare(
+            self,
+            "drain_period_s",
+            0.005,
+            "take the queued step-topic messages "
+            "this often (their history must hold this much traffic)",
+            lambda v: 0.0 < v <= 1.0,
+            "0 < drain_period_s <= 1",
+        )
         self.topics = [t for t in self.topics if t]
         # never added to an executor: its subscriptions are drained by self.drain()
-        self.bulk = rclpy.create_node(f"{self.get_name()}_steps", namespace=self.get_namespace(),
-                                      context=self.context)
+        self.bulk = rclpy.create_node(
+            f"{self.get_name()}_steps", namespace=self.get_namespace(), context=self.context
+        )
         self.bulk_subs: dict[str, object] = {}
         self.counters = DropCounters(self, hardware_id="recorder")
         try:
@@ -123,13 +173,15 @@ class Recorder(Node):
                 continue
             self.subscribe(name, types[0])
         self.update_offered_qos()
-        for name, sub in self.subs.items():       # launchers wait for these lines before starting
+        for name, sub in self.subs.items():  # launchers wait for these lines before starting
             if sub is not None and not sub["matched"] and sub["sub"].get_publisher_count() > 0:
                 sub["matched"] = True
                 self.get_logger().info(f"matched {name}")
 
     def publishers_of(self, name):
-        return [p for p in self.get_publishers_info_by_topic(name) if p.node_name != self.get_name()]
+        return [
+            p for p in self.get_publishers_info_by_topic(name) if p.node_name != self.get_name()
+        ]
 
     def subscribe(self, name: str, msgtype: str):
         try:
@@ -140,22 +192,37 @@ class Recorder(Node):
             return
         # Ask for the weakest QoS every publisher can serve, but latched data if offered.
         offered = self.publishers_of(name)
-        durable = bool(offered) and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                                        for p in offered)
-        if any(is_topic(name, t) for t in (c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO)):
+        durable = bool(offered) and all(
+            p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered
+        )
+        if any(
+            is_topic(name, t) for t in (c.TOPIC_PLANT_INFO, c.TOPIC_POLICY_LAYOUT, c.TOPIC_RUN_INFO)
+        ):
             durable = True
-        reliable = not offered or all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in offered)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.queue_depth,
-                         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE)
+        reliable = not offered or all(
+            p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in offered
+        )
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.queue_depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL if durable else DurabilityPolicy.VOLATILE,
+        )
         events = SubscriptionEventCallbacks(message_lost=lambda info, n=name: self.on_lost(n, info))
         self.subs[name] = {"type": msgtype, "registered": False, "pending": [], "matched": False}
         if any(is_topic(name, t) for t in STEP_TOPICS):
             self.subs[name]["sub"] = self.bulk_subs[name] = self.bulk.create_subscription(
-                cls, name, lambda _data: None, qos, raw=True)
+                cls, name, lambda _data: None, qos, raw=True
+            )
         else:
-            self.subs[name]["sub"] = self.create_subscription(cls, name, lambda data, n=name: self.on_message(n, data),
-                                                              qos, raw=True, event_callbacks=events)
+            self.subs[name]["sub"] = self.create_subscription(
+                cls,
+                name,
+                lambda data, n=name: self.on_message(n, data),
+                qos,
+                raw=True,
+                event_callbacks=events,
+            )
         self.get_logger().info(f"recording {name} [{msgtype}]")
 
     def update_offered_qos(self):
@@ -175,7 +242,9 @@ class Recorder(Node):
             if getattr(h, "version", 0) == 1:
                 type_hash = "RIHS01_" + bytes(h.value).hex()
                 break
-        self.bag.add_topic(name, sub["type"], type_hash, [to_bag_qos(p.qos_profile) for p in offered])
+        self.bag.add_topic(
+            name, sub["type"], type_hash, [to_bag_qos(p.qos_profile) for p in offered]
+        )
         sub["registered"] = True
         for stamp, data in sub["pending"]:
             self.bag.write(name, stamp, data)
@@ -207,7 +276,7 @@ class Recorder(Node):
         self.counters.drops["message_lost"] += max(0, int(info.total_count_change) - 1)
 
     def close(self):
-        self.drain()                               # what arrived since the last drain
+        self.drain()  # what arrived since the last drain
         for name, sub in self.subs.items():
             if sub is not None and not sub["registered"] and sub["pending"]:
                 self.register(name, sub, [])
@@ -215,7 +284,9 @@ class Recorder(Node):
         self.bag.writer.set_custom_data("snn_mh.recorder_counts", json.dumps(counts))
         self.bag.close()
         self.bulk.destroy_node()
-        self.get_logger().info(f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}")
+        self.get_logger().info(
+            f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}"
+        )
 
 
 def main(args=None):

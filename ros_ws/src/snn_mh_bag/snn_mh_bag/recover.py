@@ -8,6 +8,7 @@ The damaged original is kept next to it as `<name>.damaged`.
 
     bag_recover BAG_DIR
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,11 +43,15 @@ def read_mcap(path: Path):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
                     schema = schemas[record.schema_id]
-                    topics[record.id] = Topic(record.topic, schema.name, schema.data.decode(),
-                                              record.metadata.get("offered_qos_profiles", ""))
+                    topics[record.id] = Topic(
+                        record.topic,
+                        schema.name,
+                        schema.data.decode(),
+                        record.metadata.get("offered_qos_profiles", ""),
+                    )
                 elif isinstance(record, Message) and record.channel_id in topics:
                     messages.append((record.channel_id, record.log_time, record.data))
-        except Exception:   # truncated tail: everything before it has been collected
+        except Exception:  # truncated tail: everything before it has been collected
             pass
     return topics, messages
 
@@ -54,9 +59,15 @@ def read_mcap(path: Path):
 def read_sqlite(path: Path):
     conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     try:
-        defs = dict(conn.execute("SELECT topic_type, encoded_message_definition FROM message_definitions"))
-        topics = {tid: Topic(name, msgtype, defs.get(msgtype, ""), qos) for tid, name, msgtype, qos in
-                  conn.execute("SELECT id, name, type, offered_qos_profiles FROM topics")}
+        defs = dict(
+            conn.execute("SELECT topic_type, encoded_message_definition FROM message_definitions")
+        )
+        topics = {
+            tid: Topic(name, msgtype, defs.get(msgtype, ""), qos)
+            for tid, name, msgtype, qos in conn.execute(
+                "SELECT id, name, type, offered_qos_profiles FROM topics"
+            )
+        }
         messages = list(conn.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"))
     finally:
         conn.close()
@@ -74,14 +85,17 @@ def recover(bag: str | Path) -> dict:
     topics, messages = read_mcap(src) if mcaps else read_sqlite(src)
     plugin = StoragePlugin.MCAP if mcaps else StoragePlugin.SQLITE3
     scratch = Path(tempfile.mkdtemp(prefix=".recover-", dir=bag.parent))
-    tmp = scratch / bag.name               # same name: metadata.yaml names the file <bag>.<ext>
+    tmp = scratch / bag.name  # same name: metadata.yaml names the file <bag>.<ext>
     with Writer(tmp, version=BAG_VERSION, storage_plugin=plugin) as writer:
         conns = {}
         for tid, t in topics.items():
-            conns[tid] = writer.add_connection(t.name, t.msgtype, msgdef=t.msgdef or
-                                               TYPESTORE.generate_msgdef(t.msgtype, ros_version=2)[0],
-                                               rihs01=TYPESTORE.hash_rihs01(t.msgtype),
-                                               offered_qos_profiles=parse_qos(t.qos_yaml) if t.qos_yaml else [])
+            conns[tid] = writer.add_connection(
+                t.name,
+                t.msgtype,
+                msgdef=t.msgdef or TYPESTORE.generate_msgdef(t.msgtype, ros_version=2)[0],
+                rihs01=TYPESTORE.hash_rihs01(t.msgtype),
+                offered_qos_profiles=parse_qos(t.qos_yaml) if t.qos_yaml else [],
+            )
         for tid, stamp, data in sorted(messages, key=lambda m: m[1]):
             writer.write(conns[tid], stamp, bytes(data))
     damaged = src.with_name(src.name + ".damaged")
@@ -89,19 +103,28 @@ def recover(bag: str | Path) -> dict:
     for f in tmp.iterdir():
         f.rename(bag / f.name)
     shutil.rmtree(scratch)
-    return {"status": "recovered", "messages": len(messages), "topics": len(topics), "damaged": str(damaged)}
+    return {
+        "status": "recovered",
+        "messages": len(messages),
+        "topics": len(topics),
+        "damaged": str(damaged),
+    }
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("bag", help="bag folder")
     args = ap.parse_args(argv)
     out = recover(args.bag)
     if out["status"] == "intact":
         print(f"{args.bag}: metadata.yaml present, nothing to recover")
     else:
-        print(f"{args.bag}: recovered {out['messages']} messages on {out['topics']} topics "
-              f"(damaged file kept as {out['damaged']})")
+        print(
+            f"{args.bag}: recovered {out['messages']} messages on {out['topics']} topics "
+            f"(damaged file kept as {out['damaged']})"
+        )
     return 0
 
 

@@ -1,11 +1,12 @@
 """Reports from bags: bag_report, bag_compare, bag_reeval.
 
-    bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (as the live run
-                                      wrote them) + acceptance.png, chain_trace.png, heldout_returns.png
-    bag_compare BAG [BAG ...] --out compare.png
-    bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
-    bag_check BAG                     recorded vs published message counts per topic
+bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (as the live run
+                                  wrote them) + acceptance.png, chain_trace.png, heldout_returns.png
+bag_compare BAG [BAG ...] --out compare.png
+bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
+bag_check BAG                     recorded vs published message counts per topic
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,16 +16,23 @@ from pathlib import Path
 
 import numpy as np
 
-from mh_sampler.run_folder import (MOVING_AVERAGE_WIDTH, constrained_values, moving_average,
-                                   plot_reward_curve, write_episodes_csv)
-from mh_sampler.training import heldout_seeds
 from snn_mh_bag import bag_run
+from snn_mh_core.run_folder import (
+    MOVING_AVERAGE_WIDTH,
+    constrained_values,
+    moving_average,
+    plot_reward_curve,
+    write_episodes_csv,
+)
+from snn_mh_core.seeds import heldout_seeds
 
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -41,9 +49,15 @@ def write_report(bag, out: str | Path) -> dict:
     title = f"{s['env_id']} seed {s['seed']} (ros2)"
     plot_reward_curve(out / "reward_curve.png", [r.episode_return for r in run.rows], title)
     plot_acceptance(out / "acceptance.png", run, title)
-    chain = bag_run.chain_of(run, s["best_proposal_id"])      # the chain of the run's best
-    plot_chain_trace(out / "chain_trace.png", run, title if bag_run.run_chains(run) == 1 else
-                     f"{title}, chain {chain} of {bag_run.run_chains(run)}", chain)
+    chain = bag_run.chain_of(run, s["best_proposal_id"])  # the chain of the run's best
+    plot_chain_trace(
+        out / "chain_trace.png",
+        run,
+        title
+        if bag_run.run_chains(run) == 1
+        else f"{title}, chain {chain} of {bag_run.run_chains(run)}",
+        chain,
+    )
     plot_heldout(out / "heldout_returns.png", run, s, title)
     return s
 
@@ -80,7 +94,9 @@ def plot_chain_trace(path, run, title, chain=0):
             ax.set_ylabel(name)
             ax.legend(loc="best", fontsize=8)
         for name in ("W_in", "W_lateral"):
-            axes[2].plot(its, [np.linalg.norm(np.asarray(v[name])) for v in values], label=f"|{name}|")
+            axes[2].plot(
+                its, [np.linalg.norm(np.asarray(v[name])) for v in values], label=f"|{name}|"
+            )
         axes[2].set_ylabel("Frobenius norm")
         axes[2].legend(loc="best", fontsize=8)
     axes[2].set_xlabel("MH iteration (current sample W_{n-1})")
@@ -100,7 +116,12 @@ def plot_heldout(path, run, s, title):
         ax.hist(returns, bins=20, color="tab:green", alpha=0.8)
         ax.axvline(returns.mean(), color="k", lw=2, label=f"mean {returns.mean():.1f}")
     if s["reward_threshold"] is not None:
-        ax.axvline(s["reward_threshold"], color="tab:red", ls="--", label=f"threshold {s['reward_threshold']:g}")
+        ax.axvline(
+            s["reward_threshold"],
+            color="tab:red",
+            ls="--",
+            label=f"threshold {s['reward_threshold']:g}",
+        )
     ax.set_xlabel("held-out episode return")
     ax.set_ylabel("episodes")
     ax.set_title(f"held-out evaluation ({returns.size} episodes): {title}", fontsize=9)
@@ -122,8 +143,14 @@ def plot_compare(path, bags):
                 continue
             returns = [row.episode_return for row in r.rows]
             s = bag_run.summary(r)
-            ax.plot(np.arange(1, len(returns) + 1), moving_average(returns),
-                    label=f"seed {s['seed']} ({Path(bag).parent.name}) held-out {s['eval_mean_return']:.0f}")
+            ax.plot(
+                np.arange(1, len(returns) + 1),
+                moving_average(returns),
+                label=(
+                    f"seed {s['seed']} ({Path(bag).parent.name}) "
+                    f"held-out {s['eval_mean_return']:.0f}"
+                ),
+            )
         ax.set_title(env)
         ax.set_xlabel("training episode")
         ax.set_ylabel(f"return, moving average (width {MOVING_AVERAGE_WIDTH})")
@@ -134,10 +161,12 @@ def plot_compare(path, bags):
     plt.close(fig)
 
 
-def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, device: dict | None = None) -> dict:
+def reeval(
+    source: str | Path, seeds: list[int], env_id: str | None = None, device: dict | None = None
+) -> dict:
     """Run the best parameters (from a bag or best_params.json) in-process on the given seeds."""
-    from gym_bridge.episode_runner import EpisodeRunner, run_episode
-    from snn_policy.lif import DeviceModel, LifNetwork, LifShape
+    from snn_mh_core.episode_runner import EpisodeRunner, run_episode
+    from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape
 
     sources = bag_run.bag_list(source)
     if len(sources) == 1 and sources[0].suffix == ".json":
@@ -150,60 +179,96 @@ def reeval(source: str | Path, seeds: list[int], env_id: str | None = None, devi
     chip = DeviceModel(**(device if device is not None else settings.get("device", {})))
     returns = []
     for seed in seeds:
-        net = LifNetwork(shape, params["theta"], sim_steps=settings.get("sim_steps", 8),
-                         input_scale=settings.get("input_scale", 1.0), device=chip, noise_seed=seed)
-        returns.append(run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return)
+        net = LifNetwork(
+            shape,
+            params["theta"],
+            sim_steps=settings.get("sim_steps", 8),
+            input_scale=settings.get("input_scale", 1.0),
+            device=chip,
+            noise_seed=seed,
+        )
+        returns.append(
+            run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return
+        )
     runner.close()
     r = np.asarray(returns)
     threshold = runner.info["reward_threshold"]
-    return {"env_id": runner.env_id, "proposal_id": params.get("proposal_id"), "episodes": int(r.size),
-            "seeds": {"first": seeds[0], "last": seeds[-1]}, "mean": float(r.mean()), "std": float(r.std()),
-            "min": float(r.min()), "max": float(r.max()), "reward_threshold": threshold, "device": chip.as_dict(),
-            "solved": bool(threshold is not None and r.mean() >= threshold)}
+    return {
+        "env_id": runner.env_id,
+        "proposal_id": params.get("proposal_id"),
+        "episodes": int(r.size),
+        "seeds": {"first": seeds[0], "last": seeds[-1]},
+        "mean": float(r.mean()),
+        "std": float(r.std()),
+        "min": float(r.min()),
+        "max": float(r.max()),
+        "reward_threshold": threshold,
+        "device": chip.as_dict(),
+        "solved": bool(threshold is not None and r.mean() >= threshold),
+    }
 
 
 def _bag_errors_exit_2(main):
     """A bag that does not determine its run: a clear error and exit status 2, not a traceback."""
+
     def wrapped(argv=None):
         try:
             return main(argv)
         except bag_run.BagError as exc:
             print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
             return 2
+
     return wrapped
 
 
 @_bag_errors_exit_2
 def main_report(argv=None):
     ap = argparse.ArgumentParser(description="rebuild a run's report from its bag alone")
-    ap.add_argument("bag", nargs="+", help="bag folder; a resumed run's bags (bag bag.1 ...) in order")
+    ap.add_argument(
+        "bag", nargs="+", help="bag folder; a resumed run's bags (bag bag.1 ...) in order"
+    )
     ap.add_argument("--out", help="output folder (default: <bag>/../report)")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else Path(args.bag[0]).resolve().parent / "report"
     s = write_report(args.bag, out)
-    print(f"report of {' '.join(args.bag)}: {s['episodes']} episodes, held-out mean {s['eval_mean_return']}, "
-          f"solved={s['solved']} -> {out}")
+    print(
+        f"report of {' '.join(args.bag)}: {s['episodes']} episodes, "
+        f"held-out mean {s['eval_mean_return']}, solved={s['solved']} -> {out}"
+    )
     return 0
 
 
 def main_check(argv=None):
-    ap = argparse.ArgumentParser(description="compare a bag's message counts with what the nodes published")
+    ap = argparse.ArgumentParser(
+        description="compare a bag's message counts with what the nodes published"
+    )
     ap.add_argument("bag")
-    ap.add_argument("--exclude", action="append", default=[],
-                    help="topic left out on purpose (also matches it in any namespace)")
+    ap.add_argument(
+        "--exclude",
+        action="append",
+        default=[],
+        help="topic left out on purpose (also matches it in any namespace)",
+    )
     args = ap.parse_args(argv)
     check = bag_run.completeness(args.bag)
-    excluded = lambda t: any(t == x or t.endswith("/" + x.lstrip("/")) for x in args.exclude)   # noqa: E731
-    topics = {t: v for t, v in check["topics"].items() if not excluded(t)}   # in any worker namespace too
+    excluded = lambda t: any(t == x or t.endswith("/" + x.lstrip("/")) for x in args.exclude)  # noqa: E731
+    topics = {
+        t: v for t, v in check["topics"].items() if not excluded(t)
+    }  # in any worker namespace too
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
-    print(f"bag check {args.bag}: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in topics.items())
-          + f"; missing {missing}")
+    print(
+        f"bag check {args.bag}: "
+        + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in topics.items())
+        + f"; missing {missing}"
+    )
     return 1 if missing else 0
 
 
 @_bag_errors_exit_2
 def main_compare(argv=None):
-    ap = argparse.ArgumentParser(description="compare the reward curves of several runs from their bags")
+    ap = argparse.ArgumentParser(
+        description="compare the reward curves of several runs from their bags"
+    )
     ap.add_argument("bags", nargs="+")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
@@ -219,16 +284,35 @@ def _seed_range(text):
 
 @_bag_errors_exit_2
 def main_reeval(argv=None):
-    ap = argparse.ArgumentParser(description="re-run the best parameters of a bag or best_params.json")
-    ap.add_argument("source", nargs="+", help="bag folder (a resumed run's bags in order) or best_params.json")
-    ap.add_argument("--seeds", type=_seed_range, default=heldout_seeds(100), metavar="FIRST:STOP",
-                    help="env seeds to run (default: the 100 held-out seeds)")
+    ap = argparse.ArgumentParser(
+        description="re-run the best parameters of a bag or best_params.json"
+    )
+    ap.add_argument(
+        "source", nargs="+", help="bag folder (a resumed run's bags in order) or best_params.json"
+    )
+    ap.add_argument(
+        "--seeds",
+        type=_seed_range,
+        default=heldout_seeds(100),
+        metavar="FIRST:STOP",
+        help="env seeds to run (default: the 100 held-out seeds)",
+    )
     ap.add_argument("--env", default=None, help="override the env id")
-    ap.add_argument("--device", default=None, metavar="JSON",
-                    help='run on another emulated chip, e.g. \'{"mismatch_std": 0.2, "device_seed": 3}\'')
+    ap.add_argument(
+        "--device",
+        default=None,
+        metavar="JSON",
+        help='run on another emulated chip, e.g. \'{"mismatch_std": 0.2, "device_seed": 3}\'',
+    )
     args = ap.parse_args(argv)
-    print(json.dumps(reeval(args.source, args.seeds, args.env, json.loads(args.device) if args.device else None),
-                     indent=2))
+    print(
+        json.dumps(
+            reeval(
+                args.source, args.seeds, args.env, json.loads(args.device) if args.device else None
+            ),
+            indent=2,
+        )
+    )
     return 0
 
 

@@ -8,6 +8,7 @@ short fixed key that nodes use as the name of their drop counter.
 Topic names are relative, so a whole graph (or one worker pair) can be pushed into a
 namespace with `--ros-args -r __ns:=/worker1`.
 """
+
 from __future__ import annotations
 
 import array
@@ -19,20 +20,22 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
 
+from snn_mh_core.seeds import Role
+
 CONTRACT_VERSION = 1
 
 # --- topics --------------------------------------------------------------------------------
-TOPIC_PLANT_INFO = "plant/info"               # String(JSON PlantInfo), latched, by the plant
-TOPIC_POLICY_LAYOUT = "policy/layout"         # String(JSON layout), latched, by the policy
+TOPIC_PLANT_INFO = "plant/info"  # String(JSON PlantInfo), latched, by the plant
+TOPIC_POLICY_LAYOUT = "policy/layout"  # String(JSON layout), latched, by the policy
 TOPIC_EPISODE_REQUEST = "mh/episode_request"  # String(JSON EpisodeRequest), by the sampler
-TOPIC_EPISODE_RESULT = "mh/episode_result"    # String(JSON EpisodeResult), by the plant
-TOPIC_DECISION = "mh/decision"                # String(JSON Decision), by the sampler
-TOPIC_RUN_INFO = "mh/run_info"                # String(JSON run info), latched, by the sampler
-TOPIC_STATE = "plant/state"                   # Float64MultiArray rows, by the plant
-TOPIC_ACTION = "policy/action"                # Int64MultiArray rows, by the policy
-TOPIC_DIAGNOSTICS = "/diagnostics"            # diagnostic_msgs/DiagnosticArray, every node
+TOPIC_EPISODE_RESULT = "mh/episode_result"  # String(JSON EpisodeResult), by the plant
+TOPIC_DECISION = "mh/decision"  # String(JSON Decision), by the sampler
+TOPIC_RUN_INFO = "mh/run_info"  # String(JSON run info), latched, by the sampler
+TOPIC_STATE = "plant/state"  # Float64MultiArray rows, by the plant
+TOPIC_ACTION = "policy/action"  # Int64MultiArray rows, by the policy
+TOPIC_DIAGNOSTICS = "/diagnostics"  # diagnostic_msgs/DiagnosticArray, every node
 
-ROLES = ("proposal", "current", "heldout")
+ROLES = tuple(role.value for role in Role)  # what an episode is for (snn_mh_core.seeds)
 RESULT_STATUSES = ("completed", "aborted")
 # How a plant paces an episode: "lockstep" waits for the action answering each state (a
 # simulator); "realtime" steps every control period whether or not the action has arrived
@@ -41,28 +44,40 @@ TIMINGS = ("lockstep", "realtime")
 
 # --- QoS profiles --------------------------------------------------------------------------
 # Announcements: a late joiner must still get the last one.
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 # Requests, results, decisions: low rate, none may be lost while both ends are up.
-CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=256,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+CONTROL_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=256,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 # State/action lockstep: one message in flight per episode; reliable so a loss costs a
 # retransmission, not an action timeout.  The lockstep pair needs depth 1, but a reliable
 # KEEP_LAST writer drops what a slow reader (a recorder on a busy machine) has not yet
 # acknowledged once its history is full: 1000 lets a recorder lag ~0.2 s without a loss.
-STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+STEP_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=16,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 # Row layouts of the step messages: leading id columns, then the payload.
 STATE_ID_FIELDS = ("episode_id", "attempt", "step")
 ACTION_FIELDS = ("episode_id", "attempt", "step", "action")
-MAX_EXACT_INT = 2 ** 53     # ids travel as float64 in state rows: keep them exact
+MAX_EXACT_INT = 2**53  # ids travel as float64 in state rows: keep them exact
 
 
 class ContractError(ValueError):
@@ -83,10 +98,12 @@ class PlantInfo:
     plant: str = "gym_bridge"
     seedable: bool = True
     contract_version: int = CONTRACT_VERSION
-    timing: str = "lockstep"                 # one of TIMINGS
-    control_period_s: float | None = None    # plant time per step (realtime plants)
-    batch_size: int = 1                      # episodes the plant runs at once (rows per state message)
-    details: dict = field(default_factory=dict)   # plant-specific settings, recorded in the run folder
+    timing: str = "lockstep"  # one of TIMINGS
+    control_period_s: float | None = None  # plant time per step (realtime plants)
+    batch_size: int = 1  # episodes the plant runs at once (rows per state message)
+    details: dict = field(
+        default_factory=dict
+    )  # plant-specific settings, recorded in the run folder
 
 
 @dataclass
@@ -98,7 +115,7 @@ class EpisodeRequest:
     seed: int
     theta: list
     layout_kind: str = ""
-    iteration: int = 0          # training iteration this episode scores (0: held-out)
+    iteration: int = 0  # training iteration this episode scores (0: held-out)
 
 
 @dataclass
@@ -116,8 +133,8 @@ class EpisodeResult:
     seeded: bool = True
     plant: str = "gym_bridge"
     reason: str = ""
-    deadline_misses: int = 0                 # realtime plants: steps whose action came too late
-    initial_obs: list | None = None          # the observation of step 0 (what the reset produced)
+    deadline_misses: int = 0  # realtime plants: steps whose action came too late
+    initial_obs: list | None = None  # the observation of step 0 (what the reset produced)
 
 
 @dataclass
@@ -179,8 +196,9 @@ def _float_field(payload, name):
 
 def _float_list_field(payload, name):
     values = payload.get(name)
-    if not isinstance(values, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                               for x in values):
+    if not isinstance(values, list) or not all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in values
+    ):
         raise ContractError("bad_field", f"{name} must be a list of numbers")
     if not all(math.isfinite(x) for x in values):
         raise ContractError("non_finite", f"{name} contains NaN/inf")
@@ -202,25 +220,34 @@ def encode_plant_info(info: PlantInfo) -> String:
 def decode_plant_info(msg: String) -> PlantInfo:
     p = _from_json_msg(msg)
     try:
-        info = PlantInfo(env_id=str(p["env_id"]), obs_dim=_int_field(p, "obs_dim", 1),
-                         n_actions=_int_field(p, "n_actions", 2),
-                         max_episode_steps=p.get("max_episode_steps"),
-                         reward_threshold=p.get("reward_threshold"),
-                         plant=str(p.get("plant", "unknown")), seedable=bool(p.get("seedable", True)),
-                         contract_version=int(p.get("contract_version", 0)),
-                         timing=p.get("timing", "lockstep"), control_period_s=p.get("control_period_s"),
-                         batch_size=_int_field(p, "batch_size", 1) if "batch_size" in p else 1,
-                         details=p.get("details") or {})
+        info = PlantInfo(
+            env_id=str(p["env_id"]),
+            obs_dim=_int_field(p, "obs_dim", 1),
+            n_actions=_int_field(p, "n_actions", 2),
+            max_episode_steps=p.get("max_episode_steps"),
+            reward_threshold=p.get("reward_threshold"),
+            plant=str(p.get("plant", "unknown")),
+            seedable=bool(p.get("seedable", True)),
+            contract_version=int(p.get("contract_version", 0)),
+            timing=p.get("timing", "lockstep"),
+            control_period_s=p.get("control_period_s"),
+            batch_size=_int_field(p, "batch_size", 1) if "batch_size" in p else 1,
+            details=p.get("details") or {},
+        )
     except KeyError as exc:
         raise ContractError("bad_field", f"missing {exc}") from exc
     if info.contract_version != CONTRACT_VERSION:
-        raise ContractError("bad_version", f"contract_version {info.contract_version} != {CONTRACT_VERSION}")
+        raise ContractError(
+            "bad_version", f"contract_version {info.contract_version} != {CONTRACT_VERSION}"
+        )
     if info.timing not in TIMINGS:
         raise ContractError("bad_field", f"timing must be one of {TIMINGS}, got {info.timing!r}")
     if info.control_period_s is not None:
         info.control_period_s = _float_field(p, "control_period_s")
         if info.control_period_s <= 0:
-            raise ContractError("bad_field", f"control_period_s={info.control_period_s} must be > 0")
+            raise ContractError(
+                "bad_field", f"control_period_s={info.control_period_s} must be > 0"
+            )
     if not isinstance(info.details, dict):
         raise ContractError("bad_field", "details must be an object")
     return info
@@ -254,18 +281,24 @@ def encode_request(req: EpisodeRequest) -> String:
 def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
     p = _from_json_msg(msg)
     theta = p.get("theta")
-    if not isinstance(theta, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                              for x in theta):
+    if not isinstance(theta, list) or not all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in theta
+    ):
         raise ContractError("bad_field", "theta must be a list of numbers")
     if n_params is not None and len(theta) != n_params:
         raise ContractError("wrong_size", f"theta has {len(theta)} values, layout has {n_params}")
     if not all(math.isfinite(x) for x in theta):
         raise ContractError("non_finite", "theta contains NaN/inf")
-    return EpisodeRequest(episode_id=_int_field(p, "episode_id", 1), attempt=_int_field(p, "attempt", 0),
-                          proposal_id=_int_field(p, "proposal_id", 0), role=_role_field(p),
-                          seed=_int_field(p, "seed", 0), theta=[float(x) for x in theta],
-                          layout_kind=str(p.get("layout_kind", "")),
-                          iteration=_int_field(p, "iteration", 0) if "iteration" in p else 0)
+    return EpisodeRequest(
+        episode_id=_int_field(p, "episode_id", 1),
+        attempt=_int_field(p, "attempt", 0),
+        proposal_id=_int_field(p, "proposal_id", 0),
+        role=_role_field(p),
+        seed=_int_field(p, "seed", 0),
+        theta=[float(x) for x in theta],
+        layout_kind=str(p.get("layout_kind", "")),
+        iteration=_int_field(p, "iteration", 0) if "iteration" in p else 0,
+    )
 
 
 def encode_result(res: EpisodeResult) -> String:
@@ -277,16 +310,25 @@ def decode_result(msg: String) -> EpisodeResult:
     status = p.get("status")
     if status not in RESULT_STATUSES:
         raise ContractError("bad_field", f"status must be one of {RESULT_STATUSES}, got {status!r}")
-    return EpisodeResult(episode_id=_int_field(p, "episode_id", 1), attempt=_int_field(p, "attempt", 0),
-                         proposal_id=_int_field(p, "proposal_id", 0), role=_role_field(p),
-                         seed=_int_field(p, "seed", 0), episode_return=_float_field(p, "episode_return"),
-                         steps=_int_field(p, "steps", 0), status=status,
-                         terminated=bool(p.get("terminated", False)), truncated=bool(p.get("truncated", False)),
-                         seeded=bool(p.get("seeded", True)), plant=str(p.get("plant", "unknown")),
-                         reason=str(p.get("reason", "")),
-                         deadline_misses=_int_field(p, "deadline_misses", 0) if "deadline_misses" in p else 0,
-                         initial_obs=_float_list_field(p, "initial_obs") if p.get("initial_obs") is not None
-                         else None)
+    return EpisodeResult(
+        episode_id=_int_field(p, "episode_id", 1),
+        attempt=_int_field(p, "attempt", 0),
+        proposal_id=_int_field(p, "proposal_id", 0),
+        role=_role_field(p),
+        seed=_int_field(p, "seed", 0),
+        episode_return=_float_field(p, "episode_return"),
+        steps=_int_field(p, "steps", 0),
+        status=status,
+        terminated=bool(p.get("terminated", False)),
+        truncated=bool(p.get("truncated", False)),
+        seeded=bool(p.get("seeded", True)),
+        plant=str(p.get("plant", "unknown")),
+        reason=str(p.get("reason", "")),
+        deadline_misses=_int_field(p, "deadline_misses", 0) if "deadline_misses" in p else 0,
+        initial_obs=_float_list_field(p, "initial_obs")
+        if p.get("initial_obs") is not None
+        else None,
+    )
 
 
 def encode_json(payload: dict) -> String:
@@ -299,10 +341,12 @@ def decode_json(msg: String) -> dict:
     return _from_json_msg(msg)
 
 
-# --- state / action rows ---------------------------------------------------------------------------
+# --- state / action rows --------------------------------------------------------------------------
 def _set_layout(msg, rows: int, cols: int, col_label: str):
-    msg.layout.dim = [MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
-                      MultiArrayDimension(label=col_label, size=cols, stride=cols)]
+    msg.layout.dim = [
+        MultiArrayDimension(label="rows", size=rows, stride=rows * cols),
+        MultiArrayDimension(label=col_label, size=cols, stride=cols),
+    ]
     msg.layout.data_offset = 0
 
 
@@ -324,7 +368,9 @@ def encode_states(rows: list[StateRow]) -> Float64MultiArray:
     ids = np.array([(r.episode_id, r.attempt, r.step) for r in rows], dtype=np.float64)
     table = np.hstack([ids, np.stack([r.obs for r in rows])])
     msg = Float64MultiArray()
-    _set_layout(msg, len(rows), table.shape[1], "episode_id,attempt,step,obs[%d]" % (table.shape[1] - 3))
+    _set_layout(
+        msg, len(rows), table.shape[1], "episode_id,attempt,step,obs[%d]" % (table.shape[1] - 3)
+    )
     # array.array skips the generated setter's per-element type check (the hot path at large B)
     msg.data = array.array("d", table.tobytes())
     return msg
@@ -344,7 +390,9 @@ def decode_states(msg: Float64MultiArray, obs_dim: int) -> list[StateRow]:
 def encode_actions(rows: list[ActionRow]) -> Int64MultiArray:
     msg = Int64MultiArray()
     _set_layout(msg, len(rows), len(ACTION_FIELDS), ",".join(ACTION_FIELDS))
-    msg.data = array.array("q", [int(v) for r in rows for v in (r.episode_id, r.attempt, r.step, r.action)])
+    msg.data = array.array(
+        "q", [int(v) for r in rows for v in (r.episode_id, r.attempt, r.step, r.action)]
+    )
     return msg
 
 

@@ -1,6 +1,7 @@
 """What every node of the graph shares: validated parameters, drop counters published on
 /diagnostics, and the start/spin/shutdown idiom with a clean exit code.
 """
+
 from __future__ import annotations
 
 import signal
@@ -17,14 +18,57 @@ from rclpy.signals import SignalHandlerOptions
 from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS, ContractError
 
 EXIT_CONFIG_ERROR = 2
+ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
 
-_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
-          list: ParameterType.PARAMETER_STRING_ARRAY}   # lists are lists of strings here
+_TYPES = {
+    bool: ParameterType.PARAMETER_BOOL,
+    int: ParameterType.PARAMETER_INTEGER,
+    float: ParameterType.PARAMETER_DOUBLE,
+    str: ParameterType.PARAMETER_STRING,
+    list: ParameterType.PARAMETER_STRING_ARRAY,
+}  # lists are lists of strings here
 
 
 class ConfigError(ValueError):
     """A parameter value the node cannot run with; the node exits with EXIT_CONFIG_ERROR."""
+
+
+def declare_table(node, specs) -> dict:
+    """Declare one typed, read-only, described parameter per row of a parameter table
+    (snn_mh_core.params.ParamSpec) and return {name: validated value}.
+
+    A float parameter also takes an integer literal (`proposal_std:=1` means 1.0), so a value
+    out of range is refused for its range, whatever its literal looks like.  A ConfigError
+    names the parameter, the value and the rule.
+    """
+    values = {}
+    for spec in specs:
+        dynamic = spec.type is float  # accept 1 as well as 1.0; checked below
+        descriptor = ParameterDescriptor(
+            name=spec.name,
+            type=ParameterType.PARAMETER_NOT_SET if dynamic else _TYPES[spec.type],
+            description=spec.description,
+            read_only=True,
+            additional_constraints=spec.constraint,
+            dynamic_typing=dynamic,
+        )
+        try:
+            value = node.declare_parameter(spec.name, spec.default, descriptor).value
+        except Exception as exc:  # rclpy raises InvalidParameterTypeException etc. on a wrong type
+            raise ConfigError(f"parameter {spec.name!r}: {exc}") from exc
+        problem = spec.problem(value)
+        if problem:
+            raise ConfigError(f"parameter {problem}")
+        values[spec.name] = float(value) if dynamic else value
+    # a parameter given on the command line or in a file that the node does not declare is a
+    # typo or a wrong node: refuse it rather than run with the default
+    unknown = sorted(set(getattr(node, "_parameter_overrides", {})) - set(values) - ROS_PARAMETERS)
+    if unknown:
+        raise ConfigError(
+            f"unknown parameter(s) {', '.join(map(repr, unknown))} for node "
+            f"{node.get_name()!r}; it has: {', '.join(sorted(values))}"
+        )
+    return values
 
 
 def declare(node, name: str, default, description: str, check=None, explain: str = ""):
@@ -32,11 +76,16 @@ def declare(node, name: str, default, description: str, check=None, explain: str
 
     check(value) -> bool; a False raises ConfigError naming the parameter and `explain`.
     """
-    descriptor = ParameterDescriptor(name=name, type=_TYPES[type(default)], description=description,
-                                     read_only=True, additional_constraints=explain)
+    descriptor = ParameterDescriptor(
+        name=name,
+        type=_TYPES[type(default)],
+        description=description,
+        read_only=True,
+        additional_constraints=explain,
+    )
     try:
         value = node.declare_parameter(name, default, descriptor).value
-    except Exception as exc:   # rclpy raises InvalidParameterTypeException etc. on a wrong type
+    except Exception as exc:  # rclpy raises InvalidParameterTypeException etc. on a wrong type
         raise ConfigError(f"parameter {name!r}: {exc}") from exc
     if check is not None and not check(value):
         raise ConfigError(f"parameter {name!r} = {value!r} is invalid: {explain}")
@@ -59,10 +108,11 @@ class DropCounters:
     def drop(self, reason: str, detail: str = ""):
         self.drops[reason] += 1
         now = time.monotonic()
-        if now - self._last_log.get(reason, -1e9) >= 1.0:   # at most one line per reason per second
+        if now - self._last_log.get(reason, -1e9) >= 1.0:  # at most one line per reason per second
             self._last_log[reason] = now
             self.node.get_logger().warning(
-                f"dropped input ({reason}, total {self.drops[reason]}): {detail}")
+                f"dropped input ({reason}, total {self.drops[reason]}): {detail}"
+            )
 
     def decode(self, decoder, msg, what: str, *args, **kwargs):
         """decoder(msg, ...), or None after counting and logging a ContractError."""
@@ -82,9 +132,12 @@ class DropCounters:
         return out
 
     def publish(self):
-        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.node.get_fully_qualified_name(),
-                                  hardware_id=self.hardware_id,
-                                  message=f"{sum(self.drops.values())} inputs dropped")
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK,
+            name=self.node.get_fully_qualified_name(),
+            hardware_id=self.hardware_id,
+            message=f"{sum(self.drops.values())} inputs dropped",
+        )
         if self.drops:
             status.level = DiagnosticStatus.WARN
         status.values = [KeyValue(key=k, value=str(v)) for k, v in self.snapshot().items()]
@@ -127,12 +180,12 @@ def run_node(node_factory, args=None, until_finished: bool = False) -> int:
     except ConfigError as exc:
         print(f"[ERROR] configuration error: {exc}", file=sys.stderr, flush=True)
         code = EXIT_CONFIG_ERROR
-    except ExternalShutdownException:     # the context was shut down from elsewhere
+    except ExternalShutdownException:  # the context was shut down from elsewhere
         code = interrupted
     except Exception:
         if not received:
             raise
-        code = interrupted                  # e.g. a wait interrupted by the signal
+        code = interrupted  # e.g. a wait interrupted by the signal
     finally:
         try:
             if node is not None:

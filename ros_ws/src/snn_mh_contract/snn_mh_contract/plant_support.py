@@ -5,6 +5,7 @@ a request for an episode the plant has already finished gets the cached result a
 sampler missed it).  Results are published once and cached for that.  gym_bridge and the rig
 emulator both use this, so the rules of docs/topics.md are implemented once.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict, deque
@@ -20,7 +21,9 @@ class EpisodeBook:
         self.result_pub = result_pub
         self.cache_size = cache_size
         self.queue: deque[c.EpisodeRequest] = deque()
-        self.finished: OrderedDict[tuple, object] = OrderedDict()   # (episode_id, attempt) -> result msg
+        self.finished: OrderedDict[tuple, object] = (
+            OrderedDict()
+        )  # (episode_id, attempt) -> result msg
 
     def on_request(self, msg, is_running) -> bool:
         """Handle one mh/episode_request; True if a new episode was queued.
@@ -29,7 +32,7 @@ class EpisodeBook:
         if req is None:
             return False
         key = (req.episode_id, req.attempt)
-        if key in self.finished:                 # the sampler missed our result: send it again
+        if key in self.finished:  # the sampler missed our result: send it again
             self.result_pub.publish(self.finished[key])
             self.counters.count("published.mh/episode_result")
             self.counters.count("results_resent")

@@ -9,10 +9,12 @@
 Every episode gets its own network (membrane state persists across the steps of that
 episode only), a slot of one LifPool: a state message with R rows (a batched plant runs R
 episodes at once) is answered with one vectorised LIF call and one action message.  Each
-action answers one specific state; a re-sent state gets the same action again, a state for an episode whose request has not arrived yet is held briefly
-(the request and the first state travel on different topics), and anything else that
-does not fit is dropped and counted.
+action answers one specific state; a re-sent state gets the same action again, a state for
+an episode whose request has not arrived yet is held briefly (the request and the first
+state travel on different topics), and anything else that does not fit is dropped and
+counted.
 """
+
 from __future__ import annotations
 
 import time
@@ -24,8 +26,9 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
-from snn_policy.lif import DeviceModel, LifPool, LifShape, policy_settings
+from snn_mh_contract.node_support import ConfigError, DropCounters, declare_table, run_node
+from snn_mh_core.lif import LifPool, LifShape, policy_settings
+from snn_policy.settings import PARAMETERS, split
 
 MAX_ORPHANS = 256
 
@@ -33,7 +36,7 @@ MAX_ORPHANS = 256
 @dataclass
 class EpisodeSlot:
     attempt: int
-    slot: int                 # row of the LifPool holding this episode's network
+    slot: int  # row of the LifPool holding this episode's network
     last_step: int = -1
     last_action: int = -1
 
@@ -41,28 +44,12 @@ class EpisodeSlot:
 class SnnPolicy(Node):
     def __init__(self):
         super().__init__("snn_policy")
-        self.sim_steps = declare(self, "sim_steps", 8, "LIF simulation steps M per environment step",
-                                 lambda v: 1 <= v <= 1000, "1 <= sim_steps <= 1000")
-        self.input_scale = declare(self, "input_scale", 1.0, "factor applied to every observation before W_in",
-                                   lambda v: v > 0.0 and v < float("inf"), "finite and > 0")
-        self.max_episodes = declare(self, "max_episodes", 1024, "episodes whose networks are kept at once; "
-                                    "the least recently active is forgotten first (must exceed the episodes "
-                                    "in flight: a batched plant runs batch_size at once)",
-                                    lambda v: 1 <= v <= 100000, "1 <= max_episodes <= 100000")
-        self.orphan_timeout_s = declare(self, "orphan_timeout_s", 2.0,
-                                        "how long a state of a not-yet-requested episode is held",
-                                        lambda v: 0.0 <= v <= 600.0, "0 <= orphan_timeout_s <= 600")
-
         try:
-            self.device = DeviceModel(
-                weight_bits=declare(self, "weight_bits", 0, "program weights as signed N-bit levels (0 = exact)"),
-                mismatch_std=declare(self, "mismatch_std", 0.0, "relative fixed-pattern mismatch of weights, "
-                                     "thresholds and decays, drawn once per device_seed"),
-                membrane_noise_std=declare(self, "membrane_noise_std", 0.0, "membrane noise per simulation step"),
-                device_seed=declare(self, "device_seed", 0, "which emulated chip (mismatch pattern, noise stream)",
-                                    lambda v: v >= 0, ">= 0"))
+            settings, self.device = split(declare_table(self, PARAMETERS))
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
+        self.sim_steps, self.input_scale = settings.sim_steps, settings.input_scale
+        self.max_episodes, self.orphan_timeout_s = settings.max_episodes, settings.orphan_timeout_s
         self.counters = DropCounters(self, hardware_id="snn_policy")
         self.layout_pub = self.create_publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
         self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
@@ -74,7 +61,7 @@ class SnnPolicy(Node):
         self.shape: LifShape | None = None
         self.layout: dict | None = None
         self.episodes: OrderedDict[int, EpisodeSlot] = OrderedDict()
-        self.orphans: OrderedDict[tuple, tuple] = OrderedDict()   # (episode, attempt) -> (row, t)
+        self.orphans: OrderedDict[tuple, tuple] = OrderedDict()  # (episode, attempt) -> (row, t)
         self.get_logger().info("waiting for plant/info")
 
     # -- network shape from the plant -------------------------------------------------------
@@ -87,31 +74,42 @@ class SnnPolicy(Node):
             return
         self.shape = shape
         self.episodes.clear()
-        self.pool = LifPool(shape, self.max_episodes, sim_steps=self.sim_steps, input_scale=self.input_scale,
-                            device=self.device)
+        self.pool = LifPool(
+            shape,
+            self.max_episodes,
+            sim_steps=self.sim_steps,
+            input_scale=self.input_scale,
+            device=self.device,
+        )
         self.free_slots = list(range(self.max_episodes))
         self.layout = shape.layout()
-        self.layout["settings"] = {**policy_settings(self.sim_steps, self.input_scale, self.device),
-                                   "max_episodes": self.max_episodes}
+        self.layout["settings"] = {
+            **policy_settings(self.sim_steps, self.input_scale, self.device),
+            "max_episodes": self.max_episodes,
+        }
         self.layout_pub.publish(c.encode_layout(self.layout))
-        self.get_logger().info(f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
-                               f"{shape.n_params} parameters; layout announced")
+        self.get_logger().info(
+            f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
+            f"{shape.n_params} parameters; layout announced"
+        )
 
     # -- episode parameters -------------------------------------------------------------------
     def on_request(self, msg: String):
         if self.shape is None:
             self.counters.drop("no_layout", "episode request before plant/info")
             return
-        req = self.counters.decode(c.decode_request, msg, "episode request", n_params=self.shape.n_params)
+        req = self.counters.decode(
+            c.decode_request, msg, "episode request", n_params=self.shape.n_params
+        )
         if req is None:
             return
         slot = self.episodes.get(req.episode_id)
         if slot is not None and slot.attempt == req.attempt:
-            return                                   # a re-sent request: keep the running network
-        if slot is not None:                         # a new attempt: reprogram the same slot
+            return  # a re-sent request: keep the running network
+        if slot is not None:  # a new attempt: reprogram the same slot
             index = slot.slot
         else:
-            if not self.free_slots:                  # forget the least recently active episode
+            if not self.free_slots:  # forget the least recently active episode
                 _, oldest = self.episodes.popitem(last=False)
                 self.free_slots.append(oldest.slot)
             index = self.free_slots.pop()
@@ -134,8 +132,8 @@ class SnnPolicy(Node):
 
     def answer(self, rows):
         actions: list[c.ActionRow | None] = []
-        to_step = []                                 # (index into actions, slot, row) of new steps
-        stepping = set()                             # episode ids in to_step
+        to_step = []  # (index into actions, slot, row) of new steps
+        stepping = set()  # episode ids in to_step
         for row in rows:
             slot = self.episodes.get(row.episode_id)
             if slot is None or row.attempt > slot.attempt:
@@ -143,30 +141,40 @@ class SnnPolicy(Node):
                 self.counters.count("states_held")
                 if len(self.orphans) > MAX_ORPHANS:
                     (episode, attempt), _ = self.orphans.popitem(last=False)
-                    self.counters.drop("unknown_episode", f"no request for episode {episode} attempt {attempt}")
+                    self.counters.drop(
+                        "unknown_episode", f"no request for episode {episode} attempt {attempt}"
+                    )
                 continue
             if row.attempt < slot.attempt:
-                self.counters.drop("stale_state", f"episode {row.episode_id} attempt {row.attempt} superseded")
+                self.counters.drop(
+                    "stale_state", f"episode {row.episode_id} attempt {row.attempt} superseded"
+                )
                 continue
-            if row.step == slot.last_step:           # plant re-sent the state: same answer again
+            if row.step == slot.last_step:  # plant re-sent the state: same answer again
                 self.counters.count("actions_resent")
                 actions.append(c.ActionRow(row.episode_id, row.attempt, row.step, slot.last_action))
             elif row.step == slot.last_step + 1:
                 if row.episode_id in stepping:
-                    self.counters.drop("duplicate_state", f"episode {row.episode_id} twice in one message")
+                    self.counters.drop(
+                        "duplicate_state", f"episode {row.episode_id} twice in one message"
+                    )
                     continue
                 stepping.add(row.episode_id)
                 to_step.append((len(actions), slot, row))
                 actions.append(None)
             else:
                 reason = "stale_state" if row.step < slot.last_step else "step_gap"
-                self.counters.drop(reason, f"episode {row.episode_id} step {row.step}, last answered "
-                                           f"{slot.last_step}")
-        if to_step:                                  # every new state of the message in one call
-            chosen = self.pool.step([slot.slot for _, slot, _ in to_step], np.stack([r.obs for _, _, r in to_step]))
+                self.counters.drop(
+                    reason,
+                    f"episode {row.episode_id} step {row.step}, last answered {slot.last_step}",
+                )
+        if to_step:  # every new state of the message in one call
+            chosen = self.pool.step(
+                [slot.slot for _, slot, _ in to_step], np.stack([r.obs for _, _, r in to_step])
+            )
             for (i, slot, row), action in zip(to_step, chosen.tolist()):
                 slot.last_step, slot.last_action = row.step, int(action)
-                self.episodes.move_to_end(row.episode_id)     # recently active: evicted last
+                self.episodes.move_to_end(row.episode_id)  # recently active: evicted last
                 actions[i] = c.ActionRow(row.episode_id, row.attempt, row.step, int(action))
             self.counters.count("actions", len(to_step))
         if actions:
@@ -177,11 +185,12 @@ class SnnPolicy(Node):
         now = time.monotonic()
         for key in [k for k, (_, t) in self.orphans.items() if now - t > self.orphan_timeout_s]:
             del self.orphans[key]
-            self.counters.drop("unknown_episode", f"no request for episode {key[0]} attempt {key[1]}")
-
+            self.counters.drop(
+                "unknown_episode", f"no request for episode {key[0]} attempt {key[1]}"
+            )
 
     def close(self):
-        self.counters.publish()          # final counters, for recorders and monitors
+        self.counters.publish()  # final counters, for recorders and monitors
 
 
 def main(args=None):

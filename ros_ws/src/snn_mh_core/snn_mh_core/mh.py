@@ -55,12 +55,15 @@ Proposal options (all off by default, which is the proposal above):
 Everything random comes from one numpy Generator seeded with `seed`: the same seed and the
 same returns give the same chain.
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from snn_mh_core.params import in_range, one_of, param, positive_finite, validate
 
 ACCEPTANCE_RULES = ("tempered", "shifted")
 BEST_RULES = ("sample_mean", "proposal_return")
@@ -70,51 +73,66 @@ TINY_LIKELIHOOD = 1e-300
 
 @dataclass(frozen=True)
 class MHConfig:
-    proposal_std: float = 0.6          # chosen by the study of issue #6 (docs/results.md)
-    prior_std: float = 1.0
-    acceptance: str = "tempered"
-    temperature: float = 10.0
-    reward_shift: float = 0.0
-    best: str = "sample_mean"
-    best_min_episodes: int = 1
-    independence_prob: float = 0.2      # probability of an independent proposal from the prior
-    adaptation: str = "none"            # none | scale | ram (adaptive random-walk proposal)
-    target_acceptance: float = 0.234    # a* of the adaptation
-    adaptation_exponent: float = 2.0 / 3.0   # g in eta_n = min(1, d n^-g), 1/2 < g <= 1
+    """The Metropolis-Hastings chain's settings (defaults chosen by the study, docs/results.md)."""
+
+    proposal_std: float = param(
+        0.6, "std of the Gaussian random-walk proposal in theta space", positive_finite()
+    )
+    prior_std: float = param(1.0, "std of the zero-mean Gaussian prior on theta", positive_finite())
+    acceptance: str = param(
+        "tempered",
+        "likelihood ratio: tempered exp((R'-R)/T) or shifted (R'+c)/(R+c)",
+        one_of(ACCEPTANCE_RULES),
+    )
+    temperature: float = param(10.0, "T of the tempered rule, in return units", positive_finite())
+    reward_shift: float = param(
+        0.0,
+        "c of the shifted rule (the node's nan = max_episode_steps + 1)",
+        (math.isfinite, "finite"),
+    )
+    best: str = param("sample_mean", "best-parameter rule", one_of(BEST_RULES))
+    best_min_episodes: int = param(
+        1, "episodes a sample needs before it can be best (sample_mean)", in_range(1, 10000)
+    )
+    independence_prob: float = param(
+        0.2,
+        "probability that a proposal is a fresh draw from the prior "
+        "(accepted on the likelihood ratio alone) instead of a "
+        "random-walk step",
+        in_range(0.0, 1.0),
+    )
+    adaptation: str = param(
+        "none",
+        "random-walk step adaptation: none, scale (Robbins-Monro on "
+        "log sigma) or ram (Vihola's robust adaptive Metropolis)",
+        one_of(ADAPTATIONS),
+    )
+    target_acceptance: float = param(
+        0.234,
+        "acceptance rate the adaptation aims at",
+        in_range(0.0, 1.0, lo_open=True, hi_open=True),
+    )
+    adaptation_exponent: float = param(
+        2.0 / 3.0, "g of the adaptation step size min(1, d n^-g)", in_range(0.5, 1.0, lo_open=True)
+    )
 
     def __post_init__(self):
-        if not self.proposal_std > 0 or not math.isfinite(self.proposal_std):
-            raise ValueError(f"proposal_std must be a finite number > 0, got {self.proposal_std}")
-        if not self.prior_std > 0 or not math.isfinite(self.prior_std):
-            raise ValueError(f"prior_std must be a finite number > 0, got {self.prior_std}")
-        if self.acceptance not in ACCEPTANCE_RULES:
-            raise ValueError(f"acceptance must be one of {ACCEPTANCE_RULES}, got {self.acceptance!r}")
-        if not self.temperature > 0 or not math.isfinite(self.temperature):
-            raise ValueError(f"temperature must be a finite number > 0, got {self.temperature}")
-        if self.best not in BEST_RULES:
-            raise ValueError(f"best must be one of {BEST_RULES}, got {self.best!r}")
-        if self.best_min_episodes < 1:
-            raise ValueError(f"best_min_episodes must be >= 1, got {self.best_min_episodes}")
-        if not math.isfinite(self.reward_shift):
-            raise ValueError(f"reward_shift must be finite, got {self.reward_shift}")
-        if not 0.0 <= self.independence_prob <= 1.0:
-            raise ValueError(f"independence_prob must be in [0, 1], got {self.independence_prob}")
-        if self.adaptation not in ADAPTATIONS:
-            raise ValueError(f"adaptation must be one of {ADAPTATIONS}, got {self.adaptation!r}")
-        if not 0.0 < self.target_acceptance < 1.0:
-            raise ValueError(f"target_acceptance must be in (0, 1), got {self.target_acceptance}")
-        if not 0.5 < self.adaptation_exponent <= 1.0:
-            raise ValueError(f"adaptation_exponent must be in (0.5, 1], got {self.adaptation_exponent}")
+        validate(self)
 
 
 def log_prior(theta, prior_std: float) -> float:
     """log N(theta; 0, prior_std^2 I) up to a constant (constants cancel in the ratio)."""
     theta = np.asarray(theta, dtype=np.float64)
-    return float(-0.5 * np.dot(theta, theta) / prior_std ** 2)
+    return float(-0.5 * np.dot(theta, theta) / prior_std**2)
 
 
-def log_acceptance_ratio(config: MHConfig, r_proposal: float, r_current: float,
-                         log_prior_proposal: float, log_prior_current: float) -> tuple[float, bool]:
+def log_acceptance_ratio(
+    config: MHConfig,
+    r_proposal: float,
+    r_current: float,
+    log_prior_proposal: float,
+    log_prior_current: float,
+) -> tuple[float, bool]:
     """log p of the chosen rule, and whether a shifted likelihood had to be clamped.
     (For a proposal from the prior pass equal log priors: its ratio is the likelihood ratio.)"""
     log_prior_ratio = log_prior_proposal - log_prior_current
@@ -128,7 +146,8 @@ def log_acceptance_ratio(config: MHConfig, r_proposal: float, r_current: float,
 
 
 def accept(log_p: float, u: float) -> bool:
-    """Bernoulli(min(1, p)) with p = exp(log_p), decided by u ~ U(0, 1): accept iff u < min(1, p)."""
+    """Bernoulli(min(1, p)) with p = exp(log_p), decided by u ~ U(0, 1): accept iff
+    u < min(1, p)."""
     return u < math.exp(min(0.0, log_p))
 
 
@@ -166,12 +185,15 @@ class MHChain:
         if self.theta.ndim != 1 or not np.all(np.isfinite(self.theta)):
             raise ValueError("theta0 must be a finite 1-D vector")
         self.best_theta = self.theta.copy()
-        self.current_proposal_id = 0          # id 0 names the initial sample W_0
+        self.current_proposal_id = 0  # id 0 names the initial sample W_0
         self.rng = np.random.default_rng(self.seed)
         self._pending = None
-        self.proposal_scale = float(self.config.proposal_std)        # s_n ("scale" adaptation)
-        self.proposal_chol = (np.eye(self.theta.size) * self.config.proposal_std
-                              if self.config.adaptation == "ram" else None)   # S_n ("ram")
+        self.proposal_scale = float(self.config.proposal_std)  # s_n ("scale" adaptation)
+        self.proposal_chol = (
+            np.eye(self.theta.size) * self.config.proposal_std
+            if self.config.adaptation == "ram"
+            else None
+        )  # S_n ("ram")
         self.independent_proposals = 0
         # per held sample: proposal_id -> [theta, sum of returns, number of episodes]
         self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0]}
@@ -189,7 +211,9 @@ class MHChain:
         self.proposals_made += 1
         proposal_id = self.proposals_made
         cfg = self.config
-        independent = cfg.independence_prob > 0 and float(self.rng.uniform()) < cfg.independence_prob
+        independent = (
+            cfg.independence_prob > 0 and float(self.rng.uniform()) < cfg.independence_prob
+        )
         U = None
         if independent:
             proposal = self.rng.normal(0.0, cfg.prior_std, self.theta.shape)
@@ -210,7 +234,9 @@ class MHChain:
         eta = min(1.0, d * self.iteration ** (-cfg.adaptation_exponent))
         a = math.exp(min(0.0, log_p))
         if cfg.adaptation == "scale":
-            self.proposal_scale = float(math.exp(math.log(self.proposal_scale) + eta * (a - cfg.target_acceptance)))
+            self.proposal_scale = float(
+                math.exp(math.log(self.proposal_scale) + eta * (a - cfg.target_acceptance))
+            )
             self.proposal_scale = min(max(self.proposal_scale, 1e-6), 1e6)
         else:
             S = self.proposal_chol
@@ -218,7 +244,7 @@ class MHChain:
             M = S @ (np.eye(d) + eta * (a - cfg.target_acceptance) * np.outer(v, v)) @ S.T
             try:
                 self.proposal_chol = np.linalg.cholesky(0.5 * (M + M.T))
-            except np.linalg.LinAlgError:       # keep S_n if rounding broke positive definiteness
+            except np.linalg.LinAlgError:  # keep S_n if rounding broke positive definiteness
                 pass
 
     def complete_iteration(self, proposal_returns, current_returns) -> IterationRecord:
@@ -239,13 +265,15 @@ class MHChain:
         stats = self.sample_stats[self.current_proposal_id]
         stats[1] += float(current_returns.sum())
         stats[2] += current_returns.size
-        if independent:         # q(W') = P(W'): the prior ratio cancels against the proposal ratio
+        if independent:  # q(W') = P(W'): the prior ratio cancels against the proposal ratio
             lp_proposal = lp_current = 0.0
             self.independent_proposals += 1
         else:
             lp_proposal = log_prior(proposal, self.config.prior_std)
             lp_current = log_prior(self.theta, self.config.prior_std)
-        log_p, clamped = log_acceptance_ratio(self.config, r_proposal, r_current, lp_proposal, lp_current)
+        log_p, clamped = log_acceptance_ratio(
+            self.config, r_proposal, r_current, lp_proposal, lp_current
+        )
         self.clamped_likelihoods += int(clamped)
         u = float(self.rng.uniform())
         accepted = accept(log_p, u)
@@ -255,16 +283,27 @@ class MHChain:
             self.theta = proposal
             self.current_proposal_id = proposal_id
             self.accepted_count += 1
-            self.sample_stats[proposal_id] = [proposal.copy(), float(proposal_returns.sum()),
-                                              proposal_returns.size]
+            self.sample_stats[proposal_id] = [
+                proposal.copy(),
+                float(proposal_returns.sum()),
+                proposal_returns.size,
+            ]
         if self.config.best == "proposal_return":
             new_best = r_proposal > self.best_return
             if new_best:
                 self._set_best(proposal_id, proposal, r_proposal, proposal_returns.size)
         else:
             new_best = self._update_sample_mean_best(proposal_id, proposal, proposal_returns)
-        record = IterationRecord(self.iteration, proposal_id, float(r_proposal), float(r_current),
-                                 float(log_p), u, accepted, new_best)
+        record = IterationRecord(
+            self.iteration,
+            proposal_id,
+            float(r_proposal),
+            float(r_current),
+            float(log_p),
+            u,
+            accepted,
+            new_best,
+        )
         self.history.append(record)
         return record
 
@@ -279,10 +318,18 @@ class MHChain:
 
         A rejected proposal is never re-run, so it competes only if its own episodes suffice.
         """
-        candidates = [(s[1] / s[2], s[2], pid, s[0]) for pid, s in self.sample_stats.items()
-                      if s[2] >= self.config.best_min_episodes]
-        if proposal_id not in self.sample_stats and proposal_returns.size >= self.config.best_min_episodes:
-            candidates.append((float(proposal_returns.mean()), proposal_returns.size, proposal_id, proposal))
+        candidates = [
+            (s[1] / s[2], s[2], pid, s[0])
+            for pid, s in self.sample_stats.items()
+            if s[2] >= self.config.best_min_episodes
+        ]
+        if (
+            proposal_id not in self.sample_stats
+            and proposal_returns.size >= self.config.best_min_episodes
+        ):
+            candidates.append(
+                (float(proposal_returns.mean()), proposal_returns.size, proposal_id, proposal)
+            )
         if not candidates:
             return False
         mean, count, pid, theta = max(candidates, key=lambda c: (c[0], c[1], -c[2]))

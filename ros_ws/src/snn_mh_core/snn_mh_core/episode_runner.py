@@ -4,6 +4,7 @@ Plain Python/numpy (no ROS).  The bridge node drives it from messages; the in-pr
 path and the tests drive it from a function.  Return definition (shared by every plant):
 the undiscounted sum of the rewards of every step until `terminated` or `truncated`.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,7 +28,9 @@ def make_env(env_id: str):
         raise EnvSpecError(f"cannot create Gymnasium environment {env_id!r}: {exc}") from exc
     if not isinstance(env.observation_space, spaces.Box) or len(env.observation_space.shape) != 1:
         env.close()
-        raise EnvSpecError(f"{env_id}: observation space must be a 1-D Box, got {env.observation_space}")
+        raise EnvSpecError(
+            f"{env_id}: observation space must be a 1-D Box, got {env.observation_space}"
+        )
     if not isinstance(env.action_space, spaces.Discrete):
         env.close()
         raise EnvSpecError(f"{env_id}: action space must be Discrete, got {env.action_space}")
@@ -42,7 +45,9 @@ def env_info(env, env_id: str) -> dict:
         "env_id": env_id,
         "obs_dim": int(env.observation_space.shape[0]),
         "n_actions": int(env.action_space.n),
-        "max_episode_steps": int(spec.max_episode_steps) if spec and spec.max_episode_steps else None,
+        "max_episode_steps": int(spec.max_episode_steps)
+        if spec and spec.max_episode_steps
+        else None,
         "reward_threshold": float(threshold) if threshold is not None else None,
         "seedable": True,
     }
@@ -101,8 +106,9 @@ class EpisodeRunner:
         return StepOutcome(self.obs, float(reward), done)
 
     def outcome(self) -> EpisodeOutcome:
-        return EpisodeOutcome(self.seed, self.episode_return, self.steps,
-                              bool(self.terminated), bool(self.truncated))
+        return EpisodeOutcome(
+            self.seed, self.episode_return, self.steps, bool(self.terminated), bool(self.truncated)
+        )
 
     def abandon(self):
         self.active = False
@@ -165,8 +171,13 @@ class NumpyBatch:
         self.terminated[slot] = self.truncated[slot] = False
 
     def outcome(self, slot: int) -> EpisodeOutcome:
-        return EpisodeOutcome(self.seeds[slot], float(self.returns[slot]), int(self.steps[slot]),
-                              bool(self.terminated[slot]), bool(self.truncated[slot]))
+        return EpisodeOutcome(
+            self.seeds[slot],
+            float(self.returns[slot]),
+            int(self.steps[slot]),
+            bool(self.terminated[slot]),
+            bool(self.truncated[slot]),
+        )
 
     def close(self):
         pass
@@ -193,8 +204,17 @@ class CartPoleBatch(NumpyBatch):
     X_THRESHOLD = 2.4
 
     def __init__(self, batch_size: int, max_episode_steps: int = 500):
-        super().__init__({"env_id": "CartPole-v1", "obs_dim": 4, "n_actions": 2,
-                          "max_episode_steps": max_episode_steps, "reward_threshold": 475.0}, batch_size, 4)
+        super().__init__(
+            {
+                "env_id": "CartPole-v1",
+                "obs_dim": 4,
+                "n_actions": 2,
+                "max_episode_steps": max_episode_steps,
+                "reward_threshold": 475.0,
+            },
+            batch_size,
+            4,
+        )
         self.total_mass = self.MASSPOLE + self.MASSCART
         self.polemass_length = self.MASSPOLE * self.LENGTH
 
@@ -214,7 +234,8 @@ class CartPoleBatch(NumpyBatch):
         sintheta = np.sin(theta)
         temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
         thetaacc = (self.GRAVITY * sintheta - costheta * temp) / (
-            self.LENGTH * (4.0 / 3.0 - self.MASSPOLE * np.square(costheta) / self.total_mass))
+            self.LENGTH * (4.0 / 3.0 - self.MASSPOLE * np.square(costheta) / self.total_mass)
+        )
         xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
         x = x + self.TAU * x_dot
         x_dot = x_dot + self.TAU * xacc
@@ -222,8 +243,12 @@ class CartPoleBatch(NumpyBatch):
         theta_dot = theta_dot + self.TAU * thetaacc
         new = np.stack([x, x_dot, theta, theta_dot], axis=1)
         self.state[slots] = new
-        terminated = (x < -self.X_THRESHOLD) | (x > self.X_THRESHOLD) | \
-            (theta < -self.THETA_THRESHOLD) | (theta > self.THETA_THRESHOLD)
+        terminated = (
+            (x < -self.X_THRESHOLD)
+            | (x > self.X_THRESHOLD)
+            | (theta < -self.THETA_THRESHOLD)
+            | (theta > self.THETA_THRESHOLD)
+        )
         self.returns[slots] += 1.0
         self.steps[slots] += 1
         truncated = self.steps[slots] >= self.max_episode_steps
@@ -231,14 +256,14 @@ class CartPoleBatch(NumpyBatch):
         return new.astype(np.float32).astype(np.float64), terminated | truncated
 
 
-VECTORISED_FROM = 8      # below this many slots Gymnasium's scalar step is faster than numpy's
+VECTORISED_FROM = 8  # below this many slots Gymnasium's scalar step is faster than numpy's
 
 
 class AcrobotBatch(NumpyBatch):
     """B Acrobot-v1 episodes in numpy arrays: Gymnasium's AcrobotEnv ("book" dynamics, RK4 with
     dt = 0.2, wrap/bound, float32 reset state and observations) + TimeLimit(500), elementwise over
-    the batch with the same operations in the same order.  tests/unit/test_episode_runner.py compares it
-    with gymnasium.make("Acrobot-v1") episode by episode."""
+    the batch with the same operations in the same order.  tests/unit/test_episode_runner.py
+    compares it with gymnasium.make("Acrobot-v1") episode by episode."""
 
     DT = 0.2
     LINK_LENGTH_1, LINK_MASS_1, LINK_MASS_2 = 1.0, 1.0, 1.0
@@ -247,18 +272,44 @@ class AcrobotBatch(NumpyBatch):
     TORQUES = np.array([-1.0, 0.0, 1.0])
 
     def __init__(self, batch_size: int, max_episode_steps: int = 500):
-        super().__init__({"env_id": "Acrobot-v1", "obs_dim": 6, "n_actions": 3,
-                          "max_episode_steps": max_episode_steps, "reward_threshold": -100.0}, batch_size, 4)
+        super().__init__(
+            {
+                "env_id": "Acrobot-v1",
+                "obs_dim": 6,
+                "n_actions": 3,
+                "max_episode_steps": max_episode_steps,
+                "reward_threshold": -100.0,
+            },
+            batch_size,
+            4,
+        )
 
     @staticmethod
     def _obs(s):
-        return np.stack([np.cos(s[:, 0]), np.sin(s[:, 0]), np.cos(s[:, 1]), np.sin(s[:, 1]), s[:, 2], s[:, 3]],
-                        axis=1).astype(np.float32).astype(np.float64)
+        return (
+            np.stack(
+                [
+                    np.cos(s[:, 0]),
+                    np.sin(s[:, 0]),
+                    np.cos(s[:, 1]),
+                    np.sin(s[:, 1]),
+                    s[:, 2],
+                    s[:, 3],
+                ],
+                axis=1,
+            )
+            .astype(np.float32)
+            .astype(np.float64)
+        )
 
     def begin(self, slot: int, seed: int) -> np.ndarray:
-        self.state[slot] = np.random.default_rng(int(seed)).uniform(low=-0.1, high=0.1, size=(4,)).astype(np.float32)
+        self.state[slot] = (
+            np.random.default_rng(int(seed))
+            .uniform(low=-0.1, high=0.1, size=(4,))
+            .astype(np.float32)
+        )
         self._restart(slot, seed)
-        return self._obs(self.state[slot:slot + 1])[0]
+        return self._obs(self.state[slot : slot + 1])[0]
 
     @staticmethod
     def _sq(x):
@@ -267,18 +318,27 @@ class AcrobotBatch(NumpyBatch):
 
     def _dsdt(self, y):
         m1, m2, l1 = self.LINK_MASS_1, self.LINK_MASS_2, self.LINK_LENGTH_1
-        lc1, lc2, I1, I2, g = self.LINK_COM_POS_1, self.LINK_COM_POS_2, self.LINK_MOI, self.LINK_MOI, 9.8
+        lc1, lc2, I1, I2, g = (
+            self.LINK_COM_POS_1,
+            self.LINK_COM_POS_2,
+            self.LINK_MOI,
+            self.LINK_MOI,
+            9.8,
+        )
         theta1, theta2, dtheta1, dtheta2, a = y[:, 0], y[:, 1], y[:, 2], y[:, 3], y[:, 4]
         pi = math.pi
         d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * np.cos(theta2)) + I1 + I2
         d2 = m2 * (lc2**2 + l1 * lc2 * np.cos(theta2)) + I2
         phi2 = m2 * lc2 * g * np.cos(theta1 + theta2 - pi / 2.0)
-        phi1 = (-m2 * l1 * lc2 * self._sq(dtheta2) * np.sin(theta2)
-                - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
-                + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - pi / 2)
-                + phi2)
-        ddtheta2 = (a + d2 / d1 * phi1 - m2 * l1 * lc2 * self._sq(dtheta1) * np.sin(theta2) - phi2) / (
-            m2 * lc2**2 + I2 - self._sq(d2) / d1)
+        phi1 = (
+            -m2 * l1 * lc2 * self._sq(dtheta2) * np.sin(theta2)
+            - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
+            + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - pi / 2)
+            + phi2
+        )
+        ddtheta2 = (
+            a + d2 / d1 * phi1 - m2 * l1 * lc2 * self._sq(dtheta1) * np.sin(theta2) - phi2
+        ) / (m2 * lc2**2 + I2 - self._sq(d2) / d1)
         ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
         return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2, np.zeros_like(a)], axis=1)
 
@@ -296,7 +356,7 @@ class AcrobotBatch(NumpyBatch):
         k4 = self._dsdt(y0 + dt * k3)
         ns = (y0 + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))[:, :4]
         pi = math.pi
-        for i in (0, 1):                      # wrap(x, -pi, pi), as Gymnasium's while loops
+        for i in (0, 1):  # wrap(x, -pi, pi), as Gymnasium's while loops
             x = ns[:, i]
             while np.any(x > pi):
                 x = np.where(x > pi, x - (pi - -pi), x)
@@ -322,6 +382,6 @@ def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None):
         vectorised = batch_size >= VECTORISED_FROM
     numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)
     if vectorised and numpy_batch is not None:
-        make_env(env_id).close()              # same validation as every other id
+        make_env(env_id).close()  # same validation as every other id
         return numpy_batch(batch_size)
     return GymBatch(env_id, batch_size)

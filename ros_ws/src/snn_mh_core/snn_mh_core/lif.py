@@ -22,14 +22,20 @@ The learnable parameters live in an unconstrained vector theta (what MH samples)
 
 Every array carries a leading batch dimension B (one row per parameter set).
 """
+
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from snn_mh_core.params import in_range, param, validate
+
 LAYOUT_KIND = "snn_policy/lif-1layer/v1"
-READOUT = "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
+READOUT = (
+    "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
+)
 
 
 def sigmoid(x):
@@ -50,7 +56,9 @@ class LifShape:
 
     def __post_init__(self):
         if self.obs_dim < 1 or self.n_actions < 2:
-            raise ValueError(f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}")
+            raise ValueError(
+                f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}"
+            )
 
     @property
     def n_neurons(self) -> int:
@@ -58,9 +66,9 @@ class LifShape:
 
     def blocks(self):
         """(name, shape, transform, constraint) of every block of theta, in order."""
-        A, O = self.n_actions, self.obs_dim
+        A, Ob = self.n_actions, self.obs_dim
         return (
-            ("W_in", (A, O), "identity", "real"),
+            ("W_in", (A, Ob), "identity", "real"),
             ("W_lateral", (A, A), "identity", "real"),
             ("alpha", (A,), "sigmoid", "0 < alpha < 1"),
             ("mu", (A,), "exp", "mu > 0"),
@@ -75,25 +83,43 @@ class LifShape:
         blocks, offset = [], 0
         for name, shape, transform, constraint in self.blocks():
             size = int(np.prod(shape))
-            blocks.append({"name": name, "shape": list(shape), "offset": offset, "size": size,
-                           "transform": transform, "constraint": constraint})
+            blocks.append(
+                {
+                    "name": name,
+                    "shape": list(shape),
+                    "offset": offset,
+                    "size": size,
+                    "transform": transform,
+                    "constraint": constraint,
+                }
+            )
             offset += size
-        return {"kind": LAYOUT_KIND, "obs_dim": self.obs_dim, "n_actions": self.n_actions,
-                "n_neurons": self.n_neurons, "n_params": offset, "blocks": blocks}
+        return {
+            "kind": LAYOUT_KIND,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "n_neurons": self.n_neurons,
+            "n_params": offset,
+            "blocks": blocks,
+        }
 
 
 @dataclass
 class LifParams:
     """Constrained parameters of B networks."""
 
-    W_in: np.ndarray       # (B, A, O)
+    W_in: np.ndarray  # (B, A, O)
     W_lateral: np.ndarray  # (B, A, A)
-    alpha: np.ndarray      # (B, A)
-    mu: np.ndarray         # (B, A)
+    alpha: np.ndarray  # (B, A)
+    mu: np.ndarray  # (B, A)
 
     def as_dict(self, index: int = 0) -> dict:
-        return {"W_in": self.W_in[index].tolist(), "W_lateral": self.W_lateral[index].tolist(),
-                "alpha": self.alpha[index].tolist(), "mu": self.mu[index].tolist()}
+        return {
+            "W_in": self.W_in[index].tolist(),
+            "W_lateral": self.W_lateral[index].tolist(),
+            "alpha": self.alpha[index].tolist(),
+            "mu": self.mu[index].tolist(),
+        }
 
 
 def unpack(shape: LifShape, theta) -> LifParams:
@@ -101,12 +127,15 @@ def unpack(shape: LifShape, theta) -> LifParams:
     theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
     if theta.shape[1] != shape.n_params:
         raise ValueError(f"theta has {theta.shape[1]} values, layout needs {shape.n_params}")
-    B, A, O = theta.shape[0], shape.n_actions, shape.obs_dim
+    B, A, Ob = theta.shape[0], shape.n_actions, shape.obs_dim
     i = 0
-    W_in = theta[:, i:i + A * O].reshape(B, A, O); i += A * O
-    W_lateral = theta[:, i:i + A * A].reshape(B, A, A); i += A * A
-    alpha = sigmoid(theta[:, i:i + A]); i += A
-    mu = np.exp(theta[:, i:i + A])
+    W_in = theta[:, i : i + A * Ob].reshape(B, A, Ob)
+    i += A * Ob
+    W_lateral = theta[:, i : i + A * A].reshape(B, A, A)
+    i += A * A
+    alpha = sigmoid(theta[:, i : i + A])
+    i += A
+    mu = np.exp(theta[:, i : i + A])
     return LifParams(W_in, W_lateral, alpha, mu)
 
 
@@ -116,8 +145,14 @@ def pack(shape: LifShape, W_in, W_lateral, alpha, mu) -> np.ndarray:
     if np.any(alpha <= 0) or np.any(alpha >= 1) or np.any(mu <= 0):
         raise ValueError("constraints violated: need 0 < alpha < 1 and mu > 0")
     A = shape.n_actions
-    return np.concatenate([np.asarray(W_in, float).reshape(-1), np.asarray(W_lateral, float).reshape(-1),
-                           logit(np.broadcast_to(alpha, (A,))), np.log(np.broadcast_to(mu, (A,)))])
+    return np.concatenate(
+        [
+            np.asarray(W_in, float).reshape(-1),
+            np.asarray(W_lateral, float).reshape(-1),
+            logit(np.broadcast_to(alpha, (A,))),
+            np.log(np.broadcast_to(mu, (A,))),
+        ]
+    )
 
 
 @dataclass(frozen=True)
@@ -127,21 +162,32 @@ class DeviceModel:
     weight_bits         W_in and W_lateral are programmed as signed N-bit levels (per matrix,
                         scale = max|w| / (2^(N-1) - 1)); 0 = exact weights.
     mismatch_std        fixed-pattern mismatch, drawn once per device (device_seed): every
-                        weight, threshold mu and decay alpha is multiplied by (1 + mismatch_std * n),
-                        n ~ N(0, 1) per synapse/neuron; alpha is kept in (0, 1), mu > 0.
+                        weight, threshold mu and decay alpha is multiplied by
+                        (1 + mismatch_std * n), n ~ N(0, 1) per synapse/neuron; alpha is kept
+                        in (0, 1), mu > 0.
     membrane_noise_std  Gaussian noise added to every membrane potential at every simulation step.
     """
 
-    weight_bits: int = 0
-    mismatch_std: float = 0.0
-    membrane_noise_std: float = 0.0
-    device_seed: int = 0
+    weight_bits: int = param(
+        0,
+        "program weights as signed N-bit levels (0 = exact)",
+        (lambda v: v == 0 or 2 <= v <= 32, "0 (off) or in [2, 32]"),
+    )
+    mismatch_std: float = param(
+        0.0,
+        "relative fixed-pattern mismatch of weights, thresholds and "
+        "decays, drawn once per device_seed",
+        in_range(0.0, 1.0, hi_open=True),
+    )
+    membrane_noise_std: float = param(
+        0.0, "membrane noise per simulation step", in_range(0.0, math.inf, hi_open=True)
+    )
+    device_seed: int = param(
+        0, "which emulated chip (mismatch pattern, noise stream)", (lambda v: v >= 0, ">= 0")
+    )
 
     def __post_init__(self):
-        if not 0 <= self.weight_bits <= 32 or self.weight_bits == 1:
-            raise ValueError(f"weight_bits must be 0 (off) or 2..32, got {self.weight_bits}")
-        if not (0.0 <= self.mismatch_std < 1.0 and 0.0 <= self.membrane_noise_std < float("inf")):
-            raise ValueError("need 0 <= mismatch_std < 1 and a finite membrane_noise_std >= 0")
+        validate(self)
 
     @property
     def ideal(self) -> bool:
@@ -150,31 +196,45 @@ class DeviceModel:
     def apply(self, shape: LifShape, p: LifParams) -> LifParams:
         W_in, W_lateral, alpha, mu = p.W_in, p.W_lateral, p.alpha, p.mu
         if self.weight_bits:
-            W_in, W_lateral = quantize(W_in, self.weight_bits), quantize(W_lateral, self.weight_bits)
+            W_in, W_lateral = (
+                quantize(W_in, self.weight_bits),
+                quantize(W_lateral, self.weight_bits),
+            )
         if self.mismatch_std:
-            rng = np.random.default_rng([self.device_seed, 0xC41F])   # the same chip every time
-            A, O = shape.n_actions, shape.obs_dim
-            gain = lambda *dims: 1.0 + self.mismatch_std * rng.standard_normal(dims)   # noqa: E731
-            W_in, W_lateral = W_in * gain(A, O), W_lateral * gain(A, A)
+            rng = np.random.default_rng([self.device_seed, 0xC41F])  # the same chip every time
+            A, Ob = shape.n_actions, shape.obs_dim
+            gain = lambda *dims: 1.0 + self.mismatch_std * rng.standard_normal(dims)  # noqa: E731
+            W_in, W_lateral = W_in * gain(A, Ob), W_lateral * gain(A, A)
             alpha = np.clip(alpha * gain(A), 1e-6, 1.0 - 1e-6)
             mu = np.maximum(mu * gain(A), 1e-9)
         return LifParams(W_in, W_lateral, alpha, mu)
 
     def as_dict(self) -> dict:
-        return {"weight_bits": self.weight_bits, "mismatch_std": self.mismatch_std,
-                "membrane_noise_std": self.membrane_noise_std, "device_seed": self.device_seed}
+        return {
+            "weight_bits": self.weight_bits,
+            "mismatch_std": self.mismatch_std,
+            "membrane_noise_std": self.membrane_noise_std,
+            "device_seed": self.device_seed,
+        }
 
 
 def policy_settings(sim_steps: int, input_scale, device: "DeviceModel") -> dict:
     """The settings a policy announces with its layout (and best_params.json stores)."""
-    return {"sim_steps": int(sim_steps), "input_scale": input_scale, "readout": READOUT,
-            "membrane_state": "reset at episode start", "device": device.as_dict()}
+    return {
+        "sim_steps": int(sim_steps),
+        "input_scale": input_scale,
+        "readout": READOUT,
+        "membrane_state": "reset at episode start",
+        "device": device.as_dict(),
+    }
 
 
 def quantize(W: np.ndarray, bits: int) -> np.ndarray:
     """Round each (batch row's) matrix to 2^(bits-1) - 1 symmetric levels of its max |w|."""
     levels = 2 ** (bits - 1) - 1
-    scale = np.abs(W).reshape(W.shape[0], -1).max(axis=1).reshape((-1,) + (1,) * (W.ndim - 1)) / levels
+    scale = (
+        np.abs(W).reshape(W.shape[0], -1).max(axis=1).reshape((-1,) + (1,) * (W.ndim - 1)) / levels
+    )
     scale = np.where(scale > 0, scale, 1.0)
     return np.round(W / scale) * scale
 
@@ -182,13 +242,22 @@ def quantize(W: np.ndarray, bits: int) -> np.ndarray:
 class LifNetwork:
     """B independent LIF networks stepped together; membrane state persists within an episode."""
 
-    def __init__(self, shape: LifShape, theta, sim_steps: int = 8, input_scale=1.0,
-                 device: DeviceModel | None = None, noise_seed: int = 0):
+    def __init__(
+        self,
+        shape: LifShape,
+        theta,
+        sim_steps: int = 8,
+        input_scale=1.0,
+        device: DeviceModel | None = None,
+        noise_seed: int = 0,
+    ):
         if sim_steps < 1:
             raise ValueError(f"sim_steps must be >= 1, got {sim_steps}")
         self.shape = shape
         self.sim_steps = int(sim_steps)
-        self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (shape.obs_dim,)).copy()
+        self.input_scale = np.broadcast_to(
+            np.asarray(input_scale, dtype=np.float64), (shape.obs_dim,)
+        ).copy()
         self.params = unpack(shape, theta)
         self.device = device or DeviceModel()
         if not self.device.ideal:
@@ -210,9 +279,18 @@ class LifNetwork:
 
     def step(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Run M LIF steps on obs (B, O); return (actions (B,), spike counts (B, A))."""
-        s = np.asarray(obs, dtype=np.float64).reshape(self.batch, self.shape.obs_dim) * self.input_scale
-        noise = (lambda shape: self.noise_std * self.noise_rng.standard_normal(shape)) if self.noise_std else None
-        actions, counts, self.V, self.u = simulate(self.params, self.V, self.u, s, self.sim_steps, noise)
+        s = (
+            np.asarray(obs, dtype=np.float64).reshape(self.batch, self.shape.obs_dim)
+            * self.input_scale
+        )
+        noise = (
+            (lambda shape: self.noise_std * self.noise_rng.standard_normal(shape))
+            if self.noise_std
+            else None
+        )
+        actions, counts, self.V, self.u = simulate(
+            self.params, self.V, self.u, s, self.sim_steps, noise
+        )
         return actions, counts
 
 
@@ -223,18 +301,18 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
     of the others, bit for bit, whatever B is: a batch gives exactly the B = 1 results.
     noise(shape) -> membrane noise added at every step (None: no noise).
     """
-    drive = np.einsum("bao,bo->ba", p.W_in, s)          # W_in · s, constant over the M steps
+    drive = np.einsum("bao,bo->ba", p.W_in, s)  # W_in · s, constant over the M steps
     counts = np.zeros_like(V)
     leak = 1.0 - p.alpha
     for _ in range(sim_steps):
-        J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)   # J[m] = W_in·s + W_lateral·u[m-1]
-        V = p.alpha * V + leak * J                             # V[m] = αV[m-1] + (1-α)J[m]
+        J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)  # J[m] = W_in·s + W_lateral·u[m-1]
+        V = p.alpha * V + leak * J  # V[m] = αV[m-1] + (1-α)J[m]
         if noise is not None:
             V = V + noise(V.shape)
         fired = V >= p.mu
         u = fired.astype(np.float64)
         counts += u
-        V = np.where(fired, 0.0, V)                            # reset to 0 after a spike
+        V = np.where(fired, 0.0, V)  # reset to 0 after a spike
     return readout(counts, V), counts, V, u
 
 
@@ -246,16 +324,26 @@ class LifPool:
     rows costs one call, whatever R; each slot's result equals a LifNetwork of its own.
     """
 
-    def __init__(self, shape: LifShape, capacity: int, sim_steps: int = 8, input_scale=1.0,
-                 device: DeviceModel | None = None):
+    def __init__(
+        self,
+        shape: LifShape,
+        capacity: int,
+        sim_steps: int = 8,
+        input_scale=1.0,
+        device: DeviceModel | None = None,
+    ):
         if sim_steps < 1 or capacity < 1:
             raise ValueError(f"need sim_steps >= 1 and capacity >= 1, got {sim_steps}, {capacity}")
-        A, O = shape.n_actions, shape.obs_dim
+        A, Ob = shape.n_actions, shape.obs_dim
         self.shape, self.capacity, self.sim_steps = shape, int(capacity), int(sim_steps)
-        self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (O,)).copy()
+        self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (Ob,)).copy()
         self.device = device or DeviceModel()
-        self.params = LifParams(np.zeros((capacity, A, O)), np.zeros((capacity, A, A)),
-                                np.full((capacity, A), 0.5), np.ones((capacity, A)))
+        self.params = LifParams(
+            np.zeros((capacity, A, Ob)),
+            np.zeros((capacity, A, A)),
+            np.full((capacity, A), 0.5),
+            np.ones((capacity, A)),
+        )
         self.V = np.zeros((capacity, A))
         self.u = np.zeros((capacity, A))
         self.noise_rngs: list[np.random.Generator | None] = [None] * capacity
@@ -269,15 +357,23 @@ class LifPool:
             getattr(self.params, name)[slot] = getattr(p, name)[0]
         self.V[slot] = 0.0
         self.u[slot] = 0.0
-        self.noise_rngs[slot] = np.random.default_rng([self.device.device_seed, int(noise_seed)]) \
-            if self.device.membrane_noise_std else None
+        self.noise_rngs[slot] = (
+            np.random.default_rng([self.device.device_seed, int(noise_seed)])
+            if self.device.membrane_noise_std
+            else None
+        )
 
     def step(self, slots, obs) -> np.ndarray:
         """One environment step for the networks in `slots` (R,) on obs (R, O); actions (R,)."""
         slots = np.asarray(slots, dtype=np.intp)
-        s = np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim) * self.input_scale
+        s = (
+            np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim)
+            * self.input_scale
+        )
         p = self.params
-        rows = slice(int(slots[0]), int(slots[0]) + 1) if slots.size == 1 else slots   # one slot: views, no gather
+        rows = (
+            slice(int(slots[0]), int(slots[0]) + 1) if slots.size == 1 else slots
+        )  # one slot: views, no gather
         sub = LifParams(p.W_in[rows], p.W_lateral[rows], p.alpha[rows], p.mu[rows])
         noise = None
         if self.device.membrane_noise_std:
@@ -292,4 +388,4 @@ def readout(counts: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Most spikes wins; ties -> larger final membrane potential; then lowest index."""
     top = counts.max(axis=1, keepdims=True)
     tie_score = np.where(counts == top, V, -np.inf)
-    return np.argmax(tie_score, axis=1)   # argmax returns the lowest index among equals
+    return np.argmax(tie_score, axis=1)  # argmax returns the lowest index among equals

@@ -1,0 +1,74 @@
+"""The training procedure's settings (a documented config dataclass, one rule per field)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from snn_mh_core.mh import MHConfig
+from snn_mh_core.params import in_range, param, param_table, validate
+from snn_mh_core.seeds import TRAIN_SEED_STRIDE
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How one run trains: budget, scoring, held-out checks, chains, and the MH chain's own
+    settings (`mh`).  Every field is also an mh_sampler parameter of the same name."""
+
+    episodes: int = param(
+        400,
+        "training budget in environment episodes (both roles counted)",
+        in_range(2, TRAIN_SEED_STRIDE, hi_open=True),
+    )
+    evals_per_iteration: int = param(
+        1, "episodes per role per iteration (1 = paper)", in_range(1, 1000)
+    )
+    common_random_numbers: bool = param(True, "score proposal and current sample on the same seeds")
+    heldout_episodes: int = param(100, "held-out evaluation episodes", in_range(1, 100000))
+    heldout_checks: bool = param(
+        True,
+        "score a new best on the held-out seeds once its training "
+        "score reaches the threshold (gives episodes_to_solve)",
+    )
+    stop_when_solved: bool = param(True, "end training once a held-out check passes")
+    chains: int = param(
+        1,
+        "independent chains run at once (chain c: seed * chains + c, "
+        "episodes // chains); fills a batched plant",
+        in_range(1, 10000),
+    )
+    mh: MHConfig = field(default_factory=MHConfig)
+
+    def __post_init__(self):
+        validate(self)
+        if 2 * self.evals_per_iteration > self.episodes // self.chains:
+            raise ValueError(
+                f"episodes budget per chain ({self.episodes} // {self.chains} chains) "
+                f"smaller than one iteration (2 * evals_per_iteration)"
+            )
+
+    @classmethod
+    def from_flat(cls, params: dict) -> TrainConfig:
+        """Build from flat parameter names (as the node declares them and summary.json records
+        them); names that are not config fields are ignored, missing ones take the defaults."""
+        mh_fields = set(MHConfig.__dataclass_fields__)
+        own_fields = set(cls.__dataclass_fields__) - {"mh"}
+        mh = MHConfig(**{k: v for k, v in params.items() if k in mh_fields})
+        return cls(mh=mh, **{k: v for k, v in params.items() if k in own_fields})
+
+
+def flat_defaults() -> dict:
+    """Every TrainConfig parameter (MH ones included) with its default, by name."""
+    return {spec.name: spec.default for spec in param_table(TrainConfig)}
+
+
+def resolve_reward_shift(params: dict, max_episode_steps: int | None) -> dict:
+    """The parameters with a concrete reward_shift: a nan (the nodes' default) means c =
+    max_episode_steps + 1 for the shifted rule (every shifted return > 0), else 0."""
+    shift = params.get("reward_shift", math.nan)
+    if isinstance(shift, float) and math.isnan(shift):
+        steps = max_episode_steps or 0
+        shift = (
+            float(steps + 1) if params.get("acceptance", MHConfig.acceptance) == "shifted" else 0.0
+        )
+    return {**params, "reward_shift": shift}

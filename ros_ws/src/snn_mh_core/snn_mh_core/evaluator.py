@@ -1,0 +1,63 @@
+"""Episodes of many parameter sets at once: B env slots and one LifPool, stepped together.
+
+Used by the in-process mode, the bag tools' re-evaluation and the study.  Each slot is
+computed bit for bit independently, so a job's return does not depend on what else runs.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from snn_mh_core.episode_runner import make_batch
+from snn_mh_core.lif import DeviceModel, LifPool, LifShape
+
+
+class BatchEvaluator:
+    """Runs episode jobs `batch_size` at a time: B env slots and one LifPool, stepped together."""
+
+    def __init__(
+        self,
+        env_id: str,
+        batch_size: int = 1,
+        sim_steps: int = 8,
+        input_scale: float = 1.0,
+        device: DeviceModel | None = None,
+        vectorised: bool | None = None,
+    ):
+        self.envs = make_batch(env_id, batch_size, vectorised)  # same numbers either way
+        self.batch_size = batch_size
+        self.info = self.envs.info
+        self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"])
+        self.pool = LifPool(
+            self.shape, batch_size, sim_steps=sim_steps, input_scale=input_scale, device=device
+        )
+        self.steps = 0
+
+    def run(self, jobs, on_result) -> None:
+        """Run every job (anything with .theta and .seed); on_result(job, episode_return, steps)
+        as each episode ends (it may call submit() to add jobs to this run)."""
+        todo = self._todo = deque(jobs)
+        active: dict[int, object] = {}  # slot -> job
+        obs = np.zeros((self.batch_size, self.shape.obs_dim))
+        while todo or active:
+            for slot in range(self.batch_size):  # a slot whose episode ended takes the next job
+                if slot not in active and todo:
+                    job = active[slot] = todo.popleft()
+                    self.pool.load(slot, job.theta, noise_seed=job.seed)
+                    obs[slot] = self.envs.begin(slot, job.seed)
+            slots = np.array(sorted(active), dtype=np.intp)
+            actions = self.pool.step(slots, obs[slots])
+            obs[slots], done = self.envs.step(slots, actions)
+            self.steps += slots.size
+            for slot in slots[done].tolist():
+                out = self.envs.outcome(slot)
+                on_result(active.pop(slot), out.episode_return, out.steps)
+
+    def submit(self, jobs) -> None:
+        """Add jobs to the run() in progress (from inside on_result)."""
+        self._todo.extend(jobs)
+
+    def close(self):
+        self.envs.close()

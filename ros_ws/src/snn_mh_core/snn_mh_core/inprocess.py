@@ -1,0 +1,156 @@
+"""The same training with no ROS at all: ChainSet jobs run directly on the episode runners.
+
+Same core as the three-node graph (snn_mh_core.chains, snn_mh_core.lif,
+snn_mh_core.episode_runner), so the same seed and config give the same chain as over ROS with
+the lockstep gym_bridge, for any batch size: up to `batch_size` episodes of a generation
+run at once (one vectorised LIF call per step for all of them, one env each), and a slot
+whose episode ends takes the next job at once.  This is the speed limit the ROS graph is
+measured against, and a fast path for users who only want the algorithm.
+
+    train_inprocess --env CartPole-v1 --seed 0 --out runs/x [--batch-size 64] [name:=value ...]
+    python -m snn_mh_core.inprocess ...          (the same, with only this package installed)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+from snn_mh_core.chains import ChainSet
+from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
+from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
+from snn_mh_core.evaluator import BatchEvaluator
+from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
+
+
+def train_inprocess(
+    env_id: str,
+    seed: int,
+    config: TrainConfig,
+    sim_steps: int = 8,
+    input_scale: float = 1.0,
+    device: DeviceModel | None = None,
+    batch_size: int = 1,
+) -> ChainSet:
+    evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, device)
+    try:
+        trainer = ChainSet(
+            config, evaluator.shape.n_params, seed, evaluator.info["reward_threshold"]
+        )
+        while not trainer.done:
+            evaluator.run(
+                trainer.next_jobs(),
+                lambda job, ret, steps: trainer.record_result(job.episode_id, ret, steps),
+            )
+        trainer.env_steps = evaluator.steps
+        return trainer
+    finally:
+        evaluator.close()
+
+
+# -- command line: the same run folder as the ROS graph writes ------------------------------
+def _value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def main(argv=None) -> int:
+    from snn_mh_core.run_folder import best_params, summarize, write_run_folder
+
+    ap = argparse.ArgumentParser(
+        description="MH-SNN training in one process, no ROS (TRANSPORT=inprocess)"
+    )
+    ap.add_argument("--env", default="CartPole-v1")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--episodes", type=int, default=None, help="training budget (default: the parameter file's)"
+    )
+    ap.add_argument("--out", required=True, help="run folder")
+    ap.add_argument("--batch-size", type=int, default=1, help="episodes evaluated at once")
+    ap.add_argument("--sim-steps", type=int, default=8)
+    ap.add_argument("--input-scale", type=float, default=1.0)
+    ap.add_argument("params", nargs="*", metavar="NAME:=VALUE", help="mh_sampler parameters")
+    args = ap.parse_args(argv)
+    params = {
+        **flat_defaults(),
+        "reward_shift": math.nan,
+        "seed": args.seed,
+        "output_dir": args.out,
+    }
+    if args.episodes is not None:
+        params["episodes"] = args.episodes
+    for item in args.params:
+        name, sep, value = item.partition(":=")
+        if not sep:
+            ap.error(f"parameter {item!r} is not NAME:=VALUE")
+        if name not in params:
+            print(
+                f"configuration error: unknown parameter {name!r} (known: "
+                f"{', '.join(sorted(params))})",
+                file=sys.stderr,
+            )
+            return 2
+        params[name] = _value(value)
+    try:
+        if args.batch_size < 1:
+            raise ValueError("--batch-size must be >= 1")
+        env = make_env(args.env)  # validates the id, as the bridge does
+        info = {
+            **env_info(env, args.env),
+            "plant": "inprocess",
+            "seedable": True,
+            "contract_version": 1,
+            "timing": "lockstep",
+            "control_period_s": None,
+            "batch_size": 1,
+            "details": {},
+        }  # what a plant would announce (plant/info)
+        env.close()
+        params = resolve_reward_shift(params, info["max_episode_steps"])
+        config = TrainConfig.from_flat(params)
+    except (EnvSpecError, ValueError, TypeError) as exc:
+        print(f"configuration error: {exc}", file=sys.stderr)
+        return 2
+    shape = LifShape(info["obs_dim"], info["n_actions"])
+    layout = shape.layout()
+    layout["settings"] = policy_settings(args.sim_steps, args.input_scale, DeviceModel())
+    started = time.monotonic()
+    trainer = train_inprocess(
+        args.env, args.seed, config, args.sim_steps, args.input_scale, batch_size=args.batch_size
+    )
+    wall = time.monotonic() - started
+    run_config = {
+        **params,
+        "batch_size": args.batch_size,
+        "policy_settings": layout["settings"],
+        "plant": info,
+    }
+    summary = summarize(
+        trainer,
+        info,
+        layout,
+        run_config,
+        wall_time_s=wall,
+        transport="inprocess",
+        counters={"env_steps": trainer.env_steps},
+    )
+    write_run_folder(args.out, summary, trainer, best_params(trainer, info, layout))
+    print(
+        f"[train] {summary['env_id']} in-process (batch {args.batch_size}), seed {args.seed}: "
+        f"{summary['episodes']} episodes, acceptance {summary['acceptance_rate']:.2f}, "
+        f"held-out mean {summary['eval_mean_return']:.1f} (solved={summary['solved']}, "
+        f"episodes_to_solve={summary['episodes_to_solve']}), {wall:.1f} s, "
+        f"{trainer.env_steps / wall:,.0f} env steps/s"
+    )
+    print(f"[train] run folder: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""Configuration fields that describe themselves: one table of every node parameter.
+
+A config dataclass declares each field with `param(default, description, check, constraint)`.
+That single declaration is used three times:
+
+* `validate(self)` in the dataclass's ``__post_init__`` applies every check, so a config built
+  in Python (in-process mode, study, tests) obeys the same rules as a node;
+* `param_table(cls)` lists (name, type, default, description, constraint) for the nodes, which
+  declare their ROS parameters from it (snn_mh_contract.node_support.declare_table);
+* `tools/param_table.py` renders the table into docs/parameters.md, and a test checks that
+  the installed YAML files and that document agree with it.
+
+Nested dataclasses (``TrainConfig.mh``) are flattened: their fields become parameters of the
+same node, named as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+_META_KEY = "snn_mh_param"
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One row of a node's parameter table."""
+
+    name: str
+    type: type  # bool, int, float or str
+    default: Any
+    description: str
+    constraint: str = ""  # human-readable rule, e.g. "0 < proposal_std < inf"
+    check: Callable[[Any], bool] | None = None
+
+    def problem(self, value) -> str | None:
+        """Why `value` breaks this rule (None if it is fine)."""
+        if self.type is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if self.type is float and isinstance(value, float):
+            pass
+        elif not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
+            return f"{self.name} must be a {self.type.__name__}, got {value!r}"
+        if self.check is not None and not self.check(value):
+            return f"{self.name} must be {self.constraint}, got {value!r}"
+        return None
+
+
+Rule = tuple  # (check(value) -> bool, constraint text), as made by the helpers below
+
+
+def param(default, description: str, rule: Rule | None = None, kind: type | None = None):
+    """A dataclass field that is also a documented, validated node parameter."""
+    check, constraint = rule if rule is not None else (None, "")
+    kind = kind or type(default)
+    return dataclasses.field(
+        default=default, metadata={_META_KEY: (kind, description, constraint, check)}
+    )
+
+
+def _specs(cls, nested: bool = True) -> list[ParamSpec]:
+    out = []
+    for f in dataclasses.fields(cls):
+        meta = f.metadata.get(_META_KEY)
+        if meta is not None:
+            kind, description, constraint, check = meta
+            out.append(ParamSpec(f.name, kind, f.default, description, constraint, check))
+        elif (
+            nested
+            and f.default_factory is not dataclasses.MISSING
+            and dataclasses.is_dataclass(f.default_factory)
+        ):
+            out += _specs(f.default_factory)
+    return out
+
+
+def param_table(*classes) -> list[ParamSpec]:
+    """Every parameter of the given config dataclasses, nested ones flattened, in order."""
+    rows = [spec for cls in classes for spec in _specs(cls)]
+    names = [r.name for r in rows]
+    duplicated = sorted({n for n in names if names.count(n) > 1})
+    if duplicated:
+        raise ValueError(f"parameter names declared twice: {duplicated}")
+    return rows
+
+
+def validate(config) -> None:
+    """Apply every field's rule; raise ValueError naming the first field that breaks one."""
+    for spec in _specs(type(config), nested=False):
+        value = getattr(config, spec.name)
+        problem = spec.problem(value)
+        if problem:
+            raise ValueError(problem)
+        if spec.type is float and isinstance(value, int) and not isinstance(value, bool):
+            object.__setattr__(config, spec.name, float(value))  # 1 and 1.0 mean the same here
+
+
+# -- common checks, each with the constraint text that explains it ---------------------------
+def positive_finite():
+    return (lambda v: 0.0 < v < math.inf), "> 0 and finite"
+
+
+def in_range(lo, hi, lo_open: bool = False, hi_open: bool = False):
+    """lo <= v <= hi, with < instead of <= at an open end; the text is interval notation."""
+
+    def check(v):
+        return (lo < v if lo_open else lo <= v) and (v < hi if hi_open else v <= hi)
+
+    return check, f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+
+def one_of(choices):
+    return (lambda v: v in choices), f"one of {', '.join(map(str, choices))}"

@@ -1,0 +1,43 @@
+"""The snn_policy node's parameters: its own settings plus the emulated device's (one table)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from snn_mh_core.lif import DeviceModel
+from snn_mh_core.params import ParamSpec, in_range, param, param_table, validate
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    sim_steps: int = param(8, "LIF simulation steps M per environment step", in_range(1, 1000))
+    input_scale: float = param(
+        1.0,
+        "factor applied to every observation before W_in",
+        (lambda v: 0.0 < v < float("inf"), "> 0 and finite"),
+    )
+    max_episodes: int = param(
+        1024,
+        "episodes whose networks are kept at once; the least "
+        "recently active is forgotten first (must exceed the episodes in "
+        "flight: a batched plant runs batch_size at once)",
+        in_range(1, 100000),
+    )
+    orphan_timeout_s: float = param(
+        2.0, "how long a state of a not-yet-requested episode is held", in_range(0.0, 600.0)
+    )
+
+    def __post_init__(self):
+        validate(self)
+
+
+PARAMETERS: list[ParamSpec] = param_table(PolicySettings, DeviceModel)
+
+
+def split(values: dict) -> tuple[PolicySettings, DeviceModel]:
+    own = {f.name for f in dataclasses.fields(PolicySettings)}
+    return (
+        PolicySettings(**{k: v for k, v in values.items() if k in own}),
+        DeviceModel(**{k: v for k, v in values.items() if k not in own}),
+    )

@@ -1,0 +1,77 @@
+"""The layering: a ROS-free core, nodes that depend on core + contract only, no pickle."""
+
+import os
+import pkgutil
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import snn_mh_core
+
+REPO = Path(__file__).resolve().parents[2]
+SRC = REPO / "ros_ws" / "src"
+NO_RCLPY = "import sys; sys.modules['rclpy'] = None; "  # any `import rclpy` now fails
+
+
+def core_modules() -> list[str]:
+    return [f"snn_mh_core.{m.name}" for m in pkgutil.iter_modules(snn_mh_core.__path__)]
+
+
+def test_every_core_module_imports_without_rclpy():
+    modules = core_modules()
+    assert {
+        "snn_mh_core.lif",
+        "snn_mh_core.mh",
+        "snn_mh_core.trainer",
+        "snn_mh_core.chains",
+        "snn_mh_core.checkpoint",
+        "snn_mh_core.inprocess",
+    } <= set(modules)
+    code = NO_RCLPY + "; ".join(f"import {m}" for m in modules)
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_core_installs_and_trains_alone(tmp_path):
+    """pip-installed on its own (no workspace on the path, rclpy unimportable), the in-process
+    command trains and writes a run folder."""
+    target = tmp_path / "site"
+    source = shutil.copytree(SRC / "snn_mh_core", tmp_path / "src")  # pip builds in place
+    pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation"]
+    subprocess.run(
+        [*pip, "--disable-pip-version-check", "--target", str(target), str(source)],
+        check=True,
+        cwd=tmp_path,
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "AMENT_PREFIX_PATH")}
+    env["PYTHONPATH"] = str(target)
+    out = tmp_path / "run"
+    code = NO_RCLPY + (
+        "from snn_mh_core.inprocess import main; import snn_mh_core; "
+        f"assert snn_mh_core.__file__.startswith({str(target)!r}); "
+        f"sys.exit(main(['--seed', '1', '--episodes', '8', '--out', {str(out)!r}, "
+        "'heldout_episodes:=2']))"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code], check=True, env=env, cwd=tmp_path, capture_output=True
+    )
+    assert (out / "summary.json").is_file() and (out / "episodes.csv").is_file()
+
+
+def depends(package: str) -> set[str]:
+    xml = (SRC / package / "package.xml").read_text()
+    return set(re.findall(r"<(?:exec_|build_)?depend>([^<]+)</", xml))
+
+
+def test_ros_packages_depend_on_core_and_contract_only():
+    ours = {p.name for p in SRC.iterdir() if (p / "package.xml").is_file()}
+    assert "gym_bridge" not in depends("mh_sampler") and "snn_policy" not in depends("mh_sampler")
+    assert depends("snn_mh_core") & ours == set()
+    for package in ours - {"snn_mh_core", "snn_mh_contract"}:
+        assert depends(package) & ours <= {"snn_mh_core", "snn_mh_contract"}, package
+
+
+def test_no_pickle_in_the_workspace_sources():
+    hits = [str(p) for p in SRC.rglob("*") if p.is_file() and b"pickle" in p.read_bytes()]
+    assert hits == []

@@ -1,0 +1,60 @@
+"""One table per node: the installed YAML files, docs/parameters.md and the docs' links agree."""
+
+import math
+import re
+from pathlib import Path
+
+import param_table
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("package, node, table", [(p, n, t) for p, _e, n, t in param_table.NODES])
+def test_the_yaml_file_gives_every_parameter_its_table_default(package, node, table):
+    doc = yaml.safe_load((REPO / "ros_ws/src" / package / "config" / f"{package}.yaml").read_text())
+    values = doc[f"/**/{node}"]["ros__parameters"]
+    assert list(values) == [spec.name for spec in table]
+    for spec in table:
+        value = values[spec.name]
+        if isinstance(spec.default, float) and math.isnan(spec.default):
+            assert isinstance(value, float) and math.isnan(value), spec.name
+        else:
+            assert value == spec.default and type(value) is type(spec.default), spec.name
+        assert spec.problem(spec.default) is None, spec.name
+
+
+@pytest.mark.parametrize("package, executable, node, table", param_table.NODES)
+def test_the_yaml_file_is_generated_from_the_table(package, executable, node, table):
+    text = (REPO / "ros_ws/src" / package / "config" / f"{package}.yaml").read_text()
+    assert text == param_table.render_yaml(package, executable, node, table), (
+        "run `make params-doc`"
+    )
+
+
+def test_parameters_doc_is_generated_from_the_tables():
+    assert (REPO / "docs" / "parameters.md").read_text() == param_table.render(), (
+        "docs/parameters.md is stale: run `make params-doc`"
+    )
+
+
+def test_every_relative_link_in_the_docs_resolves():
+    broken = []
+    for doc in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)\s]+)\)", doc.read_text()):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue
+            path = (doc.parent / target.split("#")[0]).resolve()
+            if not path.exists():
+                broken.append(f"{doc.relative_to(REPO)} -> {target}")
+    assert broken == []
+
+
+def test_readme_is_short_and_cites_the_paper_inside_the_repo():
+    text = (REPO / "README.md").read_text()
+    assert len(text.encode()) <= 12 * 1024
+    assert "../shared" not in text
+    assert (
+        text.lstrip().startswith("#") and "make train" in text[:1500] and "make test" in text[:1500]
+    )
