@@ -13,6 +13,7 @@ import pytest
 from conftest import REPO
 
 PACKAGES = (
+    "snn_mh_core",
     "mh_sampler",
     "snn_policy",
     "gym_bridge",
@@ -24,7 +25,7 @@ PACKAGES = (
 
 def console_scripts(package):
     text = (REPO / "ros_ws" / "src" / package / "setup.py").read_text()
-    return re.findall(r"'(\w+) = [\w.]+:\w+'", text)
+    return re.findall(r"['\"](\w+) = [\w.]+:\w+['\"]", text)
 
 
 def first_lines(proc, timeout):
@@ -50,6 +51,7 @@ def test_every_package_is_ament_python_format_3():
         assert root.find("export").findtext("build_type") == "ament_python"
         assert (REPO / "ros_ws" / "src" / pkg / "resource" / pkg).is_file()
     assert {pkg for pkg, _ in EXECUTABLES} == {
+        "snn_mh_core",
         "mh_sampler",
         "snn_policy",
         "gym_bridge",
@@ -70,7 +72,8 @@ def test_ament_index_resolution_finds_lib_package_executable(
         if (Path(p) / "share/ament_index/resource_index/packages" / package).is_file()
     )
     assert path == prefix / "lib" / package / executable
-    assert graph.default_params_file(package, env).is_file()
+    if package != "snn_mh_core":  # the core has no node, so no parameter file
+        assert graph.default_params_file(package, env).is_file()
     if not executable.endswith("_node"):  # a command-line tool
         proc = subprocess.run(
             [str(path), "--help"], env=env, capture_output=True, text=True, timeout=60
@@ -78,7 +81,9 @@ def test_ament_index_resolution_finds_lib_package_executable(
         assert proc.returncode == 0 and "usage:" in proc.stdout, proc.stderr
         return
     # start it exactly that way; it must come up (log its first line) and stop cleanly on SIGINT
-    extra = ["-p", f"output_dir:={tmp_path / 'out'}"]
+    # (a node refuses parameters it does not have, so only the writers get output_dir)
+    writes = package in ("mh_sampler", "snn_mh_bag")
+    extra = ["-p", f"output_dir:={tmp_path / 'out'}"] if writes else []
     proc = subprocess.Popen(
         [
             str(path),
