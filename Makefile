@@ -12,6 +12,7 @@ BRIDGE    ?= gym
 TRANSPORT ?= ros2
 BATCH     ?= 1
 WORKERS   ?=
+RESTART   ?= 1
 PLANT_PARAMS ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
@@ -49,16 +50,17 @@ ifeq ($(TRANSPORT),inprocess)
 	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
 	    --out $(OUT) --batch-size $(BATCH) $(SAMPLER_PARAMS)
 else ifeq ($(TRANSPORT),ros2)
-	$(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
+	$(WS) $(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
 	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(BATCH) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
-	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(if $(WORKERS),--workers $(WORKERS))
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(if $(WORKERS),--workers $(WORKERS)) \
+	    --restart $(RESTART)
 else
 	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2
 endif
 
 # Tools on bags (BAG=<run folder>/bag): rebuild the report, compare runs, re-run the best
-# parameters on seeds (SEEDS=FIRST:STOP, default the 100 held-out seeds), repair a killed bag.
+# parameters on seeds (SEEDS=FIRST:STOP, default the 100 test seeds), repair a killed bag.
 RUN_TOOL_OF = . ros_ws/install/setup.sh && ros_ws/install/$(1)/lib/$(1)/$(2)
 RUN_TOOL = $(call RUN_TOOL_OF,snn_mh_bag,$(1))
 report: setup

@@ -48,7 +48,7 @@ def assert_true_chain(run: Path) -> dict:
             for r in csv.DictReader(fh)
         ]
     assert rows == [(r.episode, r.role, r.seed, r.episode_return) for r in ref.rows]
-    assert summary["eval_mean_return"] == pytest.approx(ref.final_eval["mean"])
+    assert summary["test_mean_return"] == pytest.approx(ref.final_eval["mean"])
     return summary
 
 

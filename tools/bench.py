@@ -10,8 +10,8 @@ Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
   throughput     env steps/s evaluating the same episodes (a good CartPole policy, ~500
                  steps each, distinct seeds) through gym_bridge(batch_size=B) + snn_policy,
                  driven by this process as the sampler, and in-process with BatchEvaluator(B)
-  solve          wall time to a held-out-solved CartPole policy (the run's wall_time_s:
-                 training + held-out evaluation), default config, seeds 0..4, over ROS and
+  solve          wall time to a test-solved CartPole policy (the run's wall_time_s:
+                 training + validation + test), default config, seeds 0..4, over ROS and
                  in-process, for each --solve config: B (plant batch) or BxC (batch B, C chains
                  at once, episodes counted over all chains)
   rss / cpu      peak RSS (VmHWM) and CPU share (CPU time / wall time) of each node process
@@ -72,7 +72,7 @@ def proc_stats(pid: int) -> tuple[float, float]:
 def good_theta() -> np.ndarray:
     """A CartPole policy that balances (in-process training, seed 0): ~500-step episodes."""
     return np.asarray(
-        train_inprocess("CartPole-v1", 0, TrainConfig(heldout_episodes=10)).best_chain.best_theta
+        train_inprocess("CartPole-v1", 0, TrainConfig(test_episodes=10)).best_chain.best_theta
     )
 
 
@@ -246,7 +246,7 @@ def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
         "solved": s["solved"],
         "wall_time_s": s["wall_time_s"],
         "process_wall_s": wall,
-        "episodes_to_solve": s["episodes_to_solve"],
+        "episodes_to_solve": s["training_episodes_to_solve"],
         "procs": {n: {"rss_mb": r, "cpu_share": cpu / wall} for n, (r, cpu) in stats.items()},
     }
 

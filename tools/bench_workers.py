@@ -49,7 +49,7 @@ def run(n_workers: int, args, logs: Path) -> dict:
         "--sampler-param",
         "stop_when_solved:=false",
         "--sampler-param",
-        "heldout_episodes:=16",
+        "test_episodes:=16",
     ]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
@@ -115,7 +115,7 @@ def main() -> int:
         f"episode logs identical: {same})",
         "",
         "| worker pairs | env steps/s | speed-up | wall time | "
-        "episodes (incl. held-out) per worker |",
+        "episodes (incl. validation and test) per worker |",
         "|---|---|---|---|---|",
     ]
     for x in runs:

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from rig_emulator.cartpole_rig import CartPoleRig, RigConfig  # noqa: E402
 from snn_mh_bag.report import reeval  # noqa: E402
 from snn_mh_core.lif import LifNetwork, LifShape  # noqa: E402
-from snn_mh_core.seeds import heldout_seeds  # noqa: E402
+from snn_mh_core.seeds import seeds_for_test  # noqa: E402
 
 
 def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, heldout: int) -> dict:
@@ -43,7 +43,7 @@ def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, he
         "--record",
         "0",
         "--sampler-param",
-        f"heldout_episodes:={heldout}",
+        f"test_episodes:={heldout}",
     ]
     if plant == "emulator":
         cmd += ["--plant-param", f"time_scale:={time_scale}"]
@@ -60,7 +60,7 @@ def network(run: Path) -> LifNetwork:
 
 
 def on_gymnasium(run: Path, n: int) -> float:
-    return reeval(run / "best_params.json", heldout_seeds(n), env_id="CartPole-v1")["mean"]
+    return reeval(run / "best_params.json", seeds_for_test(n), env_id="CartPole-v1")["mean"]
 
 
 def on_rig(run: Path, n: int, seed: int = 12345) -> float:
@@ -100,10 +100,10 @@ def main() -> int:
                 {
                     "plant": s["plant"],
                     "seed": seed,
-                    "episodes_to_solve": s["episodes_to_solve"],
+                    "episodes_to_solve": s["training_episodes_to_solve"],
                     "episodes": s["episodes"],
-                    "heldout_mean": s["eval_mean_return"],
-                    "heldout_std": s["eval_std_return"],
+                    "heldout_mean": s["test_mean_return"],
+                    "heldout_std": s["test_std_return"],
                     "other_plant_mean": other,
                     "deadline_misses": s["counters"].get("plant_deadline_misses", 0),
                     "wall_time_s": s["wall_time_s"],

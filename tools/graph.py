@@ -201,3 +201,107 @@ class InProcessNode:
         rclpy.try_shutdown(context=self.ctx)
         if self.thread is not None:
             self.thread.join(5)
+
+
+def error_line(log: Path) -> str:
+    """The line of a node's log that says why it stopped: its last error, else its last line."""
+    try:
+        lines = [x.strip() for x in log.read_text(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        if "[ERROR]" in line or "error" in line.lower():
+            return line
+    return lines[-1] if lines else ""
+
+
+# exit codes that no restart can mend: a configuration error (2), files that cannot be written
+# (4: a full disk or a read-only folder)
+FINAL_EXIT_CODES = (2, 4)
+
+
+class NodeFailed(RuntimeError):
+    """A node the launcher started exited when it must not have."""
+
+    def __init__(self, node: "SupervisedNode"):
+        self.node = node
+        line = error_line(node.log) if node.log else ""
+        super().__init__(
+            f"{node.name} exited with code {node.proc.returncode}"
+            + (f": {line}" if line else "")
+            + f" (log: {node.log})"
+        )
+
+
+class SupervisedNode:
+    """One node process of a run: how to start it, where it logs, whether it may be restarted.
+    `ros_args()` is called at every start, so a restarted recorder can pick a new bag."""
+
+    def __init__(
+        self, name: str, package: str, executable: str, ros_args, log: Path | None, respawn: bool
+    ):
+        self.name, self.package, self.executable = name, package, executable
+        self.ros_args, self.log, self.respawn = ros_args, log, respawn
+        self.proc: subprocess.Popen | None = None
+        self.restarts = 0
+
+
+class Supervisor:
+    """Starts the run's nodes and watches every one of them (launch's `respawn` for ROS-less
+    machines).  Before the run is under way any exit is fatal (NodeFailed, with the node's own
+    error line); afterwards a node with `respawn` is restarted, up to `max_restarts` times."""
+
+    def __init__(self, env: dict, restart: bool = True, max_restarts: int = 5, say=print):
+        self.env, self.restart, self.max_restarts, self.say = env, restart, max_restarts, say
+        self.nodes: list[SupervisedNode] = []
+        self.running = False  # the run is under way: respawn allowed
+
+    def start(self, node: SupervisedNode) -> SupervisedNode:
+        out = open(node.log, "a") if node.log else None
+        node.proc = start_node(
+            node.package,
+            node.executable,
+            self.env,
+            node.ros_args(),
+            stdout=out,
+            stderr=subprocess.STDOUT if out else None,
+        )
+        if out:
+            out.close()  # the child holds its own copy
+        if node not in self.nodes:
+            self.nodes.append(node)
+        return node
+
+    def check(self, ignore=()) -> None:
+        """Restart or fail on every node that exited (nodes in `ignore` are left alone)."""
+        for node in self.nodes:
+            if node in ignore or node.proc.poll() is None:
+                continue
+            final = node.proc.returncode in FINAL_EXIT_CODES  # a restart would fail the same way
+            if final or not (
+                self.running and self.restart and node.respawn and node.restarts < self.max_restarts
+            ):
+                raise NodeFailed(node)
+            node.restarts += 1
+            line = error_line(node.log) if node.log else ""
+            self.say(
+                f"[train] {node.name} exited with code {node.proc.returncode}"
+                + (f" ({line})" if line else "")
+                + f"; restarting it ({node.restarts} of {self.max_restarts})"
+            )
+            self.start(node)
+
+    def wait_for_line(self, node: SupervisedNode, text: str, timeout: float = 30.0) -> None:
+        """Wait for `text` in a node's log while watching every node."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.check()
+            if text in node.log.read_text(errors="replace"):
+                return
+            time.sleep(0.05)
+        raise RuntimeError(
+            f"{node.name} not ready after {timeout} s (no {text.strip()!r} in {node.log})"
+        )
+
+    def stop(self, nodes=None, sig=signal.SIGINT, timeout: float = 10.0) -> None:
+        stop([n.proc for n in (self.nodes if nodes is None else nodes) if n.proc], sig, timeout)

@@ -2,7 +2,7 @@
 """Chip-in-the-loop experiment (in-process, same core as the ROS graph): does training on an
 emulated analog device help, and what happens to ideally trained parameters on such a device?
 
-For each seed: (a) train on the ideal network, evaluate on the 100 held-out seeds on the ideal
+For each seed: (a) train on the ideal network, evaluate on the 100 test seeds on the ideal
 network and on the device; (b) train on the device (every episode runs on it), evaluate on it.
 
     .venv/bin/python tools/mismatch_experiment.py [--seeds 0,1,2] [--episodes 400]
@@ -22,7 +22,7 @@ from snn_mh_core.config import TrainConfig
 from snn_mh_core.episode_runner import EpisodeRunner, run_episode
 from snn_mh_core.inprocess import train_inprocess
 from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape
-from snn_mh_core.seeds import heldout_seeds
+from snn_mh_core.seeds import seeds_for_test
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,7 +38,7 @@ def heldout(env_id, theta, device, n=100):
     runner = EpisodeRunner(env_id)
     shape = LifShape(runner.info["obs_dim"], runner.info["n_actions"])
     out = []
-    for seed in heldout_seeds(n):
+    for seed in seeds_for_test(n):
         net = LifNetwork(shape, theta, device=device, noise_seed=seed)
         out.append(
             run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return
@@ -65,7 +65,7 @@ def main(argv=None):
             "seed": seed,
             "ideal_trained.episodes_to_solve": ideal.episodes_to_solve,
             "ideal_trained.heldout_ideal": ideal.final_eval["mean"],
-            "ideal_trained.heldout_on_device": heldout(args.env, ideal.best_chain.best_theta, chip),
+            "ideal_trained.heldout_on_device": heldout(args.env, ideal.chosen_best()[1], chip),
             "device_trained.episodes_to_solve": on_chip.episodes_to_solve,
             "device_trained.heldout_on_device": on_chip.final_eval["mean"],
         }

@@ -1,8 +1,11 @@
-"""Sample-efficiency study (issue #6): every method on the same SNN, seeds and budget, measured
-by one protocol, written to docs/results.md, docs/results.json and docs/img/study_*.png.
+"""Sample-efficiency study (issue #6, protocol of "Honest plant budget"): every method on the
+same SNN, seeds and plant budget, measured by the protocol `make train` runs (three seed streams,
+training + validation episodes counted, the sequential validation check, an untouched test),
+written to docs/results.md, docs/results.json and docs/img/study_*.png.
 
     .venv-study/bin/python tools/study.py --out docs [--seeds 20] [--dqn-seeds 5]
         [--envs CartPole-v1 Acrobot-v1] [--methods mh_paper mh_default ...] [--budget N]
+        [--test-episodes 1000] [--jobs N]
 
 `make study` creates .venv-study (torch CPU, stable-baselines3, cma) and runs this.  The
 protocol and the methods are in tools/study_methods.py; every number in the outputs comes
@@ -18,6 +21,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import asdict
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -28,7 +32,10 @@ REPO = HERE.parent
 
 import study_methods as sm  # noqa: E402
 
+from snn_mh_core.episode_runner import make_batch  # noqa: E402
 from snn_mh_core.mh import MHConfig  # noqa: E402
+from snn_mh_core.seeds import SEED_RULES  # noqa: E402
+from snn_mh_core.validation import CheckConfig, SequentialCheck  # noqa: E402
 
 
 # -- the project default (make train's config) -----------------------------------------------------
@@ -114,6 +121,11 @@ METHODS = {
         "kind": "snn",
         "make": ablation(adaptation="scale"),
     },
+    "mh_2chains": {
+        "label": "MH, project default with 2 chains",
+        "kind": "snn",
+        "make": lambda env: {**project_default_config(env), "chains": 2},
+    },
     "random_search": {
         "label": "random search",
         "kind": "snn",
@@ -179,56 +191,85 @@ def method_config_text(method: str, env_id: str) -> str:
 
 
 # -- aggregation -----------------------------------------------------------------------------------
+BIG = 1e18  # stands for "not solved within the budget" in the order statistics
+
+
+def order_stats(values, budget: int):
+    """Median and IQR over all seeds, a None value (never passed) counting as beyond the budget;
+    a statistic that falls there is None."""
+    x = np.array([v if v is not None else BIG for v in values], dtype=float)
+    if not x.size:
+        return None, [None, None]
+    q25, q50, q75 = (float(np.percentile(x, q, method="linear")) for q in (25, 50, 75))
+    fin = lambda v: None if v > budget else v  # noqa: E731
+    return fin(q50), [fin(q25), fin(q75)]
+
+
 def aggregate(runs: list[dict], budget: int) -> dict:
-    """Figures over the seeds.  Episodes-to-solve of an unsolved seed counts as +inf (beyond the
-    budget), so the median/IQR are over all seeds and are null when they fall there."""
-    ets = np.array(
-        [r["episodes_to_solve"] if r["episodes_to_solve"] is not None else math.inf for r in runs],
-        dtype=float,
-    )
-    BIG = 1e18  # stands for "not solved within the budget" in the order statistics
-    fin = lambda x: None if not math.isfinite(x) or x > budget else float(x)  # noqa: E731
-    big = np.where(np.isfinite(ets), ets, BIG)
-    q25, q50, q75 = (
-        float(np.percentile(big, q, method="linear")) if len(ets) else math.nan
-        for q in (25, 50, 75)
-    )
-    held = np.array([r["heldout_mean"] for r in runs], dtype=float)
+    """Figures over the seeds (per_seed keeps every run's own, without its training curve)."""
+    med_p, iqr_p = order_stats([r["plant_episodes_to_solve"] for r in runs], budget)
+    med_t, iqr_t = order_stats([r["training_episodes_to_solve"] for r in runs], budget)
+    med_first, _ = order_stats([r["first_train_episode_at_threshold"] for r in runs], budget)
+    test = np.array([r["test_mean"] for r in runs], dtype=float)
     best_ep = np.array([r["best_train_episode"] for r in runs], dtype=float)
-    conv = [r["first_train_episode_at_threshold"] for r in runs]
-    conv_f = np.array([c if c is not None else BIG for c in conv], dtype=float)
+    passed = [r for r in runs if r["validated"]]
+    hits = sum(r["solved"] for r in passed)
+    solved = sum(r["solved"] for r in runs)
     return {
         "seeds": len(runs),
         "budget": budget,
-        "success_rate": float(np.mean(np.isfinite(ets))) if len(ets) else math.nan,
-        "solved": int(np.isfinite(ets).sum()),
-        "median_episodes_to_solve": fin(q50),
-        "iqr": [fin(q25), fin(q75)],
-        "heldout_mean": float(held.mean()),
-        "heldout_median": float(np.median(held)),
-        "heldout_min": float(held.min()),
-        "heldout_max": float(held.max()),
-        "final_solved": int(sum(r["final_solved"] for r in runs)),
+        "solved": int(solved),  # on the test
+        "success_rate": solved / len(runs),
+        "validated": len(passed),
+        "precision": {
+            "test_solved": int(hits),
+            "passed": len(passed),
+            "value": hits / len(passed) if passed else None,
+        },
+        "median_plant_episodes_to_solve": med_p,
+        "iqr_plant_episodes_to_solve": iqr_p,
+        "median_training_episodes_to_solve": med_t,
+        "iqr_training_episodes_to_solve": iqr_t,
+        "test_mean": float(test.mean()),
+        "test_median": float(np.median(test)),
+        "test_min": float(test.min()),
+        "test_max": float(test.max()),
+        "checks_mean": float(np.mean([len(r["checks"]) for r in runs])),
+        "plant_episodes_mean": float(np.mean([r["plant_episodes"] for r in runs])),
+        "validation_episodes_mean": float(np.mean([r["validation_episodes"] for r in runs])),
         "best_train_episode_max": float(best_ep.max()),
         "best_train_episode_median": float(np.median(best_ep)),
-        "median_first_train_episode_at_threshold": fin(float(np.median(conv_f))),
-        "per_seed": [
-            {k: v for k, v in r.items() if k not in ("train_returns", "heldout_curve")}
-            for r in runs
-        ],
+        "median_first_train_episode_at_threshold": med_first,
+        "per_seed": [{k: v for k, v in r.items() if k != "train_returns"} for r in runs],
     }
 
 
 # -- running --------------------------------------------------------------------------------------
-def _run_task(env_id: str, method: str, seed, seeds: int, budget: int, heldout_n):
+def _run_task(env_id: str, method: str, seed, seeds: int, budget: int, test_episodes: int):
     """One unit of work: an SNN method on all seeds (one Engine), or one DQN seed."""
     t0 = time.time()
     m = METHODS[method]
     if m["kind"] == "snn":
-        runs = sm.run_snn_method(env_id, m["make"](env_id), range(seeds), budget)
+        runs = sm.run_snn_method(
+            env_id, m["make"](env_id), range(seeds), budget, test_episodes=test_episodes
+        )
     else:
-        runs = [sm.run_dqn(env_id, seed, m["arch"](env_id), budget, heldout_n=heldout_n)]
+        runs = [sm.run_dqn(env_id, seed, m["arch"](env_id), budget, test_episodes=test_episodes)]
     return env_id, method, runs, time.time() - t0
+
+
+def env_protocol(env_id: str) -> dict:
+    """What the check of an env works with: threshold, return bounds, fewest episodes to pass."""
+    envs = make_batch(env_id, 1, vectorised=True)
+    info = envs.info
+    envs.close()
+    bounds = info.get("return_bounds")
+    check = SequentialCheck(CheckConfig(), info["reward_threshold"], bounds)
+    return {
+        "threshold": info["reward_threshold"],
+        "return_bounds": None if bounds is None else list(bounds),
+        "min_episodes_to_pass": check.min_episodes_to_pass(),
+    }
 
 
 def run_study(
@@ -238,7 +279,7 @@ def run_study(
     seeds: int,
     dqn_seeds: int,
     budget: int | None = None,
-    heldout_n: int | None = None,
+    test_episodes: int = sm.TEST_EPISODES,
     jobs: int = 1,
     log=print,
 ) -> dict:
@@ -259,10 +300,10 @@ def run_study(
                 )
                 continue
             if m["kind"] == "snn":
-                tasks.append((env_id, method, None, seeds, env_budget, heldout_n))
+                tasks.append((env_id, method, None, seeds, env_budget, test_episodes))
             else:
                 tasks += [
-                    (env_id, method, s, seeds, env_budget, heldout_n)
+                    (env_id, method, s, seeds, env_budget, test_episodes)
                     for s in range(min(seeds, dqn_seeds))
                 ]
     for method, why in skipped.items():
@@ -309,9 +350,10 @@ def run_study(
             results[env_id][method] = agg
             curves[env_id][method] = [r["train_returns"] for r in runs]
             log(
-                f"[study] {env_id} {method}: solved {agg['solved']}/{agg['seeds']}, median "
-                f"{agg['median_episodes_to_solve']}, iqr {agg['iqr']}, "
-                f"heldout {agg['heldout_mean']:.1f}"
+                f"[study] {env_id} {method}: solved on test {agg['solved']}/{agg['seeds']}, "
+                f"median plant episodes to solve {agg['median_plant_episodes_to_solve']}, iqr "
+                f"{agg['iqr_plant_episodes_to_solve']}, test mean {agg['test_mean']:.1f}, "
+                f"precision {_precision(agg)}"
             )
     meta = {
         "command": " ".join(["tools/study.py"] + sys.argv[1:])
@@ -325,7 +367,10 @@ def run_study(
         "envs": list(envs),
         "methods": list(methods),
         "budget": {e: budget or sm.ENVS[e]["budget"] for e in envs},
-        "heldout_episodes": sm.HELDOUT_EPISODES,
+        "test_episodes": test_episodes,
+        "seed_rules": dict(SEED_RULES),
+        "check": asdict(CheckConfig()),
+        "env_protocol": {e: env_protocol(e) for e in envs},
         "dqn_eval_every": sm.DQN_EVAL_EVERY,
         "skipped": skipped,
         "jobs": jobs,
@@ -338,8 +383,8 @@ def run_study(
 
 # -- outputs ---------------------------------------------------------------------------------------
 TARGETS = {
-    "CartPole-v1": "20/20 seeds solved, median episodes-to-solve <= 50 (budget 400)",
-    "Acrobot-v1": "held-out mean >= -75 within 500 training episodes (9 neurons)",
+    "CartPole-v1": "20/20 seeds solved on test, median plant episodes to solve <= 50 (budget 400)",
+    "Acrobot-v1": "test mean >= -75 within 500 plant episodes (9 neurons)",
 }
 
 
@@ -347,27 +392,37 @@ def _num(x, fmt="{:.0f}"):
     return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
 
 
-def _iqr(agg):
-    lo, hi = agg["iqr"]
-    if lo is None and hi is None:
+def _median_iqr(med, lo, hi, budget) -> str:
+    if med is None and lo is None and hi is None:
         return "—"
-    return f"{_num(lo)}–{_num(hi) if hi is not None else '>' + str(agg['budget'])}"
+    iqr = f"{_num(lo)}–{_num(hi) if hi is not None else '>' + str(budget)}"
+    return f"{_num(med)} ({iqr})"
+
+
+def _precision(agg) -> str:
+    p = agg["precision"]
+    if not p["passed"]:
+        return "0/0"
+    return f"{p['test_solved']}/{p['passed']} ({p['value']:.0%})"
 
 
 def target_verdict(env_id: str, agg: dict) -> tuple[bool, str]:
+    """The targets of the honest-budget issue: CartPole 20/20 seeds pass the untouched test
+    with a median of <= 100 plant episodes to solve; Acrobot 20/20 seeds test >= -100 and a
+    mean over seeds >= -85 within the 500-episode plant budget (and how far from -75)."""
     if env_id == "CartPole-v1":
-        ok = (
-            agg["solved"] == agg["seeds"]
-            and agg["seeds"] >= 20
-            and (agg["median_episodes_to_solve"] or 1e9) <= 50
-        )
+        median = agg["median_plant_episodes_to_solve"]
+        ok = agg["solved"] == agg["seeds"] >= 20 and median is not None and median <= 100
         return ok, (
-            f"{agg['solved']}/{agg['seeds']} solved, "
-            f"median {_num(agg['median_episodes_to_solve'])} episodes"
+            f"{agg['solved']}/{agg['seeds']} solved on test, median "
+            f"{_num(median)} plant episodes to solve (target 20/20 and <= 100)"
         )
     if env_id == "Acrobot-v1":
-        ok = agg["heldout_mean"] >= -75.0
-        return ok, f"held-out mean {agg['heldout_mean']:.1f} (mean over {agg['seeds']} seeds)"
+        ok = agg["solved"] == agg["seeds"] >= 20 and agg["test_mean"] >= -85.0
+        return ok, (
+            f"{agg['solved']}/{agg['seeds']} seeds test >= -100, test mean {agg['test_mean']:.1f} "
+            f"over the seeds (target >= -85; {agg['test_mean'] + 75:+.1f} from -75)"
+        )
     return False, "no target"
 
 
@@ -384,7 +439,61 @@ def write_outputs(out: Path, doc: dict, curves: dict) -> None:
 def _json_default(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
+    if isinstance(x, np.bool_):
+        return bool(x)
     raise TypeError(type(x))
+
+
+def _bounds_text(b) -> str:
+    return "none (fixed-size check)" if b is None else f"[{_num(b[0])}, {_num(b[1])}]"
+
+
+def protocol_text(meta: dict) -> str:
+    """The protocol paragraph of results.md, from the run's own settings."""
+    chk, envp = meta["check"], meta["env_protocol"]
+    per_env = "; ".join(
+        f"{e} threshold {_num(p['threshold'])}, returns {_bounds_text(p['return_bounds'])}, "
+        f"a pass needs ≥ {p['min_episodes_to_pass']} episodes"
+        for e, p in envp.items()
+    )
+    budgets = ", ".join(f"{e} {b}" for e, b in meta["budget"].items())
+    every = meta["dqn_eval_every"]
+    return (
+        "**Protocol** (the one `make train` runs, identical for every method). "
+        "*Seeds*: three disjoint streams (`snn_mh_core.seeds`): training episode k of run seed S "
+        "on S·10⁶ + k; validation episode j of the run (j = its validation episodes so far, so "
+        "every check sees fresh seeds) on 4·10⁹ + j; test episode i on 4.1·10⁹ + i. "
+        "*Budget*: plant episodes = training + validation episodes, every one counted "
+        "(re-evaluations of the current sample, populations, several episodes per candidate, "
+        f"validation blocks): {budgets} plant episodes; a training step runs only if the budget "
+        "left covers it, a validation block is cut to it. "
+        "*Check*: every method exposes its then-best (what it would return if stopped now) and "
+        "that best's training score — MH: the chain's best score (MH runs are `make train`'s own "
+        "ChainSet job queue, default TrainConfig but for the chain settings); random search: the "
+        "best candidate's mean training return; hill-climber: the current parameters' mean return "
+        "in the latest iteration; CMA-ES: the latest generation's mean return, for the "
+        f"distribution mean; DQN: the mean of its last {every} training returns, for its greedy "
+        f"network every {every} episodes. When a then-best not checked before reaches the "
+        "threshold on its training score, training pauses and a sequential betting test "
+        "(`snn_mh_core.validation.SequentialCheck`, the project default CheckConfig: "
+        f"P(pass | true mean below the threshold) ≤ α = {chk['validation_alpha']:g}, "
+        f"P(early fail | mean at the threshold) ≤ β = {chk['validation_beta']:g}, "
+        f"{chk['validation_min_episodes']}..{chk['validation_max_episodes']} episodes in blocks "
+        f"of {chk['validation_block']}) runs it on validation seeds until it passes or fails "
+        f"({per_env}; thresholds are Gymnasium's reward_threshold). The first pass stops the run: "
+        "*plant episodes to solve* = training + validation episodes run until that pass, "
+        "*training episodes to solve* = training episodes run when the passed candidate became "
+        "the then-best. *Test*: the run returns the passed candidate, else its final then-best, "
+        f"and runs it once on {meta['test_episodes']} test seeds; no decision reads a test return "
+        "(the test is issued after the run has stopped). *Solved on test* = that test mean ≥ the "
+        "threshold. Over the seeds: solved on test (k/N), median and IQR of plant episodes to "
+        "solve (a seed whose check never passed counts as beyond the budget, so '—' means more "
+        "than half / a quarter of the seeds never passed), median training episodes to solve "
+        "(same rule), the mean over seeds of each seed's test mean (min … max), and the "
+        "*validation precision*: of the runs whose check passed, those whose test mean reaches "
+        "the threshold (k/n; α bounds the error of one check, a run may check several "
+        "candidates)."
+    )
 
 
 def render_markdown(doc: dict, images: list[str]) -> str:
@@ -397,25 +506,17 @@ def render_markdown(doc: dict, images: list[str]) -> str:
         "Do not edit by hand: `make study` rewrites this file, "
         "[results.json](results.json) and the plots from one run.",
         "",
-        "**Protocol.** Every training episode a method runs is counted (re-evaluations of the "
-        "current sample, populations, several episodes per candidate). Training episode k of seed "
-        "S uses env seed S·10⁶ + k; held-out evaluation is 100 episodes on seeds 10¹² + i, "
-        "disjoint from all of them. Solved = held-out mean ≥ Gymnasium's reward_threshold "
-        "(CartPole-v1 475, Acrobot-v1 −100). Episodes-to-solve = the first training-episode count "
-        "after which the method's then-best parameters (what it would return if stopped there) "
-        "pass; SNN methods are checked at every change of their best (exact: a check stops early "
-        f"only when the threshold is out of reach), DQN every {meta['dqn_eval_every']} episodes "
-        "(its then-best is its current greedy network). Methods never see held-out results and run "
-        "their whole budget; held-out mean = the final returned parameters on the 100 held-out "
-        "seeds. Over the seeds: success rate, median and IQR of episodes-to-solve (an unsolved "
-        "seed counts as beyond the budget, so '—' means more than half / a quarter of the seeds "
-        "did not solve), mean of the final held-out means.",
+        protocol_text(meta),
         "",
         f"Seeds: {meta['seeds']} per SNN method (0..{meta['seeds'] - 1}), "
-        f"{meta['dqn_seeds']} per DQN variant "
-        f"(0..{meta['dqn_seeds'] - 1}). Budgets: "
-        + ", ".join(f"{e} {b} episodes" for e, b in meta["budget"].items())
-        + ".",
+        + (
+            f"{meta['dqn_seeds']} per DQN variant (0..{meta['dqn_seeds'] - 1})"
+            if meta["dqn_seeds"]
+            else "none per DQN variant"
+        )
+        + ". Budgets: "
+        + ", ".join(f"{e} {b} plant episodes" for e, b in meta["budget"].items())
+        + f". Test: {meta['test_episodes']} episodes per run.",
         "",
     ]
     if meta["skipped"]:
@@ -429,18 +530,19 @@ def render_markdown(doc: dict, images: list[str]) -> str:
         L += [
             f"## {env_id}",
             "",
-            "| method | seeds | solved | median episodes-to-solve | IQR | "
-            "held-out mean (min … max) | final best solved | best training episode (max) | "
+            "| method | seeds | solved on test | median plant episodes to solve (IQR) | "
+            "median training episodes to solve | test mean (min … max) | validation precision | "
             "wall time |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for name, a in methods.items():
+            med, iqr = a["median_plant_episodes_to_solve"], a["iqr_plant_episodes_to_solve"]
             L.append(
                 f"| {a['label']} (`{name}`) | {a['seeds']} | {a['solved']}/{a['seeds']} "
-                f"({a['success_rate']:.0%}) | {_num(a['median_episodes_to_solve'])} | {_iqr(a)} | "
-                f"{a['heldout_mean']:.1f} ({a['heldout_min']:.1f} … {a['heldout_max']:.1f}) | "
-                f"{a['final_solved']}/{a['seeds']} | {a['best_train_episode_max']:.0f} | "
-                f"{a['wall_time_s']:.0f} s |"
+                f"({a['success_rate']:.0%}) | {_median_iqr(med, *iqr, a['budget'])} | "
+                f"{_num(a['median_training_episodes_to_solve'])} | "
+                f"{a['test_mean']:.1f} ({a['test_min']:.1f} … {a['test_max']:.1f}) | "
+                f"{_precision(a)} | {a['wall_time_s']:.0f} s |"
             )
         L.append("")
         if "mh_default" in methods:
@@ -452,9 +554,9 @@ def render_markdown(doc: dict, images: list[str]) -> str:
             others = {k: v for k, v in methods.items() if k != "mh_default"}
             if not ok and others:
                 key = (
-                    (lambda a: a["heldout_mean"])
+                    (lambda a: a["test_mean"])
                     if env_id == "Acrobot-v1"
-                    else (lambda a: (a["solved"], -(a["median_episodes_to_solve"] or 1e9)))
+                    else (lambda a: (a["solved"], -(a["median_plant_episodes_to_solve"] or 1e9)))
                 )
                 bname, b = max(others.items(), key=lambda kv: key(kv[1]))
                 L += [
@@ -475,10 +577,11 @@ def render_markdown(doc: dict, images: list[str]) -> str:
                     f"{'3' if env_id == 'CartPole-v1' else '2'} row: {paper[1]} neurons, "
                     f"{paper[2]} episodes to convergence; measured: {sm.ENVS[env_id]['neurons']} "
                     "neurons, first training episode at the threshold after a median of "
-                    f"{_num(a['median_first_train_episode_at_threshold'])} episodes (paper-style, "
-                    f"one episode), but held-out solved by {a['solved']}/{a['seeds']} seeds "
-                    f"(median episodes-to-solve {_num(a['median_episodes_to_solve'])}), held-out "
-                    f"mean {a['heldout_mean']:.1f}.",
+                    f"{_num(a['median_first_train_episode_at_threshold'])} training episodes "
+                    f"(paper-style, one episode), but solved on test by {a['solved']}/{a['seeds']} "
+                    "seeds (median plant episodes to solve "
+                    f"{_num(a['median_plant_episodes_to_solve'])}), test mean "
+                    f"{a['test_mean']:.1f}.",
                     "",
                 ]
         L += ["Configs:", ""]
@@ -503,33 +606,40 @@ def plot(img_dir: Path, doc: dict, curves: dict) -> list[str]:
         budget = doc["meta"]["budget"][env_id]
         xs = np.arange(0, budget + 1)
         for name, a in methods.items():
-            ets = [r["episodes_to_solve"] for r in a["per_seed"]]
+            ets = [r["plant_episodes_to_solve"] for r in a["per_seed"]]
             frac = [np.mean([e is not None and e <= x for e in ets]) for x in xs]
             axes[0].step(xs, frac, where="post", label=name)
-            held = [r["heldout_mean"] for r in a["per_seed"]]
-            axes[1].scatter([name] * len(held), held, s=12, alpha=0.7)
-            rets = [np.asarray(c) for c in curves.get(env_id, {}).get(name, []) if len(c)]
-            if rets:
-                n = min(len(c) for c in rets)
-                med = np.median(np.stack([c[:n] for c in rets]), axis=0)
+            test = [r["test_mean"] for r in a["per_seed"]]
+            axes[1].scatter([name] * len(test), test, s=12, alpha=0.7)
+            rets = [np.asarray(c, dtype=float) for c in curves.get(env_id, {}).get(name, [])]
+            rets = [c for c in rets if c.size]
+            if rets:  # runs stop at their first pass: the median is over the seeds still training
+                n = max(c.size for c in rets)
+                padded = np.full((len(rets), n), np.nan)
+                for i, c in enumerate(rets):
+                    padded[i, : c.size] = c
+                med = np.nanmedian(padded, axis=0)
                 w = 20
                 smooth = np.convolve(med, np.ones(w) / w, mode="valid") if n > w else med
                 axes[2].plot(np.arange(smooth.size) + 1, smooth, label=name)
-        thr = sm.ENVS[env_id]["threshold"]
+        thr = doc["meta"]["env_protocol"][env_id]["threshold"]
         axes[0].set(
-            xlabel="training episodes",
-            ylabel="fraction of seeds solved (held-out)",
-            title=f"{env_id}: episodes-to-solve",
+            xlabel="plant episodes (training + validation)",
+            ylabel="fraction of seeds whose check passed",
+            title=f"{env_id}: plant episodes to solve",
         )
         axes[0].legend(fontsize=7)
         axes[1].axhline(thr, color="k", lw=0.8, ls="--")
-        axes[1].set(ylabel="final held-out mean (100 ep.)", title="final held-out mean per seed")
+        axes[1].set(
+            ylabel=f"test mean ({doc['meta']['test_episodes']} ep.)",
+            title="test mean of the returned parameters, per seed",
+        )
         axes[1].tick_params(axis="x", rotation=45, labelsize=7)
         axes[2].axhline(thr, color="k", lw=0.8, ls="--")
         axes[2].set(
             xlabel="training episode",
-            ylabel="return (median over seeds, 20-ep. mean)",
-            title="training episode returns",
+            ylabel="return (median, 20-ep. mean)",
+            title="training returns (median over the seeds still training)",
         )
         axes[2].legend(fontsize=7)
         fig.tight_layout()
@@ -553,7 +663,13 @@ def main(argv=None) -> int:
         "--budget",
         type=int,
         default=None,
-        help="training episodes (default: 400 CartPole, 500 Acrobot)",
+        help="plant episodes (training + validation) per run (default: 400 CartPole, 500 Acrobot)",
+    )
+    ap.add_argument(
+        "--test-episodes",
+        type=int,
+        default=sm.TEST_EPISODES,
+        help="test episodes of each run's returned parameters (read by no decision)",
     )
     ap.add_argument(
         "--jobs", type=int, default=1, help="worker processes (independent tasks in parallel)"
@@ -561,6 +677,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.dqn_seeds < 0:
         ap.error("need --seeds >= 1 and --dqn-seeds >= 0")
+    if args.test_episodes < 1:
+        ap.error("need --test-episodes >= 1 (the figures are read from the test)")
+    if args.budget is not None and args.budget < 2:
+        ap.error("need --budget >= 2 (one MH iteration)")
     doc = run_study(
         Path(args.out),
         args.envs,
@@ -568,6 +688,7 @@ def main(argv=None) -> int:
         args.seeds,
         args.dqn_seeds,
         args.budget,
+        test_episodes=args.test_episodes,
         jobs=args.jobs,
     )
     print(

@@ -1,57 +1,58 @@
 """The methods and the evaluation protocol of the sample-efficiency study (tools/study.py).
 
-Everything SNN-based (MH, random search, hill-climber, CMA-ES) runs through one
-`Engine` per env: the project's `BatchEvaluator` (the same LifPool SNN and episode runners as
-`make train`), driven asynchronously so that the chains of all seeds and the held-out checks
+Everything SNN-based (MH, random search, hill-climber, CMA-ES) runs through one `Engine` per
+env: the project's `BatchEvaluator` (the same LifPool SNN and episode runners as `make train`),
+driven asynchronously so that the runs of all seeds, their validation checks and their tests
 share one batch of env slots.  Each run only ever sees its own returns, so its result does not
 depend on what else runs in the batch (every slot is computed bit for bit independently).
 
-Protocol (issue #6), applied identically to every method:
+Protocol ("Honest plant budget"), the one `make train` runs (snn_mh_core.trainer), applied
+identically to every method:
 
-* every training episode a method runs is counted (re-evaluations, several episodes per
-  candidate, CMA-ES populations); training episode k of run seed S uses env seed S*10^6 + k;
-* held-out evaluation: 100 episodes on seeds 10^12 + i (disjoint from every training seed);
-* solved: held-out mean >= the env's Gymnasium reward_threshold;
-* episodes-to-solve: the first training episode count after which the then-best parameters
-  (what the method would return if stopped there) pass.  Every distinct then-best is checked
-  (SNN methods: each time it changes; DQN: every `dqn_eval_every` episodes).  A check runs in
-  chunks of 25 episodes and stops early only once the mean can no longer reach the threshold
-  (the per-episode maximum is known: 500 for CartPole, 0 for Acrobot), so pass/fail is exact;
-* methods run their whole budget (no held-out information ever reaches a method); the final
-  held-out mean is that of the parameters returned at the end of the budget.
+* three disjoint seed streams (snn_mh_core.seeds): training episode k of run seed S on
+  `train_seed(S, k)` = S*10^6 + k; validation episode j of the run on `validation_seed(j)` =
+  4*10^9 + j (every check sees fresh seeds); test episode i on `seeds_for_test(n)[i]` =
+  4.1*10^9 + i;
+* the budget counts plant episodes: training + validation (re-evaluations, several episodes per
+  candidate and CMA-ES populations included); a training step runs only if the budget left
+  covers it, a validation block is cut to the budget left;
+* a method exposes its then-best (what it would return if stopped now) and that best's
+  training score.  After a training step, a then-best not checked before whose training score
+  reaches the env's reward_threshold becomes a candidate: the method is paused and a
+  `snn_mh_core.validation.SequentialCheck` with the project default `CheckConfig()` runs it on
+  validation seeds, block by block, until PASS or FAIL (or the budget ends).  The first PASS
+  stops the run; plant episodes to solve = training + validation episodes run until it;
+  training episodes to solve = training episodes run when the candidate became then-best;
+* the run returns the passed candidate, else its final then-best; that is tested once on
+  `test_episodes` (1000) test seeds, and no decision reads a test return (the test is issued
+  only after the run has stopped).
+
+MH runs are `snn_mh_core.chains.ChainSet` itself (make train's job queue, chains = 1) whose jobs
+run in the Engine, so they play exactly the seeds, roles and decisions of `make train` with the
+same config; the other methods run under `Protocol`, the same rule written once outside the
+Trainer.  DQN (Stable-Baselines3, .venv-study only) runs the same `Protocol` synchronously.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass
 
 import numpy as np
 
-from snn_mh_core import seeds as seed_rules
-from snn_mh_core.episode_runner import make_batch
+from snn_mh_core.chains import ChainSet
+from snn_mh_core.config import TrainConfig
+from snn_mh_core.episode_runner import env_info, make_batch
 from snn_mh_core.evaluator import BatchEvaluator
-from snn_mh_core.mh import MHChain, MHConfig
-from snn_mh_core.seeds import train_seed  # the trainer's seed rule, one definition
+from snn_mh_core.mh import MHConfig
+from snn_mh_core.seeds import seeds_for_test, train_seed, validation_seed
+from snn_mh_core.validation import CheckConfig, SequentialCheck, Verdict
 
-HELDOUT_EPISODES = 100
-CHECK_CHUNK = 25
+TEST_EPISODES = 1000
 
 ENVS = {
-    "CartPole-v1": {
-        "budget": 400,
-        "threshold": 475.0,
-        "episode_max": 500.0,
-        "shift": 0.0,
-        "neurons": 6,
-    },
-    "Acrobot-v1": {
-        "budget": 500,
-        "threshold": -100.0,
-        "episode_max": 0.0,
-        "shift": 501.0,
-        "neurons": 9,
-    },
+    "CartPole-v1": {"budget": 400, "threshold": 475.0, "shift": 0.0, "neurons": 6},
+    "Acrobot-v1": {"budget": 500, "threshold": -100.0, "shift": 501.0, "neurons": 9},
 }
 
 
@@ -67,17 +68,13 @@ PREVIOUS_DEFAULT_MH = dict(
 )
 
 
-def heldout_seeds(n: int | None = None) -> list[int]:
-    """The trainer's held-out seeds (10^12 + i), 100 unless told."""
-    return seed_rules.heldout_seeds(HELDOUT_EPISODES if n is None else n)
-
-
 # -- the asynchronous engine ---------------------------------------------------------------------
 class _Group:
-    __slots__ = ("returns", "left", "callback")
+    __slots__ = ("returns", "steps", "left", "callback")
 
     def __init__(self, n, callback):
         self.returns = [None] * n
+        self.steps = [0] * n
         self.left = n
         self.callback = callback
 
@@ -92,8 +89,8 @@ class _Episode:
 class Engine:
     """Episodes of many independent runs in one BatchEvaluator (its LifPool and env slots).
 
-    submit(jobs, callback): jobs = [(theta, seed), ...]; callback(returns) once all are done
-    (it may submit more).  run() steps until no job is left."""
+    submit(jobs, callback): jobs = [(theta, seed), ...]; callback(returns, steps) once all are
+    done, in job order (it may submit more).  run() steps until no job is left."""
 
     def __init__(self, env_id: str, batch_size: int = 64, sim_steps: int = 8, input_scale=1.0):
         # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium)
@@ -111,7 +108,7 @@ class Engine:
     def submit(self, jobs, callback):
         group = _Group(len(jobs), callback)
         if not jobs:
-            callback([])
+            callback([], [])
             return
         episodes = [
             _Episode(group, i, np.asarray(theta, dtype=np.float64), int(seed))
@@ -129,273 +126,425 @@ class Engine:
         finally:
             self._running = False
 
-    def _finished(self, episode: _Episode, episode_return: float, _steps: int):
+    def _finished(self, episode: _Episode, episode_return: float, steps: int):
         group = episode.group
         group.returns[episode.index] = episode_return
+        group.steps[episode.index] = steps
         group.left -= 1
         self.episodes += 1
         if group.left == 0:
-            group.callback(group.returns)
+            group.callback(group.returns, group.steps)
 
     def close(self):
         self.evaluator.close()
 
 
-# -- runs: a method on one env and seed -----------------------------------------------------------
+# -- the protocol, for methods outside the Trainer ------------------------------------------------
 @dataclass
-class RunState:
-    """What a method exposes: training episodes run, its then-best (key, theta), its curve."""
+class Candidate:
+    """A then-best under validation."""
 
-    episodes: int = 0
-    best_key: object = None
-    best_theta: np.ndarray | None = None
-    train_returns: list = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
+    number: int  # 1, 2, ... in the run
+    key: object  # the method's name for it (JSON-able)
+    theta: object
+    found_at: int  # training episodes run when it became the then-best
+    check: SequentialCheck
 
 
-def mh_method(cfg: dict):
-    """MH on MHChain (mh.py), with the Trainer's seed and CRN rules (training.py):
-    cfg = {"mh": MHConfig, "evals_per_iteration": K, "common_random_numbers": bool}."""
-    mh: MHConfig = cfg["mh"]
-    K = int(cfg.get("evals_per_iteration", 1))
-    crn = bool(cfg.get("common_random_numbers", True))
+class Protocol:
+    """The Trainer's validation rule and plant budget for a method that is not an MH chain.
 
-    def gen(state: RunState, n_params: int, seed: int, budget: int):
-        chain = MHChain.from_prior(mh, n_params, seed)
-        state.best_key, state.best_theta = 0, chain.best_theta.copy()
-        used = 0
-        while state.episodes + 2 * K <= budget:
-            pid, proposal, current = chain.next_iteration()
-            seeds_p = [train_seed(seed, used + k) for k in range(K)]
-            seeds_c = seeds_p if crn else [train_seed(seed, used + K + k) for k in range(K)]
-            used += K if crn else 2 * K
-            returns = yield [(proposal, s) for s in seeds_p] + [(current, s) for s in seeds_c]
-            chain.complete_iteration(returns[:K], returns[K:])
-            state.episodes += 2 * K
-            state.train_returns.extend(returns)
-            bid = chain.best_proposal_id if chain.best_proposal_id is not None else 0
-            state.best_key, state.best_theta = bid, chain.best_theta
-        state.extra.update(
-            acceptance_rate=chain.acceptance_rate,
-            clamped=chain.clamped_likelihoods,
-            final_proposal_std=float(getattr(chain, "proposal_scale", mh.proposal_std)),
+    The caller alternates: trained(returns, best) after each training step; then, while
+    next_block() gives seeds, run the candidate on them and validated_block(returns); train
+    again only while can_train(cost).  The order of decisions is the Trainer's: a candidate is
+    checked right after the training step that made it, the method paused meanwhile."""
+
+    def __init__(self, threshold, bounds, budget: int, config: CheckConfig | None = None):
+        self.threshold = None if threshold is None else float(threshold)
+        self.bounds = None if bounds is None else tuple(bounds)
+        self.budget = int(budget)
+        self.config = CheckConfig() if config is None else config
+        self.training = 0
+        self.validation = 0
+        self.best_key = None
+        self.found_at = 0
+        self.checked: set = set()
+        self.candidate: Candidate | None = None
+        self.validated: Candidate | None = None
+        self.solved_after: tuple[int, int] | None = None  # (training, validation) at the pass
+        self.checks: list[dict] = []
+        self.validation_rows: list[tuple[int, int, float]] = []  # (check, seed, return)
+        self._block: list[int] = []
+
+    def left(self) -> int:
+        """Plant episodes (training + validation) the budget still allows."""
+        return self.budget - self.training - self.validation
+
+    def can_train(self, cost: int) -> bool:
+        """Whether the method may run a training step of `cost` episodes now."""
+        return self.validated is None and self.candidate is None and self.left() >= cost
+
+    def trained(self, returns, best=None) -> None:
+        """Count a training step; best = (key, theta, training score) of the then-best after it
+        (None: not a point where the method's then-best is read)."""
+        self.training += len(returns)
+        if best is None:
+            return
+        key, theta, score = best
+        if key != self.best_key:
+            self.best_key, self.found_at = key, self.training
+        if (
+            self.validated is None
+            and self.threshold is not None
+            and score is not None
+            and score >= self.threshold
+            and key not in self.checked
+        ):
+            self.checked.add(key)
+            theta = np.array(theta) if isinstance(theta, np.ndarray) else theta
+            check = SequentialCheck(self.config, self.threshold, self.bounds)
+            self.candidate = Candidate(len(self.checks) + 1, key, theta, self.found_at, check)
+            self.checks.append(
+                {
+                    "check": self.candidate.number,
+                    "key": key,
+                    "after_training_episodes": self.training,
+                    "episodes": 0,
+                    "mean": None,
+                    "verdict": None,
+                }
+            )
+
+    def next_block(self) -> list[int]:
+        """Validation seeds of the candidate's next block ([] if none is under check)."""
+        cand = self.candidate
+        if cand is None or self.validated is not None:
+            return []
+        size = min(cand.check.next_block(), self.left())
+        if size <= 0:  # out of budget mid-check: not validated
+            self.checks[-1]["verdict"] = "budget"
+            self.candidate = None
+            return []
+        self._block = [validation_seed(self.validation + i) for i in range(size)]
+        return list(self._block)
+
+    def validated_block(self, returns) -> Verdict | None:
+        cand = self.candidate
+        verdict = cand.check.add(returns)
+        self.validation += len(self._block)
+        self.validation_rows += [(cand.number, s, float(r)) for s, r in zip(self._block, returns)]
+        record = self.checks[-1]
+        record.update(episodes=cand.check.n, mean=cand.check.mean)
+        if verdict is not None:
+            record["verdict"] = str(verdict)
+            self.candidate = None
+            if verdict == Verdict.PASS:
+                self.validated = cand
+                self.solved_after = (self.training, self.validation)
+        return verdict
+
+    def summary(self) -> dict:
+        passed = self.validated
+        return {
+            "training_episodes": self.training,
+            "validation_episodes": self.validation,
+            "plant_episodes": self.training + self.validation,
+            "validated": passed is not None,
+            "plant_episodes_to_solve": None if passed is None else sum(self.solved_after),
+            "training_episodes_to_solve": None if passed is None else passed.found_at,
+            "checks": self.checks,
+        }
+
+
+def _result(seed, threshold, counts: dict, returned_key, train_returns, test_returns, extra):
+    """One run's figures (the same keys for every method)."""
+    test = np.asarray(test_returns, dtype=np.float64)
+    mean = float(test.mean()) if test.size else None
+    return {
+        "seed": seed,
+        **counts,
+        "returned_best": returned_key,
+        "test_episodes": int(test.size),
+        "test_mean": mean,
+        "test_std": float(test.std()) if test.size else None,
+        "test_min": float(test.min()) if test.size else None,
+        "solved": bool(mean is not None and mean >= threshold),
+        "best_train_episode": float(max(train_returns)) if train_returns else None,
+        "first_train_episode_at_threshold": next(
+            (i + 1 for i, r in enumerate(train_returns) if r >= threshold), None
+        ),
+        "train_returns": [float(r) for r in train_returns],
+        **extra,
+    }
+
+
+# -- MH: make train's own job queue in the Engine ---------------------------------------------
+def train_config(cfg: dict, budget: int, test_episodes: int) -> TrainConfig:
+    """make train's TrainConfig for an MH method of the study: the method's chain settings, the
+    study's budget and test size; validation, stop_when_solved and the check are the project
+    defaults (chains too, unless the method sets them)."""
+    return TrainConfig(
+        episodes=budget,
+        evals_per_iteration=int(cfg.get("evals_per_iteration", 1)),
+        common_random_numbers=bool(cfg.get("common_random_numbers", True)),
+        test_episodes=test_episodes,
+        chains=int(cfg.get("chains", 1)),
+        mh=cfg["mh"],
+    )
+
+
+class TrainerRun:
+    """One MH run: a ChainSet (as snn_mh_core.inprocess drives it) whose jobs run in the Engine."""
+
+    def __init__(self, engine: Engine, cfg: dict, seed: int, budget: int, test_episodes: int):
+        self.engine, self.seed = engine, seed
+        info = engine.info
+        self.threshold = info["reward_threshold"]
+        self.trainer = ChainSet(
+            train_config(cfg, budget, test_episodes),
+            engine.n_params,
+            seed,
+            self.threshold,
+            info.get("return_bounds"),
+        )
+        self._issue()
+
+    def _issue(self):
+        jobs = self.trainer.next_jobs()
+        if jobs:
+            self.engine.submit(
+                [(j.theta, j.seed) for j in jobs], lambda r, s: self._back(jobs, r, s)
+            )
+
+    def _back(self, jobs, returns, steps):
+        for job, r, n in zip(jobs, returns, steps):
+            self.trainer.record_result(job.episode_id, r, n)
+        self._issue()
+
+    def result(self) -> dict:
+        t = self.trainer
+        assert t.done, "run not finished"
+        checks: dict[int, dict] = {}
+        for _, row in t.validation_rows:
+            rec = checks.setdefault(
+                row.check,
+                {
+                    "check": row.check,
+                    "key": row.proposal_id,
+                    "after_training_episodes": row.after_training_episodes,
+                    "returns": [],
+                    "verdict": "budget",  # no verdict: cut by the budget
+                },
+            )
+            rec["returns"].append(row.episode_return)
+            if row.verdict:
+                rec["verdict"] = row.verdict
+        for rec in checks.values():
+            returns = rec.pop("returns")
+            rec["episodes"], rec["mean"] = len(returns), float(np.mean(returns))
+        counts = {
+            "training_episodes": t.episodes_run,
+            "validation_episodes": t.validation_run,
+            "plant_episodes": t.episodes_run + t.validation_run,
+            "validated": t.plant_episodes_to_solve is not None,
+            "plant_episodes_to_solve": t.plant_episodes_to_solve,
+            "training_episodes_to_solve": t.episodes_to_solve,
+            "checks": list(checks.values()),
+        }
+        chain = t.best_chain
+        extra = {
+            "acceptance_rate": t.acceptance_rate,
+            "clamped": t.clamped_likelihoods,
+            "final_proposal_std": float(chain.proposal_scale),
+        }
+        return _result(
+            self.seed,
+            self.threshold,
+            counts,
+            t.final_eval["proposal_id"],
+            [r.episode_return for r in t.rows],
+            t.final_eval["returns"],
+            extra,
         )
 
-    return gen
+
+# -- the other SNN methods: ask / tell, with their then-best ----------------------------------
+class RandomSearch:
+    """theta ~ N(0, prior_std^2 I), each scored on `evals` episodes; then-best = the highest
+    mean (first wins), its training score that mean."""
+
+    def __init__(self, cfg: dict, n_params: int, seed: int):
+        self.std, self.evals = float(cfg.get("prior_std", 1.0)), int(cfg.get("evals", 1))
+        self.n_params, self.seed = n_params, seed
+        self.rng = np.random.default_rng([seed, 0x8A5D])
+        self.k = 0
+        self.best_key, self.best_theta, self.best_score = None, None, None
+
+    def cost(self) -> int:
+        return self.evals
+
+    def ask(self):
+        self._theta = self.rng.normal(0.0, self.std, self.n_params)
+        seeds = [train_seed(self.seed, self.k + j) for j in range(self.evals)]
+        self.k += self.evals
+        return [(self._theta, s) for s in seeds]
+
+    def tell(self, returns):
+        mean = float(np.mean(returns))
+        if self.best_score is None or mean > self.best_score:
+            self.best_key, self.best_theta, self.best_score = self.k, self._theta, mean
+
+    def extra(self) -> dict:
+        return {}
 
 
-def random_search_method(cfg: dict):
-    """theta ~ N(0, prior_std^2 I), each scored on `evals` episodes; best = highest mean (first
-    wins)."""
-    std, evals = float(cfg.get("prior_std", 1.0)), int(cfg.get("evals", 1))
-
-    def gen(state, n_params, seed, budget):
-        rng = np.random.default_rng([seed, 0x8A5D])
-        best, k = -math.inf, 0
-        while state.episodes + evals <= budget:
-            theta = rng.normal(0.0, std, n_params)
-            returns = yield [(theta, train_seed(seed, k + j)) for j in range(evals)]
-            k += evals
-            state.episodes += evals
-            state.train_returns.extend(returns)
-            if np.mean(returns) > best:
-                best = float(np.mean(returns))
-                state.best_key, state.best_theta = k, theta
-
-    return gen
-
-
-def hill_climber_method(cfg: dict):
+class HillClimber:
     """(1+1) hill-climber: theta' = theta + sigma N(0, I); theta and theta' both scored on the
     same `evals` fresh seeds each iteration; theta' replaces theta iff R(theta') >= R(theta).
-    Best = the current theta."""
-    sigma, evals = float(cfg.get("proposal_std", 0.3)), int(cfg.get("evals", 1))
-    prior_std = float(cfg.get("prior_std", 1.0))
+    Then-best = the current theta, its training score its mean return in the latest
+    iteration."""
 
-    def gen(state, n_params, seed, budget):
-        rng = np.random.default_rng([seed, 0x4C1B])
-        theta = np.random.default_rng([seed, 0x5EED]).normal(0.0, prior_std, n_params)
-        state.best_key, state.best_theta, k, key = 0, theta, 0, 0
-        while state.episodes + 2 * evals <= budget:
-            prop = theta + rng.normal(0.0, sigma, n_params)
-            seeds = [train_seed(seed, k + j) for j in range(evals)]
-            k += evals
-            returns = yield [(prop, s) for s in seeds] + [(theta, s) for s in seeds]
-            state.episodes += 2 * evals
-            state.train_returns.extend(returns)
-            if np.mean(returns[:evals]) >= np.mean(returns[evals:]):
-                theta, key = prop, k
-            state.best_key, state.best_theta = key, theta
+    def __init__(self, cfg: dict, n_params: int, seed: int):
+        self.sigma, self.evals = float(cfg.get("proposal_std", 0.3)), int(cfg.get("evals", 1))
+        prior_std = float(cfg.get("prior_std", 1.0))
+        self.n_params, self.seed = n_params, seed
+        self.rng = np.random.default_rng([seed, 0x4C1B])
+        self.best_theta = np.random.default_rng([seed, 0x5EED]).normal(0.0, prior_std, n_params)
+        self.best_key, self.best_score, self.k = 0, None, 0
 
-    return gen
+    def cost(self) -> int:
+        return 2 * self.evals
+
+    def ask(self):
+        self._prop = self.best_theta + self.rng.normal(0.0, self.sigma, self.n_params)
+        seeds = [train_seed(self.seed, self.k + j) for j in range(self.evals)]
+        self.k += self.evals
+        return [(self._prop, s) for s in seeds] + [(self.best_theta, s) for s in seeds]
+
+    def tell(self, returns):
+        r_prop = float(np.mean(returns[: self.evals]))
+        r_cur = float(np.mean(returns[self.evals :]))
+        if r_prop >= r_cur:
+            self.best_key, self.best_theta, self.best_score = self.k, self._prop, r_prop
+        else:
+            self.best_score = r_cur
+
+    def extra(self) -> dict:
+        return {}
 
 
-def cmaes_method(cfg: dict):
+class CMAES:
     """pycma CMA-ES: x0 = a prior draw, sigma0, default population 4 + 3 ln n; every candidate
-    scored on one fresh episode (all counted).  Best = the distribution mean (xfavorite),
-    which changes every generation."""
-    sigma0 = float(cfg.get("sigma0", 0.5))
-    prior_std = float(cfg.get("prior_std", 1.0))
-    popsize = cfg.get("popsize")
+    scored on one fresh episode (all counted).  Then-best = the distribution mean (xfavorite,
+    a new one every generation), its training score the mean return of the latest generation
+    (the evidence for that mean)."""
 
-    def gen(state, n_params, seed, budget):
+    def __init__(self, cfg: dict, n_params: int, seed: int):
         import cma
 
+        prior_std = float(cfg.get("prior_std", 1.0))
         x0 = np.random.default_rng([seed, 0x5EED]).normal(0.0, prior_std, n_params)
         opts = {"seed": seed + 1, "verbose": -9, "verb_log": 0, "verb_disp": 0}
-        if popsize:
-            opts["popsize"] = int(popsize)
-        es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
-        state.best_key, state.best_theta, k, gen_no = 0, np.array(es.mean), 0, 0
-        while state.episodes + es.popsize <= budget:
-            xs = es.ask()
-            returns = yield [(x, train_seed(seed, k + j)) for j, x in enumerate(xs)]
-            k += len(xs)
-            state.episodes += len(xs)
-            state.train_returns.extend(returns)
-            es.tell(xs, [-r for r in returns])
-            gen_no += 1
-            state.best_key, state.best_theta = gen_no, np.array(es.result.xfavorite)
+        if cfg.get("popsize"):
+            opts["popsize"] = int(cfg["popsize"])
+        self.es = cma.CMAEvolutionStrategy(x0, float(cfg.get("sigma0", 0.5)), opts)
+        self.seed, self.k, self.generation = seed, 0, 0
+        self.best_key, self.best_theta, self.best_score = 0, np.array(self.es.mean), None
 
-    return gen
+    def cost(self) -> int:
+        return self.es.popsize
+
+    def ask(self):
+        self._xs = self.es.ask()
+        jobs = [(x, train_seed(self.seed, self.k + j)) for j, x in enumerate(self._xs)]
+        self.k += len(jobs)
+        return jobs
+
+    def tell(self, returns):
+        self.es.tell(self._xs, [-r for r in returns])
+        self.generation += 1
+        self.best_key = self.generation
+        self.best_theta = np.array(self.es.result.xfavorite)
+        self.best_score = float(np.mean(returns))
+
+    def extra(self) -> dict:
+        return {"generations": self.generation}
 
 
-METHOD_KINDS = {
-    "mh": mh_method,
-    "random_search": random_search_method,
-    "hill_climber": hill_climber_method,
-    "cmaes": cmaes_method,
-}
-
-
-# -- protocol: held-out checks of every distinct then-best ----------------------------------------
-class HeldoutCheck:
-    """100 held-out episodes in chunks; exact early rejection once the threshold is out of reach."""
-
-    def __init__(self, env: dict, full: bool):
-        self.env, self.full = env, full
-        self.returns: list[float] = []
-        self.next = 0
-        self.verdict: bool | None = None
-
-    def chunk(self):
-        seeds = heldout_seeds()[self.next : self.next + CHECK_CHUNK]
-        self.next += len(seeds)
-        return seeds
-
-    def add(self, returns) -> bool:
-        """Add a chunk's returns; True when the check is complete."""
-        self.returns.extend(returns)
-        n = len(self.returns)
-        if n >= HELDOUT_EPISODES:
-            self.verdict = float(np.mean(self.returns)) >= self.env["threshold"]
-            return True
-        best_possible = (
-            sum(self.returns) + self.env["episode_max"] * (HELDOUT_EPISODES - n)
-        ) / HELDOUT_EPISODES
-        if not self.full and best_possible < self.env["threshold"]:
-            self.verdict = False
-            return True
-        return False
-
-    @property
-    def mean(self):
-        return float(np.mean(self.returns)) if self.returns else math.nan
+METHOD_KINDS = {"random_search": RandomSearch, "hill_climber": HillClimber, "cmaes": CMAES}
 
 
 class ProtocolRun:
-    """One method on one env and seed, with its held-out checks, inside an Engine."""
+    """One non-MH method on one env and seed, under `Protocol`, inside an Engine."""
 
     def __init__(
-        self, engine: Engine, env_id: str, method_gen, seed: int, budget: int, check_every_best=True
+        self,
+        engine: Engine,
+        method,
+        seed: int,
+        budget: int,
+        test_episodes: int = TEST_EPISODES,
+        check_config: CheckConfig | None = None,
     ):
-        self.engine, self.env_id, self.env = engine, env_id, ENVS[env_id]
-        self.seed, self.budget = seed, budget
-        self.state = RunState()
-        self.events: list[
-            tuple[int, object]
-        ] = []  # (training episodes run, best key) when it changed
-        self.checks: dict[object, HeldoutCheck] = {}
-        self.thetas: dict[object, np.ndarray] = {}
-        self.passed_at: int | None = None
-        self.final: HeldoutCheck | None = None
-        self.check_every_best = check_every_best
-        self.gen = method_gen(self.state, engine.n_params, seed, budget)
-        self._advance(None)
+        self.engine, self.method, self.seed = engine, method, seed
+        info = engine.info
+        self.threshold = info["reward_threshold"]
+        self.protocol = Protocol(self.threshold, info.get("return_bounds"), budget, check_config)
+        self.test_episodes = test_episodes
+        self.train_returns: list[float] = []
+        self.returned_key = None
+        self.test_returns: list[float] | None = None
+        self._step()
 
-    def _advance(self, returns):
-        try:
-            jobs = self.gen.send(returns) if returns is not None else next(self.gen)
-        except StopIteration:
-            self._note_best()
-            self._start_final()
-            return
-        self._note_best()
-        self.engine.submit(jobs, self._advance)
-
-    def _note_best(self):
-        key = self.state.best_key
-        if self.state.best_theta is None or (self.events and self.events[-1][1] == key):
-            return
-        self.events.append((self.state.episodes, key))
-        self.thetas[key] = np.array(self.state.best_theta)
-        if self.check_every_best and key not in self.checks and self.passed_at is None:
-            self._start_check(key, full=False)
-
-    def _start_check(self, key, full):
-        check = HeldoutCheck(self.env, full)
-        if not full:
-            self.checks[key] = check
-        theta = self.thetas[key]
-
-        def on_chunk(returns):
-            if not check.add(returns):
-                self.engine.submit([(theta, s) for s in check.chunk()], on_chunk)
-            elif not full and check.verdict:
-                self.passed_at = self.state.episodes  # no more checks needed for episodes_to_solve
-
-        self.engine.submit([(theta, s) for s in check.chunk()], on_chunk)
-        return check
-
-    def _start_final(self):
-        key = self.events[-1][1]
-        done = self.checks.get(key)
-        if done is not None and len(done.returns) >= HELDOUT_EPISODES:
-            self.final = done  # that best was already run on all 100 seeds
+    def _step(self):
+        p = self.protocol
+        seeds = p.next_block()
+        if seeds:
+            theta = p.candidate.theta
+            self.engine.submit([(theta, s) for s in seeds], self._validated)
+        elif p.can_train(self.method.cost()):
+            self.engine.submit(self.method.ask(), self._trained)
         else:
-            self.final = self._start_check(key, full=True)
+            self._test()
+
+    def _trained(self, returns, _steps):
+        m = self.method
+        self.train_returns += returns
+        m.tell(returns)
+        self.protocol.trained(returns, (m.best_key, m.best_theta, m.best_score))
+        self._step()
+
+    def _validated(self, returns, _steps):
+        self.protocol.validated_block(returns)
+        self._step()
+
+    def _test(self):
+        """The returned parameters on the test seeds; issued after the last decision."""
+        passed = self.protocol.validated
+        if passed is not None:
+            self.returned_key, theta = passed.key, passed.theta
+        else:
+            self.returned_key, theta = self.method.best_key, self.method.best_theta
+        if theta is None:
+            raise RuntimeError("the budget allowed no training step")
+        seeds = seeds_for_test(self.test_episodes)
+
+        def done(returns, _steps):
+            self.test_returns = list(returns)
+
+        self.engine.submit([(theta, s) for s in seeds], done)
 
     def result(self) -> dict:
-        # episodes_to_solve: first event (in training order) whose best passed; every event
-        # before it was checked and failed (checks stop only after a confirmed pass).
-        ets = None
-        for episodes, key in self.events:
-            c = self.checks.get(key)
-            if c is None:
-                break
-            if c.verdict:
-                ets = episodes
-                break
-        final_mean = self.final.mean
-        solved_final = bool(final_mean >= self.env["threshold"])
-        tr = self.state.train_returns
-        return {
-            "seed": self.seed,
-            "episodes": self.state.episodes,
-            "episodes_to_solve": ets,
-            "solved": ets is not None,
-            "heldout_mean": final_mean,
-            "heldout_std": float(np.std(self.final.returns)),
-            "final_solved": solved_final,
-            "best_train_episode": float(max(tr)) if tr else math.nan,
-            "first_train_episode_at_threshold": next(
-                (i + 1 for i, r in enumerate(tr) if r >= self.env["threshold"]), None
-            ),
-            "best_changes": len(self.events),
-            "checks_run": len(self.checks),
-            "train_returns": [float(r) for r in tr],
-            **self.state.extra,
-        }
+        assert self.test_returns is not None, "run not finished"
+        return _result(
+            self.seed,
+            self.threshold,
+            self.protocol.summary(),
+            self.returned_key,
+            self.train_returns,
+            self.test_returns,
+            self.method.extra(),
+        )
 
 
 def run_snn_method(
@@ -403,16 +552,24 @@ def run_snn_method(
     method: dict,
     seeds,
     budget: int | None = None,
+    test_episodes: int = TEST_EPISODES,
     batch_size: int = 64,
     input_scale=None,
+    engine_factory=None,
 ) -> list[dict]:
     """All seeds of one SNN method on one env, together in one Engine."""
     budget = budget or ENVS[env_id]["budget"]
     scale = method.get("input_scale", 1.0) if input_scale is None else input_scale
-    engine = Engine(env_id, batch_size, input_scale=scale)
+    engine = (engine_factory or Engine)(env_id, batch_size, input_scale=scale)
     try:
-        make = METHOD_KINDS[method["kind"]](method)
-        runs = [ProtocolRun(engine, env_id, make, s, budget) for s in seeds]
+        if method["kind"] == "mh":
+            runs = [TrainerRun(engine, method, s, budget, test_episodes) for s in seeds]
+        else:
+            kind = METHOD_KINDS[method["kind"]]
+            runs = [
+                ProtocolRun(engine, kind(method, engine.n_params, s), s, budget, test_episodes)
+                for s in seeds
+            ]
         engine.run()
         out = [r.result() for r in runs]
         for o in out:
@@ -483,12 +640,14 @@ ZOO_DQN = {
         exploration_final_eps=0.1,
     ),
 }
-DQN_EVAL_EVERY = 10  # held-out check of the greedy policy every this many training episodes
+DQN_EVAL_EVERY = 10  # the greedy network is a then-best every this many training episodes
 
 
-def evaluate_policy_heldout(env_id: str, act, seeds) -> list[float]:
+def evaluate_policy(env_id: str, act, seeds) -> list[float]:
     """Returns of the batch policy act(obs (R, O)) -> actions (R,) on the given seeds, all at once
-    in the study's numpy env batch (the same envs and seeds as the SNN methods' held-out runs)."""
+    in the study's numpy env batch (the same envs and seeds as the SNN methods' episodes)."""
+    if not len(seeds):
+        return []
     envs = make_batch(env_id, len(seeds), vectorised=True)
     obs = np.stack([envs.begin(i, s) for i, s in enumerate(seeds)])
     active = np.arange(len(seeds))
@@ -508,13 +667,15 @@ def run_dqn(
     seed: int,
     net_arch,
     budget: int | None = None,
+    test_episodes: int = TEST_EPISODES,
     eval_every: int | None = None,
-    heldout_n: int | None = None,
 ) -> dict:
-    """SB3 DQN with the zoo's hyperparameters and `net_arch`, trained for `budget` episodes
-    (episode k on seed S*10^6 + k).  The exploration schedule is the zoo's in env steps
-    (fraction rescaled to our step cap).  The greedy policy is evaluated on the held-out seeds
-    every `eval_every` episodes and at the end; the final network is what DQN returns."""
+    """SB3 DQN with the zoo's hyperparameters and `net_arch`, within `budget` plant episodes
+    (training episode k on train_seed(seed, k)).  The exploration schedule is the zoo's in env
+    steps (fraction rescaled to our step cap).  Every `eval_every` training episodes its
+    then-best is the current greedy network, with the mean of the last `eval_every` training
+    returns as its training score; the Protocol checks it (training paused) and the first pass
+    stops training.  DQN returns the passed network, else its final one."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import DQN
@@ -522,8 +683,7 @@ def run_dqn(
 
     torch.set_num_threads(1)
     eval_every = eval_every or DQN_EVAL_EVERY
-    env_cfg = ENVS[env_id]
-    budget = budget or env_cfg["budget"]
+    budget = budget or ENVS[env_id]["budget"]
     zoo = dict(ZOO_DQN[env_id])
     zoo_steps = zoo.pop("n_timesteps")
 
@@ -547,6 +707,9 @@ def run_dqn(
             return out
 
     env = Seeded(gym.make(env_id))
+    info = env_info(env, env_id)
+    threshold = info["reward_threshold"]
+    protocol = Protocol(threshold, info["return_bounds"], budget)
     max_steps = budget * env.spec.max_episode_steps
     zoo["exploration_fraction"] = zoo["exploration_fraction"] * zoo_steps / max_steps
     model = DQN(
@@ -558,42 +721,39 @@ def run_dqn(
         policy_kwargs={"net_arch": list(net_arch)},
         **zoo,
     )
-    seeds = heldout_seeds(heldout_n)
 
     def act(obs):
         with torch.no_grad():
             q = model.q_net(torch.as_tensor(obs, dtype=torch.float32))
         return q.argmax(dim=1).numpy()
 
-    evals: list[tuple[int, float]] = []
+    passed: dict = {}
 
-    class Stop(BaseCallback):
+    class Step(BaseCallback):
         def _on_step(self) -> bool:
             n = env.episodes
-            if n and n % eval_every == 0 and (not evals or evals[-1][0] != n):
-                evals.append((n, float(np.mean(evaluate_policy_heldout(env_id, act, seeds)))))
-            return n < budget
+            if n > protocol.training:  # a training episode ended
+                best = None
+                if n % eval_every == 0:
+                    best = (n, None, float(np.mean(env.returns[-eval_every:])))
+                protocol.trained(env.returns[protocol.training : n], best)
+                while seeds := protocol.next_block():  # training paused meanwhile
+                    protocol.validated_block(evaluate_policy(env_id, act, seeds))
+                if protocol.validated is not None and not passed:
+                    passed["q_net"] = copy.deepcopy(model.q_net.state_dict())
+            return protocol.can_train(1)
 
-    model.learn(total_timesteps=max_steps, callback=Stop())
-    final = evaluate_policy_heldout(env_id, act, seeds)
-    if not evals or evals[-1][0] != env.episodes:
-        evals.append((env.episodes, float(np.mean(final))))
-    ets = next((n for n, m in evals if m >= env_cfg["threshold"]), None)
-    tr = env.returns
-    return {
-        "seed": seed,
-        "episodes": env.episodes,
-        "episodes_to_solve": ets,
-        "solved": ets is not None,
-        "heldout_mean": float(np.mean(final)),
-        "heldout_std": float(np.std(final)),
-        "final_solved": bool(np.mean(final) >= env_cfg["threshold"]),
-        "best_train_episode": float(max(tr)) if tr else math.nan,
-        "first_train_episode_at_threshold": next(
-            (i + 1 for i, r in enumerate(tr) if r >= env_cfg["threshold"]), None
-        ),
-        "env_steps": int(model.num_timesteps),
-        "eval_every": eval_every,
-        "heldout_curve": evals,
-        "train_returns": [float(r) for r in tr],
-    }
+    model.learn(total_timesteps=max_steps, callback=Step())
+    if passed:  # what DQN returns: the network that passed (training stopped there)
+        model.q_net.load_state_dict(passed["q_net"])
+    returned = protocol.validated.key if passed else env.episodes
+    test = evaluate_policy(env_id, act, seeds_for_test(test_episodes))
+    return _result(
+        seed,
+        threshold,
+        protocol.summary(),
+        returned,
+        env.returns,
+        test,
+        {"env_steps": int(model.num_timesteps), "eval_every": eval_every},
+    )

@@ -5,15 +5,20 @@ The plant is gym_bridge (a Gymnasium env in lockstep, `--plant gym`) or the real
 cart-pole rig emulator (`--plant emulator`); sampler and policy are the same either way.
 
 This is what `make train` calls (a launch file would do the same on a full ROS install).
-It picks a ROS_DOMAIN_ID for the run, confines discovery to loopback, starts the nodes the
-way `ros2 run` does, waits for the sampler to finish, then stops the other two.  Ctrl-C or
-SIGTERM stops all three; if this launcher is killed, the nodes get SIGTERM from the kernel.
+It checks that the run folder can be written, picks a ROS_DOMAIN_ID for the run, confines
+discovery to loopback, starts the nodes the way `ros2 run` does and watches every one of
+them: a node that exits before training is under way ends the run at once with that node's
+own error line (exit code: the node's); a plant, policy or recorder that dies mid-run is
+restarted (`--restart 0`: the run ends instead), the recorder into the next bag.N.  When the
+sampler finishes the others are stopped.  Ctrl-C or SIGTERM stops all of them; if this
+launcher is killed, the nodes get SIGTERM from the kernel.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -21,6 +26,9 @@ import time
 from pathlib import Path
 
 import graph
+
+from snn_mh_core import run_folder
+from snn_mh_core.run_folder import budget_line
 
 # --plant choice -> (package, executable, log name); ros2 run <package> <executable>
 PLANTS = {
@@ -88,6 +96,14 @@ def parse_args(argv=None):
         help="extra parameter of the plant node (repeatable)",
     )
     ap.add_argument(
+        "--restart",
+        type=int,
+        default=1,
+        choices=(0, 1),
+        help="1: restart a plant, policy or recorder that dies mid-run (the sampler re-runs its "
+        "episodes); 0: end the run instead",
+    )
+    ap.add_argument(
         "--workers",
         type=int,
         default=0,
@@ -95,6 +111,40 @@ def parse_args(argv=None):
         "workers:=auto; 0: one pair in the root namespace",
     )
     return ap.parse_args(argv)
+
+
+RUN_FILES = (*run_folder.RUN_FILES, "report", "logs")  # what a finished run leaves
+
+
+def prepare_run_folder(out: Path) -> str | None:
+    """Make sure the run folder can be written before any node starts; a folder holding a
+    finished run has that run moved aside (its bags too), so the new run starts clean.
+    Returns a note for the console, or raises OSError with the reason."""
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-test"
+    with open(probe, "w") as fh:  # writable, and not a full disk
+        fh.write("x" * 4096)
+        fh.flush()
+        os.fsync(fh.fileno())
+    probe.unlink()
+    if (out / "summary.json").is_file() and not (out / "checkpoint.json").is_file():
+        aside = out / time.strftime("previous-%Y%m%d-%H%M%S")
+        aside.mkdir()
+        for path in sorted(out.iterdir()):
+            if path.name in RUN_FILES or path.name == "bag" or path.name.startswith("bag."):
+                path.rename(aside / path.name)
+        return f"{out} held a finished run; moved it to {aside}"
+    return None
+
+
+def next_bag(out: Path) -> Path:
+    """bag, then bag.1, bag.2, ...: a resumed run, or a restarted recorder, records a new bag."""
+    bag = out / "bag"
+    n = 0
+    while bag.exists():
+        n += 1
+        bag = out / f"bag.{n}"
+    return bag
 
 
 def main(argv=None) -> int:
@@ -108,8 +158,15 @@ def main(argv=None) -> int:
         print(f"[train] the emulator is a cart-pole rig; it cannot run {args.env}", file=sys.stderr)
         return 2
     out = Path(args.out).resolve()
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    try:
+        note = prepare_run_folder(out)
+        logs = out / "logs"
+        logs.mkdir(exist_ok=True)
+    except OSError as exc:
+        print(f"[train] cannot use run folder {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    if note:
+        print(f"[train] {note}", flush=True)
     domain = args.domain_id if args.domain_id is not None else graph.pick_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(logs / "ros")
@@ -122,14 +179,15 @@ def main(argv=None) -> int:
             + [a for item in extra for a in ("-p", item)]
         )
 
-    procs = []
-    recorder = []
+    def say(line):
+        print(line, file=sys.stderr, flush=True)
+
+    graph_nodes = graph.Supervisor(env, restart=bool(args.restart), say=say)
     interrupted = []
 
     def on_signal(signum, _frame):
         interrupted.append(signum)
-        graph.stop(procs, signal.SIGINT)
-        graph.stop(recorder, signal.SIGINT)
+        graph_nodes.stop()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
@@ -138,38 +196,35 @@ def main(argv=None) -> int:
         flush=True,
     )
     started = time.monotonic()
+    bags: list[Path] = []
+    recorder = None
+
+    def recorder_args():
+        bags.append(next_bag(out))
+        params = {
+            "output_dir": str(bags[-1]),
+            "storage": args.storage,
+            "record_steps": bool(args.record_steps),
+        }
+        return ros_args("snn_mh_bag", params, [])
+
     try:
         subscribers = 2
-        bag = out / "bag"
-        for n in range(1, 1000):  # a resumed run (same --out) records a new bag
-            if not bag.exists():
-                break
-            bag = out / f"bag.{n}"
         if args.record:
-            recorder_log = logs / "recorder.log"
-            with open(recorder_log, "w") as fh:
-                recorder.append(
-                    graph.start_node(
-                        "snn_mh_bag",
-                        "recorder_node",
-                        env,
-                        ros_args(
-                            "snn_mh_bag",
-                            {
-                                "output_dir": str(bag),
-                                "storage": args.storage,
-                                "record_steps": bool(args.record_steps),
-                            },
-                            [],
-                        ),
-                        stdout=fh,
-                        stderr=fh,
-                    )
+            recorder = graph_nodes.start(
+                graph.SupervisedNode(
+                    "recorder",
+                    "snn_mh_bag",
+                    "recorder_node",
+                    recorder_args,
+                    logs / "recorder.log",
+                    respawn=True,
                 )
-            graph.wait_for_line(recorder_log, "; ready", recorder[0])
+            )
+            graph_nodes.wait_for_line(recorder, "; ready")
             subscribers = 3  # the sampler starts once the recorder listens too
         namespaces = [f"/w{i}" for i in range(args.workers)] or [""]
-        names = []
+        workers = []
         for ns in namespaces:  # one policy + plant pair per worker namespace
             remap = ["-r", f"__ns:={ns}"] if ns else []
             for package, executable, name, params, extra in (
@@ -177,24 +232,25 @@ def main(argv=None) -> int:
                 ("snn_policy", "snn_policy_node", "snn_policy", {}, args.policy_param),
             ):
                 log_name = f"{name}{ns.replace('/', '.')}"
-                log = open(logs / f"{log_name}.log", "w")
-                procs.append(
-                    graph.start_node(
-                        package,
-                        executable,
-                        env,
-                        ros_args(package, params, extra) + remap,
-                        stdout=log,
-                        stderr=log,
+                node_args = ros_args(package, params, extra) + remap
+                workers.append(
+                    graph_nodes.start(
+                        graph.SupervisedNode(
+                            log_name,
+                            package,
+                            executable,
+                            lambda a=node_args: a,
+                            logs / f"{log_name}.log",
+                            respawn=True,
+                        )
                     )
                 )
-                names.append(log_name)
         if args.record:  # every message of the run must reach the bag: wait for the matches
             needed = ["plant/info", "policy/layout", "mh/episode_result"]
             needed += ["plant/state", "policy/action"] if args.record_steps else []
             for ns in namespaces:
                 for topic in needed:
-                    graph.wait_for_line(recorder_log, f"matched {ns}/{topic}\n", recorder[0])
+                    graph_nodes.wait_for_line(recorder, f"matched {ns}/{topic}\n")
         sampler_params = {
             "seed": args.seed,
             "episodes": args.episodes,
@@ -203,69 +259,67 @@ def main(argv=None) -> int:
         }
         if args.workers:
             sampler_params["workers"] = "auto"
-            sampler_params["min_workers"] = (
-                args.workers
-            )  # every pair gets work from the first round
-        sampler = graph.start_node(
-            "mh_sampler",
-            "mh_sampler_node",
-            env,
-            ros_args("mh_sampler", sampler_params, args.sampler_param),
+            sampler_params["min_workers"] = args.workers  # every pair works from the first round
+        sampler_args = ros_args("mh_sampler", sampler_params, args.sampler_param)
+        sampler = graph_nodes.start(
+            graph.SupervisedNode(
+                "mh_sampler",
+                "mh_sampler",
+                "mh_sampler_node",
+                lambda: sampler_args,
+                None,
+                respawn=False,
+            )
         )
-        workers = list(procs)
-        procs.append(sampler)
-        while sampler.poll() is None:
-            for p, name in zip(workers, names):
-                if (
-                    p.poll() is not None
-                    and not interrupted
-                    and (not args.workers or all(w.poll() is not None for w in workers))
-                ):
-                    print(
-                        f"[train] {name} exited with {p.returncode}; see {logs / (name + '.log')}",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                    graph.stop(procs, signal.SIGINT)
+        graph_nodes.running = True  # from here a plant, policy or recorder that dies is restarted
+        while sampler.proc.poll() is None and not interrupted:
+            graph_nodes.check(ignore=(sampler,))
             time.sleep(0.2)
-        code = sampler.returncode
-    except RuntimeError as exc:  # a node died while starting, or we were interrupted
-        if not interrupted:
-            print(f"[train] {exc}", file=sys.stderr, flush=True)
-            return 1
-        code = 130
+        code = sampler.proc.wait()
+    except (graph.NodeFailed, RuntimeError) as exc:  # a node died, or did not come up
+        graph_nodes.stop()
+        if interrupted:
+            code = 130
+        else:
+            say(f"[train] {exc}")
+            rc = exc.node.proc.returncode if isinstance(exc, graph.NodeFailed) else 1
+            return rc if rc and rc > 0 else 1
     finally:
-        graph.stop(procs, signal.SIGINT)
-        graph.stop(recorder, signal.SIGINT, timeout=30)  # last, so it has every message
+        workers_and_sampler = [n for n in graph_nodes.nodes if n is not recorder]
+        graph_nodes.stop(workers_and_sampler)
+        if recorder is not None:
+            graph_nodes.stop([recorder], timeout=30)  # last, so it has every message
     if interrupted:
-        print("[train] interrupted; all nodes stopped", file=sys.stderr, flush=True)
+        say("[train] interrupted; all nodes stopped")
         return 130
     summary = out / "summary.json"
     if code != 0 or not summary.is_file():
-        print(
-            f"[train] mh_sampler failed with exit code {code}; logs in {logs}",
-            file=sys.stderr,
-            flush=True,
-        )
+        say(f"[train] mh_sampler failed with exit code {code}; logs in {logs}")
         return code or 1
     s = json.loads(summary.read_text())
     print(
-        f"[train] {s['env_id']} on {s['plant']}, seed {s['seed']}: {s['episodes']} episodes, "
-        f"{s['iterations']} iterations, "
-        f"acceptance {s['acceptance_rate']:.2f}, held-out mean {s['eval_mean_return']:.1f} "
-        f"(solved={s['solved']}, episodes_to_solve={s['episodes_to_solve']}), "
+        f"[train] {s['env_id']} on {s['plant']}, seed {s['seed']}: {s['iterations']} iterations, "
+        f"acceptance {s['acceptance_rate']:.2f}, solved on test={s['solved']}, "
         f"{time.monotonic() - started:.1f} s",
         flush=True,
     )
     if args.record:
-        print(f"[train] bag: {bag} ({args.storage})", flush=True)
         excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
-        subprocess.run(
-            [str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(bag)]
-            + [a for t in excluded for a in ("--exclude", t)],
-            env=env,
-        )
+        for bag in bags:
+            print(f"[train] bag: {bag} ({args.storage})", flush=True)
+            subprocess.run(
+                [str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(bag)]
+                + [a for t in excluded for a in ("--exclude", t)],
+                env=env,
+            )
+        if len(bags) > 1:
+            print(
+                f"[train] the recorder was restarted: the run is in {len(bags)} bags, with a "
+                f"gap at each restart",
+                flush=True,
+            )
     print(f"[train] run folder: {out}", flush=True)
+    print(f"[train] {budget_line(s)}", flush=True)  # what the plant paid, and the test
     return 0
 
 

@@ -152,66 +152,92 @@ def test_policy_drops_bad_states_and_requests_and_answers_each_state_once(nodes,
     assert nodes.alive("snn_policy")
 
 
-def test_sampler_drops_forged_results_and_keeps_the_true_chain(nodes, probe, tmp_path):
+def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(nodes, probe, tmp_path):
+    """A second node on mh/episode_result and mh/episode_request (the probe) publishes an exact
+    copy of an outstanding result with a fake return, a burst of forged aborts, junk, and
+    requests ahead of the sampler with its next ids.  The sampler, plant and policy see a
+    second publisher where only one may be: the sampler pauses and drops every result meanwhile,
+    plant and policy ignore every request meanwhile; once the intruder is gone the run resumes
+    under higher attempts and computes exactly the true chain."""
     run = tmp_path / "run"
-    # No policy yet (the probe announces its layout), so the first episodes stay outstanding
-    # while forged results for them arrive; then the real policy joins and training runs.
+    probe.watch_diagnostics()
     nodes.start(
         "gym_bridge",
         "gym_bridge_node",
         {"action_timeout_s": 1.0, "max_state_resends": 0, "batch_size": 4},
     )  # a batched plant, two chains
-    layout = probe.publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
-    layout.publish(
-        c.encode_layout(
-            {**LifShape(4, 2).layout(), "settings": {"sim_steps": 8, "input_scale": 1.0}}
-        )
-    )
+    nodes.start("snn_policy", "snn_policy_node")
     seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
-    forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     nodes.start(
         "mh_sampler",
         "mh_sampler_node",
         {
             "seed": 3,
             "episodes": 40,
-            "heldout_episodes": 10,
+            "test_episodes": 10,
             "stop_when_solved": False,
             "output_dir": str(run),
-            "min_request_subscribers": 1,
             "chains": 2,
         },
     )
     probe.wait_for(lambda: len(seen) >= 1, what="a request")
+    forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    ahead = probe.publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
     probe.wait_for_subscribers(forged, 1)
+    probe.wait_for_subscribers(ahead, 2)
+    probe.wait_for(
+        lambda: probe.counter("/mh_sampler", "graph_conflicts") >= 1,
+        timeout=20,
+        what="the sampler to see the second publisher",
+    )
     req = c.decode_request(seen[0])
     true = c.EpisodeResult(
         req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500
     )
     forged.publish(json_msg("][ garbage"))
-    forged.publish(c.encode_result(c.EpisodeResult(10**9, 0, 1, "proposal", 0, 500.0, 500)))
-    forged.publish(
-        c.encode_result(c.EpisodeResult(**{**true.__dict__, "proposal_id": req.proposal_id + 1000}))
+    forged.publish(c.encode_result(true))  # an exact copy with a fake return
+    for _ in range(10):  # a burst of forged aborts for one episode
+        forged.publish(
+            c.encode_result(
+                c.EpisodeResult(
+                    **{**true.__dict__, "status": "aborted", "reason": "policy_timeout"}
+                )
+            )
+        )
+    last = max(c.decode_request(m).episode_id for m in seen)
+    for episode_id in range(last + 1, last + 5):  # requests ahead of the sampler's
+        ahead.publish(
+            c.encode_request(
+                c.EpisodeRequest(
+                    episode_id=episode_id,
+                    attempt=0,
+                    proposal_id=1,
+                    role="proposal",
+                    seed=3_000_001,
+                    theta=[5.0] * 16,
+                    layout_kind=LifShape(4, 2).layout()["kind"],
+                    iteration=1,
+                )
+            )
+        )
+    probe.wait_for(
+        lambda: probe.counter("/mh_sampler", "dropped.graph_conflict") >= 11,
+        timeout=20,
+        what="the forged results to be dropped",
     )
-    forged.publish(
-        c.encode_result(c.EpisodeResult(**{**true.__dict__, "attempt": req.attempt + 7}))
+    probe.wait_for(
+        lambda: probe.counter("/gym_bridge", "dropped.request_conflict") >= 4,
+        timeout=20,
+        what="the plant to ignore the forged requests",
     )
-    forged.publish(c.encode_result(c.EpisodeResult(**{**true.__dict__, "seed": req.seed + 1})))
-    forged.publish(
-        json_msg({**json.loads(c.encode_result(true).data), "episode_return": float("nan")})
-    )
-    nodes.start("snn_policy", "snn_policy_node")
-    assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
-    summary = assert_true_chain(run)  # no forged 500 got into the chain
+    probe.node.destroy_publisher(forged)
+    probe.node.destroy_publisher(ahead)
+    assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
+    summary = assert_true_chain(run)  # no forged 500, abort or theta got into the chain
     counters = summary["counters"]
-    for key, n in {
-        "dropped.malformed_json": 1,
-        "dropped.unknown_episode": 1,
-        "dropped.mismatched_result": 2,
-        "dropped.stale_attempt": 1,
-        "dropped.non_finite": 1,
-    }.items():
-        assert counters.get(key) == n, (key, counters)
+    assert counters["dropped.malformed_json"] == 1 and counters["dropped.graph_conflict"] >= 11
+    assert counters["graph_conflicts"] >= 1  # and it did not give up on the forged aborts
+    assert probe.counter("/snn_policy", "dropped.request_conflict") >= 4
 
 
 def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_path):
@@ -231,7 +257,7 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
         {
             "seed": 4,
             "episodes": 60,
-            "heldout_episodes": 5,
+            "test_episodes": 5,
             "stop_when_solved": False,
             "output_dir": str(run),
             "max_attempts": 1000,
@@ -249,4 +275,5 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
     nodes.start("snn_policy", "snn_policy_node", name="second_policy")
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)  # aborted episodes re-run, same returns
-    assert summary["counters"]["episodes_aborted"] >= 2 and summary["episodes"] == 60
+    assert summary["counters"]["episodes_aborted"] >= 2
+    assert summary["episodes"] + summary["plant_episodes"]["validation"] == 60

@@ -19,7 +19,8 @@ from rosbags.typesys import Stores, get_typestore
 from snn_mh_bag import bag_run
 from snn_mh_bag.report import reeval, write_report
 from snn_mh_contract import contract as c
-from snn_mh_core.run_folder import read_episodes_csv, summarize
+from snn_mh_core.run_folder import read_episodes_csv
+from snn_mh_core.seeds import seeds_for_test
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -40,7 +41,7 @@ def train(tmp_path, domain_id, *extra, seed=0, episodes=60, env="CartPole-v1"):
         "--domain-id",
         str(domain_id),
         "--sampler-param",
-        "heldout_episodes:=20",
+        "test_episodes:=20",
         *extra,
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=420)
@@ -65,19 +66,18 @@ def bag_counts(bag: Path):
 def assert_report_equals_live(out: Path):
     report = out / "report"
     write_report(out / "bag", report)
-    assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    for name in ("episodes.csv", "validation.csv"):
+        assert (report / name).read_bytes() == (out / name).read_bytes(), name
     assert (report / "reward_curve.png").read_bytes() == (out / "reward_curve.png").read_bytes()
     live, rebuilt = (json.loads((d / "summary.json").read_text()) for d in (out, report))
     for key in bag_run.SUMMARY_KEYS:
         assert rebuilt[key] == live[key], key
-    for name in ("acceptance.png", "chain_trace.png", "heldout_returns.png"):
+    for name in ("acceptance.png", "chain_trace.png", "test_returns.png"):
         assert (report / name).stat().st_size > 10_000
-    # the two ways of rebuilding agree: the single-chain rules and the replayed chain set
-    run = bag_run.load(out / "bag")
-    replayed = summarize(
-        bag_run.replay(run), run.plant, run.layout, run.run_info["config"], 0.0, "ros2"
+    assert (
+        json.loads((report / "best_params.json").read_text())["theta"]
+        == json.loads((out / "best_params.json").read_text())["theta"]
     )
-    assert {k: replayed[k] for k in bag_run.SUMMARY_KEYS} == bag_run.summary(run)
     return live
 
 
@@ -122,7 +122,7 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     training = {
         (r.episode_id, r.seed, r.role, r.episode_return, r.steps)
         for r in results
-        if r.role != "heldout"
+        if r.role in ("proposal", "current")
     }
     by_id = {r.episode_id: r for r in results}
     assert len(rows) == len(training) == live["episodes"]
@@ -148,9 +148,9 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     assert schemas["/mh/episode_result"] == "std_msgs/msg/String"
     # the report rebuilt from the bag alone is the live run's
     live = assert_report_equals_live(out)
-    # and re-evaluation from the bag reproduces the held-out figure
-    figures = reeval(bag, list(range(10**12, 10**12 + live["eval_episodes"])))
-    assert figures["mean"] == pytest.approx(live["eval_mean_return"])
+    # and re-evaluation from the bag reproduces the test figure
+    figures = reeval(bag, seeds_for_test(live["test_episodes"]))
+    assert figures["mean"] == pytest.approx(live["test_mean_return"])
 
 
 def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
@@ -216,7 +216,9 @@ from snn_mh_contract import contract as c
 rclpy.init()
 node = rclpy.create_node("flood")
 pub = node.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
+junk = node.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
 time.sleep(float(sys.argv[1]))
+junk.publish(String(data="][ not a result"))               # junk on a contract topic
 late = node.create_publisher(Int32, "late_topic", 10)       # appears after the recorder started
 time.sleep(1.0)
 i = 0
@@ -272,6 +274,22 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
     assert got == list(range(len(got)))  # a gap-free prefix of what was sent
     sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
     assert len(got) >= sent_before_last_second > 300  # at most the last second is lost
+    # the bag tools skip and count the junk, and refuse to present this bag as a run
+    assert bag_run.load(bag).skipped == {"mh/episode_result: malformed_json": 1}
+    report = subprocess.run(
+        [
+            str(graph.resolve_executable("snn_mh_bag", "bag_report", nodes.env)),
+            str(bag),
+            "--out",
+            str(tmp_path / "report"),
+        ],
+        env=nodes.env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert report.returncode == 2 and "Traceback" not in report.stderr, report.stderr
+    assert "does not start with its run" in report.stderr and "skipped 1" in report.stderr
 
 
 def sampler_pid(out: Path) -> int | None:
@@ -305,7 +323,7 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         "--record-steps",
         "0",
         "--sampler-param",
-        "heldout_episodes:=20",
+        "test_episodes:=20",
         "--sampler-param",
         "stop_when_solved:=false",
     ]
@@ -349,7 +367,8 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         timeout=120,
     )
     assert both.returncode == 0, both.stderr
-    assert (report / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    for name in ("episodes.csv", "validation.csv"):
+        assert (report / name).read_bytes() == (out / name).read_bytes(), name
     rebuilt = json.loads((report / "summary.json").read_text())
     for key in bag_run.SUMMARY_KEYS:
         assert rebuilt[key] == live[key], key

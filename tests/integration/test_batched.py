@@ -106,7 +106,7 @@ def test_two_chains_batched_over_ros_are_the_b1_chains(tmp_path, domain_id):
         "--sampler-param",
         "evals_per_iteration:=2",
         "--sampler-param",
-        "heldout_episodes:=20",
+        "test_episodes:=20",
         "--sampler-param",
         "stop_when_solved:=false",
     ]
@@ -167,7 +167,7 @@ def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tm
             "seed": 3,
             "episodes": 160,
             "evals_per_iteration": 2,
-            "heldout_episodes": 8,
+            "test_episodes": 8,
             "stop_when_solved": False,
             "output_dir": str(run),
         },
@@ -181,4 +181,4 @@ def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tm
         "counters"
     ]  # re-runs: after an abort, or after the killed policy's ghost left
     assert counters.get("episodes_aborted", 0) + counters.get("dropped.graph_conflict", 0) >= 1
-    assert np.isfinite(summary["eval_mean_return"])
+    assert np.isfinite(summary["test_mean_return"])

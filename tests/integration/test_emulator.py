@@ -29,7 +29,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         "--domain-id",
         str(domain_id),
         "--sampler-param",
-        "heldout_episodes:=3",
+        "test_episodes:=3",
         "--plant-param",
         "time_scale:=4.0",
     ]
@@ -49,7 +49,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         rows = list(csv.DictReader(fh))
     assert (
         len(rows) == s["episodes"]
-        and s["counters"]["unseeded_episodes"] == s["episodes"] + s["eval_episodes"]
+        and s["counters"]["unseeded_episodes"] == s["plant_episodes"]["total"]
     )
     for r in rows:  # +1 per control period: the return is the episode length
         assert float(r["return"]) == int(r["steps"]) and 1 <= int(r["steps"]) <= 500
@@ -73,7 +73,7 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
         {
             "seed": 4,
             "episodes": 16,
-            "heldout_episodes": 3,
+            "test_episodes": 3,
             "stop_when_solved": False,
             "output_dir": str(run),
         },
@@ -92,10 +92,10 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
         >= 1
     )
     with open(run / "episodes.csv") as fh:
-        rows = {int(r["episode"]): r for r in csv.DictReader(fh)}
+        rows = {(int(r["seed"]), r["role"]): r for r in csv.DictReader(fh)}
     for r in aborted:  # re-run, and scored with the re-run's full return
-        if r.role == "heldout":
+        if r.role not in ("proposal", "current"):
             continue
         rerun = [x for x in decoded if x.episode_id == r.episode_id and x.status == "completed"]
         assert len(rerun) == 1 and rerun[0].attempt > r.attempt
-        assert float(rows[r.episode_id]["return"]) == rerun[0].episode_return
+        assert float(rows[(r.seed, r.role)]["return"]) == rerun[0].episode_return

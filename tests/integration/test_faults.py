@@ -15,7 +15,7 @@ from snn_mh_contract import contract as c
 
 SAMPLER = {
     "episodes": 60,
-    "heldout_episodes": 5,
+    "test_episodes": 5,
     "stop_when_solved": False,
     "episode_timeout_s": 20.0,
 }
@@ -99,7 +99,7 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
                         "--record",
                         "0",
                         "--sampler-param",
-                        "heldout_episodes:=10",
+                        "test_episodes:=10",
                     ],
                     stdout=subprocess.PIPE,
                     stderr=subprocess.STDOUT,
@@ -129,6 +129,8 @@ def test_killed_sampler_resumes_from_its_checkpoint(nodes, probe, tmp_path):
     assert "resuming from" in nodes.log("mh_sampler_2")
     summary = assert_true_chain(run)  # the chain of an uninterrupted run
     assert summary["counters"]["resumed"] == 1
+    # the counters cover the whole run, the episodes before the kill included
+    assert summary["counters"]["env_steps"] == summary["plant_steps"]["total"]
     assert not (run / "checkpoint.json").exists()  # finished: nothing left to resume
 
 

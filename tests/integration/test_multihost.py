@@ -152,7 +152,7 @@ def test_worker_host_loses_its_link_and_training_still_finishes(hosts, tmp_path)
                 "min_workers": 2,
                 "seed": 0,
                 "episode_timeout_s": 5.0,
-                "heldout_episodes": 50,
+                "test_episodes": 50,
                 "output_dir": str(run),
             },
         )

@@ -12,10 +12,9 @@ from conftest import REPO
 from snn_mh_bag.report import reeval
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.inprocess import train_inprocess
-from snn_mh_core.run_folder import EPISODE_COLUMNS
-from snn_mh_core.seeds import heldout_seeds
+from snn_mh_core.run_folder import EPISODE_COLUMNS, RUN_FILES, budget_line
+from snn_mh_core.seeds import seeds_for_test
 
-RUN_FILES = ("summary.json", "episodes.csv", "best_params.json", "reward_curve.png")
 SUMMARY_KEYS = (
     "env_id",
     "seed",
@@ -23,12 +22,17 @@ SUMMARY_KEYS = (
     "iterations",
     "acceptance_rate",
     "best_episode_return",
-    "eval_episodes",
-    "eval_mean_return",
-    "eval_std_return",
-    "eval_seeds",
+    "plant_episodes",
+    "plant_steps",
+    "plant_episodes_to_solve",
+    "training_episodes_to_solve",
+    "episodes_at_solve",
+    "validation",
+    "test_episodes",
+    "test_mean_return",
+    "test_std_return",
+    "test_seeds",
     "solved",
-    "episodes_to_solve",
     "n_neurons",
     "n_params",
     "wall_time_s",
@@ -65,7 +69,29 @@ def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1,
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "episodes.csv") as fh:
         rows = list(csv.DictReader(fh))
+    # the console's last line says what the plant paid and what the untouched test says
+    assert proc.stdout.strip().splitlines()[-1] == f"[train] {budget_line(summary)}"
     return out, summary, rows
+
+
+def assert_every_plant_episode_counted(out, s, rows):
+    with open(out / "validation.csv") as fh:
+        validation = list(csv.DictReader(fh))
+    e, steps = s["plant_episodes"], s["plant_steps"]
+    assert (e["training"], e["validation"], e["test"]) == (
+        len(rows),
+        len(validation),
+        s["test_episodes"],
+    )
+    assert e["total"] == e["training"] + e["validation"] + e["test"]
+    assert steps["training"] == sum(int(r["steps"]) for r in rows)
+    assert steps["validation"] == sum(int(v["steps"]) for v in validation)
+    assert steps["total"] == steps["training"] + steps["validation"] + steps["test"]
+    if s["validated"]:
+        at = s["episodes_at_solve"]
+        assert s["plant_episodes_to_solve"] == at["training"] + at["validation"]
+        assert validation[at["validation"] - 1]["verdict"] == "pass"
+    return validation
 
 
 def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
@@ -79,22 +105,27 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         and s["env_id"] == "CartPole-v1"
         and (s["n_neurons"], s["n_params"]) == (6, 16)
     )
-    assert s["solved"] is True and s["eval_mean_return"] >= 475 and s["eval_episodes"] == 100
-    assert 0 < s["episodes_to_solve"] <= s["episodes"] == len(rows)
+    assert s["solved"] is True and s["test_mean_return"] >= 475 and s["test_episodes"] == 100
+    assert 0 < s["training_episodes_to_solve"] <= s["episodes"] == len(rows)
     assert list(rows[0].keys()) == list(EPISODE_COLUMNS)
     assert s["counters"]["dropped.total"] == 0
-    # held-out figures are reproducible from best_params.json alone
-    heldout = reeval(out / "best_params.json", heldout_seeds(s["eval_episodes"]))
-    assert heldout["mean"] == pytest.approx(s["eval_mean_return"]) and heldout[
+    validation = assert_every_plant_episode_counted(out, s, rows)
+    # test figures are reproducible from best_params.json alone
+    heldout = reeval(out / "best_params.json", seeds_for_test(s["test_episodes"]))
+    assert heldout["mean"] == pytest.approx(s["test_mean_return"]) and heldout[
         "std"
-    ] == pytest.approx(s["eval_std_return"])
+    ] == pytest.approx(s["test_std_return"])
     # the ROS graph ran exactly the chain the in-process core runs with the same seed and config
     ref = train_inprocess("CartPole-v1", 1, TrainConfig.from_flat(s["config"]))
     assert [
         (int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"])
         for r in rows
     ] == [(r.episode, r.role, r.seed, r.episode_return, str(int(r.accepted))) for r in ref.rows]
-    assert ref.episodes_to_solve == s["episodes_to_solve"]
+    assert ref.episodes_to_solve == s["training_episodes_to_solve"]
+    assert ref.plant_episodes_to_solve == s["plant_episodes_to_solve"]
+    assert [(int(v["seed"]), float(v["return"]), v["verdict"]) for v in validation] == [
+        (v.seed, v.episode_return, v.verdict) for _, v in ref.validation_rows
+    ]
     # TRANSPORT=inprocess: the installed train_inprocess writes the same run folder, at any batch
     # size
     env = graph.workspace_env(domain_id)
@@ -130,9 +161,11 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         "episodes",
         "iterations",
         "acceptance_rate",
-        "eval_mean_return",
-        "eval_std_return",
-        "episodes_to_solve",
+        "test_mean_return",
+        "test_std_return",
+        "plant_episodes",
+        "plant_episodes_to_solve",
+        "training_episodes_to_solve",
         "best_proposal_id",
         "solved",
     ):
@@ -150,15 +183,18 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
         "Acrobot-v1",
         0,
         200,
-        "heldout_episodes:=20",
+        "test_episodes:=20",
         "stop_when_solved:=false",
         batch=4,
     )
-    assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == 200
+    assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == len(rows)
+    e = s["plant_episodes"]
+    assert 200 - 2 < e["training"] + e["validation"] <= 200  # the budget counts both
+    assert_every_plant_episode_counted(out, s, rows)
     assert s["initial_return"] == -500.0
     assert s["best_score"] >= s["initial_return"] + 200  # the best sample's training mean
-    assert s["eval_mean_return"] > s["initial_return"] + 200  # and it holds on held-out seeds
-    assert s["eval_episodes"] == 20
+    assert s["test_mean_return"] > s["initial_return"] + 200  # and it holds on the test seeds
+    assert s["test_episodes"] == 20
 
 
 def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_id):
@@ -179,7 +215,7 @@ def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_
         "--record",
         "0",
         "--sampler-param",
-        "heldout_episodes:=10",
+        "test_episodes:=10",
         "--sampler-param",
         "stop_when_solved:=false",
     ]

@@ -28,12 +28,12 @@ def crash_after(cfg, generations, path):
 
 
 CONFIGS = {
-    "one chain": TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=3),
-    "two chains": TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=3, chains=2),
-    "ram": TrainConfig(episodes=40, heldout_episodes=3, mh=MHConfig(adaptation="ram")),
+    "one chain": TrainConfig(episodes=60, evals_per_iteration=2, test_episodes=3),
+    "two chains": TrainConfig(episodes=60, evals_per_iteration=2, test_episodes=3, chains=2),
+    "ram": TrainConfig(episodes=40, test_episodes=3, mh=MHConfig(adaptation="ram")),
     "scale, shifted": TrainConfig(
         episodes=40,
-        heldout_episodes=3,
+        test_episodes=3,
         mh=MHConfig(adaptation="scale", acceptance="shifted", reward_shift=501.0),
     ),
 }
@@ -105,7 +105,7 @@ def test_a_truncated_or_foreign_file_is_refused(tmp_path):
     path.write_text(good)
     assert "another config, seed or parameter count" in refused(path, seed=12)
     assert "another config" in refused(
-        path, cfg=TrainConfig(episodes=61, evals_per_iteration=2, heldout_episodes=3)
+        path, cfg=TrainConfig(episodes=61, evals_per_iteration=2, test_episodes=3)
     )
     assert "another config" in refused(path, n_params=4)
 

@@ -51,7 +51,7 @@ def test_the_core_installs_and_trains_alone(tmp_path):
         "from snn_mh_core.inprocess import main; import snn_mh_core; "
         f"assert snn_mh_core.__file__.startswith({str(target)!r}); "
         f"sys.exit(main(['--seed', '1', '--episodes', '8', '--out', {str(out)!r}, "
-        "'heldout_episodes:=2']))"
+        "'test_episodes:=2']))"
     )
     subprocess.run(
         [sys.executable, "-c", code], check=True, env=env, cwd=tmp_path, capture_output=True

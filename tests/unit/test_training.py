@@ -1,23 +1,33 @@
-"""Trainer and ChainSet: episode accounting, seeds, result routing, held-out checks, several chains
-at once; and the no-ROS rule."""
+"""Trainer and ChainSet: episode accounting, the three seed streams, result routing, validation
+checks, the untouched test, several chains at once."""
 
+import dataclasses
 import random
 
 import numpy as np
 import pytest
-from tests_support import drive
+from tests_support import drive, fake_return
 
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import MHConfig
-from snn_mh_core.seeds import HELDOUT_SEED_BASE, TRAIN_SEED_STRIDE
+from snn_mh_core.seeds import (
+    MAX_CHAIN_SEED,
+    STREAM_SIZE,
+    TEST_SEED_BASE,
+    TRAIN_SEED_STRIDE,
+    VALIDATION_SEED_BASE,
+    Role,
+    seeds_for_test,
+    stream_of,
+    train_seed,
+    validation_seed,
+)
 from snn_mh_core.trainer import Trainer
 
 
 def test_budget_is_counted_in_episodes_with_both_roles():
-    t = drive(
-        Trainer(TrainConfig(episodes=21, evals_per_iteration=2, heldout_episodes=5), 3, 1, None)
-    )
+    t = drive(Trainer(TrainConfig(episodes=21, evals_per_iteration=2, test_episodes=5), 3, 1, None))
     assert (
         t.episodes_run == 20 and len(t.rows) == 20 and t.chain.iteration == 5
     )  # 21 // 4 iterations
@@ -26,10 +36,10 @@ def test_budget_is_counted_in_episodes_with_both_roles():
     assert len(t.final_eval["returns"]) == 5
 
 
-def test_common_random_numbers_and_disjoint_heldout_seeds():
+def test_common_random_numbers_and_the_three_disjoint_seed_streams():
     jobs = []
     t = drive(
-        Trainer(TrainConfig(episodes=40, evals_per_iteration=2, heldout_episodes=10), 3, 4, None),
+        Trainer(TrainConfig(episodes=40, evals_per_iteration=2, test_episodes=10), 3, 4, 95.0),
         seen=jobs,
     )
     for it in range(1, t.chain.iteration + 1):
@@ -37,21 +47,43 @@ def test_common_random_numbers_and_disjoint_heldout_seeds():
         assert sorted(r.seed for r in rows if r.role == "proposal") == sorted(
             r.seed for r in rows if r.role == "current"
         )
-    train_seeds = {r.seed for r in t.rows}
-    assert all(4_000_000 <= s < 5_000_000 for s in train_seeds)
-    heldout = [j.seed for j in jobs if j.role == "heldout"]
-    assert heldout == list(range(HELDOUT_SEED_BASE, HELDOUT_SEED_BASE + 10))
-    assert not train_seeds & set(heldout)
+    by_role = {role: [j.seed for j in jobs if j.role == role] for role in Role}
+    assert all(4_000_000 <= s < 5_000_000 for s in by_role["proposal"] + by_role["current"])
+    assert by_role["validation"], "the fake env reaches the threshold: a check must run"
+    assert by_role["validation"] == [VALIDATION_SEED_BASE + j for j in range(t.validation_run)]
+    assert by_role["test"] == list(range(TEST_SEED_BASE, TEST_SEED_BASE + 10))
+    streams = {role: {stream_of(s) for s in seeds} for role, seeds in by_role.items()}
+    assert streams == {
+        "proposal": {"training"},
+        "current": {"training"},
+        "validation": {"validation"},
+        "test": {"test"},
+    }
+    assert max(max(seeds) for seeds in by_role.values()) < 2**32
     t2 = drive(
-        Trainer(
-            TrainConfig(episodes=40, common_random_numbers=False, heldout_episodes=3), 3, 4, None
-        )
+        Trainer(TrainConfig(episodes=40, common_random_numbers=False, test_episodes=3), 3, 4, None)
     )
     assert len({r.seed for r in t2.rows}) == len(t2.rows)  # every episode its own seed
 
 
+def test_seed_streams_are_disjoint_by_construction():
+    """The largest seed of each stream is below the smallest of the next, all below 2^32."""
+    last_training = train_seed(MAX_CHAIN_SEED - 1, TRAIN_SEED_STRIDE - 1)
+    assert last_training < validation_seed(0)
+    assert validation_seed(STREAM_SIZE - 1) < seeds_for_test(1)[0]
+    assert seeds_for_test(STREAM_SIZE)[-1] < 2**32
+    for bad in (
+        lambda: train_seed(MAX_CHAIN_SEED, 0),
+        lambda: train_seed(0, TRAIN_SEED_STRIDE),
+        lambda: validation_seed(STREAM_SIZE),
+        lambda: seeds_for_test(STREAM_SIZE + 1),
+    ):
+        with pytest.raises(ValueError):
+            bad()
+
+
 def test_arrival_order_does_not_change_the_chain():
-    cfg = TrainConfig(episodes=60, evals_per_iteration=3, heldout_episodes=4)
+    cfg = TrainConfig(episodes=60, evals_per_iteration=3, test_episodes=4)
     a = drive(Trainer(cfg, 3, 9, None))
     b = drive(Trainer(cfg, 3, 9, None), shuffle=random.Random(0))
     assert [(r.episode, r.role, r.seed, r.episode_return, r.accepted) for r in a.rows] == [
@@ -61,7 +93,7 @@ def test_arrival_order_does_not_change_the_chain():
 
 
 def test_unknown_duplicate_and_nan_results_are_refused():
-    t = Trainer(TrainConfig(episodes=10, heldout_episodes=2), 3, 0, None)
+    t = Trainer(TrainConfig(episodes=10, test_episodes=2), 3, 0, None)
     jobs = t.next_jobs()
     assert not t.record_result(999, 1.0, 1)
     assert not t.record_result(jobs[0].episode_id, float("nan"), 1)
@@ -70,19 +102,67 @@ def test_unknown_duplicate_and_nan_results_are_refused():
     assert t.next_jobs() == []  # batch still outstanding
 
 
-def test_episodes_to_solve_and_final_eval_reuse():
-    # returns reach the threshold once theta is close to 0.5: the held-out check fixes the episode
-    cfg = TrainConfig(
-        episodes=400,
-        heldout_episodes=5,
-        stop_when_solved=True,
-        mh=MHConfig(proposal_std=0.2, temperature=1.0, best_min_episodes=2),
+SOLVABLE = TrainConfig(
+    episodes=400,
+    test_episodes=5,
+    stop_when_solved=True,
+    mh=MHConfig(proposal_std=0.2, temperature=1.0, best_min_episodes=2),
+)
+
+
+def test_a_passing_check_stops_training_and_every_plant_episode_is_counted():
+    # returns reach the threshold once theta is close to 0.5
+    t = drive(Trainer(SOLVABLE, 3, 2, reward_threshold=95.0))
+    assert t.validated is not None and t.episodes_to_solve is not None
+    assert t.episodes_to_solve <= t.episodes_run and t.plant_episodes < 400  # stopped early
+    assert t.solved_after == (t.episodes_run, t.validation_run)
+    assert t.validation_run == len(t.validation_rows) > 0
+    assert t.validation_rows[-1].verdict == "pass"
+    issued = t.next_episode_id - 1
+    assert issued == t.episodes_run + t.validation_run + 5  # training + validation + test
+    assert t.chosen_best()[0] == t.validated.proposal_id == t.final_eval["proposal_id"]
+
+
+def score_test_with(value):
+    """The fake env, except that every test episode returns `value`."""
+
+    def score(job):
+        return value if job.role == "test" else fake_return(job)
+
+    return score
+
+
+@pytest.mark.parametrize("chains", [1, 3])
+def test_no_decision_reads_a_test_result(chains):
+    """Two runs that differ only in what the test episodes return decide everything alike: the
+    chain, the checks, the stop, the chosen best and the chain it comes from."""
+    config = dataclasses.replace(SOLVABLE, episodes=SOLVABLE.episodes * chains, chains=chains)
+    seen_low, seen_high = [], []
+    low = drive(ChainSet(config, 3, 2, 95.0), score=score_test_with(-1e6), seen=seen_low)
+    high = drive(ChainSet(config, 3, 2, 95.0), score=score_test_with(1e6), seen=seen_high)
+    assert [(j.episode_id, j.role, j.seed) for j in seen_low] == [
+        (j.episode_id, j.role, j.seed) for j in seen_high
+    ]
+    roles = [j.role for j in seen_low]
+    first_test = roles.index("test")
+    assert set(roles[first_test:]) == {"test"}  # nothing is decided after the test starts
+    assert low.rows == high.rows and low.validation_rows == high.validation_rows
+    assert [d.record for d in low.decisions] == [d.record for d in high.decisions]
+    assert (low.final_chain, low.plant_episodes_to_solve, low.episodes_to_solve) == (
+        high.final_chain,
+        high.plant_episodes_to_solve,
+        high.episodes_to_solve,
     )
-    t = drive(Trainer(cfg, 3, 2, reward_threshold=95.0))
-    assert t.final_eval["solved"] and t.episodes_to_solve is not None
-    assert t.episodes_to_solve <= t.episodes_run < 400  # stopped early
-    heldout_jobs = t.next_episode_id - 1 - t.episodes_run
-    assert heldout_jobs % 5 == 0 and heldout_jobs >= 5  # final eval re-used a check
+    assert low.final_eval["proposal_id"] == high.final_eval["proposal_id"]
+    assert low.final_eval["mean"] == -1e6 and high.final_eval["mean"] == 1e6
+
+
+def test_the_budget_counts_validation_episodes():
+    t = drive(
+        Trainer(dataclasses.replace(SOLVABLE, episodes=60, stop_when_solved=False), 3, 2, 95.0)
+    )
+    assert t.plant_episodes <= 60 and t.validation_run > 0
+    assert t.episodes_run < 60 - 2 + 1  # validation took part of the budget
 
 
 def test_config_validation():
@@ -90,7 +170,7 @@ def test_config_validation():
         dict(episodes=1),
         dict(episodes=3, evals_per_iteration=2),
         dict(evals_per_iteration=0),
-        dict(heldout_episodes=0),
+        dict(test_episodes=-1),
         dict(chains=0),
         dict(episodes=10, chains=6),
     ):
@@ -99,9 +179,7 @@ def test_config_validation():
     with pytest.raises(ValueError):
         Trainer(TrainConfig(), 3, -1, None)
     with pytest.raises(ValueError):
-        ChainSet(
-            TrainConfig(chains=3), 3, TRAIN_SEED_STRIDE // 3, None
-        )  # chain 0 would need seed 10^6
+        ChainSet(TrainConfig(chains=3), 3, MAX_CHAIN_SEED // 3, None)  # chain 0 would need 4000
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1"])
@@ -111,7 +189,7 @@ def test_inprocess_batches_give_the_one_at_a_time_chain(env_id):
     from snn_mh_core.inprocess import train_inprocess
 
     config = TrainConfig(
-        episodes=24, evals_per_iteration=3, heldout_episodes=10, stop_when_solved=False
+        episodes=24, evals_per_iteration=3, test_episodes=10, stop_when_solved=False
     )
     one = train_inprocess(env_id, 4, config, batch_size=1)
     many = train_inprocess(env_id, 4, config, batch_size=16)
@@ -132,7 +210,7 @@ def rows_of(trainer_rows, seed):
 
 
 def test_one_chain_set_is_the_trainer():
-    cfg = TrainConfig(episodes=60, evals_per_iteration=2, heldout_episodes=4)
+    cfg = TrainConfig(episodes=60, evals_per_iteration=2, test_episodes=4)
     alone = drive(Trainer(cfg, 3, 5, 95.0))
     chained = drive(ChainSet(cfg, 3, 5, 95.0))
 
@@ -162,14 +240,14 @@ def test_one_chain_set_is_the_trainer():
 
 def test_each_chain_is_the_single_chain_run_of_its_seed():
     cfg = TrainConfig(
-        episodes=90, evals_per_iteration=2, heldout_episodes=3, chains=3, stop_when_solved=False
+        episodes=90, evals_per_iteration=2, test_episodes=3, chains=3, stop_when_solved=False
     )
     run = drive(ChainSet(cfg, 3, 7, None), shuffle=random.Random(1))
     for c in range(3):
         alone = drive(
             Trainer(
                 TrainConfig(
-                    episodes=30, evals_per_iteration=2, heldout_episodes=3, stop_when_solved=False
+                    episodes=30, evals_per_iteration=2, test_episodes=3, stop_when_solved=False
                 ),
                 3,
                 21 + c,
@@ -186,29 +264,23 @@ def test_each_chain_is_the_single_chain_run_of_its_seed():
 
 
 def test_first_chain_to_pass_stops_the_run_and_is_its_best():
-    cfg = TrainConfig(
-        episodes=1200,
-        heldout_episodes=5,
-        chains=4,
-        mh=MHConfig(proposal_std=0.2, temperature=1.0, best_min_episodes=2),
-    )
+    cfg = dataclasses.replace(SOLVABLE, episodes=1200, chains=4)
     run = drive(ChainSet(cfg, 3, 2, reward_threshold=95.0))
-    assert run.final_eval["solved"]
     lead = run.leader()
     solved_at = [s["solved_at"] for s in run.chain_summaries()]
-    assert solved_at[lead] == run.episodes_to_solve == min(x for x in solved_at if x is not None)
-    assert run.episodes_to_solve <= run.episodes_run < 1200
+    assert solved_at[lead] == run.episodes_to_solve is not None
+    assert run.plant_episodes_to_solve == run.episodes_run + run.validation_run < 1200
     best_rows = [r for r in run.rows if r.proposal_id == run.final_eval["proposal_id"]]
     assert best_rows and all(r.seed // TRAIN_SEED_STRIDE == 8 + lead for r in best_rows)
-    # the other chains trained only during the generation of the passing check
-    assert run.episodes_run - run.episodes_to_solve <= 2 * 3
+    assert [v.episode for _, v in run.validation_rows] == list(range(1, run.validation_run + 1))
+    assert {c for c, v in run.validation_rows if v.verdict == "pass"} >= {lead}
 
 
 def test_inprocess_chains_in_one_batch():
     """Four CartPole chains evaluated 8 episodes at a time: each is its own single-chain run."""
     from snn_mh_core.inprocess import train_inprocess
 
-    cfg = dict(evals_per_iteration=1, heldout_episodes=5, stop_when_solved=False)
+    cfg = dict(evals_per_iteration=1, test_episodes=5, stop_when_solved=False)
     run = train_inprocess("CartPole-v1", 3, TrainConfig(episodes=48, chains=4, **cfg), batch_size=8)
     for c in range(4):
         alone = train_inprocess("CartPole-v1", 12 + c, TrainConfig(episodes=12, **cfg))

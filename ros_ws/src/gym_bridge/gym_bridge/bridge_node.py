@@ -28,7 +28,13 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from gym_bridge.settings import PARAMETERS, BridgeSettings
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare_table, run_node
+from snn_mh_contract.node_support import (
+    ConfigError,
+    DropCounters,
+    declare_table,
+    from_several_senders,
+    run_node,
+)
 from snn_mh_contract.plant_support import EpisodeBook
 from snn_mh_core.episode_runner import EnvSpecError, make_batch
 
@@ -76,6 +82,7 @@ class GymBridge(Node):
         self.state_pub = self.create_publisher(Float64MultiArray, c.TOPIC_STATE, c.STEP_QOS)
         self.result_pub = self.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
+        self.request_topic = self.resolve_topic_name(c.TOPIC_EPISODE_REQUEST)
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
         self.watchdog = self.create_timer(min(0.1, self.action_timeout_s / 4.0), self.on_watchdog)
 
@@ -90,6 +97,8 @@ class GymBridge(Node):
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
+        if from_several_senders(self, self.counters, self.request_topic):
+            return
         if self.book.on_request(msg, lambda key: key in self.by_key):
             self.advance_round()
 

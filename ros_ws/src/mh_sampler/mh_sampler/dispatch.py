@@ -47,6 +47,7 @@ class InFlight:
     sent_at: float = 0.0
     tainted: bool = False  # ran while several plants or policies published: re-run it
     worker: str | None = None  # namespace it is assigned to; None = waiting for a worker
+    aborts: int = 0  # times the plant reported it aborted
 
 
 class EpisodeLedger:
@@ -55,6 +56,7 @@ class EpisodeLedger:
         self.in_flight: dict[int, InFlight] = {}  # episode_id -> its outstanding attempt
         self.completed: set[int] = set()
         self.silent: set[str] = set()  # workers that let an episode time out
+        self.attempt_floor = 0  # first attempt of a new episode (raised by graph conflicts)
 
     @property
     def idle(self) -> bool:
@@ -88,7 +90,7 @@ class EpisodeLedger:
             else:
                 job = self.queued.popleft()
                 episode_id = job.episode_id
-                self.in_flight[episode_id] = InFlight(job)
+                self.in_flight[episode_id] = InFlight(job, attempt=self.attempt_floor)
             self.in_flight[episode_id].worker = ns
             load[ns] += 1
             to_send.append(episode_id)
@@ -126,6 +128,13 @@ class EpisodeLedger:
         unusable."""
         for episode_id in self.on_worker(ns):
             self.in_flight[episode_id].tainted = True
+
+    def raise_attempt_floor(self) -> None:
+        """After a conflict, new episodes start at a higher attempt: a request or result that
+        an intruder sent ahead of time for a future episode id is then stale."""
+        self.attempt_floor = (
+            max([self.attempt_floor, *(f.attempt for f in self.in_flight.values())]) + 1
+        )
 
     def retry_tainted(self, ns: str) -> list[int]:
         """The conflict is over: re-run its tainted episodes under the next attempt (to re-send)."""
@@ -172,6 +181,13 @@ class EpisodeLedger:
         if res.status == "aborted":
             return Verdict.ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
         return Verdict.USE, ""
+
+    def abort(self, episode_id: int) -> int:
+        """The plant aborted the episode: re-run it under the next attempt.  Returns how many
+        times it was aborted."""
+        self.in_flight[episode_id].aborts += 1
+        self.retry(episode_id)
+        return self.in_flight[episode_id].aborts
 
     def retry(self, episode_id: int) -> int:
         """The same episode again under the next attempt, on the same worker (aborted, or run

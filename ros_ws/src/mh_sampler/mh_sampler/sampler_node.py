@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import uuid
 
 from rclpy.node import Node
 from rclpy.task import Future
@@ -37,12 +38,18 @@ from mh_sampler.dispatch import EpisodeLedger, Verdict
 from mh_sampler.settings import PARAMETERS, split
 from mh_sampler.workers import GraphView, WorkerEvent, WorkerPool
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare_table, run_node
+from snn_mh_contract.node_support import (
+    EXIT_WRITE_FAILED,
+    ConfigError,
+    DropCounters,
+    declare_table,
+    run_node,
+)
 from snn_mh_core import checkpoint
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, resolve_reward_shift
-from snn_mh_core.run_folder import best_params, summarize, write_run_folder
-from snn_mh_core.seeds import TRAIN_SEED_STRIDE
+from snn_mh_core.run_folder import best_params, budget_line, summarize, write_run_folder
+from snn_mh_core.seeds import MAX_CHAIN_SEED
 
 EXIT_OK, EXIT_FAILED = 0, 3
 
@@ -77,6 +84,8 @@ class Worker:
         )
         self.state_topic = node.resolve_topic_name(self.topic(c.TOPIC_STATE))
         self.action_topic = node.resolve_topic_name(self.topic(c.TOPIC_ACTION))
+        self.result_topic = node.resolve_topic_name(self.topic(c.TOPIC_EPISODE_RESULT))
+        self.request_topic = node.resolve_topic_name(self.topic(c.TOPIC_EPISODE_REQUEST))
 
     def topic(self, name: str) -> str:
         return f"{self.ns}/{name}" if self.ns else name
@@ -96,9 +105,9 @@ class MhSampler(Node):
             self.train_config = TrainConfig.from_flat(resolve_reward_shift(self.train_params, None))
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        if settings.seed >= TRAIN_SEED_STRIDE // self.train_config.chains:
+        if settings.seed >= MAX_CHAIN_SEED // self.train_config.chains:
             raise ConfigError(
-                f"seed must be < {TRAIN_SEED_STRIDE // self.train_config.chains} "
+                f"seed must be < {MAX_CHAIN_SEED // self.train_config.chains} "
                 f"with {self.train_config.chains} chains (chain c uses "
                 f"seed * chains + c)"
             )
@@ -190,14 +199,16 @@ class MhSampler(Node):
         self.try_start()
 
     def graph_view(self) -> dict[str, GraphView]:
-        return {
-            ns: GraphView(
-                w.request_pub.get_subscription_count(),
-                self.count_publishers(w.state_topic),
-                self.count_publishers(w.action_topic),
-            )
-            for ns, w in self.workers.items()
-        }
+        return {ns: self.view_of(w) for ns, w in self.workers.items()}
+
+    def view_of(self, w: "Worker") -> GraphView:
+        return GraphView(
+            w.request_pub.get_subscription_count(),
+            self.count_publishers(w.state_topic),
+            self.count_publishers(w.action_topic),
+            self.count_publishers(w.result_topic),
+            self.count_publishers(w.request_topic),
+        )
 
     def update_workers(self):
         """Which workers can take episodes now; a lost one's episodes go to the others."""
@@ -251,7 +262,14 @@ class MhSampler(Node):
             return
         self.update_workers()  # the others are checked against the run's plant now
         self.run_info_pub.publish(
-            c.encode_json({"seed": self.seed, "config": self.run_config(), "transport": "ros2"})
+            c.encode_json(
+                {
+                    "run_id": self.trainer.run_id,
+                    "seed": self.seed,
+                    "config": self.run_config(),
+                    "transport": "ros2",
+                }
+            )
         )
         self.train_started_at = time.monotonic()
         self.get_logger().info(
@@ -277,9 +295,15 @@ class MhSampler(Node):
                 self.get_logger().warning(
                     f"{self.output_dir} holds a finished run; training afresh replaces its files"
                 )
-            return ChainSet(
-                self.train_config, self.layout["n_params"], self.seed, self.plant.reward_threshold
+            trainer = ChainSet(
+                self.train_config,
+                self.layout["n_params"],
+                self.seed,
+                self.plant.reward_threshold,
+                self.plant.return_bounds,
             )
+            trainer.run_id = uuid.uuid4().hex  # names this run in mh/run_info and its bags
+            return trainer
         try:
             trainer = checkpoint.load(path, self.train_config, self.layout["n_params"], self.seed)
         except checkpoint.CheckpointError as exc:
@@ -287,6 +311,7 @@ class MhSampler(Node):
             self.finished.set_result(EXIT_FAILED)
             return None
         self.decisions_sent = len(trainer.decisions)
+        self.counters.restore(trainer.node_counters)  # what the run counted before the resume
         self.counters.count("resumed")
         self.get_logger().warning(
             f"resuming from {path}: {trainer.episodes_run} training episodes, "
@@ -297,8 +322,23 @@ class MhSampler(Node):
 
     def checkpoint(self):
         if self.trainer.between_batches and not self.trainer.done:
-            os.makedirs(self.output_dir, exist_ok=True)
-            checkpoint.save(checkpoint.path_in(self.output_dir), self.trainer)
+            # the node's counters go into the checkpoint too: summary.json covers the whole
+            # run across resumes
+            self.trainer.node_counters = self.counters.state()
+            try:
+                os.makedirs(self.output_dir, exist_ok=True)
+                checkpoint.save(checkpoint.path_in(self.output_dir), self.trainer)
+            except OSError as exc:
+                self.cannot_write("the checkpoint", exc)
+
+    def cannot_write(self, what: str, exc: OSError):
+        """A full disk or an unwritable folder: stop with one line, keep what is complete."""
+        self.get_logger().error(
+            f"cannot write {what} in {self.output_dir}: {exc.strerror or exc}; stopping (the "
+            f"last complete checkpoint is kept: start again on the same output_dir to resume)"
+        )
+        if not self.finished.done():
+            self.finished.set_result(EXIT_WRITE_FAILED)
 
     # -- jobs <-> messages ----------------------------------------------------------------------
     def dispatch(self):
@@ -338,18 +378,19 @@ class MhSampler(Node):
         res = self.counters.decode(c.decode_result, msg, "episode result")
         if res is None:
             return
+        if not worker.state.conflict and self.view_of(worker).conflict:
+            self.check_graph()  # a second publisher appeared: pause before using anything
         verdict, why = self.ledger.judge(res, worker.ns, worker_in_conflict=worker.state.conflict)
         if verdict == Verdict.ABORTED:
             self.counters.count("episodes_aborted")
-            if res.attempt + 1 >= self.settings.max_attempts:
+            aborts = self.ledger.abort(res.episode_id)  # re-run it under the next attempt
+            if aborts >= self.settings.max_attempts:
                 self.get_logger().error(
-                    f"episode {res.episode_id} aborted {res.attempt + 1} times "
-                    f"({res.reason}); giving up"
+                    f"episode {res.episode_id} aborted {aborts} times ({res.reason}); giving up"
                 )
                 self.finished.set_result(EXIT_FAILED)
                 return
             self.get_logger().warning(f"{why}; re-running")
-            self.ledger.retry(res.episode_id)
             self.send(res.episode_id)
             return
         if verdict != Verdict.USE:
@@ -448,31 +489,32 @@ class MhSampler(Node):
         self.dispatch()
 
     def check_graph(self):
-        """Exactly one plant and one policy may serve each worker; more would mix results."""
+        """Exactly one plant, one policy and this sampler may publish on each worker's topics;
+        more would mix in results (or requests) nobody asked for."""
         if self.finished.done():
             return
         graph = self.graph_view()
         timeout = self.settings.conflict_timeout_s
         for event, state in self.pool.check_conflicts(graph, time.monotonic(), timeout):
-            worker, view = self.workers[state.ns], graph[state.ns]
+            view = graph[state.ns]
             if event == WorkerEvent.CONFLICT:
                 self.counters.count("graph_conflicts")
                 self.get_logger().error(
-                    f"{view.plants} plants and {view.policies} policies publish "
-                    f"on {worker.state_topic} / {worker.action_topic}; pausing, "
-                    f"and the episodes in flight will be re-run once one of "
+                    f"{view.describe()} on the topics of {state.label}, where one of each may "
+                    f"publish; pausing, and the episodes in flight will be re-run once one of "
                     f"each is left"
                 )
                 self.ledger.taint_worker(state.ns)
+                self.ledger.raise_attempt_floor()  # what anyone sent meanwhile is stale
             elif event == WorkerEvent.CONFLICT_TIMEOUT:
                 self.get_logger().error(
-                    f"still {view.plants} plants and {view.policies} policies "
-                    f"after {timeout:.0f} s; giving up (the checkpoint is kept)"
+                    f"still {view.describe()} after {timeout:.0f} s; giving up (the checkpoint "
+                    f"is kept)"
                 )
                 self.finished.set_result(EXIT_FAILED)
                 return
             elif event == WorkerEvent.CONFLICT_OVER:
-                self.get_logger().info(f"{state.label}: one plant and one policy again; resuming")
+                self.get_logger().info(f"{state.label}: one publisher of each again; resuming")
                 for episode_id in self.ledger.retry_tainted(
                     state.ns
                 ):  # the tainted attempt is stale
@@ -502,21 +544,22 @@ class MhSampler(Node):
         )
         if self.multi:
             summary["worker_namespaces"] = sorted(self.workers)
-        write_run_folder(
-            self.output_dir,
-            summary,
-            self.trainer,
-            best_params(self.trainer, self.plant.__dict__, self.layout),
-        )
+        try:
+            write_run_folder(
+                self.output_dir,
+                summary,
+                self.trainer,
+                best_params(self.trainer, self.plant.__dict__, self.layout),
+            )
+        except OSError as exc:
+            self.cannot_write("the run folder", exc)
+            return
         try:  # the run is complete: nothing to resume (a new start trains afresh)
             os.remove(checkpoint.path_in(self.output_dir))
         except FileNotFoundError:
             pass
         self.get_logger().info(
-            f"done: {summary['episodes']} training episodes, held-out mean "
-            f"{summary['eval_mean_return']:.1f} over {summary['eval_episodes']} episodes, "
-            f"solved={summary['solved']}, episodes_to_solve={summary['episodes_to_solve']}; "
-            f"run folder {os.path.abspath(self.output_dir)}"
+            f"done: {budget_line(summary)}; run folder {os.path.abspath(self.output_dir)}"
         )
         self.finished.set_result(EXIT_OK)
 

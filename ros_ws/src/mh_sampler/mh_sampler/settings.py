@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.params import ParamSpec, in_range, param, param_table, positive_finite, validate
-from snn_mh_core.seeds import TRAIN_SEED_STRIDE
+from snn_mh_core.seeds import MAX_CHAIN_SEED
 
 CHECKPOINT_HINT = "output_dir/checkpoint.json"
 
@@ -32,8 +32,8 @@ class SamplerSettings:
 
     seed: int = param(
         0,
-        "seed of the chain and of the training episode seeds",
-        in_range(0, TRAIN_SEED_STRIDE, hi_open=True),
+        "seed of the chain and of the training episode seeds (with N chains: seed * N + c < 4000)",
+        in_range(0, MAX_CHAIN_SEED, hi_open=True),
     )
     output_dir: str = param(
         "runs/latest", "run folder to write", (lambda v: bool(v.strip()), "a non-empty path")

@@ -11,8 +11,10 @@ acts on the `WorkerEvent`s the pool returns (log, count, move episodes).  The ru
   and, with several workers, both publish their step topics;
 * with several workers, one whose env, sizes, plant kind or policy layout differs from the
   run's is refused;
-* more than one plant or policy on a worker's step topics is a conflict: the worker pauses,
-  and the conflict ends the run if it lasts `conflict_timeout_s`;
+* more than one publisher where only one may publish -- plant/state and mh/episode_result
+  (its plant), policy/action (its policy), mh/episode_request (this sampler) -- is a
+  conflict: the worker pauses, the results it sends meanwhile are dropped, its episodes in
+  flight are re-run, and the conflict ends the run if it lasts `conflict_timeout_s`;
 * a ready worker that stops being ready (with several workers) is lost.
 """
 
@@ -38,6 +40,24 @@ class GraphView:
     request_subscribers: int
     plants: int  # publishers of its plant/state
     policies: int  # publishers of its policy/action
+    result_publishers: int = 1  # of its mh/episode_result: its plant only
+    request_publishers: int = 1  # of its mh/episode_request: this sampler only
+
+    @property
+    def conflict(self) -> bool:
+        """More than one node publishes where only one may: results would be mixed."""
+        return (
+            self.plants > 1
+            or self.policies > 1
+            or self.result_publishers > 1
+            or self.request_publishers > 1
+        )
+
+    def describe(self) -> str:
+        return (
+            f"{self.plants} plant(s), {self.policies} policy(ies), {self.result_publishers} "
+            f"result publisher(s) and {self.request_publishers} request publisher(s)"
+        )
 
 
 @dataclass
@@ -153,7 +173,7 @@ class WorkerPool:
         events = []
         for worker in self.workers.values():
             view = graph[worker.ns]
-            conflict = view.plants > 1 or view.policies > 1
+            conflict = view.conflict
             if conflict and not worker.conflict:
                 worker.conflict_since = now
                 events.append((WorkerEvent.CONFLICT, worker))

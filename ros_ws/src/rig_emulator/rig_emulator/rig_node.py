@@ -32,7 +32,14 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig, RigConfig
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+from snn_mh_contract.node_support import (
+    ConfigError,
+    DropCounters,
+    declare,
+    from_several_senders,
+    reject_unknown_parameters,
+    run_node,
+)
 from snn_mh_contract.plant_support import EpisodeBook
 
 PLANT_NAME = "cartpole_rig"
@@ -131,6 +138,7 @@ class CartPoleRigNode(Node):
             lambda v: 0.0 < v <= 600.0,
             "0 < start_timeout_s <= 600",
         )
+        reject_unknown_parameters(self)
         self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
         if self.wall_period_ns < 1_000_000:  # a Python timer cannot keep a sub-millisecond period
@@ -148,6 +156,7 @@ class CartPoleRigNode(Node):
             seedable=False,
             timing="realtime",
             control_period_s=self.config.control_period_s,
+            return_bounds=[0.0, float(self.config.max_episode_steps)],  # +1 per step, as CartPole
             details={
                 **self.config.as_dict(),
                 "time_scale": self.time_scale,
@@ -162,6 +171,7 @@ class CartPoleRigNode(Node):
         self.state_pub = self.create_publisher(Float64MultiArray, c.TOPIC_STATE, c.STEP_QOS)
         self.result_pub = self.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
+        self.request_topic = self.resolve_topic_name(c.TOPIC_EPISODE_REQUEST)
         self.create_subscription(Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS)
 
         self.book = EpisodeBook(self.counters, self.result_pub)  # request queue, result cache
@@ -186,6 +196,9 @@ class CartPoleRigNode(Node):
 
     # -- episode requests ------------------------------------------------------------------
     def on_request(self, msg: String):
+        if from_several_senders(self, self.counters, self.request_topic):
+            return
+
         def running(key):
             return (
                 self.current is not None and (self.current.episode_id, self.current.attempt) == key

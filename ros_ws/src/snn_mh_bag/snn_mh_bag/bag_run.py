@@ -3,13 +3,14 @@
 Reads the contract topics with rosbags' AnyReader and decodes them with the contract codec
 (rosbags' message objects have the same fields as rclpy's).  The episode log is rebuilt by
 the sampler's own rules: a result counts only if it completes the latest attempt of a
-requested episode and names that request's proposal, role and seed; training rows are the
-scored proposal/current episodes of iterations that have a decision, in episode-id order.
+requested episode and names that request's proposal, role and seed; then the sampler's
+ChainSet is replayed on those returns (`replay`), so the rows, validation checks and test
+of the report are exactly the live run's, and a bag that does not hold a whole run is
+refused (BagError) instead of being reported as one.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,9 +21,8 @@ from rosbags.typesys import Stores, get_typestore
 from snn_mh_contract import contract as c
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.run_folder import constrained_values, summarize
-from snn_mh_core.seeds import heldout_seeds
-from snn_mh_core.trainer import EpisodeRow
+from snn_mh_core.run_folder import best_params as run_folder_best_params
+from snn_mh_core.run_folder import summarize
 
 TOPICS = {
     c.TOPIC_PLANT_INFO,
@@ -35,23 +35,31 @@ TOPICS = {
 # summary.json keys that the bag determines (everything but wall time, transport, counters)
 SUMMARY_KEYS = (
     "env_id",
+    "run_id",
     "seed",
     "episodes",
     "iterations",
     "acceptance_rate",
+    "plant_episodes",
+    "plant_steps",
+    "plant_episodes_to_solve",
+    "training_episodes_to_solve",
+    "episodes_at_solve",
+    "validated",
+    "validation",
     "best_episode_return",
     "best_score",
     "best_proposal_id",
     "best_found_at_episode",
     "initial_return",
-    "eval_episodes",
-    "eval_mean_return",
-    "eval_std_return",
-    "eval_seeds",
+    "test_episodes",
+    "test_mean_return",
+    "test_std_return",
+    "test_min_return",
+    "test_seeds",
     "train_seeds",
     "reward_threshold",
     "solved",
-    "episodes_to_solve",
     "n_neurons",
     "n_params",
     "plant",
@@ -67,9 +75,30 @@ class BagRun:
     requests: dict = field(default_factory=dict)  # episode_id -> latest EpisodeRequest
     scored: dict = field(default_factory=dict)  # episode_id -> EpisodeResult used
     decisions: dict = field(default_factory=dict)  # iteration -> decision
-    rows: list = field(default_factory=list)
-    heldout: dict = field(default_factory=dict)  # proposal_id -> [returns] in episode order
-    heldout_after: dict = field(default_factory=dict)  # proposal_id -> iterations done when checked
+    skipped: dict = field(default_factory=dict)  # "topic: reason" -> undecodable messages
+    _chains: ChainSet | None = None
+
+    @property
+    def chains(self) -> ChainSet:
+        """The sampler's ChainSet replayed on the bag's returns (BagError if the bag does not
+        hold one whole run)."""
+        if self._chains is None:
+            check_starts_with_its_run(self)
+            self._chains = replay(self)
+            self._chains.run_id = self.run_info.get("run_id")
+        return self._chains
+
+    @property
+    def rows(self) -> list:
+        return self.chains.rows
+
+    @property
+    def validation_rows(self) -> list:
+        return self.chains.validation_rows
+
+    @property
+    def test_returns(self) -> list:
+        return self.chains.final_eval["returns"]
 
 
 def contract_topic(name: str) -> str | None:
@@ -91,66 +120,71 @@ def _messages(bags: list[Path]):
             yield contract_topic(conn.topic), reader.deserialize(raw, conn.msgtype)
 
 
+DECODERS = {
+    c.TOPIC_PLANT_INFO: c.decode_plant_info,
+    c.TOPIC_POLICY_LAYOUT: c.decode_layout,
+    c.TOPIC_RUN_INFO: c.decode_json,
+    c.TOPIC_EPISODE_REQUEST: c.decode_request,
+    c.TOPIC_DECISION: c.decode_json,
+    c.TOPIC_EPISODE_RESULT: c.decode_result,
+}
+
+
 def load(bags) -> BagRun:
-    """The run recorded in one bag, or in the bags of one run (its resumed parts) together."""
+    """The run recorded in one bag, or in the bags of one run (its resumed parts) together.
+    A message that does not decode (junk somebody published on a contract topic) is skipped
+    and counted in `skipped`; bags of two different runs are refused (BagError)."""
     run = BagRun()
     results = []
+    run_ids = []
     for topic, msg in _messages(bag_list(bags)):
+        try:
+            value = DECODERS[topic](msg)
+        except c.ContractError as exc:
+            run.skipped[f"{topic}: {exc.reason}"] = run.skipped.get(f"{topic}: {exc.reason}", 0) + 1
+            continue
         if topic == c.TOPIC_PLANT_INFO:
-            run.plant = c.decode_plant_info(msg).__dict__
+            run.plant = value.__dict__
         elif topic == c.TOPIC_POLICY_LAYOUT:
-            run.layout = c.decode_layout(msg)
+            run.layout = value
         elif topic == c.TOPIC_RUN_INFO:
-            run.run_info = c.decode_json(msg)
+            run.run_info = value
+            if value.get("run_id") not in run_ids:
+                run_ids.append(value.get("run_id"))
         elif topic == c.TOPIC_EPISODE_REQUEST:
-            req = c.decode_request(msg)
-            prev = run.requests.get(req.episode_id)
-            if prev is None or req.attempt >= prev.attempt:
-                run.requests[req.episode_id] = req
+            prev = run.requests.get(value.episode_id)
+            if prev is None or value.attempt >= prev.attempt:
+                run.requests[value.episode_id] = value
         elif topic == c.TOPIC_DECISION:
-            d = c.decode_json(msg)
-            run.decisions[d["iteration"]] = d
-        elif topic == c.TOPIC_EPISODE_RESULT:
-            try:
-                results.append(c.decode_result(msg))
-            except c.ContractError:
-                pass  # the sampler dropped it too
+            run.decisions[value["iteration"]] = value
+        else:
+            results.append(value)
+    if len(run_ids) > 1:
+        raise BagError(
+            f"the bags hold {len(run_ids)} different runs (run ids "
+            f"{', '.join(map(str, run_ids))}); pass the bags of one run only"
+        )
     for res in results:
         req = run.requests.get(res.episode_id)
         if (
             req is None
-            or res.episode_id in run.scored
             or res.status != "completed"
             or (res.attempt, res.proposal_id, res.role, res.seed)
             != (req.attempt, req.proposal_id, req.role, req.seed)
         ):
             continue
-        run.scored[res.episode_id] = res
-    _rebuild_rows(run)
-    return run
-
-
-def _rebuild_rows(run: BagRun):
-    episode = 0
-    for eid in sorted(run.scored):
-        req, res = run.requests[eid], run.scored[eid]
-        if req.role == "heldout":
-            run.heldout.setdefault(req.proposal_id, []).append(res.episode_return)
-            run.heldout_after.setdefault(req.proposal_id, req.iteration)
-        elif req.iteration in run.decisions:
-            episode += 1
-            run.rows.append(
-                EpisodeRow(
-                    episode,
-                    req.iteration,
-                    req.proposal_id,
-                    req.role,
-                    req.seed,
-                    res.episode_return,
-                    res.steps,
-                    bool(run.decisions[req.iteration]["accepted"]),
-                )
+        used = run.scored.get(res.episode_id)
+        if used is not None and (used.episode_return, used.steps) != (
+            res.episode_return,
+            res.steps,
+        ):
+            raise BagError(
+                f"episode {res.episode_id} attempt {res.attempt} has two different "
+                f"results in the bag (a second publisher on mh/episode_result); it "
+                f"cannot tell which one the run used"
             )
+        run.scored.setdefault(res.episode_id, res)
+    return run
 
 
 class BagError(ValueError):
@@ -160,8 +194,8 @@ class BagError(ValueError):
 def replay(run: BagRun) -> ChainSet:
     """The sampler's own ChainSet, fed the bag's scored returns in the order it asks for them.
 
-    Used for runs of several chains, whose best can move to another chain on a held-out
-    check that no message announces: the chain set decides that again from the same returns.
+    The rows, the validation checks, the run's best (which can move to another chain on a
+    check that no message announces) and the test all come out of the same rules as live.
     Every job it issues must be the bag's request of that episode id (proposal, role, seed,
     iteration and theta), so a bag of another config, a resumed run's later bag or a bag that
     ends early is refused, never silently rebuilt wrong."""
@@ -176,6 +210,7 @@ def replay(run: BagRun) -> ChainSet:
         run.layout["n_params"],
         run.run_info["seed"],
         run.plant.get("reward_threshold"),
+        run.plant.get("return_bounds"),
     )
     while not chains.done:
         jobs = chains.next_jobs()
@@ -203,6 +238,11 @@ def replay(run: BagRun) -> ChainSet:
 
 def check_starts_with_its_run(run: BagRun) -> None:
     """A resumed run records a new bag from where it resumed; that bag alone is not the run."""
+    if not run.run_info.get("config") or not run.layout or not run.plant:
+        raise BagError(
+            "the bag has no mh/run_info, policy/layout or plant/info message; it does not "
+            "start with its run"
+        )
     first = min(run.requests, default=1)
     if first != 1 or (run.decisions and min(run.decisions) != 1):
         raise BagError(
@@ -213,68 +253,15 @@ def check_starts_with_its_run(run: BagRun) -> None:
 
 def summary(run: BagRun) -> dict:
     """The bag-determined part of summary.json (keys SUMMARY_KEYS)."""
-    check_starts_with_its_run(run)
-    last = run.decisions[max(run.decisions)] if run.decisions else {}
-    config = run.run_info.get("config", {})
-    if config.get("chains", 1) != 1:
-        full = summarize(
-            replay(run), run.plant, run.layout, config, wall_time_s=0.0, transport="ros2"
-        )
-        return {k: full[k] for k in SUMMARY_KEYS}
-    threshold = run.plant.get("reward_threshold")
-    n_heldout = config.get("heldout_episodes", 100)
-    best_id = last.get("best_proposal_id")
-    best_id = 0 if best_id is None else best_id
-    final = np.asarray(run.heldout.get(best_id, []), dtype=np.float64)
-    passes = lambda v: threshold is not None and len(v) > 0 and float(np.mean(v)) >= threshold  # noqa: E731
-    # The trainer's rule: the first held-out run that passes (a check, or the final evaluation)
-    # fixes episodes_to_solve at the training episodes run when that sample became best, which
-    # the decision of the iteration after which it was queued carries.
-    episodes_to_solve = None
-    if config.get("heldout_checks", True):
-        first_episode = {}
-        for eid, r in run.requests.items():
-            if r.role == "heldout":
-                first_episode[r.proposal_id] = min(eid, first_episode.get(r.proposal_id, eid))
-        for pid in sorted(run.heldout, key=first_episode.get):
-            if passes(run.heldout[pid]):
-                episodes_to_solve = run.decisions[run.heldout_after[pid]]["best_found_at"]
-                break
-    seeds = [r.seed for r in run.rows]
-    accepted = sum(1 for d in run.decisions.values() if d["accepted"])
-    return {
-        "env_id": run.plant.get("env_id"),
-        "seed": run.run_info.get("seed"),
-        "episodes": len(run.rows),
-        "iterations": len(run.decisions),
-        "acceptance_rate": accepted / len(run.decisions) if run.decisions else 0.0,
-        "best_episode_return": max((r.episode_return for r in run.rows), default=None),
-        "best_score": last.get("best_score"),
-        "best_proposal_id": best_id,
-        "best_found_at_episode": last.get("best_found_at", 0),
-        "initial_return": next((r.episode_return for r in run.rows if r.role == "current"), None),
-        "eval_episodes": int(final.size),
-        "eval_mean_return": float(final.mean()) if final.size else None,
-        "eval_std_return": float(final.std()) if final.size else None,
-        "eval_seeds": {
-            "first": heldout_seeds(n_heldout)[0],
-            "last": heldout_seeds(n_heldout)[-1],
-            "count": n_heldout,
-            "rule": "10**12 + i for i in range(count)",
-        },
-        "train_seeds": {
-            "first": min(seeds, default=None),
-            "last": max(seeds, default=None),
-            "rule": "seed * 10**6 + k",
-        },
-        "reward_threshold": threshold,
-        "solved": bool(passes(final)),
-        "episodes_to_solve": episodes_to_solve,
-        "n_neurons": run.layout.get("n_neurons"),
-        "n_params": run.layout.get("n_params"),
-        "plant": run.plant.get("plant"),
-        "config": config,
-    }
+    full = summarize(
+        run.chains,
+        run.plant,
+        run.layout,
+        run.run_info.get("config", {}),
+        wall_time_s=0.0,
+        transport="ros2",
+    )
+    return {k: full[k] for k in SUMMARY_KEYS}
 
 
 def completeness(bag: str | Path) -> dict:
@@ -306,22 +293,8 @@ def completeness(bag: str | Path) -> dict:
 
 
 def best_params(run: BagRun) -> dict:
-    """best_params.json content from the bag: the final best's theta as requested."""
-    s = summary(run)
-    pid = s["best_proposal_id"]
-    reqs = [r for e, r in sorted(run.requests.items()) if r.proposal_id == pid]
-    theta = reqs[0].theta
-    return {
-        "env_id": s["env_id"],
-        "proposal_id": pid,
-        "score": s["best_score"]
-        if s["best_score"] is None or math.isfinite(s["best_score"])
-        else None,
-        "layout": run.layout,
-        "theta": theta,
-        "values": constrained_values(run.layout, theta),
-        "settings": run.layout.get("settings", {}),
-    }
+    """best_params.json content from the bag (the replayed run's chosen best)."""
+    return run_folder_best_params(run.chains, run.plant, run.layout)
 
 
 def chain_of(run: BagRun, proposal_id: int) -> int:

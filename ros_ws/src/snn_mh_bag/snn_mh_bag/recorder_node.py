@@ -29,6 +29,7 @@ import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from rosbags.interfaces import (
     Qos,
     QosDurability,
@@ -40,7 +41,14 @@ from rosbags.interfaces import (
 
 from snn_mh_bag.bag_writer import STORAGES, BagWriter
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare, run_node
+from snn_mh_contract.node_support import (
+    EXIT_WRITE_FAILED,
+    ConfigError,
+    DropCounters,
+    declare,
+    reject_unknown_parameters,
+    run_node,
+)
 
 DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
 STEP_TOPICS = [c.TOPIC_STATE, c.TOPIC_ACTION]
@@ -86,6 +94,8 @@ def to_bag_qos(profile) -> Qos:
 class Recorder(Node):
     def __init__(self):
         super().__init__("recorder")
+        self.finished = Future()  # set (exit code) if the bag cannot be written
+        self.failed = False
         self.output = declare(
             self,
             "output_dir",
@@ -134,6 +144,7 @@ class Recorder(Node):
             lambda v: 0.0 < v <= 1.0,
             "0 < drain_period_s <= 1",
         )
+        reject_unknown_parameters(self)
         self.topics = [t for t in self.topics if t]
         # never added to an executor: its subscriptions are drained by self.drain()
         self.bulk = rclpy.create_node(
@@ -247,7 +258,7 @@ class Recorder(Node):
         )
         sub["registered"] = True
         for stamp, data in sub["pending"]:
-            self.bag.write(name, stamp, data)
+            self.write(name, stamp, data)
         sub["pending"] = []
 
     def drain(self):
@@ -268,14 +279,31 @@ class Recorder(Node):
                 sub["pending"].append((stamp, bytes(data)))
                 return
             self.register(name, sub, offered)
-        self.bag.write(name, stamp, data)
+        self.write(name, stamp, data)
         self.counters.count("messages")
+
+    def write(self, name: str, stamp: int, data) -> None:
+        """Write one message; a write error (full disk) stops the recorder with one line."""
+        if self.finished.done():
+            return
+        try:
+            self.bag.write(name, stamp, data)
+        except OSError as exc:
+            self.get_logger().error(
+                f"cannot write the bag {self.output}: {exc.strerror or exc}; stopping the "
+                f"recorder (the bag up to here can be repaired with bag_recover)"
+            )
+            self.failed = True
+            self.finished.set_result(EXIT_WRITE_FAILED)
 
     def on_lost(self, name, info):
         self.counters.drop("message_lost", f"{name}: {info.total_count_change} lost")
         self.counters.drops["message_lost"] += max(0, int(info.total_count_change) - 1)
 
     def close(self):
+        if self.failed:  # the disk is full: leave the files as they are, for bag_recover
+            self.bulk.destroy_node()
+            return
         self.drain()  # what arrived since the last drain
         for name, sub in self.subs.items():
             if sub is not None and not sub["registered"] and sub["pending"]:

@@ -117,7 +117,15 @@ def main(argv=None):
     )
     ap.add_argument("bag", help="bag folder")
     args = ap.parse_args(argv)
-    out = recover(args.bag)
+    try:
+        out = recover(args.bag)
+    except OSError as exc:  # e.g. the disk that filled up during the run is still full
+        print(
+            f"bag_recover: cannot repair {args.bag}: {exc.strerror or exc} (the bag is left as "
+            f"it was; copy it to a disk with space and run bag_recover there)",
+            file=sys.stderr,
+        )
+        return 2
     if out["status"] == "intact":
         print(f"{args.bag}: metadata.yaml present, nothing to recover")
     else:

@@ -1,7 +1,8 @@
 """Reports from bags: bag_report, bag_compare, bag_reeval.
 
 bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (as the live run
-                                  wrote them) + acceptance.png, chain_trace.png, heldout_returns.png
+                                  wrote them) + validation.csv, acceptance.png, chain_trace.png,
+                                  test_returns.png
 bag_compare BAG [BAG ...] --out compare.png
 bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
 bag_check BAG                     recorded vs published message counts per topic
@@ -19,12 +20,14 @@ import numpy as np
 from snn_mh_bag import bag_run
 from snn_mh_core.run_folder import (
     MOVING_AVERAGE_WIDTH,
+    budget_line,
     constrained_values,
     moving_average,
     plot_reward_curve,
     write_episodes_csv,
+    write_validation_csv,
 )
-from snn_mh_core.seeds import heldout_seeds
+from snn_mh_core.seeds import seeds_for_test
 
 
 def _plt():
@@ -39,13 +42,21 @@ def _plt():
 def write_report(bag, out: str | Path) -> dict:
     """The run folder's report from its bag alone (or from the bags of a resumed run, in order)."""
     run = bag_run.load(bag)
+    if run.skipped:  # junk somebody published on a contract topic: not part of the run
+        details = ", ".join(f"{n} on {key}" for key, n in sorted(run.skipped.items()))
+        print(
+            f"bag_report: skipped {sum(run.skipped.values())} undecodable message(s) ({details})",
+            file=sys.stderr,
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = bag_run.summary(run)
+    s["skipped_messages"] = run.skipped
     s["source"] = "rebuilt from bag " + ", ".join(str(b.resolve()) for b in bag_run.bag_list(bag))
     (out / "summary.json").write_text(json.dumps(s, indent=2, allow_nan=False) + "\n")
     (out / "best_params.json").write_text(json.dumps(bag_run.best_params(run), indent=2) + "\n")
     write_episodes_csv(out / "episodes.csv", run.rows)
+    write_validation_csv(out / "validation.csv", run.validation_rows)
     title = f"{s['env_id']} seed {s['seed']} (ros2)"
     plot_reward_curve(out / "reward_curve.png", [r.episode_return for r in run.rows], title)
     plot_acceptance(out / "acceptance.png", run, title)
@@ -58,7 +69,7 @@ def write_report(bag, out: str | Path) -> dict:
         else f"{title}, chain {chain} of {bag_run.run_chains(run)}",
         chain,
     )
-    plot_heldout(out / "heldout_returns.png", run, s, title)
+    plot_test(out / "test_returns.png", run, s, title)
     return s
 
 
@@ -108,9 +119,9 @@ def plot_chain_trace(path, run, title, chain=0):
     plt.close(fig)
 
 
-def plot_heldout(path, run, s, title):
+def plot_test(path, run, s, title):
     plt = _plt()
-    returns = np.asarray(run.heldout.get(s["best_proposal_id"], []))
+    returns = np.asarray(run.test_returns)
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     if returns.size:
         ax.hist(returns, bins=20, color="tab:green", alpha=0.8)
@@ -122,9 +133,9 @@ def plot_heldout(path, run, s, title):
             ls="--",
             label=f"threshold {s['reward_threshold']:g}",
         )
-    ax.set_xlabel("held-out episode return")
+    ax.set_xlabel("test episode return")
     ax.set_ylabel("episodes")
-    ax.set_title(f"held-out evaluation ({returns.size} episodes): {title}", fontsize=9)
+    ax.set_title(f"test of the chosen best ({returns.size} episodes): {title}", fontsize=9)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path)
@@ -148,7 +159,7 @@ def plot_compare(path, bags):
                 moving_average(returns),
                 label=(
                     f"seed {s['seed']} ({Path(bag).parent.name}) "
-                    f"held-out {s['eval_mean_return']:.0f}"
+                    f"test {s['test_mean_return'] or float('nan'):.0f}"
                 ),
             )
         ax.set_title(env)
@@ -217,6 +228,12 @@ def _bag_errors_exit_2(main):
         except bag_run.BagError as exc:
             print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
             return 2
+        except OSError as exc:  # a bag that cannot be read, an --out that cannot be written
+            print(
+                f"{Path(sys.argv[0]).name}: {exc.filename or ''}: {exc.strerror or exc}",
+                file=sys.stderr,
+            )
+            return 2
 
     return wrapped
 
@@ -231,10 +248,8 @@ def main_report(argv=None):
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else Path(args.bag[0]).resolve().parent / "report"
     s = write_report(args.bag, out)
-    print(
-        f"report of {' '.join(args.bag)}: {s['episodes']} episodes, "
-        f"held-out mean {s['eval_mean_return']}, solved={s['solved']} -> {out}"
-    )
+    print(f"report of {' '.join(args.bag)} -> {out}")
+    print(budget_line(s))
     return 0
 
 
@@ -293,9 +308,9 @@ def main_reeval(argv=None):
     ap.add_argument(
         "--seeds",
         type=_seed_range,
-        default=heldout_seeds(100),
+        default=seeds_for_test(100),
         metavar="FIRST:STOP",
-        help="env seeds to run (default: the 100 held-out seeds)",
+        help="env seeds to run (default: the 100 test seeds)",
     )
     ap.add_argument("--env", default=None, help="override the env id")
     ap.add_argument(

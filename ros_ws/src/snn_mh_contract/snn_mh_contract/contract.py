@@ -101,9 +101,8 @@ class PlantInfo:
     timing: str = "lockstep"  # one of TIMINGS
     control_period_s: float | None = None  # plant time per step (realtime plants)
     batch_size: int = 1  # episodes the plant runs at once (rows per state message)
-    details: dict = field(
-        default_factory=dict
-    )  # plant-specific settings, recorded in the run folder
+    details: dict = field(default_factory=dict)  # plant-specific settings, for the run folder
+    return_bounds: list | None = None  # [low, high] of one episode's return, if known
 
 
 @dataclass
@@ -250,6 +249,21 @@ def decode_plant_info(msg: String) -> PlantInfo:
             )
     if not isinstance(info.details, dict):
         raise ContractError("bad_field", "details must be an object")
+    bounds = p.get("return_bounds")
+    if bounds is not None:
+        if not (
+            isinstance(bounds, list)
+            and len(bounds) == 2
+            and all(
+                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b)
+                for b in bounds
+            )
+            and bounds[0] < bounds[1]
+        ):
+            raise ContractError(
+                "bad_field", f"return_bounds must be [low, high] with low < high, got {bounds!r}"
+            )
+        info.return_bounds = [float(bounds[0]), float(bounds[1])]
     return info
 
 

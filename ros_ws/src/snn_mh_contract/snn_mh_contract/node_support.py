@@ -16,8 +16,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS, ContractError
+from snn_mh_core.params import ParamSpec
 
 EXIT_CONFIG_ERROR = 2
+EXIT_WRITE_FAILED = 4  # the node could not write its files (full disk, read-only folder)
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
 
 _TYPES = {
@@ -33,7 +35,7 @@ class ConfigError(ValueError):
     """A parameter value the node cannot run with; the node exits with EXIT_CONFIG_ERROR."""
 
 
-def declare_table(node, specs) -> dict:
+def declare_table(node, specs, check_unknown: bool = True) -> dict:
     """Declare one typed, read-only, described parameter per row of a parameter table
     (snn_mh_core.params.ParamSpec) and return {name: validated value}.
 
@@ -60,36 +62,33 @@ def declare_table(node, specs) -> dict:
         if problem:
             raise ConfigError(f"parameter {problem}")
         values[spec.name] = float(value) if dynamic else value
-    # a parameter given on the command line or in a file that the node does not declare is a
-    # typo or a wrong node: refuse it rather than run with the default
-    unknown = sorted(set(getattr(node, "_parameter_overrides", {})) - set(values) - ROS_PARAMETERS)
-    if unknown:
-        raise ConfigError(
-            f"unknown parameter(s) {', '.join(map(repr, unknown))} for node "
-            f"{node.get_name()!r}; it has: {', '.join(sorted(values))}"
-        )
+    if check_unknown:  # a typo, or a parameter of another node: refuse it, never ignore it
+        reject_unknown_parameters(node)
     return values
 
 
 def declare(node, name: str, default, description: str, check=None, explain: str = ""):
-    """Declare a typed, read-only, described parameter and return its validated value.
+    """Declare one typed, read-only, described parameter and return its validated value (for
+    nodes without a parameter table; the same rules as declare_table, one row at a time).
 
     check(value) -> bool; a False raises ConfigError naming the parameter and `explain`.
     """
-    descriptor = ParameterDescriptor(
-        name=name,
-        type=_TYPES[type(default)],
-        description=description,
-        read_only=True,
-        additional_constraints=explain,
-    )
-    try:
-        value = node.declare_parameter(name, default, descriptor).value
-    except Exception as exc:  # rclpy raises InvalidParameterTypeException etc. on a wrong type
-        raise ConfigError(f"parameter {name!r}: {exc}") from exc
-    if check is not None and not check(value):
-        raise ConfigError(f"parameter {name!r} = {value!r} is invalid: {explain}")
-    return value
+    kind = type(default)
+    spec = ParamSpec(name, kind, default, description, explain, check)
+    return declare_table(node, [spec], check_unknown=False)[name]
+
+
+def reject_unknown_parameters(node) -> None:
+    """ConfigError if the node was given a parameter it did not declare (call after the last
+    declaration)."""
+    declared = set(node._parameters)
+    unknown = sorted(set(getattr(node, "_parameter_overrides", {})) - declared - ROS_PARAMETERS)
+    if unknown:
+        raise ConfigError(
+            f"unknown parameter(s) {', '.join(map(repr, unknown))} for node "
+            f"{node.get_name()!r}; it has: "
+            f"{', '.join(sorted(declared - ROS_PARAMETERS))}"
+        )
 
 
 class DropCounters:
@@ -125,6 +124,16 @@ class DropCounters:
     def count(self, name: str, n: int = 1):
         self.stats[name] += n
 
+    def state(self) -> dict:
+        """The counts, to carry over a restart (restore())."""
+        return {"drops": dict(self.drops), "stats": dict(self.stats)}
+
+    def restore(self, state: dict | None) -> None:
+        """Add counts saved by state() (a resumed run continues its counters)."""
+        for key, counter in (("drops", self.drops), ("stats", self.stats)):
+            for name, n in (state or {}).get(key, {}).items():
+                counter[name] += int(n)
+
     def snapshot(self) -> dict:
         out = {f"dropped.{k}": v for k, v in sorted(self.drops.items())}
         out.update({k: v for k, v in sorted(self.stats.items())})
@@ -146,11 +155,27 @@ class DropCounters:
         self._pub.publish(msg)
 
 
+def from_several_senders(node, counters: DropCounters, topic: str) -> bool:
+    """True, after counting a `request_conflict` drop, while more than one node publishes on
+    `topic` (a resolved name): requests are taken only from the one sampler of the run, so a
+    second publisher (a forger, or a sampler started twice) makes the plant and the policy
+    ignore every request until it is gone.  The sampler sees the same conflict, pauses, and
+    re-sends what is in flight under a higher attempt once it is alone again."""
+    senders = node.count_publishers(topic)
+    if senders <= 1:
+        return False
+    counters.drop(
+        "request_conflict",
+        f"{senders} nodes publish on {topic}; ignoring requests until one is left",
+    )
+    return True
+
+
 def run_node(node_factory, args=None, until_finished: bool = False) -> int:
     """Create the node, spin one executor until SIGINT/SIGTERM (or node.finished), shut down.
 
     A ConfigError while constructing the node is reported on stderr and gives exit code 2.
-    With until_finished, the node's `finished` Future ends the spin and its result (an int)
+    A node's `finished` Future (if it has one) ends the spin and its result (an int)
     is the exit code; a signal before that gives 130.
 
     Signals are handled here rather than by rclpy's handler, which raises KeyboardInterrupt at
@@ -172,7 +197,7 @@ def run_node(node_factory, args=None, until_finished: bool = False) -> int:
         node = node_factory()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        finished = getattr(node, "finished", None) if until_finished else None
+        finished = getattr(node, "finished", None)  # a node may end itself (exit code)
         # executor.spin() is this same loop; the timeout bounds how long a signal can wait
         while not received and rclpy.ok() and not (finished is not None and finished.done()):
             executor.spin_once(timeout_sec=0.2)

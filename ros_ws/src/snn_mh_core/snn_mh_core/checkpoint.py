@@ -4,7 +4,7 @@ The sampler writes `checkpoint.json` into the run folder after every generation 
 it when the run finishes; started again on that folder it resumes exactly the chain it was
 running (same ids, seeds, parameters and random stream).  The file holds plain data only:
 
-    {"format": "snn_mh_checkpoint", "version": 4, "sha256": <digest of "state">,
+    {"format": "snn_mh_checkpoint", "version": 5, "sha256": <digest of "state">,
      "state": {"config": {...}, "seed": S, "n_params": P, "chain_set": {...}}}
 
 Arrays are lists of floats (JSON keeps every float64 exactly); non-finite floats are written
@@ -15,8 +15,9 @@ edits and truncation; it is not a signature (whoever can write the run folder ca
 a consistent file), but nothing in the file can run code: the worst a forged file can do is
 start the chain from another state.
 
-A checkpoint from before version 4 (`checkpoint.pkl`) is never read: that format could run
-code when loaded.  Its presence is reported by `legacy_checkpoint()`.
+Version 5 added the validation and test bookkeeping; a version-4 file is refused like any
+other version.  A checkpoint from before version 4 (`checkpoint.pkl`) is never read: that
+format could run code when loaded.  Its presence is reported by `legacy_checkpoint()`.
 """
 
 from __future__ import annotations
@@ -33,10 +34,11 @@ from snn_mh_core.chains import ChainSet, Decision
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import IterationRecord, MHChain
 from snn_mh_core.seeds import Role
-from snn_mh_core.trainer import EpisodeRow, Phase, Trainer
+from snn_mh_core.trainer import Candidate, EpisodeRow, Phase, Trainer, ValidationRow
+from snn_mh_core.validation import SequentialCheck
 
 FORMAT = "snn_mh_checkpoint"
-VERSION = 4
+VERSION = 5
 FILE_NAME = "checkpoint.json"
 LEGACY_FILE_NAMES = ("checkpoint.pkl",)  # versions 1-3, never loaded
 
@@ -144,25 +146,42 @@ def _chain_state(chain: MHChain) -> dict:
     }
 
 
+def _candidate_state(cand: Candidate | None) -> dict | None:
+    if cand is None:
+        return None
+    return {
+        "number": cand.number,
+        "proposal_id": cand.proposal_id,
+        "theta": _array(cand.theta),
+        "found_at": cand.found_at,
+        "returns": cand.check.returns,
+        "blocks": cand.check.blocks,
+    }
+
+
 def _trainer_state(t: Trainer) -> dict:
     if not t.between_batches:
         raise RuntimeError("checkpoint with a batch outstanding")
     return {
         "seed": t.seed,
         "reward_threshold": t.reward_threshold,
+        "return_bounds": None if t.return_bounds is None else list(t.return_bounds),
         "chain": _chain_state(t.chain),
         "rows": [dataclasses.asdict(r) for r in t.rows],
+        "validation_rows": [dataclasses.asdict(r) for r in t.validation_rows],
         "episodes_run": t.episodes_run,
+        "validation_run": t.validation_run,
+        "steps": t.steps,
         "train_seeds_used": t.train_seeds_used,
         "next_episode_id": t.next_episode_id,
         "phase": str(t.phase),
-        "episodes_to_solve": t.episodes_to_solve,
-        "heldout_cache": [[pid, values] for pid, values in t.heldout_cache.items()],
-        "heldout_queue": [
-            [pid, _array(theta), found_at] for pid, theta, found_at in t.heldout_queue
-        ],
         "best_found_at": t.best_found_at,
-        "queued_checks": sorted(t._queued_checks),
+        "candidates": [_candidate_state(c) for c in t.candidates],
+        "checked": sorted(t.checked),
+        "checks_run": t.checks_run,
+        "validated": _candidate_state(t.validated),
+        "episodes_to_solve": t.episodes_to_solve,
+        "solved_after": None if t.solved_after is None else list(t.solved_after),
         "final_eval": t.final_eval,
     }
 
@@ -173,15 +192,23 @@ def _chain_set_state(cs: ChainSet) -> dict:
         "proposal_ids": [[c, own, run] for (c, own), run in cs._proposal_ids.items()],
         "iterations": [[c, own, run] for (c, own), run in cs._iterations.items()],
         "episodes_at": [[[k, v] for k, v in at.items()] for at in cs._episodes_at],
+        "run_id": cs.run_id,
+        "node_counters": cs.node_counters,
         "rows_seen": cs._rows_seen,
+        "validation_seen": cs._validation_seen,
         "history_seen": cs._history_seen,
+        "solved_at": [[c, list(at)] for c, at in cs._solved_at.items()],
         "next_episode_id": cs.next_episode_id,
         "rows": [dataclasses.asdict(r) for r in cs.rows],
+        "validation_rows": [[c, dataclasses.asdict(r)] for c, r in cs.validation_rows],
         "decisions": [dataclasses.asdict(d) for d in cs.decisions],
         "episodes_run": cs.episodes_run,
+        "validation_run": cs.validation_run,
         "final_chain": cs.final_chain,
         "final_eval": cs.final_eval,
         "episodes_to_solve": cs.episodes_to_solve,
+        "plant_episodes_to_solve": cs.plant_episodes_to_solve,
+        "solved_after": None if cs.solved_after is None else list(cs.solved_after),
     }
 
 
@@ -259,31 +286,52 @@ def _row(r: dict) -> EpisodeRow:
     return EpisodeRow(**{**r, "role": Role(r["role"])})
 
 
+def _restore_candidate(s: dict | None, t: Trainer) -> Candidate | None:
+    if s is None:
+        return None
+    check = SequentialCheck(t.config.check, t.reward_threshold, t.return_bounds)
+    done = 0
+    for size in s["blocks"]:  # the same blocks again give the same capital and verdict
+        check.add(s["returns"][done : done + size])
+        done += size
+    if done != len(s["returns"]):
+        raise ValueError("a check's blocks do not add up to its returns")
+    return Candidate(
+        s["number"],
+        s["proposal_id"],
+        np.asarray(s["theta"], dtype=np.float64),
+        s["found_at"],
+        check,
+    )
+
+
 def _restore_trainer(s: dict, config, n_params) -> Trainer:
-    t = Trainer(config, n_params, s["seed"], s["reward_threshold"])
+    t = Trainer(config, n_params, s["seed"], s["reward_threshold"], s["return_bounds"])
     t.chain = _restore_chain(s["chain"], config.mh)
     t.rows = [_row(r) for r in s["rows"]]
+    t.validation_rows = [ValidationRow(**r) for r in s["validation_rows"]]
     for name in (
         "episodes_run",
+        "validation_run",
         "train_seeds_used",
         "next_episode_id",
-        "episodes_to_solve",
         "best_found_at",
+        "checks_run",
+        "episodes_to_solve",
         "final_eval",
     ):
         setattr(t, name, s[name])
+    t.steps = dict(s["steps"])
     t.phase = Phase(s["phase"])
-    t.heldout_cache = {pid: list(values) for pid, values in s["heldout_cache"]}
-    t.heldout_queue = [
-        (pid, np.asarray(theta, dtype=np.float64), found_at)
-        for pid, theta, found_at in s["heldout_queue"]
-    ]
-    t._queued_checks = set(s["queued_checks"])
+    t.candidates = [_restore_candidate(c, t) for c in s["candidates"]]
+    t.checked = set(s["checked"])
+    t.validated = _restore_candidate(s["validated"], t)
+    t.solved_after = None if s["solved_after"] is None else tuple(s["solved_after"])
     return t
 
 
 def _restore_chain_set(s: dict, config: TrainConfig, n_params: int, seed: int) -> ChainSet:
-    cs = ChainSet(config, n_params, seed, None)
+    cs = ChainSet(config, n_params, seed, None, None)
     if len(s["trainers"]) != len(cs.trainers):
         raise ValueError(f"{len(s['trainers'])} chains saved, the config has {len(cs.trainers)}")
     cs.trainers = [_restore_trainer(t, cs.trainers[0].config, n_params) for t in s["trainers"]]
@@ -291,16 +339,24 @@ def _restore_chain_set(s: dict, config: TrainConfig, n_params: int, seed: int) -
     cs._iterations = {(c, own): run for c, own, run in s["iterations"]}
     cs._episodes_at = [{k: v for k, v in at} for at in s["episodes_at"]]
     cs._rows_seen, cs._history_seen = list(s["rows_seen"]), list(s["history_seen"])
+    cs._validation_seen = list(s["validation_seen"])
+    cs.run_id = s["run_id"]
+    cs.node_counters = s["node_counters"]
+    cs._solved_at = {c: tuple(at) for c, at in s["solved_at"]}
     cs.rows = [_row(r) for r in s["rows"]]
+    cs.validation_rows = [(c, ValidationRow(**r)) for c, r in s["validation_rows"]]
     cs.decisions = [
         Decision(**{**d, "record": IterationRecord(**d["record"])}) for d in s["decisions"]
     ]
     for name in (
         "next_episode_id",
         "episodes_run",
+        "validation_run",
         "final_chain",
         "final_eval",
         "episodes_to_solve",
+        "plant_episodes_to_solve",
     ):
         setattr(cs, name, s[name])
+    cs.solved_after = None if s["solved_after"] is None else tuple(s["solved_after"])
     return cs

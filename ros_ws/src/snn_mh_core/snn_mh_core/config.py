@@ -7,36 +7,44 @@ from dataclasses import dataclass, field
 
 from snn_mh_core.mh import MHConfig
 from snn_mh_core.params import in_range, param, param_table, validate
-from snn_mh_core.seeds import TRAIN_SEED_STRIDE
+from snn_mh_core.seeds import STREAM_SIZE, TRAIN_SEED_STRIDE
+from snn_mh_core.validation import CheckConfig
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """How one run trains: budget, scoring, held-out checks, chains, and the MH chain's own
-    settings (`mh`).  Every field is also an mh_sampler parameter of the same name."""
+    """How one run trains: the plant budget, scoring, validation, the final test, chains, and
+    the settings of the validation check (`check`) and of the MH chain (`mh`).  Every field is
+    also an mh_sampler parameter of the same name (nested ones flattened)."""
 
     episodes: int = param(
         400,
-        "training budget in environment episodes (both roles counted)",
+        "plant budget: training + validation episodes (test episodes come on top, once)",
         in_range(2, TRAIN_SEED_STRIDE, hi_open=True),
     )
     evals_per_iteration: int = param(
         1, "episodes per role per iteration (1 = paper)", in_range(1, 1000)
     )
     common_random_numbers: bool = param(True, "score proposal and current sample on the same seeds")
-    heldout_episodes: int = param(100, "held-out evaluation episodes", in_range(1, 100000))
-    heldout_checks: bool = param(
+    validation: bool = param(
         True,
-        "score a new best on the held-out seeds once its training "
-        "score reaches the threshold (gives episodes_to_solve)",
+        "check a new best on fresh validation seeds once its training score reaches the "
+        "threshold (gives plant_episodes_to_solve; a passed candidate is the run's best)",
     )
-    stop_when_solved: bool = param(True, "end training once a held-out check passes")
+    stop_when_solved: bool = param(True, "end training once a validation check passes")
+    test_episodes: int = param(
+        100,
+        "test episodes run once at the end on the chosen best, for the report only (no "
+        "decision reads them); 0 = none",
+        in_range(0, STREAM_SIZE),
+    )
     chains: int = param(
         1,
         "independent chains run at once (chain c: seed * chains + c, "
         "episodes // chains); fills a batched plant",
-        in_range(1, 10000),
+        in_range(1, 4000),
     )
+    check: CheckConfig = field(default_factory=CheckConfig)
     mh: MHConfig = field(default_factory=MHConfig)
 
     def __post_init__(self):
@@ -51,10 +59,13 @@ class TrainConfig:
     def from_flat(cls, params: dict) -> TrainConfig:
         """Build from flat parameter names (as the node declares them and summary.json records
         them); names that are not config fields are ignored, missing ones take the defaults."""
-        mh_fields = set(MHConfig.__dataclass_fields__)
-        own_fields = set(cls.__dataclass_fields__) - {"mh"}
-        mh = MHConfig(**{k: v for k, v in params.items() if k in mh_fields})
-        return cls(mh=mh, **{k: v for k, v in params.items() if k in own_fields})
+        nested = {"check": CheckConfig, "mh": MHConfig}
+        parts = {
+            name: kind(**{k: v for k, v in params.items() if k in kind.__dataclass_fields__})
+            for name, kind in nested.items()
+        }
+        own = set(cls.__dataclass_fields__) - set(nested)
+        return cls(**parts, **{k: v for k, v in params.items() if k in own})
 
 
 def flat_defaults() -> dict:

@@ -37,6 +37,16 @@ def make_env(env_id: str):
     return env
 
 
+# Bounds of one episode's return, for the validation check's bounded-mean test: CartPole
+# pays +1 per step, Acrobot -1 per step until the goal, both for at most max_episode_steps.
+def _return_bounds(env_id: str, max_steps: int | None):
+    if max_steps is None:
+        return None
+    return {"CartPole-v1": [0.0, float(max_steps)], "Acrobot-v1": [-float(max_steps), 0.0]}.get(
+        env_id
+    )
+
+
 def env_info(env, env_id: str) -> dict:
     """What a plant announces about itself (obs/action sizes, limits, solve threshold)."""
     spec = env.spec
@@ -50,6 +60,9 @@ def env_info(env, env_id: str) -> dict:
         else None,
         "reward_threshold": float(threshold) if threshold is not None else None,
         "seedable": True,
+        "return_bounds": _return_bounds(
+            env_id, int(spec.max_episode_steps) if spec and spec.max_episode_steps else None
+        ),
     }
 
 
@@ -156,7 +169,11 @@ class NumpyBatch:
     each, their seeds, returns, step counts and end flags (TimeLimit's truncation included)."""
 
     def __init__(self, info: dict, batch_size: int, state_dim: int):
-        self.info = dict(info, seedable=True)
+        self.info = dict(
+            info,
+            seedable=True,
+            return_bounds=_return_bounds(info["env_id"], info["max_episode_steps"]),
+        )
         self.max_episode_steps = info["max_episode_steps"]
         self.state = np.zeros((batch_size, state_dim))
         self.seeds = [0] * batch_size

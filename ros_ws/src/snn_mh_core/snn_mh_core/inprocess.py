@@ -36,8 +36,13 @@ def train_inprocess(
 ) -> ChainSet:
     evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, device)
     try:
+        info = evaluator.info
         trainer = ChainSet(
-            config, evaluator.shape.n_params, seed, evaluator.info["reward_threshold"]
+            config,
+            evaluator.shape.n_params,
+            seed,
+            info["reward_threshold"],
+            info.get("return_bounds"),
         )
         while not trainer.done:
             evaluator.run(
@@ -61,7 +66,7 @@ def _value(text: str):
 
 
 def main(argv=None) -> int:
-    from snn_mh_core.run_folder import best_params, summarize, write_run_folder
+    from snn_mh_core.run_folder import best_params, budget_line, summarize, write_run_folder
 
     ap = argparse.ArgumentParser(
         description="MH-SNN training in one process, no ROS (TRANSPORT=inprocess)"
@@ -143,12 +148,11 @@ def main(argv=None) -> int:
     write_run_folder(args.out, summary, trainer, best_params(trainer, info, layout))
     print(
         f"[train] {summary['env_id']} in-process (batch {args.batch_size}), seed {args.seed}: "
-        f"{summary['episodes']} episodes, acceptance {summary['acceptance_rate']:.2f}, "
-        f"held-out mean {summary['eval_mean_return']:.1f} (solved={summary['solved']}, "
-        f"episodes_to_solve={summary['episodes_to_solve']}), {wall:.1f} s, "
-        f"{trainer.env_steps / wall:,.0f} env steps/s"
+        f"acceptance {summary['acceptance_rate']:.2f}, solved on test={summary['solved']}, "
+        f"{wall:.1f} s, {trainer.env_steps / wall:,.0f} env steps/s"
     )
     print(f"[train] run folder: {args.out}")
+    print(f"[train] {budget_line(summary)}")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The run folder: summary.json, episodes.csv, best_params.json, reward_curve.png.
+"""The run folder: summary.json, episodes.csv, validation.csv, best_params.json, reward_curve.png.
 
 Plain Python (matplotlib for the plot); used by the sampler node and any other front end,
 so every transport writes the same files.
@@ -14,8 +14,16 @@ import os
 import numpy as np
 
 from snn_mh_core.chains import ChainSet
-from snn_mh_core.seeds import heldout_seeds
+from snn_mh_core.seeds import SEED_RULES, TEST_SEED_BASE
 
+# the files every front end writes into a run folder
+RUN_FILES = (
+    "summary.json",
+    "episodes.csv",
+    "validation.csv",
+    "best_params.json",
+    "reward_curve.png",
+)
 EPISODE_COLUMNS = (
     "episode",
     "iteration",
@@ -49,40 +57,69 @@ def summarize(
     transport: str,
     counters: dict | None = None,
 ) -> dict:
+    """summary.json.  Every plant episode is counted by role: `plant_episodes` and
+    `plant_steps` (training, validation, test, total); `plant_episodes_to_solve` is training +
+    validation episodes until the first passing check (what a rig operator pays);
+    `training_episodes_to_solve` the training episodes run when that candidate became best.
+    `test_*` and `solved` come from the test episodes, which no decision reads."""
     final = trainer.final_eval
     rows = trainer.rows
-    heldout = trainer.config.heldout_episodes
+    test_n = len(final["returns"])
     seeds = [r.seed for r in rows]
+    steps = trainer.plant_steps()
+    episodes = {
+        "training": trainer.episodes_run,
+        "validation": trainer.validation_run,
+        "test": test_n,
+    }
+    episodes["total"] = sum(episodes.values())
+    best = trainer.best_chain.best_return
     return {
         "env_id": plant["env_id"],
+        "run_id": trainer.run_id,
         "seed": trainer.seed,
-        "episodes": trainer.episodes_run,
+        "episodes": trainer.episodes_run,  # training episodes (as before)
         "iterations": trainer.iterations,
         "acceptance_rate": trainer.acceptance_rate,
+        "plant_episodes": episodes,
+        "plant_steps": steps,
+        "plant_episodes_to_solve": trainer.plant_episodes_to_solve,
+        "training_episodes_to_solve": trainer.episodes_to_solve,
+        "episodes_at_solve": (
+            None
+            if trainer.solved_after is None
+            else dict(zip(("training", "validation"), trainer.solved_after))
+        ),
+        "validated": trainer.plant_episodes_to_solve is not None,
+        "validation": {
+            "checks": trainer.checks_run,
+            "passed": trainer.checks_passed,
+            "episodes": trainer.validation_run,
+            "rule": check_rule(trainer),
+            "seeds": SEED_RULES["validation"],
+        },
         "best_episode_return": max((r.episode_return for r in rows), default=None),
-        "best_score": trainer.best_chain.best_return
-        if math.isfinite(trainer.best_chain.best_return)
-        else None,
+        "best_score": best if math.isfinite(best) else None,
         "best_proposal_id": final["proposal_id"],
         "best_found_at_episode": trainer.best_found_at,
         "initial_return": next((r.episode_return for r in rows if r.role == "current"), None),
-        "eval_episodes": len(final["returns"]),
-        "eval_mean_return": final["mean"],
-        "eval_std_return": final["std"],
-        "eval_seeds": {
-            "first": heldout_seeds(heldout)[0],
-            "last": heldout_seeds(heldout)[-1],
-            "count": heldout,
-            "rule": "10**12 + i for i in range(count)",
+        "test_episodes": test_n,
+        "test_mean_return": final["mean"],
+        "test_std_return": final["std"],
+        "test_min_return": final["min"],
+        "test_seeds": {
+            "first": TEST_SEED_BASE if test_n else None,
+            "last": TEST_SEED_BASE + test_n - 1 if test_n else None,
+            "count": test_n,
+            "rule": SEED_RULES["test"],
         },
         "train_seeds": {
             "first": min(seeds, default=None),
             "last": max(seeds, default=None),
-            "rule": "seed * 10**6 + k",
+            "rule": SEED_RULES["training"],
         },
         "reward_threshold": plant.get("reward_threshold"),
-        "solved": final["solved"],
-        "episodes_to_solve": trainer.episodes_to_solve,
+        "solved": final["solved"],  # on the test episodes
         "n_neurons": layout["n_neurons"],
         "n_params": layout["n_params"],
         "wall_time_s": wall_time_s,
@@ -95,14 +132,48 @@ def summarize(
     }
 
 
+def check_rule(trainer: ChainSet) -> str:
+    """The validation rule in one line, as summary.json records it."""
+    cfg = trainer.config.check
+    bounds = trainer.trainers[0].return_bounds
+    if bounds is None:
+        return (
+            f"fixed: {cfg.validation_max_episodes} episodes, pass iff their mean >= the threshold"
+        )
+    return (
+        f"sequential betting test on returns in [{bounds[0]:g}, {bounds[1]:g}]: pass error "
+        f"<= {cfg.validation_alpha:g}, early-fail error <= {cfg.validation_beta:g}, "
+        f"{cfg.validation_min_episodes}..{cfg.validation_max_episodes} episodes in blocks of "
+        f"{cfg.validation_block}"
+    )
+
+
+def budget_line(summary: dict) -> str:
+    """The run's last console line: what the plant paid and what the untouched test says."""
+    e = summary["plant_episodes"]
+    if summary["validated"]:
+        at = summary["episodes_at_solve"]
+        head = f"trained in {at['training']} training + {at['validation']} validation episodes"
+    else:
+        head = (
+            f"not validated within the budget ({e['training']} training + "
+            f"{e['validation']} validation episodes)"
+        )
+    if not summary["test_episodes"]:
+        return head + "; no test episodes"
+    return (
+        f"{head}; test {summary['test_mean_return']:.1f} ± {summary['test_std_return']:.1f} "
+        f"over {summary['test_episodes']} episodes (never used for a decision)"
+    )
+
+
 def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
-    theta = trainer.best_chain.best_theta
+    proposal_id, theta = trainer.chosen_best()
+    best = trainer.best_chain.best_return
     return {
         "env_id": plant["env_id"],
-        "proposal_id": trainer.final_eval["proposal_id"],
-        "score": trainer.best_chain.best_return
-        if math.isfinite(trainer.best_chain.best_return)
-        else None,
+        "proposal_id": proposal_id,
+        "score": best if math.isfinite(best) else None,
         "layout": layout,
         "theta": [float(x) for x in theta],
         "values": constrained_values(layout, theta),
@@ -115,6 +186,7 @@ def write_run_folder(out_dir: str, summary: dict, trainer: ChainSet, params: dic
     _write_json(os.path.join(out_dir, "summary.json"), summary)
     _write_json(os.path.join(out_dir, "best_params.json"), params)
     write_episodes_csv(os.path.join(out_dir, "episodes.csv"), trainer.rows)
+    write_validation_csv(os.path.join(out_dir, "validation.csv"), trainer.validation_rows)
     plot_reward_curve(
         os.path.join(out_dir, "reward_curve.png"),
         [r.episode_return for r in trainer.rows],
@@ -145,6 +217,40 @@ def write_episodes_csv(path, rows):
                     repr(r.episode_return),
                     r.steps,
                     int(r.accepted),
+                ]
+            )
+
+
+VALIDATION_COLUMNS = (
+    "episode",
+    "chain",
+    "check",
+    "proposal_id",
+    "seed",
+    "return",
+    "steps",
+    "after_training_episodes",
+    "verdict",
+)
+
+
+def write_validation_csv(path, rows):
+    """Every validation episode: (chain, ValidationRow) pairs, run-numbered."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(VALIDATION_COLUMNS)
+        for chain, r in rows:
+            writer.writerow(
+                [
+                    r.episode,
+                    chain,
+                    r.check,
+                    r.proposal_id,
+                    r.seed,
+                    repr(r.episode_return),
+                    r.steps,
+                    r.after_training_episodes,
+                    r.verdict,
                 ]
             )
 

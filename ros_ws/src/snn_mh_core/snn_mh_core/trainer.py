@@ -5,17 +5,21 @@ the returns; it never runs an environment.  The ROS sampler node publishes its j
 episode requests; the in-process path runs them directly.  Both therefore produce the same
 chain for the same seed, config and returns.
 
-Phases:
-  1. training iterations of Algorithm 1 until the episode budget is spent.  Each iteration
-     scores the proposal W' and the current sample W_{n-1} on `evals_per_iteration` episodes
-     each (1 = the paper); with common random numbers both use the same seeds;
-  2. held-out checks: when a new best appears whose training return reaches the env's
-     reward_threshold, it is scored on the held-out seeds; the first pass fixes
-     episodes_to_solve (training episodes run when that best was found);
-  3. final evaluation of the best parameters on the held-out seeds (re-used from phase 2
-     when that exact best was already checked).
+Every episode the plant runs is counted, by role (snn_mh_core.seeds has the seed streams):
 
-Seed rules: snn_mh_core.seeds.  Several chains at once: snn_mh_core.chains.ChainSet.
+  training    each iteration of Algorithm 1 scores the proposal W' and the current sample
+              W_{n-1} on `evals_per_iteration` episodes each (1 = the paper); with common
+              random numbers both use the same seeds;
+  validation  when a new best appears whose training score reaches the env's
+              reward_threshold, it becomes a candidate and a sequential check
+              (snn_mh_core.validation) runs it on fresh validation seeds, block by block
+              between training batches.  The first candidate that passes is the chain's
+              validated best; with stop_when_solved it ends training.  Training and
+              validation share the budget `episodes` (plant episodes);
+  test        at the end, the chosen best (the validated one, else the best by training
+              score) runs `test_episodes` episodes on the test seeds, once, for the report.
+              No decision reads a test return: the chain, the checks, the stop and the
+              choice of the best are all fixed before the first test episode is issued.
 """
 
 from __future__ import annotations
@@ -28,24 +32,25 @@ import numpy as np
 
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import MHChain
-from snn_mh_core.seeds import TRAIN_SEED_STRIDE, Role, heldout_seeds, train_seed
+from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, seeds_for_test, train_seed, validation_seed
+from snn_mh_core.validation import SequentialCheck, Verdict
 
 
 class Phase(StrEnum):
-    """Where a Trainer is: training (with held-out checks between batches), the final
-    held-out evaluation of its best, or done."""
+    """Where a Trainer is: training (with validation checks between batches), the final
+    test of its chosen best, or done."""
 
     TRAIN = "train"
-    FINAL = "final"
+    TEST = "test"
     DONE = "done"
 
 
 class Next(StrEnum):
     """What Trainer.next_jobs() would hand out now."""
 
-    CHECK = "check"  # a held-out check of a new best
+    VALIDATE = "validate"  # the next block of a candidate's check
     TRAIN = "train"  # a training iteration
-    FINAL = "final"  # the final held-out evaluation
+    TEST = "test"  # the final test (report only)
     BUSY = "busy"  # nothing: a batch is outstanding
     DONE = "done"  # nothing: finished
 
@@ -57,12 +62,12 @@ class EpisodeJob:
     role: Role
     seed: int
     theta: np.ndarray
-    iteration: int  # training iteration scored; held-out: iterations completed when queued
+    iteration: int  # training iteration scored; validation and test: iterations completed
 
 
 @dataclass
 class EpisodeRow:
-    """One line of episodes.csv."""
+    """One line of episodes.csv (training episodes)."""
 
     episode: int
     iteration: int
@@ -74,34 +79,77 @@ class EpisodeRow:
     accepted: bool
 
 
+@dataclass
+class ValidationRow:
+    """One line of validation.csv: a validation episode and where its check stood after it."""
+
+    episode: int  # validation episodes of the chain so far (the seed stream's index + 1)
+    check: int  # which check of the chain (1, 2, ...)
+    proposal_id: int
+    seed: int
+    episode_return: float
+    steps: int
+    after_training_episodes: int  # training episodes run when this block was issued
+    verdict: str  # the check's verdict after this episode's block: pass, fail or ""
+
+
+@dataclass
+class Candidate:
+    """A best under validation."""
+
+    number: int  # 1, 2, ... in the chain
+    proposal_id: int
+    theta: np.ndarray
+    found_at: int  # training episodes run when it became best
+    check: SequentialCheck
+
+
 class Trainer:
     def __init__(
-        self, config: TrainConfig, n_params: int, seed: int, reward_threshold: float | None
+        self,
+        config: TrainConfig,
+        n_params: int,
+        seed: int,
+        reward_threshold: float | None,
+        return_bounds=None,
     ):
-        if not 0 <= seed < TRAIN_SEED_STRIDE:
-            raise ValueError(f"seed must be in [0, {TRAIN_SEED_STRIDE}), got {seed}")
+        if not 0 <= seed < MAX_CHAIN_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_CHAIN_SEED}), got {seed}")
         self.config = config
         self.seed = seed
         self.n_params = n_params
         self.reward_threshold = reward_threshold
+        self.return_bounds = None if return_bounds is None else tuple(return_bounds)
         self.chain = MHChain.from_prior(config.mh, n_params, seed)
         self.rows: list[EpisodeRow] = []
-        self.episodes_run = 0
+        self.validation_rows: list[ValidationRow] = []
+        self.episodes_run = 0  # training episodes
+        self.validation_run = 0  # validation episodes
+        self.steps = {"training": 0, "validation": 0, "test": 0}
         self.train_seeds_used = 0
         self.next_episode_id = 1
         self.outstanding: dict[int, EpisodeJob] = {}
         self.results: dict[int, tuple[float, int]] = {}
         self.phase = Phase.TRAIN
-        self.episodes_to_solve: int | None = None
-        self.heldout_cache: dict[int, list[float]] = {}  # proposal_id -> held-out returns
-        self.heldout_queue: list[
-            tuple[int, np.ndarray, int]
-        ] = []  # (proposal_id, theta, episodes_run)
         self.best_found_at = 0  # training episodes run when the current best became best
-        self._queued_checks: set[int] = set()
-        self.final_eval: dict | None = None
+        self.candidates: list[Candidate] = []  # queued or running checks, oldest first
+        self.checked: set[int] = set()  # proposal ids ever queued for a check
+        self.checks_run = 0
+        self.validated: Candidate | None = None  # the first candidate that passed
+        self.episodes_to_solve: int | None = None  # training episodes when it became best
+        self.solved_after: tuple[int, int] | None = None  # (training, validation) at the pass
+        self.final_eval: dict | None = None  # the test of the chosen best (report only)
         self._batch: list[EpisodeJob] = []
-        self._batch_context = None
+        self._batch_kind: Next | None = None
+
+    # -- budget ------------------------------------------------------------------------------
+    @property
+    def plant_episodes(self) -> int:
+        """Training + validation episodes run so far (what the budget counts)."""
+        return self.episodes_run + self.validation_run
+
+    def _budget_left(self) -> int:
+        return self.config.episodes - self.plant_episodes
 
     # -- job generation ------------------------------------------------------------------
     def _job(self, proposal_id, role, seed, theta, iteration) -> EpisodeJob:
@@ -117,65 +165,84 @@ class Trainer:
         proposal_id, proposal, current = self.chain.next_iteration()
         n = self.chain.iteration + 1
         base = self.train_seeds_used
+        seeds_p = [train_seed(self.seed, base + k) for k in range(K)]
         if self.config.common_random_numbers:
-            seeds_p = [train_seed(self.seed, base + k) for k in range(K)]
             seeds_c = seeds_p
             self.train_seeds_used += K
         else:
-            seeds_p = [train_seed(self.seed, base + k) for k in range(K)]
             seeds_c = [train_seed(self.seed, base + K + k) for k in range(K)]
             self.train_seeds_used += 2 * K
         jobs = [self._job(proposal_id, Role.PROPOSAL, s, proposal, n) for s in seeds_p]
         jobs += [
             self._job(self.chain.current_proposal_id, Role.CURRENT, s, current, n) for s in seeds_c
         ]
-        self._batch_context = (Next.TRAIN, proposal_id, None)
         return jobs
 
-    def _heldout_batch(self, proposal_id, theta, purpose, found_at=None) -> list[EpisodeJob]:
-        self._batch_context = (purpose, proposal_id, found_at)
+    def _validation_batch(self, size: int) -> list[EpisodeJob]:
+        cand = self.candidates[0]
+        first = self.validation_run  # one batch is outstanding at a time
         return [
-            self._job(proposal_id, Role.HELDOUT, s, theta, self.chain.iteration)
-            for s in heldout_seeds(self.config.heldout_episodes)
+            self._job(
+                cand.proposal_id,
+                Role.VALIDATION,
+                validation_seed(first + i),
+                cand.theta,
+                self.chain.iteration,
+            )
+            for i in range(size)
         ]
 
-    def next_kind(self) -> str:
+    def _stopped(self) -> bool:
+        return self.config.stop_when_solved and self.validated is not None
+
+    def next_kind(self) -> Next:
         """What next_jobs() would hand out now."""
         if self.phase == Phase.DONE:
             return Next.DONE
         if self._batch:
             return Next.BUSY
-        if self.heldout_queue:
-            return Next.CHECK
-        if (
-            self.phase == Phase.TRAIN
-            and self._budget_left()
-            and not (self.config.stop_when_solved and self.episodes_to_solve is not None)
-        ):
-            return Next.TRAIN
-        return Next.FINAL
+        if self.phase == Phase.TRAIN and not self._stopped():
+            while (
+                self.candidates
+                and min(self.candidates[0].check.next_block(), self._budget_left()) == 0
+            ):
+                self.candidates.pop(0)  # out of budget mid-check: not validated
+            if self.candidates:
+                return Next.VALIDATE
+            if self._budget_left() >= 2 * self.config.evals_per_iteration:
+                return Next.TRAIN
+        return Next.TEST
 
     def next_jobs(self) -> list[EpisodeJob]:
         """Jobs to run now ([] while a batch is outstanding or when finished)."""
         kind = self.next_kind()
         if kind in (Next.BUSY, Next.DONE):
             return []
-        if kind == Next.CHECK:
-            proposal_id, theta, found_at = self.heldout_queue.pop(0)
-            self._batch = self._heldout_batch(proposal_id, theta, Next.CHECK, found_at)
+        if kind == Next.VALIDATE:
+            size = min(self.candidates[0].check.next_block(), self._budget_left())
+            self._batch = self._validation_batch(size)
         elif kind == Next.TRAIN:
             self._batch = self._training_batch()
         else:
-            self.phase = Phase.FINAL
-            best_id = self.chain.best_proposal_id if self.chain.best_proposal_id is not None else 0
-            if best_id in self.heldout_cache:
-                self._finish(best_id, self.heldout_cache[best_id])
+            self.phase = Phase.TEST
+            proposal_id, theta = self.chosen_best()
+            seeds = seeds_for_test(self.config.test_episodes)
+            self._batch = [
+                self._job(proposal_id, Role.TEST, s, theta, self.chain.iteration) for s in seeds
+            ]
+            if not self._batch:  # test_episodes = 0
+                self._finish(proposal_id, [])
                 return []
-            self._batch = self._heldout_batch(best_id, self.chain.best_theta, Next.FINAL)
+        self._batch_kind = kind
         return list(self._batch)
 
-    def _budget_left(self) -> bool:
-        return self.episodes_run + 2 * self.config.evals_per_iteration <= self.config.episodes
+    def chosen_best(self) -> tuple[int, np.ndarray]:
+        """(proposal_id, theta) of the parameters this chain returns: the validated candidate,
+        else the best by training score (W_0 before any iteration)."""
+        if self.validated is not None:
+            return self.validated.proposal_id, self.validated.theta
+        best_id = self.chain.best_proposal_id
+        return (0 if best_id is None else best_id), self.chain.best_theta
 
     # -- results -------------------------------------------------------------------------
     def record_result(self, episode_id: int, episode_return: float, steps: int) -> bool:
@@ -190,18 +257,14 @@ class Trainer:
 
     def _complete_batch(self):
         batch, self._batch = self._batch, []
-        purpose, proposal_id, found_at = self._batch_context
         returns = {j.episode_id: self.results.pop(j.episode_id) for j in batch}
-        if purpose == Next.TRAIN:
+        if self._batch_kind == Next.TRAIN:
             self._complete_training(batch, returns)
+        elif self._batch_kind == Next.VALIDATE:
+            self._complete_validation(batch, returns)
         else:
-            values = [returns[j.episode_id][0] for j in batch]
-            self.heldout_cache[proposal_id] = values
-            if purpose == Next.CHECK:
-                if self._passes(values) and self.episodes_to_solve is None:
-                    self.episodes_to_solve = found_at
-            else:
-                self._finish(proposal_id, values)
+            self.steps["test"] += sum(steps for _, steps in returns.values())
+            self._finish(batch[0].proposal_id, [returns[j.episode_id][0] for j in batch])
 
     def _complete_training(self, batch, returns):
         def of_role(role):
@@ -211,6 +274,7 @@ class Trainer:
         for job in batch:  # proposal rows first, then current, in seed order
             self.episodes_run += 1
             r, steps = returns[job.episode_id]
+            self.steps["training"] += steps
             self.rows.append(
                 EpisodeRow(
                     self.episodes_run,
@@ -227,36 +291,69 @@ class Trainer:
             self.best_found_at = self.episodes_run
         best_id = self.chain.best_proposal_id
         if (
-            self.config.heldout_checks
-            and self.episodes_to_solve is None
+            self.config.validation
+            and self.validated is None
             and best_id is not None
             and self.reward_threshold is not None
             and self.chain.best_return >= self.reward_threshold
-            and best_id not in self.heldout_cache
-            and best_id not in self._queued_checks
+            and best_id not in self.checked
         ):
-            self._queued_checks.add(best_id)
-            self.heldout_queue.append((best_id, self.chain.best_theta.copy(), self.best_found_at))
+            self.checked.add(best_id)
+            self.checks_run += 1
+            check = SequentialCheck(self.config.check, self.reward_threshold, self.return_bounds)
+            self.candidates.append(
+                Candidate(
+                    self.checks_run,
+                    best_id,
+                    self.chain.best_theta.copy(),
+                    self.best_found_at,
+                    check,
+                )
+            )
 
-    def _passes(self, values) -> bool:
-        return self.reward_threshold is not None and float(np.mean(values)) >= self.reward_threshold
+    def _complete_validation(self, batch, returns):
+        cand = self.candidates[0]
+        values = [returns[j.episode_id][0] for j in batch]
+        verdict = cand.check.add(values)
+        for i, job in enumerate(batch):
+            self.validation_run += 1
+            r, steps = returns[job.episode_id]
+            self.steps["validation"] += steps
+            last = i == len(batch) - 1
+            self.validation_rows.append(
+                ValidationRow(
+                    self.validation_run,
+                    cand.number,
+                    cand.proposal_id,
+                    job.seed,
+                    r,
+                    steps,
+                    self.episodes_run,
+                    str(verdict) if (last and verdict) else "",
+                )
+            )
+        if verdict is None:
+            return
+        self.candidates.pop(0)
+        if verdict == Verdict.PASS and self.validated is None:
+            self.validated = cand
+            self.episodes_to_solve = cand.found_at
+            self.solved_after = (self.episodes_run, self.validation_run)
+            if self.config.stop_when_solved:
+                self.candidates.clear()
 
     def _finish(self, proposal_id, values):
         values = np.asarray(values, dtype=np.float64)
+        has = values.size > 0
+        threshold = self.reward_threshold
         self.final_eval = {
             "proposal_id": proposal_id,
             "returns": values.tolist(),
-            "mean": float(values.mean()),
-            "std": float(values.std()),
-            "solved": bool(self._passes(values)),
+            "mean": float(values.mean()) if has else None,
+            "std": float(values.std()) if has else None,
+            "min": float(values.min()) if has else None,
+            "solved": bool(values.mean() >= threshold) if has and threshold is not None else None,
         }
-        if (
-            self.final_eval["solved"]
-            and self.episodes_to_solve is None
-            and self.config.heldout_checks
-        ):
-            # the final best passed although its training return was below the screen
-            self.episodes_to_solve = self.best_found_at
         self.phase = Phase.DONE
 
     @property

@@ -26,7 +26,13 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, DropCounters, declare_table, run_node
+from snn_mh_contract.node_support import (
+    ConfigError,
+    DropCounters,
+    declare_table,
+    from_several_senders,
+    run_node,
+)
 from snn_mh_core.lif import LifPool, LifShape, policy_settings
 from snn_policy.settings import PARAMETERS, split
 
@@ -55,6 +61,7 @@ class SnnPolicy(Node):
         self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
         self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
+        self.request_topic = self.resolve_topic_name(c.TOPIC_EPISODE_REQUEST)
         self.create_subscription(Float64MultiArray, c.TOPIC_STATE, self.on_state, c.STEP_QOS)
         self.create_timer(0.5, self.expire_orphans)
 
@@ -95,6 +102,8 @@ class SnnPolicy(Node):
 
     # -- episode parameters -------------------------------------------------------------------
     def on_request(self, msg: String):
+        if from_several_senders(self, self.counters, self.request_topic):
+            return
         if self.shape is None:
             self.counters.drop("no_layout", "episode request before plant/info")
             return

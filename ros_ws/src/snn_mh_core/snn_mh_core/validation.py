@@ -1,0 +1,186 @@
+"""The sequential validation check: does a candidate's mean return reach the threshold?
+
+A check is fed the returns of a candidate's validation episodes, block by block (a batched
+plant runs a block at once), and after each block answers PASS, FAIL or None (run the next
+block).  It stops a failing candidate as soon as it cannot, or very likely will not, pass,
+and passes a good one after as few episodes as the evidence allows.  Pure Python.
+
+Returns r in [low, high] (an episode's bounds, announced by the plant) are rescaled to
+x = (r - low) / (high - low) in [0, 1]; the threshold becomes m = (threshold - low) / span.
+Two betting capitals (Waudby-Smith & Ramdas 2023, "Estimating means of bounded random
+variables by betting"), each a nonnegative supermartingale under its null hypothesis, so by
+Ville's inequality the test is valid at any stopping time, block boundaries included:
+
+    pass capital  (null: mean <= m)   K+_n = prod_i (1 + l+_i (x_i - m)),    0 <= l+_i <= c / m
+    fail capital  (null: mean >= m)   K-_n = mean over g in G of prod_i (1 - g (x_i - m))
+
+    l+_i = clip((mu_{i-1} - m) / (v_{i-1} + (mu_{i-1} - m)^2), 0, c / m)        (aGRAPA bet)
+    mu_{i-1} = (n0 * 1 + sum_{j<i} x_j) / (n0 + i - 1)     running mean, optimistic prior 1
+    v_{i-1}  = (n0 * v0 + sum_{j<i} (x_j - mu_{j-1})^2) / (n0 + i - 1)
+    G = {1/2, 1/4, 1/8, 1/16} * c / (1 - m)                  fixed fail bets, mixed
+
+    after each block, in this order:
+        PASS  if n >= min_episodes and K+_n >= 1 / alpha
+        FAIL  if K-_n >= 1 / beta                               (confidently below m)
+        FAIL  if K+_n * (1 + c (1 - m) / m)^(max_episodes - n) < 1 / alpha
+              (cannot reach 1 / alpha within max_episodes even if every episode returns high)
+        else  run min(block, max_episodes - n) more episodes
+
+Error rates, for independent episodes of one candidate with mean return mu:
+    P(PASS | mu <= threshold) <= alpha          (any block sizes, any stopping)
+    P(FAIL by K- | mu >= threshold) <= beta     (a wrong fail only costs more training)
+Passing needs at least n_min = ceil(log(1/alpha) / log(1 + c (1 - m)/m)) episodes even if
+every one returns `high` (CartPole, m = 0.95, c = 0.99: 24 at alpha = 0.3).  `alpha` bounds
+the error of one check of one candidate; a run checks several candidates, and the measured
+precision (docs/results.md: the fraction of passed candidates whose untouched test mean
+reaches the threshold) is the figure that matters for the whole procedure.
+
+Without bounds (a plant that does not announce them) the check is a plain fixed-size one:
+`max_episodes` episodes, PASS iff their mean >= threshold, with no early decision.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+from snn_mh_core.params import in_range, param, validate
+
+
+class Verdict(StrEnum):
+    PASS = "pass"
+    FAIL = "fail"
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """How a candidate is validated (every field is also an mh_sampler parameter)."""
+
+    validation_alpha: float = param(
+        0.3,
+        "pass error bound of one check: P(pass | true mean below the threshold)",
+        in_range(0.0, 1.0, lo_open=True, hi_open=True),
+    )
+    validation_beta: float = param(
+        0.1,
+        "early-fail error bound of one check: P(fail | true mean at the threshold)",
+        in_range(0.0, 1.0, lo_open=True, hi_open=True),
+    )
+    validation_min_episodes: int = param(
+        1, "validation episodes a check runs at least before it may pass", in_range(1, 100000)
+    )
+    validation_max_episodes: int = param(
+        50, "validation episodes a check runs at most", in_range(1, 100000)
+    )
+    validation_block: int = param(
+        2, "validation episodes run at once between two decisions of a check", in_range(1, 100000)
+    )
+
+    def __post_init__(self):
+        validate(self)
+        if self.validation_min_episodes > self.validation_max_episodes:
+            raise ValueError("validation_min_episodes must be <= validation_max_episodes")
+
+
+BET_CAP = 0.99  # c: a bet never stakes more than 99 % of the capital
+PRIOR_EPISODES = 1.0  # n0
+PRIOR_VARIANCE = 0.01  # v0 (in rescaled units)
+FAIL_BETS = (0.5, 0.25, 0.125, 0.0625)
+
+
+class SequentialCheck:
+    """One candidate's validation: add() each block's returns, read the verdict."""
+
+    def __init__(self, config: CheckConfig, threshold: float, bounds=None):
+        self.config = config
+        self.threshold = float(threshold)
+        self.bounds = None if bounds is None else (float(bounds[0]), float(bounds[1]))
+        self.returns: list[float] = []
+        self.blocks: list[int] = []  # sizes of the blocks added so far (for a checkpoint)
+        self.verdict: Verdict | None = None
+        if self.bounds is not None:
+            low, high = self.bounds
+            if not low < self.threshold < high:  # the test needs a threshold inside the bounds
+                self.bounds = None
+        if self.bounds is not None:
+            low, high = self.bounds
+            self.span = high - low
+            self.m = (self.threshold - low) / self.span
+            self.log_pass = math.log(1.0 / config.validation_alpha)
+            self.log_fail = math.log(1.0 / config.validation_beta)
+            self.max_bet = BET_CAP / self.m
+            self.log_best_step = math.log1p(self.max_bet * (1.0 - self.m))
+            self.fail_bets = [g * BET_CAP / (1.0 - self.m) for g in FAIL_BETS]
+            self.log_k_pass = 0.0
+            self.log_k_fail = [0.0] * len(FAIL_BETS)
+            self.mean_x = 1.0  # optimistic prior: the bet starts by backing a pass
+            self.sq_err = PRIOR_VARIANCE * PRIOR_EPISODES
+
+    @property
+    def n(self) -> int:
+        return len(self.returns)
+
+    @property
+    def mean(self) -> float:
+        return sum(self.returns) / self.n if self.returns else math.nan
+
+    def next_block(self) -> int:
+        """Episodes to run next (0 once decided)."""
+        if self.verdict is not None:
+            return 0
+        left = self.config.validation_max_episodes - self.n
+        return left if self.bounds is None else min(self.config.validation_block, left)
+
+    def add(self, returns) -> Verdict | None:
+        """Add one block of returns (in seed order); the verdict after it, or None."""
+        if self.verdict is not None:
+            return self.verdict
+        block = [float(r) for r in returns][: self.config.validation_max_episodes - self.n]
+        self.blocks.append(len(block))
+        for r in block:
+            if self.bounds is not None:
+                self._bet(r)
+            self.returns.append(r)
+        self.verdict = self._decide()
+        return self.verdict
+
+    def _bet(self, r: float):
+        x = min(max((r - self.bounds[0]) / self.span, 0.0), 1.0)
+        n = self.n
+        variance = self.sq_err / (PRIOR_EPISODES + n)
+        edge = self.mean_x - self.m
+        bet = 0.0 if edge <= 0 else min(edge / (variance + edge * edge), self.max_bet)
+        self.log_k_pass += math.log1p(bet * (x - self.m))
+        self.log_k_fail = [
+            k + math.log1p(-g * (x - self.m)) for k, g in zip(self.log_k_fail, self.fail_bets)
+        ]
+        self.sq_err += (x - self.mean_x) ** 2
+        self.mean_x = (self.mean_x * (PRIOR_EPISODES + n) + x) / (PRIOR_EPISODES + n + 1)
+
+    def _decide(self) -> Verdict | None:
+        cfg = self.config
+        if self.bounds is None:  # fixed-size check
+            if self.n < cfg.validation_max_episodes:
+                return None
+            return Verdict.PASS if self.mean >= self.threshold else Verdict.FAIL
+        if self.n >= cfg.validation_min_episodes and self.log_k_pass >= self.log_pass:
+            return Verdict.PASS
+        top = max(self.log_k_fail)
+        log_k_fail = top + math.log(
+            sum(math.exp(k - top) for k in self.log_k_fail) / len(self.log_k_fail)
+        )
+        if log_k_fail >= self.log_fail:
+            return Verdict.FAIL
+        left = cfg.validation_max_episodes - self.n
+        if self.log_k_pass + left * self.log_best_step < self.log_pass:
+            return Verdict.FAIL  # cannot pass any more, even with every episode at `high`
+        return None
+
+    def min_episodes_to_pass(self) -> int:
+        """Fewest episodes that can pass (every return at `high`)."""
+        if self.bounds is None:
+            return self.config.validation_max_episodes
+        return max(
+            self.config.validation_min_episodes, math.ceil(self.log_pass / self.log_best_step)
+        )
