@@ -18,6 +18,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 # Every DDS participant of the test process stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# ... and every node the tests start (they inherit this environment) leaves the graph 6 s
+# after a SIGKILL instead of 20 s: the fault tests wait less for a killed node's ghost.
+os.environ.setdefault(
+    "FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "tests" / "fastdds_short_lease.xml")
+)
 
 import graph  # noqa: E402  (tools/, on pytest's pythonpath)
 

@@ -176,6 +176,7 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
             "episodes": 40,
             "test_episodes": 10,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "output_dir": str(run),
             "chains": 2,
         },
@@ -259,6 +260,7 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
             "episodes": 60,
             "test_episodes": 5,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "output_dir": str(run),
             "max_attempts": 1000,
         },

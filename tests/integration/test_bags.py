@@ -218,13 +218,14 @@ node = rclpy.create_node("flood")
 pub = node.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
 junk = node.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
 time.sleep(float(sys.argv[1]))
-junk.publish(String(data="][ not a result"))               # junk on a contract topic
 late = node.create_publisher(Int32, "late_topic", 10)       # appears after the recorder started
 time.sleep(1.0)
 i = 0
 while True:
     pub.publish(c.encode_json({"iteration": i}))
     late.publish(Int32(data=i))
+    if i % 100 == 0:
+        junk.publish(String(data="][ not a result"))           # junk on a contract topic
     print(i, time.monotonic(), flush=True)
     i += 1
     time.sleep(0.005)
@@ -275,7 +276,11 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
     sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
     assert len(got) >= sent_before_last_second > 300  # at most the last second is lost
     # the bag tools skip and count the junk, and refuse to present this bag as a run
-    assert bag_run.load(bag).skipped == {"mh/episode_result: malformed_json": 1}
+    skipped = bag_run.load(bag).skipped
+    assert (
+        set(skipped) == {"mh/episode_result: malformed_json"}
+        and skipped["mh/episode_result: malformed_json"] >= 3
+    )
     report = subprocess.run(
         [
             str(graph.resolve_executable("snn_mh_bag", "bag_report", nodes.env)),
@@ -289,7 +294,7 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
         timeout=60,
     )
     assert report.returncode == 2 and "Traceback" not in report.stderr, report.stderr
-    assert "does not start with its run" in report.stderr and "skipped 1" in report.stderr
+    assert "does not start with its run" in report.stderr and "skipped " in report.stderr
 
 
 def sampler_pid(out: Path) -> int | None:
@@ -326,6 +331,8 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         "test_episodes:=20",
         "--sampler-param",
         "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
     ]
     first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 120
@@ -357,6 +364,15 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         and "middle of its run" in alone.stderr
         and "Traceback" not in alone.stderr
     )
+    # and the first bag alone ends before its run: refused too, not reported as a short run
+    first = subprocess.run(
+        [bag_report, str(out / "bag"), "--out", str(tmp_path / "first")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert first.returncode == 2 and "ends before its run" in first.stderr, first.stderr
     # both bags together are: the report equals the live run folder
     report = tmp_path / "report"
     both = subprocess.run(

@@ -169,6 +169,7 @@ def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tm
             "evals_per_iteration": 2,
             "test_episodes": 8,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "output_dir": str(run),
         },
     )

@@ -75,6 +75,7 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
             "episodes": 16,
             "test_episodes": 3,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "output_dir": str(run),
         },
     )

@@ -17,6 +17,7 @@ SAMPLER = {
     "episodes": 60,
     "test_episodes": 5,
     "stop_when_solved": False,
+    "validation": False,  # no checks: not what this test is about
     "episode_timeout_s": 20.0,
 }
 

@@ -132,6 +132,8 @@ def test_a_plant_and_a_recorder_killed_mid_run_are_restarted(tmp_path, domain_id
         "test_episodes:=8",
         "--sampler-param",
         "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
         "--plant-param",
         "action_timeout_s:=0.3",
         "--plant-param",
@@ -241,6 +243,8 @@ def test_a_new_run_in_a_finished_folder_moves_the_old_one_aside(tmp_path, domain
         "test_episodes:=2",
         "--sampler-param",
         "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
     ]
     first = launch(tmp_path, domain_id, *args, out=out, timeout=300)
     assert first.returncode == 0, first.stderr[-3000:]

@@ -116,6 +116,8 @@ def start_launcher(tmp_path, domain_id, marker):
             str(domain_id),
             "--sampler-param",
             "stop_when_solved:=false",
+            "--sampler-param",
+            "validation:=false",  # no checks: this test is not about them
         ],
         env=env,
         stdout=subprocess.PIPE,

@@ -185,6 +185,7 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
         200,
         "test_episodes:=20",
         "stop_when_solved:=false",
+        "validation:=false",  # no checks: this test is about learning over ROS
         batch=4,
     )
     assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == len(rows)
@@ -218,6 +219,8 @@ def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_
         "test_episodes:=10",
         "--sampler-param",
         "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
     ]
     for p in ("weight_bits:=6", "mismatch_std:=0.2", "membrane_noise_std:=0.05", "device_seed:=4"):
         cmd += ["--policy-param", p]

@@ -39,6 +39,8 @@ def test_two_worker_pairs_run_the_single_worker_chain_and_bag(tmp_path, domain_i
         "test_episodes:=12",
         "--sampler-param",
         "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -94,11 +96,12 @@ def test_workers_join_and_leave_at_run_time(nodes, probe, tmp_path):
         {
             "workers": "auto",
             "seed": 4,
-            "episodes": 400,
+            "episodes": 160,
             "evals_per_iteration": 2,
             "chains": 2,
             "test_episodes": 8,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "episode_timeout_s": 4.0,
             "output_dir": str(run),
         },
@@ -132,6 +135,7 @@ def test_sampler_waits_for_min_workers_then_uses_them_all(nodes, probe, tmp_path
             "episodes": 16,
             "test_episodes": 4,
             "stop_when_solved": False,
+            "validation": False,  # no checks: not what this test is about
             "output_dir": str(run),
         },
     )

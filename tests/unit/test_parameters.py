@@ -58,3 +58,13 @@ def test_readme_is_short_and_cites_the_paper_inside_the_repo():
     assert (
         text.lstrip().startswith("#") and "make train" in text[:1500] and "make test" in text[:1500]
     )
+
+
+def test_the_readme_quotes_the_generated_results():
+    """Figures in the README are quoted, never kept by hand: every table row of its Results
+    section is a row of docs/results.md."""
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("## Results", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "---" not in line]
+    generated = (REPO / "docs" / "results.md").read_text().splitlines()
+    assert len(rows) >= 3 and all(row in generated for row in rows), rows

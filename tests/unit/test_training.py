@@ -71,7 +71,7 @@ def test_seed_streams_are_disjoint_by_construction():
     last_training = train_seed(MAX_CHAIN_SEED - 1, TRAIN_SEED_STRIDE - 1)
     assert last_training < validation_seed(0)
     assert validation_seed(STREAM_SIZE - 1) < seeds_for_test(1)[0]
-    assert seeds_for_test(STREAM_SIZE)[-1] < 2**32
+    assert seeds_for_test(1)[0] + STREAM_SIZE - 1 < 2**32  # the last test seed there can be
     for bad in (
         lambda: train_seed(MAX_CHAIN_SEED, 0),
         lambda: train_seed(0, TRAIN_SEED_STRIDE),

@@ -57,7 +57,19 @@ def read_mcap(path: Path):
 
 
 def read_sqlite(path: Path):
-    conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    """Everything a (killed) sqlite3 bag holds.  A killed writer leaves its write-ahead log
+    (-wal) and maybe no -shm: sqlite must write to replay it, which a read-only open cannot,
+    so the database is read from a copy (with its -wal and -shm) in a temporary folder."""
+    with tempfile.TemporaryDirectory() as tmp:
+        for suffix in ("", "-wal", "-shm"):
+            src = Path(f"{path}{suffix}")
+            if src.exists():
+                shutil.copy2(src, Path(tmp) / f"bag.db3{suffix}")
+        return _read_sqlite_copy(Path(tmp) / "bag.db3")
+
+
+def _read_sqlite_copy(path: Path):
+    conn = sqlite3.connect(str(path))
     try:
         defs = dict(
             conn.execute("SELECT topic_type, encoded_message_definition FROM message_definitions")
