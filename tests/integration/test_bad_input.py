@@ -168,6 +168,10 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
     )  # a batched plant, two chains
     nodes.start("snn_policy", "snn_policy_node")
     seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+    # the intruder is there before the run starts, so the run cannot end before it acts
+    forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    ahead = probe.publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+    probe.wait_for_subscribers(ahead, 2)  # plant and policy
     nodes.start(
         "mh_sampler",
         "mh_sampler_node",
@@ -181,11 +185,8 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
             "chains": 2,
         },
     )
+    probe.wait_for_subscribers(forged, 1)  # the sampler
     probe.wait_for(lambda: len(seen) >= 1, what="a request")
-    forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
-    ahead = probe.publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
-    probe.wait_for_subscribers(forged, 1)
-    probe.wait_for_subscribers(ahead, 2)
     probe.wait_for(
         lambda: probe.counter("/mh_sampler", "graph_conflicts") >= 1,
         timeout=20,
