@@ -2,6 +2,7 @@
 lost messages and late nodes cost time, never a stall or a wrong return."""
 
 import json
+import time
 
 import numpy as np
 from conftest import assert_true_chain
@@ -196,32 +197,42 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
     true = c.EpisodeResult(
         req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500
     )
-    forged.publish(json_msg("][ garbage"))
-    forged.publish(c.encode_result(true))  # an exact copy with a fake return
-    for _ in range(10):  # a burst of forged aborts for one episode
-        forged.publish(
-            c.encode_result(
-                c.EpisodeResult(
-                    **{**true.__dict__, "status": "aborted", "reason": "policy_timeout"}
-                )
-            )
-        )
     last = max(c.decode_request(m).episode_id for m in seen)
-    for episode_id in range(last + 1, last + 5):  # requests ahead of the sampler's
-        ahead.publish(
-            c.encode_request(
-                c.EpisodeRequest(
-                    episode_id=episode_id,
-                    attempt=0,
-                    proposal_id=1,
-                    role="proposal",
-                    seed=3_000_001,
-                    theta=[5.0] * 16,
-                    layout_kind=LifShape(4, 2).layout()["kind"],
-                    iteration=1,
+
+    def forge():
+        forged.publish(json_msg("][ garbage"))
+        forged.publish(c.encode_result(true))  # an exact copy with a fake return
+        for _ in range(10):  # a burst of forged aborts for one episode
+            forged.publish(
+                c.encode_result(
+                    c.EpisodeResult(
+                        **{**true.__dict__, "status": "aborted", "reason": "policy_timeout"}
+                    )
                 )
             )
-        )
+        for episode_id in range(last + 1, last + 5):  # requests ahead of the sampler's
+            ahead.publish(
+                c.encode_request(
+                    c.EpisodeRequest(
+                        episode_id=episode_id,
+                        attempt=0,
+                        proposal_id=1,
+                        role="proposal",
+                        seed=3_000_001,
+                        theta=[5.0] * 16,
+                        layout_kind=LifShape(4, 2).layout()["kind"],
+                        iteration=1,
+                    )
+                )
+            )
+
+    # the graph may list a new publisher before the reader has matched it (a volatile message
+    # sent in between is lost), so forge until the sampler shows it received the forgeries
+    deadline = time.monotonic() + 30
+    while probe.counter("/mh_sampler", "dropped.malformed_json") < 1:
+        assert time.monotonic() < deadline, "the sampler never received the forged results"
+        forge()
+        time.sleep(1.5)  # the counters come once a second
     probe.wait_for(
         lambda: probe.counter("/mh_sampler", "dropped.graph_conflict") >= 11,
         timeout=20,
@@ -237,7 +248,7 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
     assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)  # no forged 500, abort or theta got into the chain
     counters = summary["counters"]
-    assert counters["dropped.malformed_json"] == 1 and counters["dropped.graph_conflict"] >= 11
+    assert counters["dropped.malformed_json"] >= 1 and counters["dropped.graph_conflict"] >= 11
     assert counters["graph_conflicts"] >= 1  # and it did not give up on the forged aborts
     assert probe.counter("/snn_policy", "dropped.request_conflict") >= 4
 
