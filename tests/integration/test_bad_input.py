@@ -2,14 +2,15 @@
 lost messages and late nodes cost time, never a stall or a wrong return."""
 
 import json
-import time
+import signal
+import subprocess
+import sys
 
 import numpy as np
 from conftest import assert_true_chain
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, String
 
 from snn_mh_contract import contract as c
-from snn_mh_core.lif import LifShape
 
 ZEROS16 = [0.0] * 16
 
@@ -153,13 +154,42 @@ def test_policy_drops_bad_states_and_requests_and_answers_each_state_once(nodes,
     assert nodes.alive("snn_policy")
 
 
+INTRUDER = r"""
+import json, sys, time, rclpy
+from std_msgs.msg import String
+from snn_mh_contract import contract as c
+rclpy.init()
+node = rclpy.create_node("intruder")
+seen = []
+node.create_subscription(String, c.TOPIC_EPISODE_REQUEST, seen.append, c.CONTROL_QOS)
+forged = node.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+ahead = node.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+while not seen:                                    # the sampler's first request
+    rclpy.spin_once(node, timeout_sec=0.1)
+req = c.decode_request(seen[0])
+true = c.EpisodeResult(req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500)
+abort = c.EpisodeResult(**{**true.__dict__, "status": "aborted", "reason": "policy_timeout"})
+print("forging", flush=True)
+while True:                                        # until the test stops it
+    forged.publish(String(data="][ garbage"))
+    forged.publish(c.encode_result(true))          # an exact copy with a fake return
+    for _ in range(10):                            # a burst of forged aborts
+        forged.publish(c.encode_result(abort))
+    for episode_id in range(req.episode_id + 100, req.episode_id + 104):   # ahead of the sampler
+        ahead.publish(c.encode_request(c.EpisodeRequest(
+            episode_id=episode_id, attempt=0, proposal_id=1, role="proposal", seed=3_000_001,
+            theta=[5.0] * 16, layout_kind=req.layout_kind, iteration=1)))
+    rclpy.spin_once(node, timeout_sec=1.0)
+"""
+
+
 def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(nodes, probe, tmp_path):
-    """A second node on mh/episode_result and mh/episode_request (the probe) publishes an exact
-    copy of an outstanding result with a fake return, a burst of forged aborts, junk, and
-    requests ahead of the sampler with its next ids.  The sampler, plant and policy see a
-    second publisher where only one may be: the sampler pauses and drops every result meanwhile,
-    plant and policy ignore every request meanwhile; once the intruder is gone the run resumes
-    under higher attempts and computes exactly the true chain."""
+    """A second node on mh/episode_result and mh/episode_request publishes an exact copy of an
+    outstanding result with a fake return, bursts of forged aborts, junk, and requests ahead of
+    the sampler's ids.  The sampler, plant and policy see a second publisher where only one may
+    be: the sampler pauses and drops every result meanwhile, plant and policy ignore every
+    request meanwhile; once the intruder is gone the run resumes under higher attempts and
+    computes exactly the true chain."""
     run = tmp_path / "run"
     probe.watch_diagnostics()
     nodes.start(
@@ -168,89 +198,52 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
         {"action_timeout_s": 1.0, "max_state_resends": 0, "batch_size": 4},
     )  # a batched plant, two chains
     nodes.start("snn_policy", "snn_policy_node")
-    seen = probe.collect(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
-    # the intruder is there before the run starts, so the run cannot end before it acts
-    forged = probe.publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
-    ahead = probe.publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
-    probe.wait_for_subscribers(ahead, 2)  # plant and policy
-    nodes.start(
-        "mh_sampler",
-        "mh_sampler_node",
-        {
-            "seed": 3,
-            "episodes": 40,
-            "test_episodes": 10,
-            "stop_when_solved": False,
-            "validation": False,  # no checks: not what this test is about
-            "output_dir": str(run),
-            "chains": 2,
-        },
+    intruder = subprocess.Popen(
+        [sys.executable, "-c", INTRUDER],
+        env=nodes.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
-    probe.wait_for_subscribers(forged, 1)  # the sampler
-    probe.wait_for(lambda: len(seen) >= 1, what="a request")
-    probe.wait_for(
-        lambda: probe.counter("/mh_sampler", "graph_conflicts") >= 1,
-        timeout=20,
-        what="the sampler to see the second publisher",
-    )
-    req = c.decode_request(seen[0])
-    true = c.EpisodeResult(
-        req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 500.0, 500
-    )
-    last = max(c.decode_request(m).episode_id for m in seen)
-
-    def forge():
-        forged.publish(json_msg("][ garbage"))
-        forged.publish(c.encode_result(true))  # an exact copy with a fake return
-        for _ in range(10):  # a burst of forged aborts for one episode
-            forged.publish(
-                c.encode_result(
-                    c.EpisodeResult(
-                        **{**true.__dict__, "status": "aborted", "reason": "policy_timeout"}
-                    )
-                )
-            )
-        for episode_id in range(last + 1, last + 5):  # requests ahead of the sampler's
-            ahead.publish(
-                c.encode_request(
-                    c.EpisodeRequest(
-                        episode_id=episode_id,
-                        attempt=0,
-                        proposal_id=1,
-                        role="proposal",
-                        seed=3_000_001,
-                        theta=[5.0] * 16,
-                        layout_kind=LifShape(4, 2).layout()["kind"],
-                        iteration=1,
-                    )
-                )
-            )
-
-    # the graph may list a new publisher before the reader has matched it (a volatile message
-    # sent in between is lost), so forge until the sampler shows it received the forgeries
-    deadline = time.monotonic() + 30
-    while probe.counter("/mh_sampler", "dropped.malformed_json") < 1:
-        assert time.monotonic() < deadline, "the sampler never received the forged results"
-        forge()
-        time.sleep(1.5)  # the counters come once a second
-    probe.wait_for(
-        lambda: probe.counter("/mh_sampler", "dropped.graph_conflict") >= 11,
-        timeout=20,
-        what="the forged results to be dropped",
-    )
-    probe.wait_for(
-        lambda: probe.counter("/gym_bridge", "dropped.request_conflict") >= 4,
-        timeout=20,
-        what="the plant to ignore the forged requests",
-    )
-    probe.node.destroy_publisher(forged)
-    probe.node.destroy_publisher(ahead)
+    try:
+        nodes.start(
+            "mh_sampler",
+            "mh_sampler_node",
+            {
+                "seed": 3,
+                "episodes": 40,
+                "test_episodes": 10,
+                "stop_when_solved": False,
+                "validation": False,  # no checks: not what this test is about
+                "output_dir": str(run),
+                "chains": 2,
+                "min_request_subscribers": 3,  # plant, policy and the intruder listen
+            },
+        )
+        probe.wait_for(
+            lambda: (
+                probe.counter("/mh_sampler", "dropped.graph_conflict") >= 11
+                and probe.counter("/mh_sampler", "dropped.malformed_json") >= 1
+            ),
+            timeout=60,
+            what="the forged results to be dropped",
+        )
+        probe.wait_for(
+            lambda: (
+                probe.counter("/gym_bridge", "dropped.request_conflict") >= 4
+                and probe.counter("/snn_policy", "dropped.request_conflict") >= 4
+            ),
+            timeout=30,
+            what="the plant and the policy to ignore the forged requests",
+        )
+    finally:
+        intruder.send_signal(signal.SIGINT)  # a clean exit leaves the graph at once
+        intruder.wait(20)
     assert nodes.procs["mh_sampler"].wait(240) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)  # no forged 500, abort or theta got into the chain
     counters = summary["counters"]
     assert counters["dropped.malformed_json"] >= 1 and counters["dropped.graph_conflict"] >= 11
     assert counters["graph_conflicts"] >= 1  # and it did not give up on the forged aborts
-    assert probe.counter("/snn_policy", "dropped.request_conflict") >= 4
 
 
 def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_path):
