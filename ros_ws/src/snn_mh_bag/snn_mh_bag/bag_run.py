@@ -218,6 +218,11 @@ def replay(run: BagRun) -> ChainSet:
             raise BagError("the chain set stalled while replaying the bag")
         for job in jobs:
             req, res = run.requests.get(job.episode_id), run.scored.get(job.episode_id)
+            if req is None and job.episode_id > max(run.requests, default=0):
+                raise BagError(
+                    f"the bag ends before its run does: episode {job.episode_id} was never "
+                    f"requested in it"
+                )
             if (
                 req is None
                 or (req.proposal_id, req.role, req.seed, req.iteration)
