@@ -40,9 +40,7 @@ class ParamSpec:
         """Why `value` breaks this rule (None if it is fine)."""
         if self.type is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if self.type is float and isinstance(value, float):
-            pass
-        elif not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
+        if not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
             return f"{self.name} must be a {self.type.__name__}, got {value!r}"
         if self.check is not None and not self.check(value):
             return f"{self.name} must be {self.constraint}, got {value!r}"
