@@ -14,6 +14,8 @@ BATCH     ?=
 WORKERS   ?=
 RESTART   ?= 1
 PLANT_PARAMS ?=
+POLICY_PARAMS ?=
+TEST_EPISODES ?=
 PLANT_CMD ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
@@ -51,12 +53,15 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 train: setup
 ifeq ($(TRANSPORT),inprocess)
 	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
-	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(SAMPLER_PARAMS)
+	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(SAMPLER_PARAMS) \
+	    $(if $(TEST_EPISODES),test_episodes:=$(TEST_EPISODES))
 else ifeq ($(TRANSPORT),ros2)
 	$(WS) $(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
 	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(or $(BATCH),auto) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
-	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(if $(WORKERS),--workers $(WORKERS)) \
+	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
+	    $(if $(WORKERS),--workers $(WORKERS)) \
 	    --restart $(RESTART) $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)')
 else
 	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2

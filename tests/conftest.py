@@ -57,6 +57,25 @@ def assert_true_chain(run: Path) -> dict:
     return summary
 
 
+@pytest.fixture(autouse=True)
+def unit_tests_start_no_dds(request, monkeypatch):
+    """Unit tests run without DDS (`make check`): none may start an rclpy context or node; a
+    test that needs one belongs in tests/integration."""
+    if "unit" not in Path(str(request.node.fspath)).relative_to(REPO / "tests").parts[:1]:
+        return
+    import rclpy
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError(
+            "a unit test started an rclpy context or node (a DDS participant): make check is "
+            "DDS-free; put this test under tests/integration"
+        )
+
+    for name in ("init", "create_node"):
+        monkeypatch.setattr(rclpy, name, refuse)
+    monkeypatch.setattr(rclpy.Context, "init", refuse)
+
+
 @pytest.fixture
 def domain_id():
     return new_domain_id()

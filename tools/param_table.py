@@ -10,6 +10,7 @@ committed files are what this writes and that each YAML gives every parameter it
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -17,23 +18,31 @@ from pathlib import Path
 from gym_bridge.settings import PARAMETERS as BRIDGE
 from mh_sampler.evaluator_settings import PARAMETERS as EVALUATOR
 from mh_sampler.settings import PARAMETERS as SAMPLER
+from rig_emulator.settings import PARAMETERS as RIG
+from snn_mh_bag.settings import PARAMETERS as RECORDER
 from snn_policy.settings import PARAMETERS as POLICY
 
-# (package, executable, node name, table)
+# (package, executable, node name, table): every node of the workspace
 NODES = [
     ("mh_sampler", "mh_sampler_node", "mh_sampler", SAMPLER),
     ("mh_sampler", "evaluator_node", "evaluator", EVALUATOR),
     ("snn_policy", "snn_policy_node", "snn_policy", POLICY),
     ("gym_bridge", "gym_bridge_node", "gym_bridge", BRIDGE),
+    ("rig_emulator", "cartpole_rig_node", "cartpole_rig", RIG),
+    ("snn_mh_bag", "recorder_node", "recorder", RECORDER),
 ]
 
 
 def yaml_name(package: str, node: str) -> str:
-    """config/<package>.yaml for a package's main node, config/<node>.yaml for another one."""
-    return f"{package}.yaml" if node == package else f"{node}.yaml"
+    """config/<package>.yaml for a package's main node (its first in NODES), config/<node>.yaml
+    for another one."""
+    main = next(n for p, _, n, _ in NODES if p == package)
+    return f"{package}.yaml" if node == main else f"{node}.yaml"
 
 
 def _literal(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return json.dumps(list(value))
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float) and math.isnan(value):

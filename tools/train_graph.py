@@ -39,15 +39,11 @@ PLANTS = {
 # How each plant paces an episode (its plant/info `timing`): a lockstep simulator can run many
 # episodes per state message; a real-time plant is one rig, stepping on its own clock.
 PLANT_TIMING = {"gym": "lockstep", "emulator": "realtime"}
-# --batch auto: the lockstep Gymnasium bridge runs AUTO_BATCH episodes per state message.
-# The chain does not depend on B (tests/integration/test_batched.py), only the wall time does.
-# `make train BATCH=B` (CartPole-v1, seed 0, 2 CPUs, load ~1.5; byte-identical episodes.csv):
-#   B        1      16     64     128
-#   wall     114 s  43 s   39 s   38 s
-#   test     60 s   5.1 s  1.7 s  1.1 s   (the 100 test episodes: 55 % of the plant steps)
-#   train    50 s   31 s   31 s   30 s    (training + validation: 2 episodes per generation
-#                                          whatever B >= 2 is; at B = 1 one after the other)
-# B >= test_episodes (100) runs the whole test in one round.  A real-time plant stays at 1.
+# --batch auto: the lockstep Gymnasium bridge runs AUTO_BATCH episodes per state message, so
+# the whole test runs in one round (B >= test_episodes); training and validation run 2 episodes
+# per generation whatever B >= 2 is.  The chain does not depend on B
+# (tests/integration/test_batched.py), only the wall time does (make bench: bench/results.md).
+# A real-time plant stays at 1.
 AUTO_BATCH = 128
 
 # ros2 launch mh_sampler train.launch.py NAME:=VALUE -> the option of this launcher it stands

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import numpy as np
 from plant_template import TemplatePlant
@@ -32,7 +31,7 @@ BREAKS = {
         "check_announcement",
         "plant/info is volatile: late joiners miss it",
     ),
-    "info_bad_version": ("P1", "check_announcement", "announces contract_version 2.0"),
+    "info_bad_version": ("P1", "check_announcement", "announces contract_version 1.0"),
     "info_no_obs_dim": ("P1", "check_announcement", "announces no obs_dim"),
     "state_best_effort": ("P2", "check_announcement", "plant/state is best effort"),
     "first_step_one": ("P3", "check_episode", "numbers steps from 1"),
@@ -61,6 +60,16 @@ BREAKS = {
     "reruns_finished": ("P15", "check_queue", "runs a finished request again"),
     "lenient_requests": ("P17", "check_bad_requests", "parses requests without validating"),
     "accepts_big_seed": ("P17", "check_bad_requests", "takes seeds >= 2^32 (mod 2^32)"),
+    "roles_of_1_0": (
+        "P17",
+        "check_bad_requests",
+        "checks roles as 1.0 did: drops validation and test requests",
+    ),
+    "uncounted_request_drops": (
+        "P19",
+        "check_bad_requests",
+        "does not count dropped requests as requests_dropped",
+    ),
     "ignores_request_conflict": ("P18", "check_request_conflict", "takes requests from anyone"),
     "no_diagnostics": ("P19", "check_announcement", "publishes no /diagnostics"),
     "crashes_on_bad_table": ("P20", "check_malformed_actions", "raises on a malformed table"),
@@ -77,11 +86,30 @@ class BrokenPlant(TemplatePlant):
         self.broken = broken
         super().__init__()
         if broken == "ignores_seed":
-            reset = self.hw.reset
-            self.hw.reset = lambda seed: reset(int(np.random.default_rng().integers(2**31)))
+            reset = self.envs.hw.reset
+            self.envs.hw.reset = lambda seed: reset(int(np.random.default_rng().integers(2**31)))
         if broken == "no_diagnostics":
             self.counters._timer.cancel()
             self.counters.publish = lambda: None
+        if broken in ("no_resend", "never_aborts"):  # (object.__setattr__: past its rule)
+            object.__setattr__(
+                self.settings, "max_state_resends", 0 if broken == "no_resend" else 10**9
+            )
+        if broken == "ignores_request_conflict":
+            self.intake.topic = "/no/such/topic"  # counts no publishers: never a conflict
+        if broken == "uncounted_request_drops":
+            self.counters.drop_request = self.counters.drop
+        if broken == "roles_of_1_0":
+            take = self.intake.take
+
+            def take_as_1_0(msg, n_params=None):
+                req = take(msg, n_params)
+                if req is not None and req.role not in ("proposal", "current", "heldout"):
+                    self.intake.refuse("bad_field", f"role must be one of 1.0's, got {req.role!r}")
+                    return None
+                return req
+
+            self.intake.take = take_as_1_0
 
     # -- announcement and QoS --------------------------------------------------------------------
     def create_publisher(self, msg_type, topic, qos, **kw):
@@ -98,7 +126,7 @@ class BrokenPlant(TemplatePlant):
         def announce(msg):
             payload = json.loads(msg.data)
             if self.broken == "info_bad_version":
-                payload["contract_version"] = "2.0"
+                payload["contract_version"] = "1.0"
             if self.broken == "info_no_obs_dim":
                 del payload["obs_dim"]
             if self.broken == "return_outside_bounds":
@@ -109,82 +137,85 @@ class BrokenPlant(TemplatePlant):
         return announce
 
     # -- states ---------------------------------------------------------------------------------
-    def publish_state(self, resend: bool = False):
+    def send_states(self, slots, resend=False):
         if self.broken == "resend_other_values" and resend:
-            self.obs = self.obs + 0.001
-        if self.broken == "state_nan" and self.step == 0:
-            self.obs = np.full_like(self.obs, np.nan)
-        if self.broken in ("first_step_one", "state_wrong_strides", "state_extra_column"):
-            step = self.step + (1 if self.broken == "first_step_one" else 0)
-            obs = np.append(self.obs, 0.0) if self.broken == "state_extra_column" else self.obs
-            msg = c.encode_states(
-                [c.StateRow(self.episode.episode_id, self.episode.attempt, step, obs)]
-            )
+            self.obs[slots] += 0.001
+        super().send_states(slots, resend)
+        if self.broken == "steps_ahead" and not resend and slots.size and self.ids[0, 2] == 0:
+            self.ids[slots, 2] += 1
+            super().send_states(slots)
+
+    def publish_states(self, ids, obs):
+        ids, obs = ids.copy(), obs.copy()
+        if self.broken == "state_nan" and ids[0, 2] == 0:
+            obs[:] = np.nan
+        if self.broken == "first_step_one":
+            ids[:, 2] += 1
+        if self.broken in ("state_wrong_strides", "state_extra_column"):
+            if self.broken == "state_extra_column":
+                obs = np.hstack([obs, np.zeros((len(obs), 1))])
+            msg = c.encode_states([c.StateRow(*map(int, i), o) for i, o in zip(ids, obs)])
             if self.broken == "state_wrong_strides":
                 cols = msg.layout.dim[1].size
                 msg.layout.dim = [
-                    MultiArrayDimension(label="rows", size=1, stride=cols),
+                    MultiArrayDimension(label="rows", size=len(ids), stride=cols),
                     MultiArrayDimension(label="fields", size=cols, stride=1),
                 ]
             self.state_pub.publish(msg)
-            self.awaiting, self.sent_at = True, time.monotonic()
-            self.resends = self.resends + 1 if resend else 0
-        else:
-            super().publish_state(resend)
-        if self.broken == "steps_ahead" and self.step == 0 and not resend:
-            self.step += 1
-            super().publish_state()
+            self.counters.count("published.plant/state")
+            return
+        super().publish_states(ids, obs)
 
     # -- actions --------------------------------------------------------------------------------
-    def on_action(self, msg):
-        if self.broken == "crashes_on_bad_table" and len(msg.layout.dim) != 2:
-            raise ValueError("unexpected table")
-        if (
-            self.broken == "applies_first_of_many_rows"
-            and msg.layout.dim
-            and msg.layout.dim[0].size > 1
-        ):
-            data = list(msg.data)[:4]
-            msg.layout.dim[0].size, msg.layout.dim[0].stride, msg.data = 1, 4, data
-        super().on_action(msg)
+    def on_action(self, data):
+        if self.broken == "crashes_on_bad_table":
+            c.decode_action_table(data)  # raises on a malformed table: the node dies
+        if self.broken == "applies_first_of_many_rows":
+            try:
+                table = c.decode_action_table(data)
+            except c.ContractError:
+                table = None
+            if table is not None and len(table) > 1:
+                self.take_actions(table[:1])
+                return
+        super().on_action(data)
 
-    def why_not(self, row):
-        reason = super().why_not(row)
-        if self.broken == "applies_future_step" and reason == "mismatched_action" and self.episode:
-            if (row.episode_id, row.attempt) == (self.episode.episode_id, self.episode.attempt):
+    def why_not(self, row, answered):
+        reason = super().why_not(row, answered)
+        slot = 0 if self.requests[0] is not None else None  # the one episode running
+        awaited = int(self.ids[0, 2])
+        if slot is None:
+            return reason
+        current = (int(self.ids[0, 0]), int(self.ids[0, 1]))
+        if self.broken == "applies_future_step" and reason == "mismatched_action":
+            if (row[0], row[1]) == current:
+                row[2] = awaited  # applied as the answer to the awaited state
                 return ""
-        if (
-            self.broken == "applies_other_episode"
-            and reason == "mismatched_action"
-            and self.episode
-        ):
-            return "" if row.step == self.step else reason
-        if self.broken == "applies_second_answer" and reason == "stale_action" and self.episode:
-            return "" if row.step == self.step - 1 else reason  # as if it answered this step
+        if self.broken == "applies_other_episode" and reason == "mismatched_action":
+            if row[2] == awaited:
+                row[0], row[1] = current  # applied to the running episode
+                return ""
+        if self.broken == "applies_second_answer" and reason == "stale_action":
+            if (row[0], row[1]) == current and row[2] == awaited - 1:
+                row[2] = awaited  # as if it answered this step
+                self.awaiting[0] = True
+                return ""
         if self.broken == "clamps_bad_action" and reason == "bad_action":
-            row.action = self.info.n_actions - 1
+            row[3] = self.info.n_actions - 1
             return ""
         if self.broken == "bad_action_as_bad_field" and reason == "bad_action":
             return "bad_field"
         return reason
 
     # -- episodes -------------------------------------------------------------------------------
-    def on_timer(self):
-        if self.broken == "no_resend":
-            self.max_state_resends = 0
-        if self.broken == "never_aborts":
-            self.max_state_resends = 10**9
-        super().on_timer()
-
-    def start_next(self):
-        if self.broken == "lifo_queue" and len(self.book.queue) > 1:
+    def advance_round(self):
+        starting = not self.awaiting.any() and any(r is None for r in self.requests)
+        if self.broken == "lifo_queue" and starting and len(self.book.queue) > 1:
             self.book.queue.rotate(1)  # the newest first
-        super().start_next()
+        super().advance_round()
 
     def on_request(self, msg):
-        if self.broken == "ignores_request_conflict":
-            self.request_topic = "/no/such/topic"  # counts no publishers: never a conflict
-        if self.broken == "lenient_requests" or self.broken == "accepts_big_seed":
+        if self.broken in ("lenient_requests", "accepts_big_seed"):
             try:
                 p = json.loads(msg.data)
                 if self.broken == "accepts_big_seed":
@@ -201,18 +232,16 @@ class BrokenPlant(TemplatePlant):
                         [],
                     )
                     self.book.queue.append(req)
-                    if self.episode is None:
-                        self.start_next()
+                    self.requests_waiting()
                     return
             except Exception:
                 pass
         if self.broken == "runs_duplicates":
-            req = self.counters.decode(c.decode_request, msg, "episode request")
+            req = self.intake.take(msg)
             if req is not None and not self.book.is_finished((req.episode_id, req.attempt)):
                 self.book.queue.append(req)
-                if self.episode is None:
-                    self.start_next()
-                return
+                self.requests_waiting()
+            return
         if self.broken == "reruns_finished":
             self.book.finished.clear()
         if self.broken == "new_attempt_ignored":
@@ -221,18 +250,21 @@ class BrokenPlant(TemplatePlant):
                 return  # "already have it"
         super().on_request(msg)
 
-    def finish(self, status, terminated=False, truncated=False, reason=""):
-        if self.broken == "aborted_terminated" and status == "aborted":
-            terminated = True
-        if self.broken == "state_after_end" and status == "completed":
-            ep = self.episode
-            row = c.StateRow(ep.episode_id, ep.attempt, self.step + 1, self.obs)
-            self.state_pub.publish(c.encode_states([row]))
+    def finish(self, req, outcome, reason="", initial_obs=None, deadline_misses=0):
+        if self.broken == "state_after_end" and not reason:
+            row = np.array([[req.episode_id, req.attempt, outcome.steps]])
+            self.publish_states(row, self.obs[:1])
+        super().finish(req, outcome, reason, initial_obs, deadline_misses)
+
+    def result_of(self, req, outcome, reason="", initial_obs=None, deadline_misses=0):
+        result = super().result_of(req, outcome, reason, initial_obs, deadline_misses)
+        if self.broken == "aborted_terminated" and reason:
+            result.terminated = True
         if self.broken == "steps_plus_one":
-            self.step += 1
+            result.steps += 1
         if self.broken == "wrong_proposal_id":
-            self.episode.proposal_id = 0
-        super().finish(status, terminated, truncated, reason)
+            result.proposal_id = 0
+        return result
 
 
 def main():

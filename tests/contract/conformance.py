@@ -32,7 +32,7 @@ STATE_TIMEOUT_S = 10.0  # how long the suite waits for a state it asked for
 SECTION = 'docs/topics.md, "Plant rules"'
 # rule id -> its title in docs/topics.md (a unit test checks both lists agree)
 RULES = {
-    "P1": "announce the plant on plant/info, latched, as a valid 1.1 announcement",
+    "P1": "announce the plant on plant/info, latched, as a valid 2.x announcement",
     "P2": "offer the contract's QoS and types, one publisher per topic",
     "P3": "start every episode with step 0, the reset's observation",
     "P4": "publish states as valid tables",
@@ -52,6 +52,20 @@ RULES = {
     "P18": "ignore every request while more than one node publishes requests",
     "P19": "report drop counters on /diagnostics",
     "P20": "keep running and serving after any bad input",
+}
+
+
+# rule id -> the contract version that last changed what a plant must do under it; every rule
+# changed since 1.0 is listed in docs/topics.md, "What changed from 1.x", and in the one line a
+# refused 1.x plant is told (contract.CHANGES_FROM_1) -- a unit test checks both
+RULE_VERSIONS = {rule: "1.0" for rule in RULES} | {
+    "P1": "2.0",
+    "P4": "1.1",
+    "P10": "1.1",
+    "P11": "1.1",
+    "P17": "1.1",
+    "P18": "1.1",
+    "P19": "2.0",
 }
 
 
@@ -150,6 +164,13 @@ class Client:
                 if kv.key.startswith("dropped.") and kv.key != "dropped.total":
                     out[kv.key[len("dropped.") :]] += int(kv.value)
         return out
+
+    def reported(self, key: str) -> str | None:
+        """The value of one key of the plant's latest /diagnostics report (None: not there)."""
+        with self.probe.lock:
+            statuses = list(self.status.values())
+        values = [kv.value for status in statuses for kv in status.values if kv.key == key]
+        return values[-1] if values else None
 
     def wait_report(self, timeout: float = 5.0, rule: str = "P19", sent: str = ""):
         """Wait for the plant's next /diagnostics report; a violation of `rule` if none comes
@@ -764,9 +785,21 @@ def check_queue(client, episode_id=51):
 
 
 def check_bad_requests(client, episode_id=61):
-    """P17: each malformed request is dropped under its reason and starts no episode."""
+    """P17: a valid request of every role runs, each malformed request is dropped under its
+    reason and starts no episode; P19 the plant counts them as dropped requests and reports
+    the last one's reason."""
+    roles = [role for role in c.ROLES if role != "proposal"]  # (proposal: every other check)
+    ids = [episode_id + 2 + i for i in range(len(roles))]
+    for e, role in zip(ids, roles):
+        client.request(e, seed=e, role=role)
+    sent = f"valid requests of the roles {roles} (episodes {ids})"
+    client.play(ids, push)
+    for e, role in zip(ids, roles):
+        res = client.wait_result(e, timeout=10, rule="P17", sent=sent)
+        expect(res.status == "completed", "P17", sent, f"episode {e} ({role}): {res.status}")
     client.wait_report()
     before = client.drops()
+    requests_before = int(client.reported("requests_dropped") or 0)
     base = dict(
         episode_id=episode_id, attempt=0, proposal_id=1, role="proposal", seed=3, theta=[0.0]
     )
@@ -792,6 +825,15 @@ def check_bad_requests(client, episode_id=61):
     time.sleep(0.3)
     started = [r for r in client.rows(episode_id)]
     expect(not started, "P17", sent, f"a state of episode {episode_id}: a bad request started it")
+    client.wait_report()
+    counted = int(client.reported("requests_dropped") or 0) - requests_before
+    last = client.reported("last_request_drop") or ""
+    expect(
+        counted >= len(bad) and last.split(":")[0] in wanted,
+        "P19",
+        sent,
+        f"requests_dropped +{counted}, last_request_drop {last!r} on /diagnostics",
+    )
     alive(client, episode_id + 1, "P20", "malformed requests")
 
 

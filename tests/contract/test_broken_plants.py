@@ -57,20 +57,20 @@ def test_the_suite_catches_every_broken_plant(tmp_path, monkeypatch):
         for name in broken_plants.BREAKS
     }
     probe = Probe(domain)
-    # 2 cores start them all: wait until every node is up before any check's clock starts
-    expected = {f"/broken_{name}" for name in broken_plants.BREAKS}
-    probe.wait_for(
-        lambda: expected <= {ns for _, ns in probe.node.get_node_names_and_namespaces()},
-        timeout=120,
-        what="every broken plant in the graph",
-    )
 
     def run(name):
         _, check, _ = broken_plants.BREAKS[name]
-        client = conformance.Client(probe, f"/broken_{name}", info_timeout=5)
+        client = conformance.Client(probe, f"/broken_{name}", info_timeout=15)
         CHECKS[check](client)
 
-    try:
+    try:  # (the plants are stopped whatever happens: none outlives the test)
+        # 2 cores start them all: wait until every node is up before any check's clock starts
+        expected = {f"/broken_{name}" for name in broken_plants.BREAKS}
+        probe.wait_for(
+            lambda: expected <= {ns for _, ns in probe.node.get_node_names_and_namespaces()},
+            timeout=120,
+            what="every broken plant in the graph",
+        )
         outcome = conformance.run_concurrently(
             {n: lambda n=n: run(n) for n in broken_plants.BREAKS}
         )

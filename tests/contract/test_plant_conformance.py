@@ -69,6 +69,7 @@ def start(cmd: list[str], env: dict, log_path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
         start_new_session=True,
+        preexec_fn=graph._die_with_parent,  # none outlives a killed test run
     )
 
 

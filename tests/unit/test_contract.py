@@ -143,15 +143,22 @@ def test_malformed_state_and_action_arrays():
     assert reason(c.decode_actions, array_msg(Int64MultiArray, 1, 4, [1, -1, 0, 0])) == "bad_field"
 
 
-def test_contract_1_1_versions_seeds_and_strides():
+def test_contract_2_versions_seeds_and_strides():
     info = json.loads(c.encode_plant_info(c.PlantInfo("X", 4, 2, None, None)).data)
-    assert info["contract_version"] == c.CONTRACT_VERSION == "1.1"
-    for version, back in ((1, "1.0"), ("1.0", "1.0"), ("1.1", "1.1"), ("1.7", "1.7")):
+    assert info["contract_version"] == c.CONTRACT_VERSION == "2.0"
+    for version, back in ((2, "2.0"), ("2.0", "2.0"), ("2.1", "2.1"), ("2.7", "2.7")):
         msg = json_msg(json.dumps({**info, "contract_version": version}))
         assert c.decode_plant_info(msg).contract_version == back
-    for version in (2, "2.0", "1", "1.x", None, 1.1, True):
+    for version in (1, "1.0", "1.1", 3, "3.0", "2", "2.x", None, 2.0, True):
         msg = json_msg(json.dumps({**info, "contract_version": version}))
         assert reason(c.decode_plant_info, msg) == "bad_version", version
+    # a 1.x plant is told in one line what changed (the same list as docs/topics.md)
+    try:
+        c.decode_plant_info(json_msg(json.dumps({**info, "contract_version": "1.0"})))
+    except c.ContractError as exc:
+        line = c.version_refusal(exc)
+    assert "\n" not in line and "'1.0'" in line and "2.0" in line
+    assert all(change in line for change in c.CHANGES_FROM_1)
     for field, value in (("env_id", ""), ("seedable", "yes"), ("max_episode_steps", "500")):
         msg = json_msg(json.dumps({**info, field: value}))
         assert reason(c.decode_plant_info, msg) == "bad_field", field

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import conformance
 
-from mh_sampler import dispatch
 from snn_mh_contract import contract as c
+from snn_mh_contract import dispatch
 
 REPO = Path(__file__).resolve().parents[2]
 TOPICS = (REPO / "docs" / "topics.md").read_text()
@@ -19,13 +19,29 @@ def section(text: str, heading: str) -> str:
 
 
 def reasons_counted_in_code() -> set[str]:
-    """Every string literal passed as the reason to counters.drop(...) or ContractError(...)
+    """Every string literal passed as the reason to counters.drop(...), drop_request(...),
+    refuse(...) or ContractError(...)
     anywhere in ros_ws/src (conditional expressions included), plus the sampler's verdicts."""
     found = set(dispatch.DROP_REASONS)
     for path in (REPO / "ros_ws" / "src").rglob("*.py"):
         if "/build/" in str(path) or "/install/" in str(path):
             continue
         for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name == "action_problem":
+                found |= {  # the plant's action rule returns the reason it is dropped under
+                    n.value.value
+                    for n in ast.walk(node)
+                    if isinstance(n, ast.Return)
+                    and isinstance(n.value, ast.Constant)
+                    and n.value.value
+                }
+                found |= {
+                    n.value
+                    for r in ast.walk(node)
+                    if isinstance(r, ast.Return) and isinstance(r.value, ast.IfExp)
+                    for n in ast.walk(r.value)
+                    if isinstance(n, ast.Constant) and isinstance(n.value, str)
+                }
             if isinstance(node, ast.Assign) and any(
                 getattr(t, "id", "") == "reason" for t in node.targets
             ):  # reason = "a" if ... else "b"; counters.drop(reason, ...)
@@ -37,7 +53,7 @@ def reasons_counted_in_code() -> set[str]:
             if not isinstance(node, ast.Call) or not node.args:
                 continue
             name = getattr(node.func, "attr", getattr(node.func, "id", ""))
-            if name in ("drop", "ContractError"):
+            if name in ("drop", "drop_request", "refuse", "ContractError"):
                 found |= {
                     n.value
                     for n in ast.walk(node.args[0])
@@ -59,6 +75,13 @@ def test_every_plant_rule_has_a_check_and_the_same_title():
     assert rules == conformance.RULES
     checked = {rule for rules_of in conformance.CHECKS.values() for rule in rules_of}
     assert checked == set(conformance.RULES)
+
+
+def test_what_changed_names_every_rule_that_changed_and_the_refusal_says_it():
+    changed = {rule for rule, version in conformance.RULE_VERSIONS.items() if version != "1.0"}
+    assert set(re.findall(r"\bP\d+\b", section(TOPICS, "What changed from 1.x"))) == changed
+    assert set(re.findall(r"\bP\d+\b", " ".join(c.CHANGES_FROM_1))) == changed
+    assert set(conformance.RULE_VERSIONS) == set(conformance.RULES)
 
 
 def test_the_document_is_its_version_and_never_defers_to_the_code():

@@ -1,12 +1,12 @@
-"""The sampler's episode bookkeeping (mh_sampler.dispatch), without ROS: who runs what under
+"""The sampler's episode bookkeeping (snn_mh_contract.dispatch), without ROS: who runs what under
 which attempt, and which results count.  The same rules run in the node; the integration tests
 (test_workers, test_faults, test_bad_input) drive them through real processes."""
 
 import numpy as np
 import pytest
 
-from mh_sampler.dispatch import DROP_REASONS, EpisodeLedger, Verdict, timeout_line
 from snn_mh_contract import contract as c
+from snn_mh_contract.dispatch import DROP_REASONS, EpisodeLedger, Verdict, timeout_line
 from snn_mh_core.trainer import EpisodeJob
 
 USE, ABORTED = Verdict.USE, Verdict.ABORTED

@@ -3,32 +3,27 @@
 `PARAMETERS` is what the node declares (name, type, default, description, constraint), what
 docs/parameters.md shows and what config/mh_sampler.yaml must agree with (tests).  The
 training fields come from snn_mh_core's TrainConfig and MHConfig; `SamplerSettings` holds
-the ones only a node over ROS needs (timeouts, workers, resume).
+the ones only a node over ROS needs (its run folder, resume, and the requester's timeouts and
+workers).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from snn_mh_contract.requester import RequesterSettings
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.params import ParamSpec, in_range, param, param_table, positive_finite, validate
-from snn_mh_core.seeds import MAX_CHAIN_SEED
+from snn_mh_core.params import ParamSpec, from_flat, in_range, param, param_table, validate
+from snn_mh_core.seeds import MAX_CHAIN_SEED, STREAM_SIZE
 
 CHECKPOINT_HINT = "output_dir/checkpoint.json"
 
 
-def _workers_rule():
-    def check(v):
-        return v in ("", "auto") or all(ns.strip().startswith("/") for ns in v.split(","))
-
-    return check, "'', 'auto' or a list /ns1,/ns2,..."
-
-
 @dataclass(frozen=True)
 class SamplerSettings:
-    """What the sampler node needs beyond the training config."""
+    """What the sampler node needs beyond the training config: its seed, its run folder, and
+    how it treats its workers (snn_mh_contract.requester)."""
 
     seed: int = param(
         0,
@@ -38,52 +33,12 @@ class SamplerSettings:
     output_dir: str = param(
         "runs/latest", "run folder to write", (lambda v: bool(v.strip()), "a non-empty path")
     )
-    episode_timeout_s: float = param(
-        60.0, "re-request an episode without result after this many seconds", positive_finite()
-    )
-    max_attempts: int = param(
-        5, "aborted runs of one episode before training fails", in_range(1, 1000)
-    )
-    max_in_flight: int = param(
-        0,
-        "episode requests outstanding at once (0: the plant's "
-        "batch_size + 1, so it always has one queued)",
-        in_range(0, 100000),
-    )
-    min_request_subscribers: int = param(
-        2,
-        "start only when this many nodes subscribe to "
-        "mh/episode_request (plant + policy; +1 for a recorder)",
-        in_range(0, 10000),
-    )
-    conflict_timeout_s: float = param(
-        120.0,
-        "give up if more than one plant or policy publishes "
-        "for this long (a SIGKILLed node stays in the graph until "
-        "its DDS lease expires, about 20 s)",
-        positive_finite(),
-    )
-    workers: str = param(
-        "",
-        "where the policy + plant pairs are: '' = this node's own namespace "
-        "(one pair); 'auto' = every namespace that publishes plant/info; or a "
-        "comma-separated list of namespaces, e.g. /w0,/w1",
-        _workers_rule(),
-    )
-    min_workers: int = param(
-        1,
-        "start training only once this many workers are ready "
-        "(workers:=auto or a list); more may join later at any time",
-        in_range(1, 10000),
-    )
     resume: bool = param(
         True,
         f"continue from {CHECKPOINT_HINT} if it exists (an unfinished "
         f"run; a finished run removes it)",
     )
-    startup_timeout_s: float = param(
-        60.0, "wait this long for plant/info and policy/layout", positive_finite()
-    )
+    requester: RequesterSettings = field(default_factory=RequesterSettings)
 
     def __post_init__(self):
         validate(self)
@@ -99,16 +54,36 @@ _REWARD_SHIFT = ParamSpec(
     lambda v: math.isnan(v) or math.isfinite(v),
 )
 
+# The node's test_episodes defaults to -1: what fits the plant, once it has announced itself.
+AUTO_TEST_EPISODES = {"lockstep": 100, "realtime": 20}  # a rig's test costs real plant time
+_TEST_EPISODES = ParamSpec(
+    "test_episodes",
+    int,
+    -1,
+    "test episodes run once at the end on the chosen best, for the report only (no decision "
+    "reads them); 0 = none; -1 = 100 on a lockstep plant, 20 on a realtime one",
+    f"-1, or in [0, {STREAM_SIZE}]",
+    lambda v: v == -1 or 0 <= v <= STREAM_SIZE,
+)
+_NODE_RULES = {"reward_shift": _REWARD_SHIFT, "test_episodes": _TEST_EPISODES}
+
 PARAMETERS: list[ParamSpec] = [
-    _REWARD_SHIFT if spec.name == "reward_shift" else spec
-    for spec in param_table(SamplerSettings, TrainConfig)
+    _NODE_RULES.get(spec.name, spec) for spec in param_table(SamplerSettings, TrainConfig)
 ]
+
+
+def resolve_test_episodes(params: dict, timing: str) -> dict:
+    """The parameters with a concrete test_episodes: -1 (the node's default) means what fits
+    the plant's timing (AUTO_TEST_EPISODES)."""
+    if params.get("test_episodes", -1) != -1:
+        return params
+    return {**params, "test_episodes": AUTO_TEST_EPISODES.get(timing, 100)}
 
 
 def split(values: dict) -> tuple[SamplerSettings, dict]:
     """(node settings, training parameters) from the declared values."""
-    own = {f.name for f in dataclasses.fields(SamplerSettings)}
+    own = {spec.name for spec in param_table(SamplerSettings)}
     return (
-        SamplerSettings(**{k: v for k, v in values.items() if k in own}),
+        from_flat(SamplerSettings, values),
         {k: v for k, v in values.items() if k not in own},
     )

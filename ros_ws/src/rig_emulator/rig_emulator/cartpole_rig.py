@@ -38,70 +38,94 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from snn_mh_core.params import in_range, param, validate
+
 N_STATE = 4  # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
 N_ACTIONS = 2
 
 
+def _period_rule():
+    return in_range(0.001, 1.0)
+
+
 @dataclass(frozen=True)
 class RigConfig:
-    control_period_s: float = 0.02  # T: one step of the episode [s]
-    physics_dt_s: float = 0.001  # integration step of the mechanics [s]
-    force_mag_n: float = 10.0  # motor force for either action [N]
-    actuation_delay_s: float = 0.005  # command arrival -> force at the cart [s]
-    position_noise_std_m: float = 0.0005  # cart position sensor noise (std) [m]
-    angle_noise_std_rad: float = 0.001  # pole angle sensor noise (std) [rad]
-    position_resolution_m: float = 0.0001  # linear encoder: one count [m]
-    angle_resolution_rad: float = 2 * math.pi / 4096  # 4096-count rotary encoder [rad]
-    track_limit_m: float = 2.4  # end-of-track switches at ±track_limit_m [m]
-    angle_limit_rad: float = 12 * 2 * math.pi / 360  # episode fails beyond ±12° [rad]
-    max_episode_steps: int = 500  # truncation, as CartPole-v1
-    reset_range: float = 0.05  # initial state ~ U(±reset_range) per component
-    gravity: float = 9.8  # [m/s²]
-    cart_mass_kg: float = 1.0
-    pole_mass_kg: float = 0.1
-    pole_half_length_m: float = 0.5
+    """What the rig is: its mechanics, sensors, actuator and episodes (each field is also a
+    parameter of the rig node, with its unit in the description)."""
+
+    control_period_s: float = param(
+        0.02, "control period T, one step of an episode [s]", _period_rule()
+    )
+    physics_dt_s: float = param(
+        0.001,
+        "integration step of the emulated mechanics [s]; T must be a whole multiple",
+        in_range(0.0, 1.0, lo_open=True),
+    )
+    force_mag_n: float = param(
+        10.0, "motor force of either action [N]", in_range(0.0, 1000.0, lo_open=True)
+    )
+    actuation_delay_s: float = param(
+        0.005,
+        "delay from command arrival to force at the cart [s] (at most 10 periods)",
+        in_range(0.0, 1.0),
+    )
+    position_noise_std_m: float = param(
+        0.0005, "cart position sensor noise, standard deviation [m]", in_range(0.0, 1.0)
+    )
+    angle_noise_std_rad: float = param(
+        0.001, "pole angle sensor noise, standard deviation [rad]", in_range(0.0, 1.0)
+    )
+    position_resolution_m: float = param(
+        0.0001, "linear encoder resolution, one count [m] (0: exact)", in_range(0.0, 1.0)
+    )
+    angle_resolution_rad: float = param(
+        2 * math.pi / 4096,
+        "rotary encoder resolution, one count [rad] (0: exact; default a 4096-count encoder)",
+        in_range(0.0, 1.0),
+    )
+    track_limit_m: float = param(
+        2.4,
+        "end-of-track switches at ± this cart position [m]: e-stop",
+        in_range(0.0, 100.0, lo_open=True),
+    )
+    angle_limit_rad: float = param(
+        12 * 2 * math.pi / 360,
+        "episode fails beyond ± this pole angle [rad] (default 12°)",
+        in_range(0.0, math.pi, lo_open=True),
+    )
+    max_episode_steps: int = param(
+        500, "steps after which an episode is truncated", in_range(1, 10**7)
+    )
+    reset_range: float = param(
+        0.05,
+        "initial state ~ U(± this) per component after homing [m, m/s, rad, rad/s]",
+        in_range(0.0, 0.2),
+    )
+    gravity: float = param(
+        9.8, "gravitational acceleration [m/s²]", in_range(0.0, 100.0, lo_open=True)
+    )
+    cart_mass_kg: float = param(1.0, "mass of the cart [kg]", in_range(0.0, 1000.0, lo_open=True))
+    pole_mass_kg: float = param(0.1, "mass of the pole [kg]", in_range(0.0, 1000.0, lo_open=True))
+    pole_half_length_m: float = param(
+        0.5,
+        "half the pole's length (pivot to centre of mass) [m]",
+        in_range(0.0, 100.0, lo_open=True),
+    )
+
+    def __post_init__(self):
+        self.validate()
 
     def validate(self) -> "RigConfig":
-        positive = (
-            "control_period_s",
-            "physics_dt_s",
-            "force_mag_n",
-            "track_limit_m",
-            "angle_limit_rad",
-            "gravity",
-            "cart_mass_kg",
-            "pole_mass_kg",
-            "pole_half_length_m",
-        )
-        for name in positive:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} = {value!r} must be finite and > 0")
-        for name in (
-            "actuation_delay_s",
-            "position_noise_std_m",
-            "angle_noise_std_rad",
-            "position_resolution_m",
-            "angle_resolution_rad",
-            "reset_range",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} = {value!r} must be finite and >= 0")
+        """Every field's rule (ValueError naming the first broken one), and how they fit
+        together."""
+        validate(self)
         if self.physics_dt_s > self.control_period_s:
             raise ValueError("physics_dt_s must not exceed control_period_s")
-        if (
-            abs(
-                self.control_period_s / self.physics_dt_s
-                - round(self.control_period_s / self.physics_dt_s)
-            )
-            > 1e-9
-        ):
+        ratio = self.control_period_s / self.physics_dt_s
+        if abs(ratio - round(ratio)) > 1e-9:
             raise ValueError("control_period_s must be a whole number of physics_dt_s")
         if self.actuation_delay_s > 10 * self.control_period_s:
             raise ValueError("actuation_delay_s must be at most 10 control periods")
-        if self.max_episode_steps < 1:
-            raise ValueError("max_episode_steps must be >= 1")
         return self
 
     def as_dict(self) -> dict:

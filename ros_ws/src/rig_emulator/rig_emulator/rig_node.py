@@ -20,125 +20,38 @@ after it arrives.  A state left unanswered at the next tick is a missed deadline
 force is held.  After max_consecutive_misses misses in a row the policy is taken to be gone:
 the episode is aborted (reason policy_timeout) so the sampler re-runs it rather than
 scoring a return the policy did not earn.
+
+The contract side -- topics, request queue and cache, the action rule, results, counters -- is
+snn_mh_contract.plant.PlantNode; this node keeps the rig's clock.  Its parameters are one table
+(rig_emulator.settings: the rig's RigConfig plus the node's own).
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
-from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig, RigConfig
+from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig
+from rig_emulator.settings import PARAMETERS, RigSettings
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import (
-    ConfigError,
-    DropCounters,
-    declare,
-    from_several_senders,
-    reject_unknown_parameters,
-    run_node,
-)
-from snn_mh_contract.plant_support import EpisodeBook
+from snn_mh_contract.node_support import ConfigError, declare_table, run_node
+from snn_mh_contract.plant import PlantNode, action_problem
+from snn_mh_core.episode_runner import EpisodeOutcome
+from snn_mh_core.params import from_flat
 
 PLANT_NAME = "cartpole_rig"
-# Parameter name -> (description with unit, check); defaults come from RigConfig.
-RIG_PARAMETERS = {
-    "control_period_s": (
-        "control period T, one step of an episode [s]",
-        lambda v: 0.001 <= v <= 1.0,
-    ),
-    "physics_dt_s": (
-        "integration step of the emulated mechanics [s]; T must be a multiple",
-        lambda v: v > 0,
-    ),
-    "force_mag_n": ("motor force of either action [N]", lambda v: 0 < v <= 1000),
-    "actuation_delay_s": (
-        "delay from command arrival to force at the cart [s]",
-        lambda v: 0 <= v <= 1.0,
-    ),
-    "position_noise_std_m": (
-        "cart position sensor noise, standard deviation [m]",
-        lambda v: 0 <= v <= 1.0,
-    ),
-    "angle_noise_std_rad": (
-        "pole angle sensor noise, standard deviation [rad]",
-        lambda v: 0 <= v <= 1.0,
-    ),
-    "position_resolution_m": (
-        "linear encoder resolution, one count [m] (0: exact)",
-        lambda v: 0 <= v <= 1.0,
-    ),
-    "angle_resolution_rad": (
-        "rotary encoder resolution, one count [rad] (0: exact)",
-        lambda v: 0 <= v <= 1.0,
-    ),
-    "track_limit_m": (
-        "end-of-track switches at ± this cart position [m]: e-stop",
-        lambda v: 0 < v <= 100,
-    ),
-    "angle_limit_rad": ("episode fails beyond ± this pole angle [rad]", lambda v: 0 < v <= math.pi),
-    "max_episode_steps": ("steps after which an episode is truncated", lambda v: 1 <= v <= 10**7),
-    "reset_range": (
-        "initial state ~ U(± this) per component after homing [m, m/s, rad, rad/s]",
-        lambda v: 0 <= v <= 0.2,
-    ),
-}
 
 
-class CartPoleRigNode(Node):
+class CartPoleRigNode(PlantNode):
     def __init__(self):
         super().__init__("cartpole_rig")
-        defaults = RigConfig()
-        values = {}
-        for name, (description, check) in RIG_PARAMETERS.items():
-            values[name] = declare(
-                self,
-                name,
-                getattr(defaults, name),
-                description,
-                check,
-                f"see the description of {name}",
-            )
         try:
-            self.config = RigConfig(**values).validate()
+            settings = from_flat(RigSettings, declare_table(self, PARAMETERS))
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        self.time_scale = declare(
-            self,
-            "time_scale",
-            1.0,
-            "plant seconds per wall-clock second (1 = real time)",
-            lambda v: 0.01 <= v <= 100.0,
-            "0.01 <= time_scale <= 100",
-        )
-        self.max_consecutive_misses = declare(
-            self,
-            "max_consecutive_misses",
-            10,
-            "missed deadlines in a row after which the episode is aborted (policy gone)",
-            lambda v: 1 <= v <= 100000,
-            "1 <= max_consecutive_misses <= 100000",
-        )
-        self.reset_duration_s = declare(
-            self,
-            "reset_duration_s",
-            0.2,
-            "homing time between episodes [s of plant time]",
-            lambda v: 0.0 <= v <= 60.0,
-            "0 <= reset_duration_s <= 60",
-        )
-        self.start_timeout_s = declare(
-            self,
-            "start_timeout_s",
-            5.0,
-            "how long the rig holds the pole for the controller's first command "
-            "before aborting the episode [s, wall clock]",
-            lambda v: 0.0 < v <= 600.0,
-            "0 < start_timeout_s <= 600",
-        )
-        reject_unknown_parameters(self)
+        self.config, self.time_scale = settings.rig, settings.time_scale
+        self.max_consecutive_misses = settings.max_consecutive_misses
+        self.reset_duration_s = settings.reset_duration_s
+        self.start_timeout_s = settings.start_timeout_s
         self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
         if self.wall_period_ns < 1_000_000:  # a Python timer cannot keep a sub-millisecond period
@@ -146,7 +59,7 @@ class CartPoleRigNode(Node):
                 f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
                 f"wall-clock period must be at least 1 ms"
             )
-        self.info = c.PlantInfo(
+        info = c.PlantInfo(
             env_id="CartPole-v1",
             obs_dim=N_STATE,
             n_actions=N_ACTIONS,
@@ -165,19 +78,6 @@ class CartPoleRigNode(Node):
                 "start_timeout_s": self.start_timeout_s,
             },
         )
-
-        self.counters = DropCounters(self, hardware_id=PLANT_NAME)
-        self.info_pub = self.create_publisher(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
-        # the step topics travel as serialized bytes (snn_mh_contract.cdr): no message objects
-        self.state_pub = self.create_publisher(Float64MultiArray, c.TOPIC_STATE, c.STEP_QOS)
-        self.result_pub = self.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
-        self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
-        self.request_topic = self.resolve_topic_name(c.TOPIC_EPISODE_REQUEST)
-        self.create_subscription(
-            Int64MultiArray, c.TOPIC_ACTION, self.on_action, c.STEP_QOS, raw=True
-        )
-
-        self.book = EpisodeBook(self.counters, self.result_pub)  # request queue, result cache
         self.current: c.EpisodeRequest | None = None
         self.step_index = 0
         self.answered = False  # the latest state has its action
@@ -189,25 +89,17 @@ class CartPoleRigNode(Node):
         self.initial_obs: list | None = None
         self.tick_ns = self.get_clock().now().nanoseconds
         self.ready_ns = self.tick_ns  # homing done; the next episode may start
+        self.open_plant(info, PLANT_NAME)
         self.control_timer = self.create_timer(self.wall_period_ns / 1e9, self.on_tick)
-
-        self.info_pub.publish(c.encode_plant_info(self.info))
         self.get_logger().info(
             f"cart-pole rig: T={self.config.control_period_s} s, time_scale={self.time_scale}, "
             f"actuation delay {self.config.actuation_delay_s} s, resets unseeded"
         )
 
-    # -- episode requests ------------------------------------------------------------------
-    def on_request(self, msg: String):
-        if from_several_senders(self, self.counters, self.request_topic):
-            return
+    def is_running(self, key: tuple) -> bool:
+        return self.current is not None and (self.current.episode_id, self.current.attempt) == key
 
-        def running(key):
-            return (
-                self.current is not None and (self.current.episode_id, self.current.attempt) == key
-            )
-
-        self.book.on_request(msg, running)  # started by the control timer
+    # requests_waiting: nothing to do, the control timer starts the next episode
 
     # -- the control period ----------------------------------------------------------------------
     def on_tick(self):
@@ -225,7 +117,7 @@ class CartPoleRigNode(Node):
                     f"episode {self.current.episode_id} attempt {self.current.attempt}: no "
                     f"first command after {self.start_timeout_s} s; aborting"
                 )
-                self.finish("aborted", terminated=False, truncated=False, reason="policy_timeout")
+                self.end(reason="policy_timeout")
             elif now - self.last_publish_ns >= 0.25e9:
                 self.publish_state(np.asarray(self.initial_obs))
                 self.counters.count("states_resent")
@@ -241,7 +133,7 @@ class CartPoleRigNode(Node):
                     f"episode {self.current.episode_id} attempt {self.current.attempt}: "
                     f"no action for {self.misses_in_row} periods; aborting"
                 )
-                self.finish("aborted", terminated=False, truncated=False, reason="policy_timeout")
+                self.end(reason="policy_timeout")
                 return
         out = self.rig.advance()
         self.counters.count("steps")
@@ -249,9 +141,8 @@ class CartPoleRigNode(Node):
         if out.estop[0]:
             self.counters.count("estops")
         if out.terminated[0] or out.truncated[0]:
-            self.finish(
-                "completed", terminated=bool(out.terminated[0]), truncated=bool(out.truncated[0])
-            )
+            self.step_index += 1  # the actions applied
+            self.end(terminated=bool(out.terminated[0]), truncated=bool(out.truncated[0]))
             return
         self.step_index += 1
         self.publish_state(out.obs[0])
@@ -266,93 +157,54 @@ class CartPoleRigNode(Node):
 
     def publish_state(self, obs: np.ndarray):
         req = self.current
-        self.state_pub.publish(
-            c.encode_state_table(
-                np.array([[req.episode_id, req.attempt, self.step_index]]), np.asarray(obs)[None]
-            )
+        self.publish_states(
+            np.array([[req.episode_id, req.attempt, self.step_index]]), np.asarray(obs)[None]
         )
-        self.counters.count("published.plant/state")
         self.answered = False
         self.last_publish_ns = self.get_clock().now().nanoseconds
 
     # -- actions ---------------------------------------------------------------------------
-    def on_action(self, data: bytes):
+    def take_actions(self, table: np.ndarray):
         arrived_ns = self.get_clock().now().nanoseconds
-        table = self.counters.decode(c.decode_action_table, data, "action")
-        if table is None:
-            return
-        if len(table) != 1:
-            self.counters.drop(
-                "wrong_size", f"action has {len(table)} rows, this plant runs 1 episode"
+        episode, attempt, step, action = table[0].tolist()
+        reason = action_problem(
+            self.is_running((episode, attempt)),
+            self.book.is_finished((episode, attempt)),
+            step,
+            self.step_index,
+            True,  # the latest state is always out
+            self.answered,
+            action,
+            N_ACTIONS,
+        )
+        if reason:  # (an action for an earlier step: its deadline passed, a miss at the tick)
+            latest = (
+                f"latest state ({self.current.episode_id},{self.current.attempt},{self.step_index})"
+                if self.current is not None
+                else "no episode running"
             )
-            return
-        row, req = c.ActionRow(*table[0].tolist()), self.current
-        if req is None:
-            finished = self.book.is_finished((row.episode_id, row.attempt))
-            self.counters.drop(
-                "stale_action" if finished else "mismatched_action",
-                f"no episode running (action for episode {row.episode_id})",
-            )
-            return
-        same_episode = (row.episode_id, row.attempt) == (req.episode_id, req.attempt)
-        if not same_episode or row.step > self.step_index:
-            self.counters.drop(
-                "mismatched_action",
-                f"got ({row.episode_id},{row.attempt},{row.step}), latest "
-                f"state ({req.episode_id},{req.attempt},{self.step_index})",
-            )
-            return
-        if row.step < self.step_index:  # its deadline has passed (counted as a miss at the tick)
-            self.counters.drop(
-                "stale_action", f"action for step {row.step} arrived during step {self.step_index}"
-            )
-            return
-        if self.answered:  # e.g. the answer to a re-sent step 0: this state has its action
-            self.counters.drop(
-                "stale_action", f"step {row.step} already has its action (a second answer)"
-            )
-            return
-        if not 0 <= row.action < N_ACTIONS:
-            self.counters.drop("bad_action", f"action {row.action} outside [0, {N_ACTIONS})")
+            self.counters.drop(reason, f"action ({episode},{attempt},{step}) = {action}; {latest}")
             return
         if self.holding:  # release the pole: the first period starts now, with this command
             self.holding = False
             self.control_timer.reset()
             self.tick_ns = arrived_ns
-        arrival_s = (
-            max(0, arrived_ns - self.tick_ns) / 1e9 * self.time_scale
-        )  # plant time into the period
-        self.rig.command(0, row.action, arrival_s)
+        arrival_s = max(0, arrived_ns - self.tick_ns) / 1e9 * self.time_scale  # into the period
+        self.rig.command(0, action, arrival_s)
         self.answered = True
         self.counters.count("actions")
 
-    def finish(self, status: str, terminated: bool, truncated: bool, reason: str = ""):
+    def end(self, terminated: bool = False, truncated: bool = False, reason: str = ""):
+        """The running episode's result (aborted with a reason), then homing."""
         req = self.current
-        result = c.EpisodeResult(
-            episode_id=req.episode_id,
-            attempt=req.attempt,
-            proposal_id=req.proposal_id,
-            role=req.role,
-            seed=req.seed,
-            episode_return=self.episode_return,
-            steps=self.step_index + (1 if status == "completed" else 0),
-            status=status,
-            terminated=terminated,
-            truncated=truncated,
-            seeded=False,
-            plant=PLANT_NAME,
-            reason=reason,
-            deadline_misses=self.misses,
-            initial_obs=self.initial_obs,
+        outcome = EpisodeOutcome(
+            req.seed, self.episode_return, self.step_index, terminated, truncated
         )
-        self.book.publish_result(result)
+        self.finish(req, outcome, reason, self.initial_obs, deadline_misses=self.misses)
         self.current, self.holding = None, False
         self.ready_ns = self.get_clock().now().nanoseconds + int(
             self.reset_duration_s / self.time_scale * 1e9
         )
-
-    def close(self):
-        self.counters.publish()  # final counters, for recorders and monitors
 
 
 def main(args=None):

@@ -23,7 +23,6 @@ from __future__ import annotations
 import fnmatch
 import importlib
 import json
-import os
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -39,18 +38,17 @@ from rosbags.interfaces import (
     QosTime,
 )
 
-from snn_mh_bag.bag_writer import STORAGES, BagWriter
+from snn_mh_bag.bag_writer import BagWriter
+from snn_mh_bag.settings import PARAMETERS, RecorderSettings
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import (
     EXIT_WRITE_FAILED,
     ConfigError,
     DropCounters,
-    declare,
-    reject_unknown_parameters,
+    declare_table,
     run_node,
 )
 
-DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
 STEP_TOPICS = [c.TOPIC_STATE, c.TOPIC_ACTION]
 CONTRACT_TYPES = {
     c.TOPIC_PLANT_INFO: "std_msgs/msg/String",
@@ -97,55 +95,15 @@ class Recorder(Node):
         super().__init__("recorder")
         self.finished = Future()  # set (exit code) if the bag cannot be written
         self.failed = False
-        self.output = declare(
-            self,
-            "output_dir",
-            "bag",
-            "bag folder to create (must not exist)",
-            lambda v: bool(v.strip()) and not os.path.exists(v),
-            "a path that does not exist",
-        )
-        storage = declare(
-            self,
-            "storage",
-            "mcap",
-            "rosbag2 storage: mcap or sqlite3",
-            lambda v: v in STORAGES,
-            f"one of {sorted(STORAGES)}",
-        )
-        self.topics = declare(self, "topics", [""], "topics to record (glob patterns); empty = all")
-        self.exclude = declare(
-            self, "exclude_topics", DEFAULT_EXCLUDE, "topics never recorded (globs)"
-        )
-        self.include_steps = declare(
-            self, "record_steps", True, "record the high-rate plant/state and policy/action topics"
-        )
-        self.flush_period_s = declare(
-            self,
-            "flush_period_s",
-            0.5,
-            "make the bag durable this often",
-            lambda v: 0.0 < v <= 60.0,
-            "0 < flush_period_s <= 60",
-        )
-        self.queue_depth = declare(
-            self,
-            "queue_depth",
-            1000,
-            "subscription history depth per topic",
-            lambda v: 1 <= v <= 1000000,
-            "1 <= queue_depth <= 1000000",
-        )
-        self.drain_period_s = declare(
-            self,
-            "drain_period_s",
-            0.005,
-            "take the queued step-topic messages "
-            "this often (their history must hold this much traffic)",
-            lambda v: 0.0 < v <= 1.0,
-            "0 < drain_period_s <= 1",
-        )
-        reject_unknown_parameters(self)
+        try:
+            settings = RecorderSettings(**declare_table(self, PARAMETERS))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.output, storage = settings.output_dir, settings.storage
+        self.topics, self.exclude = list(settings.topics), list(settings.exclude_topics)
+        self.include_steps = settings.record_steps
+        self.flush_period_s, self.queue_depth = settings.flush_period_s, settings.queue_depth
+        self.drain_period_s = settings.drain_period_s
         self.topics = [t for t in self.topics if t]
         # never added to an executor: its subscriptions are drained by self.drain()
         self.bulk = rclpy.create_node(

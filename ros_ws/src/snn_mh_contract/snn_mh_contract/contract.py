@@ -24,10 +24,22 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension
 from snn_mh_contract import cdr
 from snn_mh_core.seeds import Role
 
-# "MAJOR.MINOR": a minor version only adds rules that a plant of the same major version can
-# meet; a receiver accepts every version of its major one (an integer 1 is read as "1.0").
-CONTRACT_VERSION = "1.1"
-CONTRACT_MAJOR = 1
+# "MAJOR.MINOR": a minor version only adds what a node of the same major version can ignore; a
+# receiver accepts every version of its major one and refuses any other at the announcement (an
+# integer 1 is read as "1.0").  What changed from 1.x (docs/topics.md, "What changed from 1.x"):
+# the one line a refused 1.x plant is told.
+CONTRACT_VERSION = "2.0"
+CONTRACT_MAJOR = 2
+CHANGES_FROM_1 = (
+    'contract_version is "2.0" and another major version is refused at once (P1)',
+    "roles are proposal, current, validation and test, 1.0's heldout is gone (P17)",
+    "seeds are below 2^32 (P17)",
+    "requests are dropped while more than one node publishes them, as request_conflict (P18)",
+    "/diagnostics is WARN once anything was dropped and carries requests_dropped, "
+    "last_request_drop and a plant's steps (P19)",
+    "a second answer to a state is a dropped stale_action (P10)",
+    "table strides are checked and more rows than batch_size is wrong_size (P4, P11)",
+)
 
 # --- topics --------------------------------------------------------------------------------
 TOPIC_PLANT_INFO = "plant/info"  # String(JSON PlantInfo), latched, by the plant
@@ -112,7 +124,7 @@ DROP_REASONS = {
         "up to n_params; for a node that reads a table's serialized bytes, bytes that are not "
         "a serialized table at all (cut short, unreadable header)",
     ),
-    "bad_version": ("any", "a plant/info whose contract_version is not of major version 1"),
+    "bad_version": ("any", "a plant/info whose contract_version is not of major version 2"),
     # plants: actions
     "mismatched_action": (
         "plant",
@@ -327,6 +339,16 @@ def _version_field(payload) -> str:
             f"contract_version {payload.get('contract_version')!r} is not {CONTRACT_MAJOR}.x",
         )
     return value
+
+
+def version_refusal(exc: ContractError) -> str:
+    """The one line that tells why a plant of another contract version cannot serve a node,
+    from decode_plant_info's bad_version error."""
+    return (
+        f"its plant announces {exc.detail.split(' is not ')[0]}, but this node speaks the topic "
+        f"contract {CONTRACT_VERSION}; what changed from 1.x: {'; '.join(CHANGES_FROM_1)} "
+        f'(docs/topics.md, "What changed from 1.x")'
+    )
 
 
 def _optional(payload, name, kind):

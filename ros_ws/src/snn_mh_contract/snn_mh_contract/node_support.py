@@ -16,9 +16,16 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from snn_mh_contract.contract import DIAGNOSTICS_QOS, TOPIC_DIAGNOSTICS, ContractError
-from snn_mh_core.params import ParamSpec
+from snn_mh_contract.contract import (
+    DIAGNOSTICS_QOS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_EPISODE_REQUEST,
+    ContractError,
+    EpisodeRequest,
+    decode_request,
+)
 
+EXIT_OK = 0
 EXIT_CONFIG_ERROR = 2
 EXIT_WRITE_FAILED = 4  # the node could not write its files (full disk, read-only folder)
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
@@ -68,17 +75,6 @@ def declare_table(node, specs, check_unknown: bool = True) -> dict:
     return values
 
 
-def declare(node, name: str, default, description: str, check=None, explain: str = ""):
-    """Declare one typed, read-only, described parameter and return its validated value (for
-    nodes without a parameter table; the same rules as declare_table, one row at a time).
-
-    check(value) -> bool; a False raises ConfigError naming the parameter and `explain`.
-    """
-    kind = type(default)
-    spec = ParamSpec(name, kind, default, description, explain, check)
-    return declare_table(node, [spec], check_unknown=False)[name]
-
-
 def reject_unknown_parameters(node) -> None:
     """ConfigError if the node was given a parameter it did not declare (call after the last
     declaration)."""
@@ -94,13 +90,18 @@ def reject_unknown_parameters(node) -> None:
 
 class DropCounters:
     """Counts dropped/abnormal inputs by reason, logs them (throttled) and reports them on
-    /diagnostics together with the node's progress counters."""
+    /diagnostics together with the node's progress counters.
+
+    Dropped episode requests are also counted apart (`requests_dropped`) and the last one's
+    reason and detail reported (`last_request_drop`): a requester reads them to tell a plant
+    that refuses its requests from one that is merely slow (docs/topics.md, "Diagnostics")."""
 
     def __init__(self, node, hardware_id: str = "", period_s: float = 1.0):
         self.node = node
         self.hardware_id = hardware_id
         self.drops = Counter()
         self.stats = Counter()
+        self.last_request_drop = ""
         self._last_log = {}
         self._pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         self._timer = node.create_timer(period_s, self.publish)
@@ -113,6 +114,12 @@ class DropCounters:
             self.node.get_logger().warning(
                 f"dropped input ({reason}, total {self.drops[reason]}): {detail}"
             )
+
+    def drop_request(self, reason: str, detail: str = ""):
+        """drop() for an episode request, also counted as `requests_dropped`."""
+        self.drop(reason, detail)
+        self.stats["requests_dropped"] += 1
+        self.last_request_drop = f"{reason}: {detail}"[:MAX_DETAIL]
 
     def decode(self, decoder, msg, what: str, *args, **kwargs):
         """decoder(msg, ...), or None after counting and logging a ContractError."""
@@ -150,26 +157,47 @@ class DropCounters:
         )
         if self.drops:
             status.level = DiagnosticStatus.WARN
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in self.snapshot().items()]
+        values = self.snapshot()
+        if self.last_request_drop:
+            values["last_request_drop"] = self.last_request_drop
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self._pub.publish(msg)
 
 
-def from_several_senders(node, counters: DropCounters, topic: str) -> bool:
-    """True, after counting a `request_conflict` drop, while more than one node publishes on
-    `topic` (a resolved name): requests are taken only from the one sampler of the run, so a
-    second publisher (a forger, or a sampler started twice) makes the plant and the policy
-    ignore every request until it is gone.  The sampler sees the same conflict, pauses, and
-    re-sends what is in flight under a higher attempt once it is alone again."""
-    senders = node.count_publishers(topic)
-    if senders <= 1:
-        return False
-    counters.drop(
-        "request_conflict",
-        f"{senders} nodes publish on {topic}; ignoring requests until one is left",
-    )
-    return True
+MAX_DETAIL = 300  # characters of a drop's detail on /diagnostics
+
+
+class RequestIntake:
+    """How a plant or a policy takes an episode request (docs/topics.md P17, P18): from the one
+    sampler of the run only -- while more than one node publishes on mh/episode_request (a
+    forger, a sampler started twice) every request is dropped as `request_conflict`, and the
+    sampler, which sees the same conflict, re-sends what is in flight under a higher attempt
+    once it is alone again -- and decoded and checked; every drop is also counted as a dropped
+    request (DropCounters.drop_request)."""
+
+    def __init__(self, node, counters: DropCounters):
+        self.node, self.counters = node, counters
+        self.topic = node.resolve_topic_name(TOPIC_EPISODE_REQUEST)
+
+    def take(self, msg, n_params: int | None = None) -> EpisodeRequest | None:
+        senders = self.node.count_publishers(self.topic)
+        if senders > 1:
+            self.refuse(
+                "request_conflict",
+                f"{senders} nodes publish on {self.topic}; ignoring requests until one is left",
+            )
+            return None
+        try:
+            return decode_request(msg, n_params)
+        except ContractError as exc:
+            self.refuse(exc.reason, f"episode request: {exc.detail}")
+            return None
+
+    def refuse(self, reason: str, detail: str) -> None:
+        """Drop a request (after the node's own checks, e.g. theta_mismatch)."""
+        self.counters.drop_request(reason, detail)
 
 
 class LeanLoop:

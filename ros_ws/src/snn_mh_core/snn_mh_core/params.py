@@ -30,7 +30,7 @@ class ParamSpec:
     """One row of a node's parameter table."""
 
     name: str
-    type: type  # bool, int, float or str
+    type: type  # bool, int, float, str or list (of strings)
     default: Any
     description: str
     constraint: str = ""  # human-readable rule, e.g. "0 < proposal_std < inf"
@@ -40,7 +40,10 @@ class ParamSpec:
         """Why `value` breaks this rule (None if it is fine)."""
         if self.type is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
+        if self.type is list:  # a list of strings (a tuple as a dataclass default)
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                return f"{self.name} must be a list of strings, got {value!r}"
+        elif not isinstance(value, self.type) or (self.type is int and isinstance(value, bool)):
             return f"{self.name} must be a {self.type.__name__}, got {value!r}"
         if self.check is not None and not self.check(value):
             return f"{self.name} must be {self.constraint}, got {value!r}"
@@ -83,6 +86,22 @@ def param_table(*classes) -> list[ParamSpec]:
     if duplicated:
         raise ValueError(f"parameter names declared twice: {duplicated}")
     return rows
+
+
+def from_flat(cls, values: dict):
+    """An instance of config dataclass `cls` built from flat parameter names, as param_table()
+    lists them (nested dataclass fields flattened); names that are not its parameters are
+    ignored, missing ones take their defaults."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.metadata.get(_META_KEY) is not None:
+            if f.name in values:
+                kwargs[f.name] = values[f.name]
+        elif f.default_factory is not dataclasses.MISSING and dataclasses.is_dataclass(
+            f.default_factory
+        ):
+            kwargs[f.name] = from_flat(f.default_factory, values)
+    return cls(**kwargs)
 
 
 def validate(config) -> None:

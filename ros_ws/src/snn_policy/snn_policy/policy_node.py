@@ -44,8 +44,8 @@ from snn_mh_contract.node_support import (
     EXIT_CONFIG_ERROR,
     ConfigError,
     DropCounters,
+    RequestIntake,
     declare_table,
-    from_several_senders,
     run_node,
 )
 from snn_mh_core.deploy import BestParamsError, DeployedNetwork, check_against, load_best_params
@@ -74,7 +74,7 @@ class SnnPolicy(Node):
         self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
         self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
-        self.request_topic = self.resolve_topic_name(c.TOPIC_EPISODE_REQUEST)
+        self.intake = RequestIntake(self, self.counters)  # P18, decoding, requests_dropped
         self.create_subscription(
             Float64MultiArray, c.TOPIC_STATE, self.on_state, c.STEP_QOS, raw=True
         )
@@ -169,18 +169,15 @@ class SnnPolicy(Node):
 
     # -- episode parameters -------------------------------------------------------------------
     def on_request(self, msg: String):
-        if from_several_senders(self, self.counters, self.request_topic):
-            return
         if self.shape is None:
-            self.counters.drop("no_layout", "episode request before plant/info")
+            if self.intake.take(msg) is not None:  # (a conflict or a bad request: its reason)
+                self.intake.refuse("no_layout", "episode request before plant/info")
             return
-        req = self.counters.decode(
-            c.decode_request, msg, "episode request", n_params=self.shape.n_params
-        )
+        req = self.intake.take(msg, n_params=self.shape.n_params)
         if req is None:
             return
         if self.deployed is not None and not self.deployed.same_theta(req.theta):
-            self.counters.drop(
+            self.intake.refuse(
                 "theta_mismatch",
                 f"episode {req.episode_id}: its theta is not the deployed network's "
                 f"({self.deployed.path}); this policy runs only that one",

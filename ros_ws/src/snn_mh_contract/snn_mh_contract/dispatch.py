@@ -1,7 +1,8 @@
-"""Which episode runs on which worker, under which attempt: the sampler's bookkeeping, without ROS.
+"""Which episode runs on which worker, under which attempt: a requester's bookkeeping, without ROS.
 
-The sampler node hands the trainer's jobs to an EpisodeLedger and asks it, at each turn,
-which episodes to send where; every result it takes is first judged by the ledger.  The
+The episode client (snn_mh_contract.requester, used by the sampler and the evaluator) hands the
+jobs to an EpisodeLedger and asks it, at each turn, which episodes to send where; every result
+it takes is first judged by the ledger.  The
 rules (docs/topics.md, "Worker namespaces" and "Id rules"):
 
 * an episode is outstanding on one worker at a time; a worker gets at most its capacity, and
@@ -167,6 +168,12 @@ class EpisodeLedger:
         for episode_id in again:
             self.retry(episode_id)
         return again
+
+    def wait_again(self, episode_ids: list[int], now: float) -> None:
+        """Their worker is busy (its plant steps other episodes): their clocks restart, without
+        a time-out or a new request."""
+        for episode_id in episode_ids:
+            self.in_flight[episode_id].sent_at = now
 
     def overdue(self, now: float, timeout_s: float) -> list[int]:
         return [

@@ -1,4 +1,4 @@
-"""Which policy + plant pairs can take episodes: the sampler's worker pool, without ROS.
+"""Which policy + plant pairs can take episodes: a requester's worker pool, without ROS.
 
 The node feeds the pool what it sees (announcements, and a `GraphView` of each worker's
 topics: subscribers of its request topic, publishers of its state and action topics) and
@@ -16,10 +16,15 @@ acts on the `WorkerEvent`s the pool returns (log, count, move episodes).  The ru
   conflict: the worker pauses, the results it sends meanwhile are dropped, its episodes in
   flight are re-run, and the conflict ends the run if it lasts `conflict_timeout_s`;
 * a ready worker that stops being ready (with several workers) is lost.
+
+`PeerWatch` keeps what each worker's own nodes -- its plant and its policy -- last reported on
+/diagnostics (docs/topics.md, "Diagnostics"): requests they dropped, their reason, and whether
+the plant is stepping.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -77,7 +82,8 @@ class WorkerState:
 
 
 def same_plant(a, b) -> bool:
-    """Same env, sizes, limits, plant kind and timing (batch sizes may differ)."""
+    """Same env, sizes, limits, plant kind, timing, control period and settings (`details`:
+    e.g. a randomisation profile); batch sizes may differ."""
 
     def key(p):
         return (
@@ -88,6 +94,9 @@ def same_plant(a, b) -> bool:
             p.reward_threshold,
             p.plant,
             p.timing,
+            p.control_period_s,
+            p.return_bounds,
+            p.details,
         )
 
     return key(a) == key(b)
@@ -216,3 +225,102 @@ class WorkerPool:
                 ]
             problems.append(("" if not self.multi else f"{w.label}: ") + " and ".join(missing))
         return "no " + "; ".join(problems)
+
+
+ROLES = ("plant", "policy")  # the nodes of a worker that report on /diagnostics
+
+
+@dataclass(frozen=True)
+class PeerReport:
+    """One /diagnostics report of a worker's plant or policy (the keys of docs/topics.md)."""
+
+    node: str  # fully qualified node name
+    requests_dropped: int  # requests it dropped, every reason
+    conflicts: int  # of those, dropped as request_conflict
+    steps: int  # actions applied (a plant)
+    last_request_drop: str  # "reason: detail" of the last dropped request
+    stepped_at: float  # when `steps` was last seen to rise (-inf: not yet)
+
+    @property
+    def refused(self) -> int:
+        """Requests dropped for another reason than a request conflict."""
+        return self.requests_dropped - self.conflicts
+
+
+class PeerWatch:
+    """What each worker's plant and policy report on /diagnostics.
+
+    * report() returns how many more requests the node dropped as `request_conflict` since its
+      previous report (a second publisher on the worker's request topic, too brief for the
+      graph query to show);
+    * refusal(ns) says whether the worker's plant or policy dropped requests for any other
+      reason since the first request was sent to it (a node that cannot take this run's
+      requests: another contract version, a deployed network that is not this one, ...);
+    * stepping(ns) whether its plant applied actions lately (busy, not hung).
+    A node's first report is its baseline; a restarted node (its counts fell) starts afresh."""
+
+    def __init__(self):
+        self.reports: dict[tuple[str, str], PeerReport] = {}
+        self.baseline: dict[tuple[str, str], int] = {}  # refused requests when first asked
+        self.asked: set[str] = set()  # workers that have been sent a request
+
+    def first_request(self, ns: str) -> None:
+        """A request goes to worker `ns`: refusals from now on count (a node not heard from yet
+        has refused none before)."""
+        if ns in self.asked:
+            return
+        self.asked.add(ns)
+        for role in ROLES:
+            report = self.reports.get((ns, role))
+            self.baseline[(ns, role)] = report.refused if report is not None else 0
+
+    def report(self, ns: str, role: str, node: str, values: dict, now: float) -> int:
+        """Take one report (its key -> value strings); returns the new request_conflict drops."""
+
+        def number(key: str) -> int:
+            try:
+                return max(0, int(values.get(key, 0)))
+            except (TypeError, ValueError):
+                return 0
+
+        key = (ns, role)
+        old = self.reports.get(key)
+        steps = number("steps")
+        new = PeerReport(
+            node=node,
+            requests_dropped=number("requests_dropped"),
+            conflicts=number("dropped.request_conflict"),
+            steps=steps,
+            last_request_drop=str(values.get("last_request_drop", "")),
+            stepped_at=(
+                now
+                if old is not None and steps > old.steps
+                else (old.stepped_at if old else -math.inf)
+            ),
+        )
+        self.reports[key] = new
+        if old is None or new.node != old.node:
+            return 0
+        if new.requests_dropped < old.requests_dropped or new.steps < old.steps:  # restarted
+            self.baseline[key] = 0
+            return new.conflicts
+        return new.conflicts - old.conflicts
+
+    def refusal(self, ns: str) -> str | None:
+        """'its plant /w0/gym_bridge dropped 3 requests sent to it (last: bad_field: ...)', or
+        None."""
+        if ns not in self.asked:
+            return None
+        for role in ROLES:
+            report = self.reports.get((ns, role))
+            if report is None:
+                continue
+            refused = report.refused - self.baseline.get((ns, role), 0)
+            if refused > 0:
+                last = f" (last: {report.last_request_drop})" if report.last_request_drop else ""
+                return f"its {role} {report.node} dropped {refused} request(s){last}"
+        return None
+
+    def stepping(self, ns: str, now: float, within_s: float) -> bool:
+        report = self.reports.get((ns, "plant"))
+        return report is not None and now - report.stepped_at <= within_s
