@@ -55,12 +55,18 @@ RULES = {
 }
 
 
+# rule-id prefix -> (the section of docs/topics.md, its rules): the plant rules here, the policy
+# rules of policy_conformance.py (which adds "Q")
+RULE_BOOKS = {"P": (SECTION, RULES)}
+
+
 class Violation(AssertionError):
-    """A plant broke rule `rule`; the message says what was sent and what came back."""
+    """A node broke rule `rule`; the message says what was sent and what came back."""
 
     def __init__(self, rule: str, sent: str, got: str):
         self.rule = rule
-        super().__init__(f"{rule} ({SECTION}: {RULES[rule]})\n  sent: {sent}\n  got:  {got}")
+        section, rules = RULE_BOOKS[rule[0]]
+        super().__init__(f"{rule} ({section}: {rules[rule]})\n  sent: {sent}\n  got:  {got}")
 
 
 def expect(condition, rule: str, sent: str, got: str):
@@ -68,19 +74,102 @@ def expect(condition, rule: str, sent: str, got: str):
         raise Violation(rule, sent, got)
 
 
-class Client:
+class Peer:
+    """What a suite's client knows of the node it checks (in namespace `ns`): its /diagnostics
+    status and drop counters.  A subclass names the rules a silent or stopped node breaks."""
+
+    DIAGNOSTICS_RULE = "P19"  # report drop counters on /diagnostics
+    RUNNING_RULE = "P20"  # keep running after any bad input
+    WHAT = "plant"
+    DROPS_TIMEOUT_S = 4.0  # how long expect_drops waits for the counters
+
+    def __init__(self, probe, ns: str = ""):
+        self.probe, self.ns = probe, ns
+        self.status: dict[str, DiagnosticStatus] = {}  # by node name, under ns
+        _diagnostics_hub(probe).append(self)
+
+    def topic(self, name: str) -> str:
+        return f"{self.ns}/{name}" if self.ns else name
+
+    def _on_diagnostics(self, msg):
+        with self.probe.lock:
+            for status in msg.status:
+                if status.name.startswith(self.ns + "/"):
+                    self.status[status.name] = status
+
+    def drops(self) -> Counter:
+        """dropped.<reason> counts of the node's latest /diagnostics report."""
+        with self.probe.lock:
+            statuses = list(self.status.values())
+        out = Counter()
+        for status in statuses:
+            for kv in status.values:
+                if kv.key.startswith("dropped.") and kv.key != "dropped.total":
+                    out[kv.key[len("dropped.") :]] += int(kv.value)
+        return out
+
+    def wait_report(self, timeout: float = 5.0, rule: str | None = None, sent: str = ""):
+        """Wait for the node's next /diagnostics report; a violation of `rule` if none comes
+        (default DIAGNOSTICS_RULE: it reports nothing; RUNNING_RULE: it stopped after `sent`)."""
+        before = {n: s for n, s in self.status.items()}
+        try:
+            self.probe.wait_for(
+                lambda: any(before.get(n) is not s for n, s in self.status.items()),
+                timeout=timeout,
+                what="a /diagnostics report",
+            )
+        except AssertionError:
+            raise Violation(
+                rule or self.DIAGNOSTICS_RULE,
+                sent or f"(listening on /diagnostics for a status named {self.ns}/<node>)",
+                f"no report in {timeout} s",
+            ) from None
+
+    def stopped(self) -> bool:
+        """No node (but the probe) left in the namespace."""
+        own = self.probe.node.get_name()
+        return not [
+            (ns, n)
+            for n, ns in self.probe.node.get_node_names_and_namespaces()
+            if n != own and (not self.ns or ns == self.ns)
+        ]
+
+    def expect_drops(self, before: Counter, wanted: dict, rule: str, sent: str, timeout=None):
+        """Wait until the node counted at least `wanted` more drops under each reason (a
+        violation of RUNNING_RULE if it stopped instead)."""
+
+        def reached():
+            now = self.drops()
+            return all(now[r] - before[r] >= n for r, n in wanted.items())
+
+        try:
+            self.probe.wait_for(reached, timeout=timeout or self.DROPS_TIMEOUT_S, what="drops")
+        except AssertionError:
+            if self.stopped():
+                raise Violation(
+                    self.RUNNING_RULE, sent, f"no node left in namespace {self.ns or '/'}"
+                ) from None
+            now = self.drops()
+            delta = {r: now[r] - before[r] for r in set(now) | set(before) if now[r] != before[r]}
+            raise Violation(
+                rule,
+                sent,
+                f"drop counters changed by {delta or 'nothing'}; expected "
+                + ", ".join(f"dropped.{r} +{n}" for r, n in wanted.items()),
+            ) from None
+
+
+class Client(Peer):
     """The probe playing sampler and policy for one plant (in namespace `ns`)."""
 
     def __init__(self, probe, ns: str = "", info_timeout: float = 30.0):
-        self.probe, self.ns = probe, ns
+        super().__init__(probe, ns)
         self.infos = probe.collect(String, self.topic(c.TOPIC_PLANT_INFO), c.LATCHED_QOS)
         self.states = probe.collect(Float64MultiArray, self.topic(c.TOPIC_STATE), c.STEP_QOS)
         self.results = probe.collect(String, self.topic(c.TOPIC_EPISODE_RESULT), c.CONTROL_QOS)
         self.requests = probe.publisher(String, self.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS)
         self.actions = probe.publisher(Int64MultiArray, self.topic(c.TOPIC_ACTION), c.STEP_QOS)
-        self.status: dict[str, DiagnosticStatus] = {}  # by node name, under ns
         self._decoded: list[list] = []  # state_rows(): per message received, its rows
-        _diagnostics_hub(probe).append(self)
         self.info = None
         try:
             probe.wait_for(lambda: self.infos, timeout=info_timeout, what="plant/info")
@@ -92,15 +181,6 @@ class Client:
         self.realtime = self.info.timing == "realtime"
         probe.wait_for_subscribers(self.requests)
         probe.wait_for_subscribers(self.actions)
-
-    def topic(self, name: str) -> str:
-        return f"{self.ns}/{name}" if self.ns else name
-
-    def _on_diagnostics(self, msg):
-        with self.probe.lock:
-            for status in msg.status:
-                if status.name.startswith(self.ns + "/"):
-                    self.status[status.name] = status
 
     # -- what the plant says -------------------------------------------------------------------
     def state_rows(self):
@@ -139,53 +219,6 @@ class Client:
             if res.episode_id == episode_id and (attempt is None or res.attempt == attempt):
                 out.append(res)
         return out
-
-    def drops(self) -> Counter:
-        """dropped.<reason> counts of the plant's latest /diagnostics report."""
-        with self.probe.lock:
-            statuses = list(self.status.values())
-        out = Counter()
-        for status in statuses:
-            for kv in status.values:
-                if kv.key.startswith("dropped.") and kv.key != "dropped.total":
-                    out[kv.key[len("dropped.") :]] += int(kv.value)
-        return out
-
-    def wait_report(self, timeout: float = 5.0, rule: str = "P19", sent: str = ""):
-        """Wait for the plant's next /diagnostics report; a violation of `rule` if none comes
-        (P19: it reports nothing; P20: it stopped after `sent`)."""
-        before = {n: s for n, s in self.status.items()}
-        try:
-            self.probe.wait_for(
-                lambda: any(before.get(n) is not s for n, s in self.status.items()),
-                timeout=timeout,
-                what="a /diagnostics report",
-            )
-        except AssertionError:
-            raise Violation(
-                rule,
-                sent or f"(listening on /diagnostics for a status named {self.ns}/<node>)",
-                f"no report in {timeout} s",
-            ) from None
-
-    def expect_drops(self, before: Counter, wanted: dict, rule: str, sent: str, timeout=4.0):
-        """Wait until the plant counted at least `wanted` more drops under each reason."""
-
-        def reached():
-            now = self.drops()
-            return all(now[r] - before[r] >= n for r, n in wanted.items())
-
-        try:
-            self.probe.wait_for(reached, timeout=timeout, what="drop counters")
-        except AssertionError:
-            now = self.drops()
-            delta = {r: now[r] - before[r] for r in set(now) | set(before) if now[r] != before[r]}
-            raise Violation(
-                rule,
-                sent,
-                f"drop counters changed by {delta or 'nothing'}; expected "
-                + ", ".join(f"dropped.{r} +{n}" for r, n in wanted.items()),
-            ) from None
 
     # -- what the suite sends ------------------------------------------------------------------
     def request(self, episode_id, seed=3, role="proposal", attempt=0, proposal_id=1):
@@ -336,16 +369,15 @@ def table(cls, rows, cols, data, strides=None, offset=0, dims=2):
 
 
 def expect_running(client, sent):
-    """P20: the plant's node is still in the graph and still reports on /diagnostics."""
+    """P20 (a policy: Q15): the node is still in the graph and still reports on /diagnostics."""
     time.sleep(0.3)
-    own = client.probe.node.get_name()
-    nodes = [
-        (ns, n)
-        for n, ns in client.probe.node.get_node_names_and_namespaces()
-        if n != own and (not client.ns or ns == client.ns)
-    ]
-    expect(nodes, "P20", sent, f"no node left in namespace {client.ns or '/'}: the plant stopped")
-    client.wait_report(rule="P20", sent=sent)  # a plant that stopped reports nothing
+    expect(
+        not client.stopped(),
+        client.RUNNING_RULE,
+        sent,
+        f"no node left in namespace {client.ns or '/'}: the {client.WHAT} stopped",
+    )
+    client.wait_report(rule=client.RUNNING_RULE, sent=sent)  # a stopped node reports nothing
 
 
 def alive(client, episode_id, rule, sent):
@@ -358,59 +390,85 @@ def alive(client, episode_id, rule, sent):
         raise Violation(rule, f"{sent}, then a valid request", str(exc)) from None
 
 
+def expect_latched(client, topic: str, rule: str):
+    """`rule`: a subscriber that joins after the announcement on `topic` still gets it."""
+    late = []
+    client.probe.node.create_subscription(String, client.topic(topic), late.append, c.LATCHED_QOS)
+    try:
+        client.probe.wait_for(lambda: late, timeout=5, what=f"{topic} for a late subscriber")
+    except AssertionError:
+        raise Violation(
+            rule,
+            f"a second {topic} subscription (LATCHED_QOS) after the first announcement",
+            "nothing within 5 s: the announcement is not latched (transient local)",
+        ) from None
+
+
+def expect_graph(client, rule: str, published, subscribed):
+    """`rule` in the graph: exactly one publisher on each (topic, type, latched) of `published`,
+    of that type, reliable (and transient local if latched); the node's subscriptions on each
+    of `subscribed` of that type (and transient local if latched)."""
+    node = client.probe.node
+    for topic, kind, latched in published:
+        resolved = node.resolve_topic_name(client.topic(topic))
+        where = f"(graph query on {resolved})"
+        pubs = node.get_publishers_info_by_topic(resolved)
+        expect(len(pubs) == 1, rule, where, f"{len(pubs)} publishers")
+        qos = pubs[0].qos_profile
+        expect(pubs[0].topic_type == kind, rule, where, pubs[0].topic_type)
+        expect(
+            qos.reliability == ReliabilityPolicy.RELIABLE,
+            rule,
+            where,
+            f"reliability {qos.reliability.name}",
+        )
+        expect(
+            not latched or qos.durability == DurabilityPolicy.TRANSIENT_LOCAL,
+            rule,
+            where,
+            f"durability {qos.durability.name}",
+        )
+    for topic, kind, latched in subscribed:
+        resolved = node.resolve_topic_name(client.topic(topic))
+        where = f"(graph query on {resolved})"
+        subs = [
+            s
+            for s in node.get_subscriptions_info_by_topic(resolved)
+            if s.node_name != node.get_name()
+        ]
+        kinds = {s.topic_type for s in subs}
+        expect(kinds == {kind}, rule, where, f"subscriptions of {kinds}")
+        durability = {s.qos_profile.durability.name for s in subs}
+        expect(
+            not latched or durability == {"TRANSIENT_LOCAL"},
+            rule,
+            where,
+            f"subscriptions of durability {durability}",
+        )
+
+
 # -- the checks ----------------------------------------------------------------------------
 def check_announcement(client):
     """P1 (a late subscriber still gets plant/info), P2 (QoS, types, one publisher), P19."""
-    node = client.probe.node
-    late = []
-    node.create_subscription(
-        String, client.topic(c.TOPIC_PLANT_INFO), late.append, c.LATCHED_QOS
-    )  # joins after the announcement
-    try:
-        client.probe.wait_for(lambda: late, timeout=5, what="plant/info for a late subscriber")
-    except AssertionError:
-        raise Violation(
-            "P1",
-            "a second plant/info subscription (LATCHED_QOS) after the first announcement",
-            "nothing within 5 s: the announcement is not latched (transient local)",
-        ) from None
-    resolved = lambda t: node.resolve_topic_name(client.topic(t))  # noqa: E731
-    for topic, kind, latched in (
-        (c.TOPIC_PLANT_INFO, "std_msgs/msg/String", True),
-        (c.TOPIC_STATE, "std_msgs/msg/Float64MultiArray", False),
-        (c.TOPIC_EPISODE_RESULT, "std_msgs/msg/String", False),
-    ):
-        pubs = node.get_publishers_info_by_topic(resolved(topic))
-        expect(
-            len(pubs) == 1, "P2", f"(graph query on {resolved(topic)})", f"{len(pubs)} publishers"
-        )
-        qos = pubs[0].qos_profile
-        expect(pubs[0].topic_type == kind, "P2", f"(graph query on {topic})", pubs[0].topic_type)
-        expect(
-            qos.reliability == ReliabilityPolicy.RELIABLE,
-            "P2",
-            f"(graph query on {topic})",
-            f"reliability {qos.reliability.name}",
-        )
-        if latched:
-            expect(
-                qos.durability == DurabilityPolicy.TRANSIENT_LOCAL,
-                "P2",
-                f"(graph query on {topic})",
-                f"durability {qos.durability.name}",
-            )
-    for topic, kind in (
-        (c.TOPIC_ACTION, "std_msgs/msg/Int64MultiArray"),
-        (c.TOPIC_EPISODE_REQUEST, "std_msgs/msg/String"),
-    ):
-        subs = node.get_subscriptions_info_by_topic(resolved(topic))
-        kinds = {s.topic_type for s in subs if s.node_name != node.get_name()}
-        expect(kinds == {kind}, "P2", f"(graph query on {topic})", f"subscriptions of {kinds}")
+    expect_latched(client, c.TOPIC_PLANT_INFO, "P1")
+    expect_graph(
+        client,
+        "P2",
+        published=(
+            (c.TOPIC_PLANT_INFO, "std_msgs/msg/String", True),
+            (c.TOPIC_STATE, "std_msgs/msg/Float64MultiArray", False),
+            (c.TOPIC_EPISODE_RESULT, "std_msgs/msg/String", False),
+        ),
+        subscribed=(
+            (c.TOPIC_ACTION, "std_msgs/msg/Int64MultiArray", False),
+            (c.TOPIC_EPISODE_REQUEST, "std_msgs/msg/String", False),
+        ),
+    )
     check_diagnostics(client)
 
 
 def check_diagnostics(client, wait: bool = True):
-    """P19: a status named after the plant node, at least every 2 s, integer counters,
+    """P19 (a policy: Q14): a status named after the node, at least every 2 s, integer counters,
     dropped.total = the sum of dropped.<reason>, level >= WARN once anything was dropped."""
     if wait:
         client.wait_report(timeout=5)
@@ -418,37 +476,37 @@ def check_diagnostics(client, wait: bool = True):
     names = {
         (ns.rstrip("/") + "/" + n) for n, ns in client.probe.node.get_node_names_and_namespaces()
     }
-    sent = "(listening on /diagnostics)"
+    sent, rule = "(listening on /diagnostics)", client.DIAGNOSTICS_RULE
     with client.probe.lock:
         statuses = dict(client.status)
     expect(
         any(n in names for n in statuses),
-        "P19",
+        rule,
         sent,
         f"status names {sorted(statuses)}; none is a node's fully qualified name",
     )
     for status in statuses.values():
         values = {kv.key: kv.value for kv in status.values}
         expect(
-            "dropped.total" in values, "P19", sent, f"keys {sorted(values)[:10]}: no dropped.total"
+            "dropped.total" in values, rule, sent, f"keys {sorted(values)[:10]}: no dropped.total"
         )
         try:
             counts = {k: int(v) for k, v in values.items() if k.startswith("dropped.")}
         except ValueError:
             raise Violation(
-                "P19", sent, f"a dropped.* value that is not an integer: {values}"
+                rule, sent, f"a dropped.* value that is not an integer: {values}"
             ) from None
         total = counts.pop("dropped.total")
         expect(
             total == sum(counts.values()),
-            "P19",
+            rule,
             sent,
             f"dropped.total {total} but the reasons add up to {sum(counts.values())}",
         )
         level = as_int(status.level)
         expect(
             total == 0 or level >= as_int(DiagnosticStatus.WARN),
-            "P19",
+            rule,
             sent,
             f"{total} inputs dropped and level {level} (must be >= WARN)",
         )

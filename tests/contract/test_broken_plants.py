@@ -34,11 +34,26 @@ def test_the_suite_catches_every_broken_plant(tmp_path, monkeypatch):
     # every broken plant runs with action_timeout_s 0.3 and 2 re-sends: abort after ~0.9 s
     monkeypatch.setattr(conformance, "ACTION_TIMEOUT_S", 0.6)
     monkeypatch.setattr(conformance, "STATE_TIMEOUT_S", 4.0)
+    catch_every_break(
+        broken_plants.BREAKS,
+        REPO / "tests" / "contract" / "broken_plants.py",
+        {"action_timeout_s": 0.3, "max_state_resends": 2},
+        lambda probe, ns: conformance.Client(probe, ns, info_timeout=5),
+        CHECKS,
+        tmp_path,
+        "plants",
+    )
+
+
+def catch_every_break(breaks, script, params, make_client, checks, tmp_path, what):
+    """Start every broken node of `breaks` (script --break NAME, with `params`) at once, each in
+    a namespace of its own (/broken_<name>) on one domain, run each against the check of its
+    rule (checks[name of the check](make_client(probe, ns))) and require each to fail under
+    that rule."""
     domain = new_domain_id()
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_logs")
     env["PYTHONPATH"] = f"{REPO / 'examples'}:{env.get('PYTHONPATH', '')}"
-    script = REPO / "tests" / "contract" / "broken_plants.py"
     procs = {
         name: start(
             [
@@ -49,42 +64,39 @@ def test_the_suite_catches_every_broken_plant(tmp_path, monkeypatch):
                 "--ros-args",
                 "-r",
                 f"__ns:=/broken_{name}",
-                *graph.param_args({"action_timeout_s": 0.3, "max_state_resends": 2}),
+                *graph.param_args(params),
             ],
             env,
             tmp_path / f"{name}.log",
         )
-        for name in broken_plants.BREAKS
+        for name in breaks
     }
     probe = Probe(domain)
     # 2 cores start them all: wait until every node is up before any check's clock starts
-    expected = {f"/broken_{name}" for name in broken_plants.BREAKS}
+    expected = {f"/broken_{name}" for name in breaks}
     probe.wait_for(
         lambda: expected <= {ns for _, ns in probe.node.get_node_names_and_namespaces()},
         timeout=120,
-        what="every broken plant in the graph",
+        what=f"every broken {what[:-1]} in the graph",
     )
 
     def run(name):
-        _, check, _ = broken_plants.BREAKS[name]
-        client = conformance.Client(probe, f"/broken_{name}", info_timeout=5)
-        CHECKS[check](client)
+        _, check, _ = breaks[name]
+        checks[check](make_client(probe, f"/broken_{name}"))
 
     try:
-        outcome = conformance.run_concurrently(
-            {n: lambda n=n: run(n) for n in broken_plants.BREAKS}
-        )
+        outcome = conformance.run_concurrently({n: lambda n=n: run(n) for n in breaks})
     finally:
         probe.close()
         graph.stop(list(procs.values()), signal.SIGINT)
     missed, wrong = [], []
     for name, exc in outcome.items():
-        rule = broken_plants.BREAKS[name][0]
+        rule = breaks[name][0]
         if not isinstance(exc, conformance.Violation):
             missed.append(f"{name} ({rule}): {'passed' if exc is None else repr(exc)}")
         elif exc.rule != rule:
             wrong.append(f"{name}: expected {rule}, caught as {exc}")
     caught = len(outcome) - len(missed)
-    print(f"broken plants caught: {caught} / {len(outcome)}")
-    assert not missed, f"{len(missed)} broken plants not caught:\n" + "\n".join(missed)
+    print(f"broken {what} caught: {caught} / {len(outcome)}")
+    assert not missed, f"{len(missed)} broken {what} not caught:\n" + "\n".join(missed)
     assert not wrong, "caught under another rule:\n" + "\n".join(wrong)

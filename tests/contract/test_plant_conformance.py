@@ -43,21 +43,28 @@ OWN_PLANTS = {
 PLANTS = ["PLANT_CMD"] if os.environ.get("PLANT_CMD") else list(OWN_PLANTS)
 
 
-def plant_command(name: str, env: dict, ros_args: list[str] = ()) -> list[str]:
-    """argv of a plant: PLANT_CMD (split without a shell), or one of OWN_PLANTS as `ros2 run`
-    would start it, with its quick-run parameters and `ros_args` after --ros-args."""
-    if name == "PLANT_CMD":
-        cmd = shlex.split(os.environ["PLANT_CMD"])
+def node_command(program, env: dict, params: dict, ros_args: list[str] = ()) -> list[str]:
+    """argv of a node: `program` is a command line of your own (a string: split without a
+    shell), ("package", "executable") as `ros2 run` would start it, or a script of this
+    repository; `params` (-p name:=value) and `ros_args` go after --ros-args."""
+    if isinstance(program, str):
+        cmd = shlex.split(program)
+    elif isinstance(program, tuple):
+        cmd = [str(graph.resolve_executable(*program, env))]
     else:
-        program, params = OWN_PLANTS[name]
-        if isinstance(program, tuple):
-            cmd = [str(graph.resolve_executable(*program, env))]
-        else:
-            cmd = [PYTHON, str(program)]
-        ros_args = graph.param_args(params) + list(ros_args)
+        cmd = [PYTHON, str(program)]
+    ros_args = graph.param_args(params) + list(ros_args)
     if ros_args:
-        cmd += ([] if "--ros-args" in cmd else ["--ros-args"]) + list(ros_args)
+        cmd += ([] if "--ros-args" in cmd else ["--ros-args"]) + ros_args
     return cmd
+
+
+def plant_command(name: str, env: dict, ros_args: list[str] = ()) -> list[str]:
+    """argv of a plant: PLANT_CMD, or one of OWN_PLANTS with its quick-run parameters."""
+    if name == "PLANT_CMD":
+        return node_command(os.environ["PLANT_CMD"], env, {}, ros_args)
+    program, params = OWN_PLANTS[name]
+    return node_command(program, env, params, ros_args)
 
 
 def start(cmd: list[str], env: dict, log_path) -> subprocess.Popen:
@@ -104,9 +111,9 @@ def clients(tmp_path_factory):
         graph.stop(list(procs.values()), signal.SIGINT)
 
 
-def report(errors: dict, tmp) -> str:
+def report(errors: dict, tmp, what: str = "plant") -> str:
     return "\n\n".join(
-        f"plant {name} (log {tmp / (name + '.log')}): {exc}" for name, exc in errors.items()
+        f"{what} {name} (log {tmp / (name + '.log')}): {exc}" for name, exc in errors.items()
     )
 
 
