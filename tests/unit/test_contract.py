@@ -98,6 +98,9 @@ def test_malformed_json_messages():
     )
     layout = LifShape(4, 2).layout()
     assert reason(c.decode_layout, json_msg(json.dumps({**layout, "n_params": 17}))) == "bad_layout"
+    for blocks in ([1], [{"size": "x"}], [{"size": None}], [{"size": True}], [{"name": "W"}]):
+        bad = json.dumps({**layout, "blocks": blocks})  # a dropped layout, not a crashed node
+        assert reason(c.decode_layout, json_msg(bad)) == "bad_field", blocks
 
 
 def array_msg(cls, rows, cols, data, offset=0):

@@ -409,7 +409,11 @@ def decode_layout(msg: String) -> dict:
     blocks = p.get("blocks")
     if not isinstance(blocks, list) or not blocks:
         raise ContractError("bad_field", "layout needs a non-empty blocks list")
-    if sum(int(b.get("size", -1)) for b in blocks) != n_params:
+    for block in blocks:  # (a block that is no object, or no integer size, is no layout)
+        if not isinstance(block, dict):
+            raise ContractError("bad_field", f"a layout block must be an object, got {block!r}")
+        _int_field(block, "size", 1)
+    if sum(block["size"] for block in blocks) != n_params:
         raise ContractError("bad_layout", "block sizes do not add up to n_params")
     for key in ("kind", "obs_dim", "n_actions"):
         if key not in p:
