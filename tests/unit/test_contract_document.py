@@ -1,11 +1,12 @@
-"""docs/topics.md and the code say the same: one table of drop reasons, the same plant rules
-as the conformance suite, the version, and links that land on a heading."""
+"""docs/topics.md and the code say the same: one table of drop reasons, the same plant and
+policy rules as the conformance suites, the version, and links that land on a heading."""
 
 import ast
 import re
 from pathlib import Path
 
 import conformance
+import policy_conformance
 
 from mh_sampler import dispatch
 from snn_mh_contract import contract as c
@@ -59,6 +60,15 @@ def test_every_plant_rule_has_a_check_and_the_same_title():
     assert rules == conformance.RULES
     checked = {rule for rules_of in conformance.CHECKS.values() for rule in rules_of}
     assert checked == set(conformance.RULES)
+
+
+def test_every_policy_rule_has_a_check_and_the_same_title():
+    rules = dict(re.findall(r"^- \*\*(Q\d+)\*\* ([^:\n]+)", section(TOPICS, "Policy rules"), re.M))
+    assert rules == policy_conformance.RULES
+    checked = {rule for rules_of in policy_conformance.CHECKS.values() for rule in rules_of}
+    assert checked == set(policy_conformance.RULES)
+    # the first check is the one that sees a policy before plant/info (Q3)
+    assert list(policy_conformance.CHECKS)[0] is policy_conformance.check_announcement
 
 
 def test_the_document_is_its_version_and_never_defers_to_the_code():
