@@ -68,15 +68,10 @@ def plant_command(name: str, env: dict, ros_args: list[str] = ()) -> list[str]:
 
 
 def start(cmd: list[str], env: dict, log_path) -> subprocess.Popen:
+    """Start argv `cmd` as graph.start_node does: a session of its own, and SIGTERM when the
+    suite dies (even by SIGKILL), so no node outlives an interrupted run."""
     log = open(log_path, "w")
-    return subprocess.Popen(
-        cmd,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    return graph.start_node("", "", env, stdout=log, stderr=subprocess.STDOUT, command=cmd)
 
 
 @pytest.fixture(scope="module")
