@@ -72,20 +72,36 @@ def catch_every_break(breaks, script, params, make_client, checks, tmp_path, wha
         for name in breaks
     }
     probe = Probe(domain)
-    # 2 cores start them all: wait until every node is up before any check's clock starts
-    expected = {f"/broken_{name}" for name in breaks}
-    probe.wait_for(
-        lambda: expected <= {ns for _, ns in probe.node.get_node_names_and_namespaces()},
-        timeout=120,
-        what=f"every broken {what[:-1]} in the graph",
-    )
-
-    def run(name):
-        _, check, _ = breaks[name]
-        checks[check](make_client(probe, f"/broken_{name}"))
-
+    clients = {}
     try:
-        outcome = conformance.run_concurrently({n: lambda n=n: run(n) for n in breaks})
+        # 2 cores start them all: wait until every node is up and spinning (in the graph, and
+        # its report has reached the suite's /diagnostics subscription, unless it is the one
+        # that never reports) before any check's clock starts
+        expected = {f"/broken_{name}" for name in breaks}
+        peers = [conformance.Peer(probe, ns) for ns in expected - {"/broken_no_diagnostics"}]
+        probe.wait_for(
+            lambda: expected <= {ns for _, ns in probe.node.get_node_names_and_namespaces()},
+            timeout=180,
+            what="every broken node in the graph",
+        )
+        probe.wait_for(
+            lambda: all(peer.status for peer in peers),
+            timeout=180,
+            what="a /diagnostics report of every broken node",
+        )
+        # every client first (a client that cannot be made is that node's verdict), so that
+        # the discovery of their endpoints is over before any check's clock starts
+        outcome = conformance.run_concurrently(
+            {
+                n: lambda n=n: clients.__setitem__(n, make_client(probe, f"/broken_{n}"))
+                for n in breaks
+            }
+        )
+        outcome.update(
+            conformance.run_concurrently(
+                {n: lambda n=n: checks[breaks[n][1]](clients[n]) for n in clients}
+            )
+        )
     finally:
         probe.close()
         graph.stop(list(procs.values()), signal.SIGINT)
