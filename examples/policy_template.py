@@ -135,7 +135,7 @@ class TemplatePolicy(Node):
         self.sizes, self.network = None, None  # (obs_dim, n_actions) of plant/info
         self.episodes: OrderedDict[int, Episode] = OrderedDict()  # least recently active first
         self.held: OrderedDict[tuple, tuple] = OrderedDict()  # (episode, attempt) -> (row, t)
-        self.create_timer(0.1, self.drop_expired)
+        self.create_timer(0.25, self.drop_expired)  # a held state goes within 0.25 s of its time
 
     def on_plant_info(self, msg: String):
         info = self.counters.decode(c.decode_plant_info, msg, "plant info")

@@ -16,6 +16,7 @@ import os
 import threading
 import time
 from collections import Counter
+from contextlib import contextmanager
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -853,26 +854,34 @@ def check_bad_requests(client, episode_id=61):
     alive(client, episode_id + 1, "P20", "malformed requests")
 
 
+@contextmanager
+def second_request_publisher(client):
+    """A second publisher on the node's mh/episode_request while the block runs (a request
+    conflict, P18 / Q5); yields the topic.  Both ends wait until the node can see it."""
+    node = client.probe.node
+    topic = node.resolve_topic_name(client.topic(c.TOPIC_EPISODE_REQUEST))
+    second = node.create_publisher(String, client.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS)
+    client.probe.wait_for(lambda: node.count_publishers(topic) >= 2, 10, what="2 publishers")
+    time.sleep(0.5)  # the node's view of the graph catches up
+    try:
+        yield topic
+    finally:
+        node.destroy_publisher(second)
+        client.probe.wait_for(lambda: node.count_publishers(topic) == 1, 10, what="1 publisher")
+        time.sleep(1.0)
+
+
 def check_request_conflict(client, episode_id=91):
     """P18: while two nodes publish on mh/episode_request, every request is ignored."""
-    probe = client.probe
-    topic = probe.node.resolve_topic_name(client.topic(c.TOPIC_EPISODE_REQUEST))
     client.wait_report()
-    second = probe.node.create_publisher(
-        String, client.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS
-    )
-    probe.wait_for(lambda: probe.node.count_publishers(topic) >= 2, timeout=10, what="2 publishers")
-    time.sleep(0.5)  # the plant's view of the graph catches up
-    before = client.drops()
-    client.request(episode_id)
-    sent = f"a request of episode {episode_id} while two publishers exist on {topic}"
-    client.expect_drops(before, {"request_conflict": 1}, "P18", sent)
-    time.sleep(0.3)
-    started = client.rows(episode_id)
-    expect(not started, "P18", sent, f"a state of episode {episode_id}: the request was taken")
-    probe.node.destroy_publisher(second)
-    probe.wait_for(lambda: probe.node.count_publishers(topic) == 1, timeout=10, what="1 publisher")
-    time.sleep(1.0)
+    with second_request_publisher(client) as topic:
+        before = client.drops()
+        client.request(episode_id)
+        sent = f"a request of episode {episode_id} while two publishers exist on {topic}"
+        client.expect_drops(before, {"request_conflict": 1}, "P18", sent)
+        time.sleep(0.3)
+        started = client.rows(episode_id)
+        expect(not started, "P18", sent, f"a state of episode {episode_id}: the request was taken")
     alive(
         client,
         episode_id,

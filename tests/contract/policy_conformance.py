@@ -31,6 +31,7 @@ from conformance import (
     expect_latched,
     expect_running,
     run_concurrently,  # noqa: F401  (the test modules run the checks with it)
+    second_request_publisher,
     table,
 )
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
@@ -44,6 +45,7 @@ ORPHAN_TIMEOUT_S = float(os.environ.get("POLICY_ORPHAN_TIMEOUT_S", "2"))
 ANSWER_TIMEOUT_S = 5.0  # how long the suite waits for the answer to a state
 QUIET_S = 0.3  # how long the suite listens for something that must not come
 HOLD_S = 0.2  # how long after a state the suite sends its request (the policy must hold it)
+RESEND_S = 1.0  # Client.play re-sends an unanswered state after this long, as a plant would
 
 SECTION = 'docs/topics.md, "Policy rules"'
 # rule id -> its title in docs/topics.md (a unit test checks both lists agree)
@@ -100,7 +102,8 @@ class Client(Peer):
         )
         self.layout: dict | None = None  # the policy's layout for self.info's sizes
         self.sent: set = set()  # (episode_id, attempt, step) of every state row sent
-        self._decoded: list[list] = []  # answer_rows(): per action message received, its rows
+        self._decoded: list[list] = []  # per action message received, its rows
+        self._by_key: dict[tuple, list] = {}  # (episode_id, attempt, step) -> its answers
         for pub, topic in (
             (self.info_pub, c.TOPIC_PLANT_INFO),
             (self.states, c.TOPIC_STATE),
@@ -188,10 +191,20 @@ class Client(Peer):
 
     # -- what the policy says ------------------------------------------------------------------
     def answer_rows(self) -> list[tuple]:
-        """Every action row received so far, as (message index, ActionRow); a message that is
+        """Every action row received so far, as (message index, ActionRow)."""
+        self._decode_new()
+        return [row for rows in self._decoded for row in rows]
+
+    def answers(self, key) -> list:
+        """(message index, ActionRow) of the answers to the state `key`."""
+        self._decode_new()
+        return list(self._by_key.get(tuple(key), ()))
+
+    def _decode_new(self):
+        """Decode the action messages that came since the last call (each once); one that is
         not a valid action table, or an action outside [0, n_actions), is a Q6 violation."""
-        decoded = self._decoded  # rows of the messages seen so far: each is decoded once
-        for i, msg in enumerate(list(self.actions)[len(decoded) :], start=len(decoded)):
+        decoded = self._decoded
+        for i, msg in enumerate(self.actions[len(decoded) :], start=len(decoded)):
             try:
                 rows = c.decode_actions(msg)
             except c.ContractError as exc:
@@ -204,11 +217,8 @@ class Client(Peer):
                     f"action {r.action}; n_actions is {self.info.n_actions}",
                 )
             decoded.append([(i, r) for r in rows])
-        return [row for rows in decoded for row in rows]
-
-    def answers(self, key) -> list:
-        """(message index, ActionRow) of the answers to the state `key`."""
-        return [(i, r) for i, r in self.answer_rows() if (r.episode_id, r.attempt, r.step) == key]
+            for r in rows:
+                self._by_key.setdefault((r.episode_id, r.attempt, r.step), []).append((i, r))
 
     def unsolicited(self) -> list:
         """Action rows for a state the suite never sent."""
@@ -216,16 +226,29 @@ class Client(Peer):
             r for _, r in self.answer_rows() if (r.episode_id, r.attempt, r.step) not in self.sent
         ]
 
-    def wait_answer(self, key, count=1, timeout=None, rule="Q6", sent="") -> c.ActionRow:
-        """The latest of at least `count` answers to the state `key`."""
+    def wait_answer(
+        self, key, count=1, timeout=None, rule="Q6", sent="", resend=None
+    ) -> c.ActionRow:
+        """The latest of at least `count` answers to the state `key`.  resend: the state row,
+        sent again every RESEND_S while no answer has come (as a lockstep plant re-sends a
+        state after its action timeout: a late delivery costs a re-send, not the check)."""
         timeout = ANSWER_TIMEOUT_S if timeout is None else timeout
-        try:
-            self.probe.wait_for(
-                lambda: len(self.answers(key)) >= count, timeout=timeout, what="an answer"
-            )
-        except Violation:
-            raise  # an invalid action message (Q6), found while waiting
-        except AssertionError:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                self.probe.wait_for(
+                    lambda: len(self.answers(key)) >= count,
+                    timeout=max(0.0, min(left, RESEND_S if resend else left)),
+                    what="an answer",
+                )
+                break
+            except Violation:
+                raise  # an invalid action message (Q6), found while waiting
+            except AssertionError:
+                if resend is not None and time.monotonic() < deadline:
+                    self.send([resend])
+                    continue
             n, strays = len(self.answers(key)), self.unsolicited()
             raise Violation(
                 rule,
@@ -261,12 +284,9 @@ class Client(Peer):
                     self.requests.publish(c.encode_request(again[1]))
             for i in range(0, len(rows), per_message):
                 self.send(rows[i : i + per_message])
-            for e, a, _, _ in rows:
-                actions[e].append(
-                    self.wait_answer(
-                        (e, a, s), sent=f"the states of step {s} of {rows_of(rows)}"
-                    ).action
-                )
+            for row in rows:
+                sent = f"the states of step {s} of {rows_of(rows)}"
+                actions[row[0]].append(self.wait_answer(row[:3], sent=sent, resend=row).action)
         return actions
 
 
@@ -418,24 +438,15 @@ def check_bad_requests(client, episode_id=700):
 def check_request_conflict(client, episode_id=800):
     """Q5: while two nodes publish on mh/episode_request, every request is ignored."""
     client.ready()
-    probe = client.probe
-    topic = probe.node.resolve_topic_name(client.topic(c.TOPIC_EPISODE_REQUEST))
     client.wait_report()
-    second = probe.node.create_publisher(
-        String, client.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS
-    )
-    probe.wait_for(lambda: probe.node.count_publishers(topic) >= 2, timeout=10, what="2 publishers")
-    time.sleep(0.5)  # the policy's view of the graph catches up
-    before = client.drops()
-    client.request(episode_id)
-    sent = f"a request of episode {episode_id} while two publishers exist on {topic}"
-    client.expect_drops(before, {"request_conflict": 1}, "Q5", sent)
     state = (episode_id, 0, 0, np.ones(client.info.obs_dim))
-    keys = client.send([state])
-    client.expect_no_answer(keys, "Q5", f"{sent}, then its state: the request was taken")
-    probe.node.destroy_publisher(second)
-    probe.wait_for(lambda: probe.node.count_publishers(topic) == 1, timeout=10, what="1 publisher")
-    time.sleep(1.0)
+    with second_request_publisher(client) as topic:
+        before = client.drops()
+        client.request(episode_id)
+        sent = f"a request of episode {episode_id} while two publishers exist on {topic}"
+        client.expect_drops(before, {"request_conflict": 1}, "Q5", sent)
+        keys = client.send([state])
+        client.expect_no_answer(keys, "Q5", f"{sent}, then its state: the request was taken")
     client.request(episode_id)
     client.send([state])  # as a plant re-sends an unanswered state
     sent += "; then the second publisher left, the request came again and the state again"
