@@ -92,6 +92,20 @@ class Peer:
     def topic(self, name: str) -> str:
         return f"{self.ns}/{name}" if self.ns else name
 
+    def wait(self, predicate, timeout: float, what: str) -> None:
+        """probe.wait_for, polling at once and then ever less often (every 50 ms at most): many
+        clients waiting together must leave the probe's executor, which receives every message
+        of every node, its share of the CPU.  AssertionError after `timeout` s."""
+        deadline, pause = time.monotonic() + timeout, 0.001
+        while True:
+            with self.probe.lock:
+                if predicate():
+                    return
+            if time.monotonic() >= deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            time.sleep(pause)
+            pause = min(0.05, pause * 1.5)
+
     def _on_diagnostics(self, msg):
         with self.probe.lock:
             for status in msg.status:
@@ -114,7 +128,7 @@ class Peer:
         (default DIAGNOSTICS_RULE: it reports nothing; RUNNING_RULE: it stopped after `sent`)."""
         before = {n: s for n, s in self.status.items()}
         try:
-            self.probe.wait_for(
+            self.wait(
                 lambda: any(before.get(n) is not s for n, s in self.status.items()),
                 timeout=timeout,
                 what="a /diagnostics report",
@@ -144,7 +158,7 @@ class Peer:
             return all(now[r] - before[r] >= n for r, n in wanted.items())
 
         try:
-            self.probe.wait_for(reached, timeout=timeout or self.DROPS_TIMEOUT_S, what="drops")
+            self.wait(reached, timeout=timeout or self.DROPS_TIMEOUT_S, what="drop counters")
         except AssertionError:
             if self.stopped():
                 raise Violation(
@@ -173,7 +187,7 @@ class Client(Peer):
         self._decoded: list[list] = []  # state_rows(): per message received, its rows
         self.info = None
         try:
-            probe.wait_for(lambda: self.infos, timeout=info_timeout, what="plant/info")
+            self.wait(lambda: self.infos, timeout=info_timeout, what="plant/info")
         except AssertionError:
             raise Violation(
                 "P1", f"subscribed to {self.topic(c.TOPIC_PLANT_INFO)} (LATCHED_QOS)", "nothing"
@@ -242,7 +256,7 @@ class Client(Peer):
             return [r for r in self.rows(episode_id, attempt) if r.step == step]
 
         try:
-            self.probe.wait_for(lambda: len(match()) >= count, timeout=timeout, what="state")
+            self.wait(lambda: len(match()) >= count, timeout=timeout, what="state")
         except AssertionError:
             seen = sorted({r.step for r in self.rows(episode_id, attempt)})
             raise Violation(
@@ -255,7 +269,7 @@ class Client(Peer):
 
     def wait_result(self, episode_id, attempt=0, index=0, timeout=30.0, rule="P8", sent=""):
         try:
-            self.probe.wait_for(
+            self.wait(
                 lambda: len(self.results_of(episode_id, attempt)) > index,
                 timeout=timeout,
                 what="result",
@@ -396,7 +410,7 @@ def expect_latched(client, topic: str, rule: str):
     late = []
     client.probe.node.create_subscription(String, client.topic(topic), late.append, c.LATCHED_QOS)
     try:
-        client.probe.wait_for(lambda: late, timeout=5, what=f"{topic} for a late subscriber")
+        client.wait(lambda: late, timeout=5, what=f"{topic} for a late subscriber")
     except AssertionError:
         raise Violation(
             rule,

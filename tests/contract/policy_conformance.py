@@ -130,7 +130,7 @@ class Client(Peer):
             return [m for m in list(self.layouts)[seen:] if _sizes(m) == (obs_dim, n_actions)]
 
         try:
-            self.probe.wait_for(sized, timeout=timeout, what="policy/layout")
+            self.wait(sized, timeout=timeout, what="policy/layout")
         except AssertionError:
             got = [m.data[:200] for m in list(self.layouts)[-2:]]
             topic = self.probe.node.resolve_topic_name(self.topic(c.TOPIC_POLICY_LAYOUT))
@@ -237,7 +237,7 @@ class Client(Peer):
         while True:
             left = deadline - time.monotonic()
             try:
-                self.probe.wait_for(
+                self.wait(
                     lambda: len(self.answers(key)) >= count,
                     timeout=max(0.0, min(left, RESEND_S if resend else left)),
                     what="an answer",
