@@ -26,7 +26,11 @@ os.environ.setdefault(
 
 import graph  # noqa: E402  (tools/, on pytest's pythonpath)
 
-_domains = itertools.count(random.SystemRandom().randint(0, 199))
+# TEST_DOMAIN_START (0..199) fixes where the ids start: two suites run side by side on one
+# machine then use disjoint ids if they start far enough apart
+_domains = itertools.count(
+    int(os.environ.get("TEST_DOMAIN_START", random.SystemRandom().randint(0, 199)))
+)
 
 
 def new_domain_id() -> int:

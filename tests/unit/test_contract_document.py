@@ -1,11 +1,12 @@
-"""docs/topics.md and the code say the same: one table of drop reasons, the same plant rules
-as the conformance suite, the version, and links that land on a heading."""
+"""docs/topics.md and the code say the same: one table of drop reasons, the same plant and
+policy rules as the conformance suites, the version, and links that land on a heading."""
 
 import ast
 import re
 from pathlib import Path
 
 import conformance
+import policy_conformance
 
 from snn_mh_contract import contract as c
 from snn_mh_contract import dispatch
@@ -82,6 +83,15 @@ def test_what_changed_names_every_rule_that_changed_and_the_refusal_says_it():
     assert set(re.findall(r"\bP\d+\b", section(TOPICS, "What changed from 1.x"))) == changed
     assert set(re.findall(r"\bP\d+\b", " ".join(c.CHANGES_FROM_1))) == changed
     assert set(conformance.RULE_VERSIONS) == set(conformance.RULES)
+
+
+def test_every_policy_rule_has_a_check_and_the_same_title():
+    rules = dict(re.findall(r"^- \*\*(Q\d+)\*\* ([^:\n]+)", section(TOPICS, "Policy rules"), re.M))
+    assert rules == policy_conformance.RULES
+    checked = {rule for rules_of in policy_conformance.CHECKS.values() for rule in rules_of}
+    assert checked == set(policy_conformance.RULES)
+    # the first check is the one that sees a policy before plant/info (Q3)
+    assert list(policy_conformance.CHECKS)[0] is policy_conformance.check_announcement
 
 
 def test_the_document_is_its_version_and_never_defers_to_the_code():

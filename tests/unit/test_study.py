@@ -437,9 +437,13 @@ def test_the_studys_project_default_is_what_make_train_runs():
 
     nodes = yaml.safe_load((REPO / "ros_ws/src/mh_sampler/config/mh_sampler.yaml").read_text())
     params = next(v for k, v in nodes.items() if k.endswith("mh_sampler"))["ros__parameters"]
+    from mh_sampler.settings import resolve_test_episodes
+
+    # reward_shift nan = automatic (tempered ignores it); test_episodes -1 = what a lockstep
+    # plant such as gym_bridge gets
     train = TrainConfig.from_flat(
-        {**params, "reward_shift": 0.0}
-    )  # nan = automatic; tempered ignores it
+        resolve_test_episodes({**params, "reward_shift": 0.0}, "lockstep")
+    )
     chosen = study.project_default_config("CartPole-v1")
     assert train.mh == chosen["mh"]
     assert (train.evals_per_iteration, train.common_random_numbers) == (
