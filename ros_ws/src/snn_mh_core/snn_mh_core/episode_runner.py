@@ -391,10 +391,27 @@ class AcrobotBatch(NumpyBatch):
         return self._obs(ns), terminated | truncated
 
 
-def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None):
+RANDOMIZABLE_ENVS = ("CartPole-v1",)
+
+
+def require_randomizable(env_id: str) -> None:
+    """EnvSpecError unless domain randomisation (snn_mh_core.randomization) covers env_id."""
+    if env_id not in RANDOMIZABLE_ENVS:
+        raise EnvSpecError(
+            f"randomization is defined for {', '.join(RANDOMIZABLE_ENVS)} only, not {env_id}"
+        )
+
+
+def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None, randomization=None):
     """A batch of `batch_size` episode slots: the numpy CartPole / Acrobot for those ids (from
     VECTORISED_FROM slots on, unless `vectorised` says otherwise), else Gymnasium envs.
-    Both give the same numbers bit for bit."""
+    Both give the same numbers bit for bit.  With a `randomization`
+    (snn_mh_core.randomization.Randomization): CartPole-v1 on a rig drawn per episode."""
+    if randomization is not None:
+        from snn_mh_core.randomization import RandomizedCartPoleBatch  # it builds on this module
+
+        require_randomizable(env_id)
+        return RandomizedCartPoleBatch(batch_size, randomization)
     if vectorised is None:
         vectorised = batch_size >= VECTORISED_FROM
     numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)

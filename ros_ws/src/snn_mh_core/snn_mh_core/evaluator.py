@@ -25,8 +25,15 @@ class BatchEvaluator:
         input_scale: float = 1.0,
         device: DeviceModel | None = None,
         vectorised: bool | None = None,
+        randomization=None,
+        envs=None,
     ):
-        self.envs = make_batch(env_id, batch_size, vectorised)  # same numbers either way
+        """`randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
+        any batch of `batch_size` slots with the numpy batches' interface (e.g. the rig model,
+        rig_emulator.lockstep) to run instead of make_batch's."""
+        self.envs = (
+            envs if envs is not None else make_batch(env_id, batch_size, vectorised, randomization)
+        )  # same numbers whether vectorised or not
         self.batch_size = batch_size
         self.info = self.envs.info
         self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"])

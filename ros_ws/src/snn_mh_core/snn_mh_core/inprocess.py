@@ -7,7 +7,8 @@ run at once (one vectorised LIF call per step for all of them, one env each), an
 whose episode ends takes the next job at once.  This is the speed limit the ROS graph is
 measured against, and a fast path for users who only want the algorithm.
 
-    train_inprocess --env CartPole-v1 --seed 0 --out runs/x [--batch-size 64] [name:=value ...]
+    train_inprocess --env CartPole-v1 --seed 0 --out runs/x [--batch-size 64] [--randomize rig]
+        [name:=value ...]
     python -m snn_mh_core.inprocess ...          (the same, with only this package installed)
 """
 
@@ -20,9 +21,10 @@ import time
 
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
-from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
+from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env, require_randomizable
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
+from snn_mh_core.randomization import Randomization, parse_randomize
 
 
 def train_inprocess(
@@ -33,8 +35,12 @@ def train_inprocess(
     input_scale: float = 1.0,
     device: DeviceModel | None = None,
     batch_size: int = 1,
+    randomization: Randomization | None = None,
 ) -> ChainSet:
-    evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, device)
+    """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only)."""
+    evaluator = BatchEvaluator(
+        env_id, batch_size, sim_steps, input_scale, device, randomization=randomization
+    )
     try:
         info = evaluator.info
         trainer = ChainSet(
@@ -80,6 +86,12 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=1, help="episodes evaluated at once")
     ap.add_argument("--sim-steps", type=int, default=8)
     ap.add_argument("--input-scale", type=float, default=1.0)
+    ap.add_argument(
+        "--randomize",
+        default="",
+        metavar="SPEC",
+        help="domain randomisation: rig, rig:force_n=8..12, ... (docs/randomization.md)",
+    )
     ap.add_argument("params", nargs="*", metavar="NAME:=VALUE", help="mh_sampler parameters")
     args = ap.parse_args(argv)
     params = {
@@ -105,6 +117,9 @@ def main(argv=None) -> int:
     try:
         if args.batch_size < 1:
             raise ValueError("--batch-size must be >= 1")
+        randomization = parse_randomize(args.randomize)
+        if randomization is not None:
+            require_randomizable(args.env)
         env = make_env(args.env)  # validates the id, as the bridge does
         info = {
             **env_info(env, args.env),
@@ -114,7 +129,11 @@ def main(argv=None) -> int:
             "timing": "lockstep",
             "control_period_s": None,
             "batch_size": 1,
-            "details": {},
+            "details": (
+                {}
+                if randomization is None
+                else {"randomization": randomization.details(args.randomize)}
+            ),
         }  # what a plant would announce (plant/info)
         env.close()
         params = resolve_reward_shift(params, info["max_episode_steps"])
@@ -127,7 +146,13 @@ def main(argv=None) -> int:
     layout["settings"] = policy_settings(args.sim_steps, args.input_scale, DeviceModel())
     started = time.monotonic()
     trainer = train_inprocess(
-        args.env, args.seed, config, args.sim_steps, args.input_scale, batch_size=args.batch_size
+        args.env,
+        args.seed,
+        config,
+        args.sim_steps,
+        args.input_scale,
+        batch_size=args.batch_size,
+        randomization=randomization,
     )
     wall = time.monotonic() - started
     run_config = {
