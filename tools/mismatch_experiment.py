@@ -1,30 +1,35 @@
 #!/usr/bin/env python3
 """Chip-in-the-loop experiment (in-process, same core as the ROS graph): does training on an
-emulated analog device help, and what happens to ideally trained parameters on such a device?
+emulated analog device help, what happens to ideally trained parameters on such a device, and
+does a network trained on one chip carry to the next chip?
 
-For each seed: (a) train on the ideal network, evaluate on the 100 test seeds on the ideal
-network and on the device; (b) train on the device (every episode runs on it), evaluate on it.
+For each seed, three trainings of the same budget:
+  ideal      on the ideal network;
+  one chip   every episode on the device (`device_seed`, the chip of --device);
+  per-episode chips  every episode on a new chip (mismatch_per_episode: the mismatch drawn from
+             the episode's seed), i.e. chip randomisation;
+each evaluated on the 100 test seeds: ideal network, the training chip, and chips none of them
+trained on (--test-chips, other device_seeds).
 
     .venv/bin/python tools/mismatch_experiment.py [--seeds 0,1,2] [--episodes 400]
         [--device '{"weight_bits": 6, "mismatch_std": 0.2, "membrane_noise_std": 0.05,
-                    "device_seed": 1}']
+                    "device_seed": 1}'] [--test-chips 2,3,4,5,6] [--jobs 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+from dataclasses import dataclass, replace
+from multiprocessing import get_context
 
 import numpy as np
 
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.episode_runner import EpisodeRunner, run_episode
+from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.inprocess import train_inprocess
-from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape
+from snn_mh_core.lif import DeviceModel
 from snn_mh_core.seeds import seeds_for_test
-
-REPO = Path(__file__).resolve().parents[1]
 
 DEFAULT_DEVICE = {
     "weight_bits": 6,
@@ -32,18 +37,49 @@ DEFAULT_DEVICE = {
     "membrane_noise_std": 0.05,
     "device_seed": 1,
 }
+DEFAULT_TEST_CHIPS = (2, 3, 4, 5, 6)
 
 
-def heldout(env_id, theta, device, n=100):
-    runner = EpisodeRunner(env_id)
-    shape = LifShape(runner.info["obs_dim"], runner.info["n_actions"])
-    out = []
-    for seed in seeds_for_test(n):
-        net = LifNetwork(shape, theta, device=device, noise_seed=seed)
-        out.append(
-            run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return
+@dataclass
+class _Job:
+    theta: np.ndarray
+    seed: int
+
+
+def heldout(env_id: str, theta, device: DeviceModel | None, n: int = 100) -> float:
+    """Mean return of theta over the n test seeds on `device` (None: the ideal network)."""
+    seeds = seeds_for_test(n)
+    evaluator = BatchEvaluator(env_id, n, device=device)
+    returns: dict[int, float] = {}
+    try:
+        evaluator.run(
+            [_Job(np.asarray(theta), s) for s in seeds],
+            lambda job, ret, _steps: returns.__setitem__(job.seed, ret),
         )
-    return float(np.mean(out))
+    finally:
+        evaluator.close()
+    return float(np.mean([returns[s] for s in seeds]))
+
+
+def seed_row(env_id: str, seed: int, episodes: int, chip: DeviceModel, test_chips) -> dict:
+    """One seed: the three trainings and their test means on every chip."""
+    cfg = TrainConfig(episodes=episodes)
+    per_episode = replace(chip, mismatch_per_episode=True)
+    unseen = [replace(chip, device_seed=d) for d in test_chips]
+    row: dict = {"seed": seed}
+    for name, device in (("ideal", None), ("one_chip", chip), ("per_episode_chips", per_episode)):
+        trainer = train_inprocess(env_id, seed, cfg, device=device, batch_size=100)
+        theta = trainer.chosen_best()[1]
+        on_unseen = [heldout(env_id, theta, d) for d in unseen]
+        row[name] = {
+            "plant_episodes": trainer.episodes_run + trainer.validation_run,
+            "validated": trainer.plant_episodes_to_solve is not None,
+            "test_ideal": heldout(env_id, theta, None),
+            "test_training_chip": heldout(env_id, theta, chip),
+            "test_unseen_chips": on_unseen,
+            "test_unseen_mean": float(np.mean(on_unseen)),
+        }
+    return row
 
 
 def main(argv=None):
@@ -54,24 +90,29 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--episodes", type=int, default=400)
     ap.add_argument("--device", default=json.dumps(DEFAULT_DEVICE))
+    ap.add_argument(
+        "--test-chips",
+        default=",".join(map(str, DEFAULT_TEST_CHIPS)),
+        help="device_seeds of the chips no training saw",
+    )
+    ap.add_argument("--jobs", type=int, default=1, help="seeds trained at once (processes)")
     args = ap.parse_args(argv)
     chip = DeviceModel(**json.loads(args.device))
-    cfg = TrainConfig(episodes=args.episodes)
-    rows = []
-    for seed in (int(s) for s in args.seeds.split(",")):
-        ideal = train_inprocess(args.env, seed, cfg)
-        on_chip = train_inprocess(args.env, seed, cfg, device=chip)
-        row = {
-            "seed": seed,
-            "ideal_trained.episodes_to_solve": ideal.episodes_to_solve,
-            "ideal_trained.heldout_ideal": ideal.final_eval["mean"],
-            "ideal_trained.heldout_on_device": heldout(args.env, ideal.chosen_best()[1], chip),
-            "device_trained.episodes_to_solve": on_chip.episodes_to_solve,
-            "device_trained.heldout_on_device": on_chip.final_eval["mean"],
-        }
-        rows.append(row)
+    test_chips = [int(d) for d in args.test_chips.split(",")]
+    if chip.device_seed in test_chips:
+        ap.error(f"--test-chips must not contain the training chip {chip.device_seed}")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    work = [(args.env, s, args.episodes, chip, test_chips) for s in seeds]
+    with get_context("fork").Pool(max(1, args.jobs)) as pool:
+        rows = pool.starmap(seed_row, work)
+    for row in rows:
         print(json.dumps(row), flush=True)
-    print(json.dumps({"env": args.env, "device": chip.as_dict(), "rows": rows}, indent=2))
+    print(
+        json.dumps(
+            {"env": args.env, "device": chip.as_dict(), "test_chips": test_chips, "rows": rows},
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

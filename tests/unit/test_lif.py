@@ -134,11 +134,32 @@ def test_device_model_quantizes_mismatches_and_adds_noise():
             DeviceModel(**bad)
 
 
+def test_chip_randomisation_draws_a_chip_per_episode_seed():
+    """mismatch_per_episode: the mismatch pattern comes from (device_seed, episode seed): the
+    same episode meets the same chip, another episode another chip, none of them the
+    one-per-device_seed chip; without an episode seed no mismatch is applied."""
+    from snn_mh_core.lif import DeviceModel
+
+    shape = LifShape(4, 2)
+    theta = np.random.default_rng(3).normal(0, 1, shape.n_params)
+    per_episode = DeviceModel(mismatch_std=0.2, device_seed=5, mismatch_per_episode=True)
+    chips = [LifNetwork(shape, theta, device=per_episode, noise_seed=s).params for s in (8, 8, 9)]
+    np.testing.assert_array_equal(chips[0].W_in, chips[1].W_in)
+    assert not np.array_equal(chips[0].W_in, chips[2].W_in)
+    fixed = LifNetwork(shape, theta, device=DeviceModel(mismatch_std=0.2, device_seed=5)).params
+    assert not np.array_equal(chips[0].W_in, fixed.W_in)
+    nominal = per_episode.apply(shape, LifNetwork(shape, theta).params)
+    np.testing.assert_array_equal(nominal.W_in, LifNetwork(shape, theta).params.W_in)
+    assert per_episode.as_dict()["mismatch_per_episode"] is True
+    assert "mismatch_per_episode" not in DeviceModel().as_dict()  # one-chip records unchanged
+
+
 @pytest.mark.parametrize(
     "device",
     [
         DeviceModel(),
         DeviceModel(weight_bits=6, mismatch_std=0.2, membrane_noise_std=0.05, device_seed=3),
+        DeviceModel(mismatch_std=0.2, device_seed=3, mismatch_per_episode=True),
     ],
 )
 def test_pool_steps_many_episodes_exactly_like_one_network_each(device):

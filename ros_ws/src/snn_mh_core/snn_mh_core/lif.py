@@ -165,6 +165,10 @@ class DeviceModel:
                         weight, threshold mu and decay alpha is multiplied by
                         (1 + mismatch_std * n), n ~ N(0, 1) per synapse/neuron; alpha is kept
                         in (0, 1), mu > 0.
+    mismatch_per_episode  chip randomisation: the mismatch pattern is drawn per episode from
+                        (device_seed, the episode's seed) instead of once per device_seed, so
+                        training sees a new chip every episode.  Without an episode seed
+                        (e.g. the NIR export) no mismatch is applied: no one chip is meant.
     membrane_noise_std  Gaussian noise added to every membrane potential at every simulation step.
     """
 
@@ -176,7 +180,7 @@ class DeviceModel:
     mismatch_std: float = param(
         0.0,
         "relative fixed-pattern mismatch of weights, thresholds and "
-        "decays, drawn once per device_seed",
+        "decays, drawn once per device_seed (or per episode: mismatch_per_episode)",
         in_range(0.0, 1.0, hi_open=True),
     )
     membrane_noise_std: float = param(
@@ -184,6 +188,11 @@ class DeviceModel:
     )
     device_seed: int = param(
         0, "which emulated chip (mismatch pattern, noise stream)", (lambda v: v >= 0, ">= 0")
+    )
+    mismatch_per_episode: bool = param(
+        False,
+        "draw the mismatch pattern per episode from (device_seed, episode seed): a new chip "
+        "every episode (chip randomisation) instead of one per device_seed",
     )
 
     def __post_init__(self):
@@ -193,15 +202,20 @@ class DeviceModel:
     def ideal(self) -> bool:
         return self.weight_bits == 0 and self.mismatch_std == 0.0 and self.membrane_noise_std == 0.0
 
-    def apply(self, shape: LifShape, p: LifParams) -> LifParams:
+    def apply(self, shape: LifShape, p: LifParams, episode_seed: int | None = None) -> LifParams:
+        """The network as this device runs it (in the episode with `episode_seed`)."""
         W_in, W_lateral, alpha, mu = p.W_in, p.W_lateral, p.alpha, p.mu
         if self.weight_bits:
             W_in, W_lateral = (
                 quantize(W_in, self.weight_bits),
                 quantize(W_lateral, self.weight_bits),
             )
-        if self.mismatch_std:
-            rng = np.random.default_rng([self.device_seed, 0xC41F])  # the same chip every time
+        if self.mismatch_per_episode:  # a new chip per episode: two-word vs three-word seeds
+            chip = None if episode_seed is None else [self.device_seed, int(episode_seed), 0xC41F]
+        else:
+            chip = [self.device_seed, 0xC41F]  # the same chip every time
+        if self.mismatch_std and chip is not None:
+            rng = np.random.default_rng(chip)
             A, Ob = shape.n_actions, shape.obs_dim
             gain = lambda *dims: 1.0 + self.mismatch_std * rng.standard_normal(dims)  # noqa: E731
             W_in, W_lateral = W_in * gain(A, Ob), W_lateral * gain(A, A)
@@ -210,12 +224,16 @@ class DeviceModel:
         return LifParams(W_in, W_lateral, alpha, mu)
 
     def as_dict(self) -> dict:
-        return {
+        """The settings (mismatch_per_episode only when on, so one-chip records are unchanged)."""
+        out = {
             "weight_bits": self.weight_bits,
             "mismatch_std": self.mismatch_std,
             "membrane_noise_std": self.membrane_noise_std,
             "device_seed": self.device_seed,
         }
+        if self.mismatch_per_episode:
+            out["mismatch_per_episode"] = True
+        return out
 
 
 def policy_settings(sim_steps: int, input_scale, device: "DeviceModel") -> dict:
@@ -261,7 +279,7 @@ class LifNetwork:
         self.params = unpack(shape, theta)
         self.device = device or DeviceModel()
         if not self.device.ideal:
-            self.params = self.device.apply(shape, self.params)
+            self.params = self.device.apply(shape, self.params, episode_seed=noise_seed)
         self.noise_std = self.device.membrane_noise_std
         self.noise_rng = np.random.default_rng([self.device.device_seed, int(noise_seed)])
         self.batch = self.params.W_in.shape[0]
@@ -352,7 +370,7 @@ class LifPool:
         """Program slot `slot` with theta (n_params,) and zero its membrane state."""
         p = unpack(self.shape, theta)
         if not self.device.ideal:
-            p = self.device.apply(self.shape, p)
+            p = self.device.apply(self.shape, p, episode_seed=noise_seed)
         for name in ("W_in", "W_lateral", "alpha", "mu"):
             getattr(self.params, name)[slot] = getattr(p, name)[0]
         self.V[slot] = 0.0
