@@ -27,7 +27,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate
+.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate rig-study
 
 # Commands that import the project's packages run in the sourced colcon workspace.
 WS := . ros_ws/install/setup.sh &&
@@ -132,3 +132,10 @@ $(STUDY_STAMP): requirements.txt requirements-study.txt constraints.txt
 	@touch $@
 study: $(STUDY_STAMP) setup
 	$(WS) nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)
+
+# From simulator to rig (issue #21; not part of `make test`): docs/rig.{md,json}, docs/img/rig_study.png.
+# In-process: gym-trained and randomised-trained controllers on the rig emulator's model in lockstep.
+# Subsets: make rig-study RIG_STUDY_ARGS="--seeds 3 --hold-episodes 0 --chip-seeds ''"
+RIG_STUDY_ARGS ?=
+rig-study: setup
+	$(WS) nice -n $(STUDY_NICE) $(VPY) tools/rig_study.py --out docs $(RIG_STUDY_ARGS)

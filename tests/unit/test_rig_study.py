@@ -1,0 +1,89 @@
+"""tools/rig_study.py: what it trains is the core's in-process training, what it writes is
+what it measured, and docs/rig.md is the rendering of docs/rig.json."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tools"))
+
+import rig_study  # noqa: E402
+
+from rig_emulator.cartpole_rig import RigConfig  # noqa: E402
+from snn_mh_core.config import TrainConfig  # noqa: E402
+from snn_mh_core.inprocess import train_inprocess  # noqa: E402
+from snn_mh_core.randomization import parse_randomize  # noqa: E402
+
+
+def test_the_second_rig_differs_as_the_issue_says():
+    base, second = RigConfig(), rig_study.RIG_2
+    assert second.pole_mass_kg > base.pole_mass_kg
+    assert second.pole_half_length_m > base.pole_half_length_m
+    assert second.cart_mass_kg > base.cart_mass_kg
+    assert second.position_noise_std_m == 2 * base.position_noise_std_m
+    assert second.angle_noise_std_rad == 2 * base.angle_noise_std_rad
+    assert second.actuation_delay_s == 0.010
+    assert second.force_mag_n == pytest.approx(0.9 * base.force_mag_n)
+
+
+@pytest.mark.parametrize("spec", ["", "rig"])
+def test_a_rows_training_is_train_inprocess(spec):
+    recipe = rig_study.Recipe("r", spec)
+    ours = rig_study.train(recipe, 3, 12, test_episodes=5)
+    core = train_inprocess(
+        "CartPole-v1",
+        3,
+        TrainConfig(episodes=12, test_episodes=5),
+        randomization=parse_randomize(spec),
+    )
+    assert [(r.seed, r.episode_return) for r in ours.rows] == [
+        (r.seed, r.episode_return) for r in core.rows
+    ]
+    assert ours.final_eval["returns"] == core.final_eval["returns"]
+
+
+def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
+    args = ["--out", str(tmp_path), "--seeds", "2", "--first-seed", "5", "--episodes", "6"]
+    args += ["--rig-episodes", "3", "--hold-episodes", "2", "--hold-steps", "80"]
+    args += ["--gym-episodes", "5", "--test-episodes", "3"]
+    args += ["--chip-seeds", "", "--substep-episodes", "2", "--jobs", "2"]
+    assert rig_study.main(args) == 0
+    doc = json.loads((tmp_path / "rig.json").read_text())
+    md = (tmp_path / "rig.md").read_text()
+    assert md.startswith("# From simulator to rig") and "do not edit by hand" in md
+    assert (tmp_path / "img" / "rig_study.png").stat().st_size > 1000
+    assert [(r["recipe"], r["seed"]) for r in doc["rows"]] == [
+        ("gym", 5),
+        ("gym", 6),
+        ("randomized", 5),
+        ("randomized", 6),
+    ]
+    for row in doc["rows"]:  # the figures are the controller's on the rig model, re-measured
+        theta = np.array(row["theta"])
+        returns, _ = rig_study.run_episodes(
+            theta, rig_study.RigLockstepBatch(4, RigConfig()), rig_study.seeds_for_test(3)
+        )
+        assert row["rig"]["mean"] == returns.mean()
+        assert f"| {row['recipe']} | {row['seed']} | {row['gym_test']['mean']:.1f} |" in md
+        assert row["rig"]["hold"]["episodes"] == 2
+        steps = row["plant_steps"]
+        assert row["plant_time_s"]["training_validation"] == pytest.approx(
+            (steps["training"] + steps["validation"]) * 0.02
+        )
+    assert [r["substeps"] for r in doc["substeps"]["rows"]] == list(rig_study.SUBSTEPS)
+    assert rig_study.main(["--out", str(tmp_path), "--render-only"]) == 0
+    assert (tmp_path / "rig.md").read_text() == md
+
+
+def test_docs_rig_md_is_the_rendering_of_docs_rig_json():
+    docs = REPO / "docs"
+    if not (docs / "rig.json").exists():
+        pytest.skip("docs/rig.json not generated yet (make rig-study)")
+    doc = json.loads((docs / "rig.json").read_text())
+    assert (docs / "rig.md").read_text() == rig_study.render(
+        doc, str(docs / "img" / "rig_study.png")
+    ), "docs/rig.md is stale: run tools/rig_study.py --out docs --render-only"

@@ -1,0 +1,584 @@
+#!/usr/bin/env python3
+"""From simulator to rig (issue #21): do controllers trained in simulation hold on a rig?
+
+For N seeds (0..N-1), one row per training recipe, all in-process (the same cores as the
+graph; the training config is TrainConfig's defaults of the code this runs with):
+
+  gym         trained on Gymnasium's CartPole-v1;
+  randomized  trained on CartPole-v1 randomised per episode (snn_mh_core.randomization,
+              profile `rig` unless --randomize says otherwise);
+
+each seed's returned controller evaluated on
+  * the gym test: plain CartPole-v1 on the 100 test seeds (snn_mh_core.seeds.seeds_for_test);
+  * the default rig: the rig emulator's model in lockstep (rig_emulator.lockstep, RigConfig());
+  * a second rig (RIG_2 below): heavier and longer pole, heavier cart, twice the sensor noise,
+    a 10 ms actuation delay and a 10 % weaker motor;
+  * a long hold (issue #24): episodes of 3000 steps (60 s) on both rigs, max_episode_steps
+    lifted: how many fall, and after how many steps;
+plus the plant cost of the training (episodes, steps, plant time = steps x 0.02 s) and a chip
+row (tools/mismatch_experiment.py: one-chip against per-episode-chip training, tested on chips
+neither saw).  Writes <out>/rig.md (generated), <out>/rig.json and <out>/img/rig_study.png.
+
+    make rig-study                      (tools/rig_study.py --out docs, niced)
+    .venv/bin/python tools/rig_study.py --out runs/rig [--seeds 10] [--first-seed 0] [--jobs 2]
+        [--randomize rig] [--episodes N] [--rig-episodes 50] [--hold-episodes 10]
+        [--chip-seeds 0,1,2] [--recipes gym randomized]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, replace
+from datetime import datetime, timezone
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import mismatch_experiment  # noqa: E402
+
+from rig_emulator.cartpole_rig import RigConfig  # noqa: E402
+from rig_emulator.lockstep import DEFAULT_COMMAND_LATENCY_S, RigLockstepBatch  # noqa: E402
+from snn_mh_core.chains import ChainSet  # noqa: E402
+from snn_mh_core.config import TrainConfig  # noqa: E402
+from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
+from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
+from snn_mh_core.lif import DeviceModel  # noqa: E402
+from snn_mh_core.randomization import RandomizedCartPoleBatch, parse_randomize  # noqa: E402
+from snn_mh_core.seeds import seeds_for_test  # noqa: E402
+
+ENV_ID = "CartPole-v1"
+PERIOD_S = 0.02  # CartPole-v1's τ and the rig's control period
+THRESHOLD = 475.0
+BATCH = 100  # episode slots in-process (results do not depend on it)
+
+# The second rig: "differs moderately" (issue #21), set through the rig's own settings.
+RIG_2 = RigConfig(
+    cart_mass_kg=1.2,  # +20 %
+    pole_mass_kg=0.12,  # +20 %
+    pole_half_length_m=0.6,  # +20 %
+    position_noise_std_m=2 * RigConfig.position_noise_std_m,
+    angle_noise_std_rad=2 * RigConfig.angle_noise_std_rad,
+    actuation_delay_s=0.010,
+    force_mag_n=0.9 * RigConfig.force_mag_n,
+)
+RIGS = {"rig": RigConfig(), "rig_2": RIG_2}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How one row trains: on plain CartPole-v1 (randomize '') or randomised per episode."""
+
+    name: str
+    randomize: str = ""
+    train_episode_steps: int = 500  # max_episode_steps of the training plant
+    description: str = ""
+
+
+def recipes(randomize: str) -> dict[str, Recipe]:
+    return {
+        "gym": Recipe("gym", "", description="trained on Gymnasium CartPole-v1"),
+        "randomized": Recipe(
+            "randomized",
+            randomize,
+            description=f"trained on CartPole-v1 randomised per episode (`{randomize}`)",
+        ),
+    }
+
+
+@dataclass
+class _Job:
+    theta: np.ndarray
+    seed: int
+
+
+def run_episodes(theta, envs, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """(returns, steps) of theta on `envs` (a numpy batch), one episode per seed, in order."""
+    evaluator = BatchEvaluator(ENV_ID, len(envs.seeds), envs=envs)
+    out: dict[int, tuple[float, int]] = {}
+    try:
+        evaluator.run(
+            [_Job(np.asarray(theta, dtype=float), s) for s in seeds],
+            lambda job, ret, steps: out.__setitem__(job.seed, (ret, steps)),
+        )
+    finally:
+        evaluator.close()
+    return np.array([out[s][0] for s in seeds]), np.array([out[s][1] for s in seeds])
+
+
+def train(recipe: Recipe, seed: int, episodes: int | None, test_episodes: int | None = None):
+    """One in-process run of the recipe (TrainConfig defaults; `episodes`, `test_episodes` if
+    given): the ChainSet, trained and tested."""
+    changes = {"episodes": episodes, "test_episodes": test_episodes}
+    config = TrainConfig(**{k: v for k, v in changes.items() if v is not None})
+    randomization = parse_randomize(recipe.randomize)
+    if randomization is None:
+        envs = CartPoleBatch(BATCH, max_episode_steps=recipe.train_episode_steps)
+    else:
+        envs = RandomizedCartPoleBatch(
+            BATCH, randomization, recipe.train_episode_steps, spec=recipe.randomize
+        )
+    info = envs.info
+    threshold = THRESHOLD * recipe.train_episode_steps / 500  # 95 % of the episode, as 475/500
+    evaluator = BatchEvaluator(ENV_ID, BATCH, envs=envs)
+    trainer = ChainSet(config, evaluator.shape.n_params, seed, threshold, info["return_bounds"])
+    while not trainer.done:
+        evaluator.run(
+            trainer.next_jobs(),
+            lambda job, ret, steps: trainer.record_result(job.episode_id, ret, steps),
+        )
+    return trainer
+
+
+def evaluate(
+    theta, rig_episodes: int, hold_episodes: int, hold_steps: int, gym_episodes: int = 100
+) -> dict:
+    """The gym test, both rigs, and the long hold of one controller."""
+    test = seeds_for_test(max(gym_episodes, rig_episodes, hold_episodes))
+    gym, _ = run_episodes(theta, CartPoleBatch(BATCH), test[:gym_episodes])
+    out = {"gym_test": {"mean": float(gym.mean()), "min": float(gym.min())}}
+    for name, config in RIGS.items():
+        returns, _ = run_episodes(theta, RigLockstepBatch(BATCH, config), test[:rig_episodes])
+        out[name] = {
+            "mean": float(returns.mean()),
+            "min": float(returns.min()),
+            "falls": int(np.sum(returns < config.max_episode_steps)),
+        }
+        if hold_episodes:
+            long = replace(config, max_episode_steps=hold_steps)
+            _, steps = run_episodes(theta, RigLockstepBatch(BATCH, long), test[:hold_episodes])
+            fell = steps[steps < hold_steps]
+            out[name]["hold"] = {
+                "episodes": hold_episodes,
+                "steps": hold_steps,
+                "falls": int(fell.size),
+                "first_fall_steps": int(fell.min()) if fell.size else None,
+                "median_steps": float(np.median(steps)),
+            }
+    return out
+
+
+def seed_task(recipe: Recipe, seed: int, args: dict) -> dict:
+    started = time.monotonic()
+    trainer = train(recipe, seed, args["episodes"], args["test_episodes"])
+    theta = trainer.chosen_best()[1]
+    steps = trainer.plant_steps()
+    row = {
+        "recipe": recipe.name,
+        "seed": seed,
+        "validated": trainer.plant_episodes_to_solve is not None,
+        "plant_episodes": {
+            "training": trainer.episodes_run,
+            "validation": trainer.validation_run,
+            "total": trainer.episodes_run + trainer.validation_run,
+        },
+        "plant_steps": steps,
+        "plant_time_s": {
+            "training_validation": (steps["training"] + steps["validation"]) * PERIOD_S,
+            "test": steps["test"] * PERIOD_S,
+        },
+        "own_test_mean": trainer.final_eval["mean"],  # on the plant it trained on
+        "theta": [float(v) for v in theta],
+        **evaluate(
+            theta,
+            args["rig_episodes"],
+            args["hold_episodes"],
+            args["hold_steps"],
+            args["gym_episodes"],
+        ),
+    }
+    row["wall_time_s"] = time.monotonic() - started
+    print(
+        f"[rig-study] {recipe.name} seed {seed}: gym {row['gym_test']['mean']:.1f}, rig "
+        f"{row['rig']['mean']:.1f}, rig_2 {row['rig_2']['mean']:.1f}, plant episodes "
+        f"{row['plant_episodes']['total']}, {row['wall_time_s']:.0f} s",
+        flush=True,
+    )
+    return row
+
+
+def _median(values):
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
+
+
+def summarize(rows: list[dict], rig_episodes: int, hold: bool) -> dict:
+    """Per recipe: how many seeds reach the threshold where, and what the training cost."""
+    out = {}
+    for name in dict.fromkeys(r["recipe"] for r in rows):
+        mine = [r for r in rows if r["recipe"] == name]
+        ok = {k: [r[k]["mean"] >= THRESHOLD for r in mine] for k in ("gym_test", "rig", "rig_2")}
+        entry = {
+            "seeds": len(mine),
+            "validated": sum(r["validated"] for r in mine),
+            **{f"{k}_ok": int(sum(v)) for k, v in ok.items()},
+            "all_ok": int(sum(all(t) for t in zip(*ok.values()))),
+            **{
+                f"{k}_median": _median([r[k]["mean"] for r in mine])
+                for k in ("gym_test", "rig", "rig_2")
+            },
+            **{f"{k}_min": min(r[k]["mean"] for r in mine) for k in ("gym_test", "rig", "rig_2")},
+            "median_plant_episodes": _median([r["plant_episodes"]["total"] for r in mine]),
+            "median_plant_time_s": _median(
+                [r["plant_time_s"]["training_validation"] for r in mine]
+            ),
+            "total_plant_time_s": float(
+                sum(r["plant_time_s"]["training_validation"] for r in mine)
+            ),
+        }
+        if hold:
+            for k in ("rig", "rig_2"):
+                entry[f"{k}_hold_seeds"] = int(sum(r[k]["hold"]["falls"] == 0 for r in mine))
+                entry[f"{k}_hold_falls"] = int(sum(r[k]["hold"]["falls"] for r in mine))
+                entry[f"{k}_hold_episodes"] = int(sum(r[k]["hold"]["episodes"] for r in mine))
+                entry[f"{k}_hold_first_fall_median"] = _median(
+                    [r[k]["hold"]["first_fall_steps"] for r in mine]
+                )
+        out[name] = entry
+    return out
+
+
+SUBSTEPS = (1, 2, 5, 10, 20, 40)  # the last is the reference
+
+
+def substep_table(controllers: dict, spec: str, episodes: int = 200) -> dict:
+    """Cost and agreement of the randomised plant's integration per sub-step count: seconds per
+    step of two slots (env only, best of 3 interleaved rounds), and for each controller the
+    mean return and its paired difference to the finest count on the same episodes."""
+    base = parse_randomize(spec)
+    seeds = seeds_for_test(episodes)
+    cost = {n: [] for n in SUBSTEPS}
+    for _ in range(3):
+        for n in SUBSTEPS:
+            batch = RandomizedCartPoleBatch(2, replace(base, substeps=n))
+            started = time.perf_counter()
+            for k in range(150):
+                if k % 50 == 0:
+                    batch.begin(0, k)
+                    batch.begin(1, k + 1)
+                batch.step([0, 1], [k % 2, (k // 3) % 2])
+            cost[n].append((time.perf_counter() - started) / 150)
+    returns = {
+        name: {
+            n: run_episodes(
+                theta, RandomizedCartPoleBatch(BATCH, replace(base, substeps=n)), seeds
+            )[0]
+            for n in SUBSTEPS
+        }
+        for name, theta in controllers.items()
+    }
+    finest = SUBSTEPS[-1]
+    rows = []
+    for n in SUBSTEPS:
+        row = {"substeps": n, "step_cost_s": min(cost[n]), "controllers": {}}
+        for name, by_n in returns.items():
+            diff = by_n[n] - by_n[finest]
+            row["controllers"][name] = {
+                "mean": float(by_n[n].mean()),
+                "paired_diff": float(diff.mean()),
+                "paired_diff_se": float(diff.std(ddof=1) / np.sqrt(diff.size)),
+            }
+        rows.append(row)
+    return {"episodes": episodes, "randomize": spec, "rows": rows}
+
+
+def chip_rows(seeds: list[int], episodes: int, jobs: int) -> dict:
+    chip = DeviceModel(**mismatch_experiment.DEFAULT_DEVICE)
+    test_chips = list(mismatch_experiment.DEFAULT_TEST_CHIPS)
+    work = [(ENV_ID, s, episodes, chip, test_chips) for s in seeds]
+    with get_context("fork").Pool(max(1, jobs)) as pool:
+        rows = pool.starmap(mismatch_experiment.seed_row, work)
+    return {"device": chip.as_dict(), "test_chips": test_chips, "rows": rows}
+
+
+# -- output ----------------------------------------------------------------------------------------
+def _f(v, digits=1):
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def render(doc: dict, image: str | None) -> str:
+    meta, summary = doc["meta"], doc["summary"]
+    n = meta["seeds"]
+    L = [
+        "# From simulator to rig",
+        "",
+        f"Generated by `make rig-study` (tools/rig_study.py) on {meta['date']}, "
+        f"{meta['machine']}; do not edit by hand. Every figure below comes from the run "
+        "that wrote this page ([rig.json](rig.json)).",
+        "",
+        f"Seeds {meta['first_seed']}..{meta['first_seed'] + n - 1}, in-process, "
+        f"`TrainConfig` defaults (budget {meta['episodes']} plant episodes). Each seed's "
+        f"returned controller is evaluated on the gym test (CartPole-v1, the first "
+        f"{meta['gym_episodes']} test seeds), on the default rig and on the second rig "
+        f"({meta['rig_episodes']} episodes "
+        "each, the rig emulator's model in lockstep: `rig_emulator.lockstep`, command "
+        f"latency {meta['command_latency_s'] * 1000:.1f} ms). Randomised training: "
+        f"`randomize={meta['randomize']}` ([randomization.md](randomization.md)).",
+        "",
+        "Second rig: " + ", ".join(f"`{k}` {v}" for k, v in meta["rig_2_changes"].items()) + ".",
+        "",
+        f"| training | seeds ≥ {THRESHOLD:.0f} on gym test / rig / rig 2 / all three | "
+        "median (min) gym test | median (min) rig | median (min) rig 2 | validated | "
+        "median plant episodes | median plant time (training + validation) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in summary.items():
+        L.append(
+            f"| {doc['recipes'][name]['description']} | {s['gym_test_ok']} / {s['rig_ok']} / "
+            f"{s['rig_2_ok']} / **{s['all_ok']}** of {s['seeds']} | "
+            f"{_f(s['gym_test_median'])} ({_f(s['gym_test_min'])}) | "
+            f"{_f(s['rig_median'])} ({_f(s['rig_min'])}) | "
+            f"{_f(s['rig_2_median'])} ({_f(s['rig_2_min'])}) | "
+            f"{s['validated']}/{s['seeds']} | {_f(s['median_plant_episodes'], 0)} | "
+            f"{_f(s['median_plant_time_s'] / 60 if s['median_plant_time_s'] else None)} min |"
+        )
+    L.append("")
+    if meta["hold_episodes"]:
+        L += [
+            f"**Long hold (issue #24).** {meta['hold_episodes']} episodes of "
+            f"{meta['hold_steps']} steps ({meta['hold_steps'] * PERIOD_S:.0f} s) per seed on "
+            "each rig, `max_episode_steps` lifted:",
+            "",
+            "| training | seeds with no fall: rig / rig 2 | falls (of episodes): rig / rig 2 | "
+            "median steps to the first fall: rig / rig 2 |",
+            "|---|---|---|---|",
+        ]
+        for name, s in summary.items():
+            L.append(
+                f"| {doc['recipes'][name]['description']} | {s['rig_hold_seeds']} / "
+                f"{s['rig_2_hold_seeds']} of {s['seeds']} | {s['rig_hold_falls']} / "
+                f"{s['rig_2_hold_falls']} (of {s['rig_hold_episodes']}) | "
+                f"{_f(s['rig_hold_first_fall_median'], 0)} / "
+                f"{_f(s['rig_2_hold_first_fall_median'], 0)} |"
+            )
+        L.append("")
+    L += [
+        "Per seed (test means; hold: falls of the long episodes on rig / rig 2):",
+        "",
+        "| training | seed | gym test | rig | rig 2 | hold falls | plant episodes | plant time |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        hold = (
+            f"{r['rig']['hold']['falls']} / {r['rig_2']['hold']['falls']}"
+            if "hold" in r["rig"]
+            else "—"
+        )
+        L.append(
+            f"| {r['recipe']} | {r['seed']} | {r['gym_test']['mean']:.1f} | "
+            f"{r['rig']['mean']:.1f} | {r['rig_2']['mean']:.1f} | {hold} | "
+            f"{r['plant_episodes']['total']} | "
+            f"{r['plant_time_s']['training_validation'] / 60:.1f} min |"
+        )
+    L.append("")
+    chip = doc.get("chip")
+    if chip:
+        rows = chip["rows"]
+        d = chip["device"]
+        L += [
+            "**Chip randomisation.** The emulated chip of `tools/mismatch_experiment.py` "
+            f"(weight_bits {d['weight_bits']}, mismatch_std {d['mismatch_std']}, "
+            f"membrane_noise_std {d['membrane_noise_std']}), seeds "
+            f"{', '.join(str(r['seed']) for r in rows)}; test means over 100 test episodes, on "
+            f"chips no training saw (device_seed {', '.join(map(str, chip['test_chips']))}):",
+            "",
+            "| training | mean on unseen chips (per seed) | mean over seeds | on the training chip "
+            "| ideal network |",
+            "|---|---|---|---|---|",
+        ]
+        for key, label in (
+            ("ideal", "ideal network"),
+            ("one_chip", f"on chip {d['device_seed']}"),
+            ("per_episode_chips", "a new chip per episode (`mismatch_per_episode`)"),
+        ):
+            per = [r[key]["test_unseen_mean"] for r in rows]
+            L.append(
+                f"| {label} | {', '.join(f'{v:.1f}' for v in per)} | {np.mean(per):.1f} | "
+                f"{np.mean([r[key]['test_training_chip'] for r in rows]):.1f} | "
+                f"{np.mean([r[key]['test_ideal'] for r in rows]):.1f} |"
+            )
+        L.append("")
+    sub = doc.get("substeps")
+    if sub:
+        names = list(sub["rows"][0]["controllers"])
+        finest = sub["rows"][-1]["substeps"]
+        base = next(r["step_cost_s"] for r in sub["rows"] if r["substeps"] == 1)
+        L += [
+            "**Sub-steps of the randomised plant** (`randomize="
+            f"{sub['randomize']}:substeps=N`): cost of one step of two episodes (the plant "
+            "only, best of 3), and per controller the mean return over "
+            f"{sub['episodes']} episodes and its paired difference (± standard error) to "
+            f"{finest} sub-steps on the same episodes. The default is "
+            f"{parse_randomize(sub['randomize']).substeps}.",
+            "",
+            "| sub-steps | step cost (× 1 sub-step) | "
+            + " | ".join(f"{n}: mean, difference" for n in names)
+            + " |",
+            "|---|---|" + "---|" * len(names),
+        ]
+        for r in sub["rows"]:
+            cells = [
+                f"{c['mean']:.1f}, {c['paired_diff']:+.1f} ± {c['paired_diff_se']:.1f}"
+                for c in r["controllers"].values()
+            ]
+            cost = f"{r['step_cost_s'] * 1e6:.0f} µs ({r['step_cost_s'] / base:.1f}×)"
+            L.append(f"| {r['substeps']} | {cost} | " + " | ".join(cells) + " |")
+        L.append("")
+    if image:
+        L += [f"![rig study](img/{Path(image).name})", ""]
+    L += [f"Wall time of this study: {meta['wall_time_s'] / 60:.0f} min.", ""]
+    return "\n".join(L)
+
+
+def plot(doc: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    names = list(doc["summary"])
+    places = ("gym_test", "rig", "rig_2")
+    for i, name in enumerate(names):
+        mine = [r for r in doc["rows"] if r["recipe"] == name]
+        for j, place in enumerate(places):
+            x = j * (len(names) + 1) + i
+            values = [r[place]["mean"] for r in mine]
+            ax.scatter(np.full(len(values), x), values, s=14, alpha=0.7, color=f"C{i}")
+    ax.axhline(THRESHOLD, color="k", lw=0.8, ls="--")
+    ax.set_xticks([j * (len(names) + 1) + (len(names) - 1) / 2 for j in range(len(places))])
+    ax.set_xticklabels(["gym test", "rig", "rig 2"])
+    for i, name in enumerate(names):
+        ax.scatter([], [], color=f"C{i}", label=doc["recipes"][name]["description"])
+    ax.set(ylabel="mean return per seed", title="simulator-trained controllers on the rig")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="docs", help="folder for rig.md, rig.json, img/")
+    ap.add_argument("--seeds", type=int, default=10, help="training seeds per recipe")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first..first+N-1")
+    ap.add_argument("--recipes", nargs="+", default=["gym", "randomized"])
+    ap.add_argument("--randomize", default="rig", help="the randomized row's spec")
+    ap.add_argument("--episodes", type=int, default=None, help="plant budget (default: config's)")
+    ap.add_argument(
+        "--train-episode-steps",
+        type=int,
+        default=500,
+        help="max_episode_steps of the randomized row's training episodes (threshold scaled)",
+    )
+    ap.add_argument("--rig-episodes", type=int, default=50, help="episodes on each rig")
+    ap.add_argument("--gym-episodes", type=int, default=100, help="episodes of the gym test")
+    ap.add_argument(
+        "--test-episodes", type=int, default=None, help="the runs' own test (default: config's)"
+    )
+    ap.add_argument("--hold-episodes", type=int, default=10, help="0: no long hold")
+    ap.add_argument("--hold-steps", type=int, default=3000)
+    ap.add_argument("--chip-seeds", default="0,1,2", help="'' for no chip row")
+    ap.add_argument(
+        "--substep-episodes",
+        type=int,
+        default=200,
+        help="episodes per controller of the sub-step table (0: no table)",
+    )
+    ap.add_argument(
+        "--render-only",
+        action="store_true",
+        help="rewrite rig.md from the folder's rig.json (no runs)",
+    )
+    ap.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 1)))
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    image = out / "img" / "rig_study.png"
+    if args.render_only:
+        (out / "rig.md").write_text(render(json.loads((out / "rig.json").read_text()), str(image)))
+        print(f"[rig-study] rewrote {out / 'rig.md'} from {out / 'rig.json'}")
+        return 0
+    try:
+        parse_randomize(args.randomize)
+    except ValueError as exc:
+        ap.error(str(exc))
+    table = recipes(args.randomize)
+    table["randomized"] = replace(table["randomized"], train_episode_steps=args.train_episode_steps)
+    unknown = [r for r in args.recipes if r not in table]
+    if unknown:
+        ap.error(f"unknown recipes {unknown} (known: {', '.join(table)})")
+    (out / "img").mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    options = {
+        "episodes": args.episodes,
+        "rig_episodes": args.rig_episodes,
+        "gym_episodes": args.gym_episodes,
+        "test_episodes": args.test_episodes,
+        "hold_episodes": args.hold_episodes,
+        "hold_steps": args.hold_steps,
+    }
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    work = [(table[name], s, options) for name in args.recipes for s in seeds]
+    with get_context("fork").Pool(max(1, args.jobs)) as pool:
+        rows = pool.starmap(seed_task, work)
+    controllers = {}
+    for name in args.recipes:  # the first seed's controller of each recipe
+        first = next(r for r in rows if r["recipe"] == name)
+        controllers[f"{name} seed {first['seed']}"] = np.array(first["theta"])
+    substeps = (
+        substep_table(controllers, args.randomize, args.substep_episodes)
+        if args.substep_episodes
+        else None
+    )
+    chip_seeds = [int(s) for s in args.chip_seeds.split(",") if s.strip()]
+    chip = (
+        chip_rows(chip_seeds, args.episodes or TrainConfig().episodes, args.jobs)
+        if chip_seeds
+        else None
+    )
+    base = RigConfig().as_dict()
+    doc = {
+        "meta": {
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "machine": f"{os.cpu_count()} CPUs, Python {platform.python_version()}",
+            "seeds": args.seeds,
+            "first_seed": args.first_seed,
+            "episodes": args.episodes or TrainConfig().episodes,
+            "randomize": args.randomize,
+            "train_episode_steps": args.train_episode_steps,
+            "rig_episodes": args.rig_episodes,
+            "gym_episodes": args.gym_episodes,
+            "hold_episodes": args.hold_episodes,
+            "hold_steps": args.hold_steps,
+            "command_latency_s": DEFAULT_COMMAND_LATENCY_S,
+            "rig_2_changes": {k: v for k, v in RIG_2.as_dict().items() if v != base[k]},
+            "wall_time_s": time.monotonic() - started,
+        },
+        "recipes": {name: table[name].__dict__ for name in args.recipes},
+        "summary": summarize(rows, args.rig_episodes, bool(args.hold_episodes)),
+        "rows": rows,
+        "chip": chip,
+        "substeps": substeps,
+    }
+    plot(doc, image)
+    (out / "rig.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
+    (out / "rig.md").write_text(render(doc, str(image)))
+    for name, s in doc["summary"].items():
+        print(f"[rig-study] {name}: {json.dumps(s)}")
+    print(
+        f"[rig-study] wrote {out / 'rig.md'}, rig.json, {image} in "
+        f"{doc['meta']['wall_time_s']:.0f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
