@@ -234,3 +234,17 @@ def test_export_nir_on_a_run_folder_written_by_train_inprocess(tmp_path, domain_
         assert code == 2, (bad, err)
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("export_nir: error:") and says in lines[0]
+
+
+def test_a_chip_per_episode_exports_the_network_without_mismatch():
+    """mismatch_per_episode means no one chip: the export is the unmismatched network, and
+    the metadata says so."""
+    shape = LifShape(4, 2)
+    theta = np.random.default_rng(4).normal(size=shape.n_params)
+    best = best_params_of(shape, theta)
+    device = DeviceModel(mismatch_std=0.2, device_seed=3, mismatch_per_episode=True)
+    best["settings"] = dict(best["settings"], device=device.as_dict())
+    g = graph_from_best_params(best)
+    plain = graph_from_best_params(best_params_of(shape, theta))
+    np.testing.assert_array_equal(g.nodes["lif"].v_threshold, plain.nodes["lif"].v_threshold)
+    assert "mismatch_per_episode" in g.metadata["device"]["not_represented"]

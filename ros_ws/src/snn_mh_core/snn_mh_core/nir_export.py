@@ -261,10 +261,13 @@ def graph_from_best_params(best: dict, dt: float = DEFAULT_DT):
     except (TypeError, ValueError):
         raise ExportError(f"settings.input_scale {input_scale!r} does not fit obs_dim") from None
     device_meta = device.as_dict()
+    missing = []
     if device.membrane_noise_std:
-        device_meta["not_represented"] = (
-            "membrane_noise_std: the exported network is the noise-free one"
-        )
+        missing.append("membrane_noise_std: the exported network is the noise-free one")
+    if device.mismatch_per_episode and device.mismatch_std:
+        missing.append("mismatch_per_episode: a chip per episode; the export has no mismatch")
+    if missing:
+        device_meta["not_represented"] = "; ".join(missing)
     source = {
         "env_id": best.get("env_id"),
         "proposal_id": best.get("proposal_id"),
