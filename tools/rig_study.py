@@ -196,6 +196,8 @@ def seed_task(recipe: Recipe, seed: int, args: dict) -> dict:
         ),
     }
     row["wall_time_s"] = time.monotonic() - started
+    if args.get("rows_dir"):  # each row as it is done, for a look before the study ends
+        Path(args["rows_dir"], f"{recipe.name}-{seed}.json").write_text(json.dumps(row))
     print(
         f"[rig-study] {recipe.name} seed {seed}: gym {row['gym_test']['mean']:.1f}, rig "
         f"{row['rig']['mean']:.1f}, rig_2 {row['rig_2']['mean']:.1f}, plant episodes "
@@ -493,6 +495,7 @@ def main(argv=None) -> int:
         default=200,
         help="episodes per controller of the sub-step table (0: no table)",
     )
+    ap.add_argument("--rows-dir", default="", help="also write each row there as it is done")
     ap.add_argument(
         "--render-only",
         action="store_true",
@@ -516,12 +519,15 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown recipes {unknown} (known: {', '.join(table)})")
     (out / "img").mkdir(parents=True, exist_ok=True)
+    if args.rows_dir:
+        Path(args.rows_dir).mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     options = {
         "episodes": args.episodes,
         "rig_episodes": args.rig_episodes,
         "gym_episodes": args.gym_episodes,
         "test_episodes": args.test_episodes,
+        "rows_dir": args.rows_dir,
         "hold_episodes": args.hold_episodes,
         "hold_steps": args.hold_steps,
     }
