@@ -87,6 +87,7 @@ def test_a_plant_that_drops_the_requests_sent_to_it_ends_the_run_with_its_reason
 
 BLINK = r"""
 import sys, time, rclpy
+from rclpy.duration import Duration
 from std_msgs.msg import String
 from snn_mh_contract import contract as c
 rclpy.init()
@@ -104,6 +105,7 @@ for episode_id in range(last.episode_id + 1, last.episode_id + 4):   # exactly t
     pub.publish(c.encode_request(c.EpisodeRequest(
         episode_id=episode_id, attempt=last.attempt, proposal_id=1, role="proposal",
         seed=last.seed, theta=[5.0] * len(last.theta), layout_kind=last.layout_kind)))
+pub.wait_for_all_acked(Duration(seconds=0.05))  # delivered, then gone: a blink, not a loss
 node.destroy_publisher(pub)
 print(f"published for {1000 * (time.monotonic() - born):.1f} ms", flush=True)
 time.sleep(0.5)
@@ -148,10 +150,24 @@ def test_request_conflicts_reported_by_the_plant_rerun_what_is_in_flight(nodes, 
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)  # nothing the intruder sent got into the chain
     counters = summary["counters"]
-    assert probe.counter("/gym_bridge", "dropped.request_conflict") >= 1
-    assert counters["request_conflicts_reported"] >= 1, counters
+    # Who notices a 12 ms publisher depends on discovery timing, and every way is a re-run at
+    # once: the plant or the policy drops requests meanwhile (request_conflict, reported on
+    # /diagnostics), the plant runs a forged request under a real episode's ids (its result
+    # does not match), or the sampler's own graph query sees the second publisher.
+    noticed = {
+        key: counters.get(key, 0)
+        for key in (
+            "request_conflicts_reported",
+            "episodes_rerun_after_mismatched_result",
+            "graph_conflicts",
+        )
+    }
+    assert sum(noticed.values()) >= 1, counters
+    dropped = sum(
+        probe.counter(node, "dropped.request_conflict") for node in ("/gym_bridge", "/snn_policy")
+    )
+    assert dropped == 0 or noticed["request_conflicts_reported"] >= 1, (dropped, counters)
     log = nodes.log("mh_sampler")
-    assert "request_conflict" in log and "re-running" in log
     assert "requesting it again" not in log  # no episode waited for episode_timeout_s
 
 

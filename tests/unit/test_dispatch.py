@@ -7,6 +7,7 @@ import pytest
 
 from snn_mh_contract import contract as c
 from snn_mh_contract.dispatch import DROP_REASONS, EpisodeLedger, Verdict, timeout_line
+from snn_mh_contract.workers import PeerWatch
 from snn_mh_core.trainer import EpisodeJob
 
 USE, ABORTED = Verdict.USE, Verdict.ABORTED
@@ -207,3 +208,33 @@ def test_a_time_out_is_one_occurrence_per_worker_naming_its_episodes():
     assert "; running it on another worker (and no new episodes for it until it answers)" in line
     # any result from a silent worker ends the occurrence, once
     assert ledger.heard_from("/w0") is True and ledger.heard_from("/w0") is False
+
+
+def test_a_forged_run_under_an_outstanding_attempt_is_rerun_under_the_next_one():
+    """A mismatched result for the outstanding (episode, attempt) from its own worker: that
+    plant ran someone else's request under these ids and caches it, so only a new attempt
+    gets the episode run as asked."""
+    ledger = EpisodeLedger()
+    job = jobs(1)[0]
+    ledger.queue([job])
+    ledger.assign({"/w0": 1})
+    forged = result(job, proposal_id=1)
+    assert ledger.judge(forged, "/w0")[0] == "mismatched_result"
+    assert ledger.ran_forged(forged, "/w0")
+    assert not ledger.ran_forged(forged, "/w1")  # not the worker it runs on
+    assert not ledger.ran_forged(result(job, attempt=1, proposal_id=1), "/w0")  # not its attempt
+    assert ledger.retry(job.episode_id) == 1
+    assert not ledger.ran_forged(forged, "/w0")  # the old attempt's: stale now
+    assert ledger.judge(result(job, attempt=1), "/w0") == (USE, "")
+
+
+def test_request_conflicts_a_node_counted_before_its_first_report_are_not_lost():
+    """A node's first report is its baseline only if no request was sent to its worker yet;
+    after that, a first report's request_conflict drops may be this run's."""
+    peers = PeerWatch()
+    report = {"dropped.request_conflict": "2", "requests_dropped": "2", "steps": "10"}
+    assert peers.report("/w0", "plant", "/w0/gym_bridge", report, 0.0) == 0  # before any request
+    peers.first_request("/w1")
+    assert peers.report("/w1", "policy", "/w1/snn_policy", report, 0.0) == 2
+    report = dict(report, **{"dropped.request_conflict": "3", "requests_dropped": "3"})
+    assert peers.report("/w1", "policy", "/w1/snn_policy", report, 1.0) == 1

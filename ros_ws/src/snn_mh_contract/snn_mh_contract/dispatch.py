@@ -217,6 +217,12 @@ class EpisodeLedger:
             return Verdict.ABORTED, f"episode {res.episode_id} aborted by the plant ({res.reason})"
         return Verdict.USE, ""
 
+    def ran_forged(self, res, from_ns: str) -> bool:
+        """A mismatched result came for the outstanding (episode, attempt) from its own worker:
+        that plant ran a request someone else sent under these ids (a forger)."""
+        f = self.in_flight.get(res.episode_id)
+        return f is not None and f.attempt == res.attempt and f.worker == from_ns
+
     def abort(self, episode_id: int) -> int:
         """The plant aborted the episode: re-run it under the next attempt.  Returns how many
         times it was aborted."""

@@ -447,6 +447,12 @@ class EpisodeClient:
             return
         if verdict != Verdict.USE:
             self.counters.drop(verdict, why)
+            if verdict == Verdict.MISMATCHED_RESULT and self.ledger.ran_forged(res, worker.ns):
+                # the plant ran another request under this episode's (id, attempt) and caches
+                # its result: asking again under the same attempt would get it back again
+                self.counters.count("episodes_rerun_after_mismatched_result")
+                self.ledger.retry(res.episode_id)
+                self.send(res.episode_id)
             return
         job = self.ledger.complete(res.episode_id)
         self.counters.count("env_steps", res.steps)  # every scored episode's steps

@@ -257,7 +257,8 @@ class PeerWatch:
       reason since the first request was sent to it (a node that cannot take this run's
       requests: another contract version, a deployed network that is not this one, ...);
     * stepping(ns) whether its plant applied actions lately (busy, not hung).
-    A node's first report is its baseline; a restarted node (its counts fell) starts afresh."""
+    A node's first report is its baseline, unless requests were sent to its worker before it
+    came; a restarted node (its counts fell) starts afresh."""
 
     def __init__(self):
         self.reports: dict[tuple[str, str], PeerReport] = {}
@@ -299,6 +300,10 @@ class PeerWatch:
             ),
         )
         self.reports[key] = new
+        if old is None and ns in self.asked:
+            # its first report since the run began sending: what it dropped may have been
+            # this run's requests (a report comes only every second or so)
+            return new.conflicts
         if old is None or new.node != old.node:
             return 0
         if new.requests_dropped < old.requests_dropped or new.steps < old.steps:  # restarted
