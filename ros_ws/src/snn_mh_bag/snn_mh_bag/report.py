@@ -5,7 +5,8 @@ bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (
                                   test_returns.png
 bag_compare BAG [BAG ...] --out compare.png
 bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
-bag_check BAG                     recorded vs published message counts per topic
+bag_check BAG [BAG ...]           recorded vs published message counts per topic (exit 1: missing
+                                  messages; 2: a bag it cannot read, e.g. never closed)
 """
 
 from __future__ import annotations
@@ -42,12 +43,10 @@ def _plt():
 def write_report(bag, out: str | Path) -> dict:
     """The run folder's report from its bag alone (or from the bags of a resumed run, in order)."""
     run = bag_run.load(bag)
-    if run.skipped:  # junk somebody published on a contract topic: not part of the run
-        details = ", ".join(f"{n} on {key}" for key, n in sorted(run.skipped.items()))
-        print(
-            f"bag_report: skipped {sum(run.skipped.values())} undecodable message(s) ({details})",
-            file=sys.stderr,
-        )
+    try:
+        run.chains  # the replay, which also finds the requests the sampler never sent
+    finally:
+        say_skipped(run)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = bag_run.summary(run)
@@ -71,6 +70,18 @@ def write_report(bag, out: str | Path) -> dict:
     )
     plot_test(out / "test_returns.png", run, s, title)
     return s
+
+
+def say_skipped(run) -> None:
+    """One line on stderr for what the bag holds that is not the run's: junk on a contract
+    topic, requests another node sent."""
+    if run.skipped:
+        details = ", ".join(f"{n} on {key}" for key, n in sorted(run.skipped.items()))
+        print(
+            f"bag_report: skipped {sum(run.skipped.values())} message(s) that are not the "
+            f"run's ({details})",
+            file=sys.stderr,
+        )
 
 
 def plot_acceptance(path, run, title):
@@ -229,10 +240,8 @@ def _bag_errors_exit_2(main):
             print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
             return 2
         except OSError as exc:  # a bag that cannot be read, an --out that cannot be written
-            print(
-                f"{Path(sys.argv[0]).name}: {exc.filename or ''}: {exc.strerror or exc}",
-                file=sys.stderr,
-            )
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"{Path(sys.argv[0]).name}: {where}{exc.strerror or exc}", file=sys.stderr)
             return 2
 
     return wrapped
@@ -253,11 +262,16 @@ def main_report(argv=None):
     return 0
 
 
+@_bag_errors_exit_2
 def main_check(argv=None):
     ap = argparse.ArgumentParser(
-        description="compare a bag's message counts with what the nodes published"
+        description="compare a bag's message counts with what the nodes published; exit 1 if "
+        "messages are missing, 2 if a bag cannot be read (one never closed: repair it with "
+        "bag_recover)"
     )
-    ap.add_argument("bag")
+    ap.add_argument(
+        "bag", nargs="+", help="bag folder; a resumed run's bags (bag bag.1 ...) in order"
+    )
     ap.add_argument(
         "--exclude",
         action="append",
@@ -272,10 +286,22 @@ def main_check(argv=None):
     }  # in any worker namespace too
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
     print(
-        f"bag check {args.bag}: "
+        f"bag check {' '.join(args.bag)}: "
         + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in topics.items())
         + f"; missing {missing}"
+        + (
+            ""
+            if check["starts_with_its_run"]
+            else " (the bags start in the middle of their run: counted from the first report "
+            "of each node they hold; pass all of the run's bags, in order)"
+        )
     )
+    if missing:
+        print(
+            f"bag_check: warning: {missing} message(s) the nodes published while recording are "
+            f"not in the bag{'s' if len(args.bag) > 1 else ''}",
+            file=sys.stderr,
+        )
     return 1 if missing else 0
 
 
