@@ -24,6 +24,7 @@ import fnmatch
 import importlib
 import json
 import os
+import sqlite3
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -163,7 +164,7 @@ class Recorder(Node):
             if self.wanted(name):
                 self.subscribe(name, CONTRACT_TYPES[topic])
         self.create_timer(0.2, self.discover)
-        self.create_timer(self.flush_period_s, self.bag.flush)
+        self.create_timer(self.flush_period_s, self.flush)
         self.create_timer(self.drain_period_s, self.drain)
         self.get_logger().info(f"recording into {self.output} ({storage}); ready")
 
@@ -254,9 +255,14 @@ class Recorder(Node):
             if getattr(h, "version", 0) == 1:
                 type_hash = "RIHS01_" + bytes(h.value).hex()
                 break
-        self.bag.add_topic(
-            name, sub["type"], type_hash, [to_bag_qos(p.qos_profile) for p in offered]
-        )
+        if not self.guarded(
+            self.bag.add_topic,
+            name,
+            sub["type"],
+            type_hash,
+            [to_bag_qos(p.qos_profile) for p in offered],
+        ):
+            return
         sub["registered"] = True
         for stamp, data in sub["pending"]:
             self.write(name, stamp, data)
@@ -285,17 +291,32 @@ class Recorder(Node):
 
     def write(self, name: str, stamp: int, data) -> None:
         """Write one message; a write error (full disk) stops the recorder with one line."""
-        if self.finished.done():
-            return
+        self.guarded(self.bag.write, name, stamp, data)
+
+    def flush(self) -> None:
+        """Make the bag durable (timer); a write error stops the recorder as in write()."""
+        self.guarded(self.bag.flush)
+
+    def guarded(self, operation, *args) -> bool:
+        """Run one operation on the bag's files; False once they cannot be written (full disk,
+        read-only folder): then the recorder stops with one line and exit code 4, and leaves
+        the files as they are, for bag_recover.  Every write to the bag goes through here."""
+        if self.failed:
+            return False
         try:
-            self.bag.write(name, stamp, data)
-        except OSError as exc:
+            operation(*args)
+            return True
+        except (OSError, sqlite3.Error) as exc:  # sqlite3 storage: "database or disk is full"
+            why = getattr(exc, "strerror", None) or exc
             self.get_logger().error(
-                f"cannot write the bag {self.output}: {exc.strerror or exc}; stopping the "
-                f"recorder (the bag up to here can be repaired with bag_recover)"
+                f"cannot write the bag {self.output}: {why}; stopping the "
+                f"recorder (the bag up to here can be repaired with bag_recover on a disk with "
+                f"space)"
             )
             self.failed = True
-            self.finished.set_result(EXIT_WRITE_FAILED)
+            if not self.finished.done():
+                self.finished.set_result(EXIT_WRITE_FAILED)
+            return False
 
     def on_lost(self, name, info):
         self.counters.drop("message_lost", f"{name}: {info.total_count_change} lost")
@@ -311,15 +332,24 @@ class Recorder(Node):
                 self.register(name, sub, [])
         counts = {"per_topic": self.bag.counts, "dropped": dict(self.counters.drops)}
         self.bag.writer.set_custom_data("snn_mh.recorder_counts", json.dumps(counts))
-        self.bag.close()
+        closed = self.guarded(self.bag.close)  # its summary and metadata.yaml: writes too
         self.bulk.destroy_node()
-        self.get_logger().info(
-            f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}"
-        )
+        if closed:
+            self.get_logger().info(
+                f"bag closed: {sum(self.bag.counts.values())} messages in {self.output}"
+            )
 
 
 def main(args=None):
-    raise SystemExit(run_node(Recorder, args))
+    made = []
+
+    def recorder():
+        made.append(Recorder())
+        return made[-1]
+
+    code = run_node(recorder, args)
+    # a bag that could not be written, even while closing it at shutdown: exit code 4
+    raise SystemExit(EXIT_WRITE_FAILED if made and made[-1].failed else code)
 
 
 if __name__ == "__main__":

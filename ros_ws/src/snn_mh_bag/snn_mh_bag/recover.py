@@ -97,24 +97,34 @@ def recover(bag: str | Path) -> dict:
     topics, messages = read_mcap(src) if mcaps else read_sqlite(src)
     plugin = StoragePlugin.MCAP if mcaps else StoragePlugin.SQLITE3
     scratch = Path(tempfile.mkdtemp(prefix=".recover-", dir=bag.parent))
-    tmp = scratch / bag.name  # same name: metadata.yaml names the file <bag>.<ext>
-    with Writer(tmp, version=BAG_VERSION, storage_plugin=plugin) as writer:
-        conns = {}
-        for tid, t in topics.items():
-            conns[tid] = writer.add_connection(
-                t.name,
-                t.msgtype,
-                msgdef=t.msgdef or TYPESTORE.generate_msgdef(t.msgtype, ros_version=2)[0],
-                rihs01=TYPESTORE.hash_rihs01(t.msgtype),
-                offered_qos_profiles=parse_qos(t.qos_yaml) if t.qos_yaml else [],
-            )
-        for tid, stamp, data in sorted(messages, key=lambda m: m[1]):
-            writer.write(conns[tid], stamp, bytes(data))
     damaged = src.with_name(src.name + ".damaged")
-    src.rename(damaged)
-    for f in tmp.iterdir():
-        f.rename(bag / f.name)
-    shutil.rmtree(scratch)
+    try:  # on any error (a full disk) the bag is left as it was and no scratch folder stays
+        tmp = scratch / bag.name  # same name: metadata.yaml names the file <bag>.<ext>
+        with Writer(tmp, version=BAG_VERSION, storage_plugin=plugin) as writer:
+            conns = {}
+            for tid, t in topics.items():
+                conns[tid] = writer.add_connection(
+                    t.name,
+                    t.msgtype,
+                    msgdef=t.msgdef or TYPESTORE.generate_msgdef(t.msgtype, ros_version=2)[0],
+                    rihs01=TYPESTORE.hash_rihs01(t.msgtype),
+                    offered_qos_profiles=parse_qos(t.qos_yaml) if t.qos_yaml else [],
+                )
+            for tid, stamp, data in sorted(messages, key=lambda m: m[1]):
+                writer.write(conns[tid], stamp, bytes(data))
+        src.rename(damaged)
+        moved = []
+        try:  # renames within one folder: no space needed
+            for f in tmp.iterdir():
+                f.rename(bag / f.name)
+                moved.append(bag / f.name)
+        except OSError:
+            for f in moved:
+                f.rename(tmp / f.name)
+            damaged.rename(src)
+            raise
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return {
         "status": "recovered",
         "messages": len(messages),
@@ -131,9 +141,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     try:
         out = recover(args.bag)
-    except OSError as exc:  # e.g. the disk that filled up during the run is still full
+    except (OSError, sqlite3.Error) as exc:  # e.g. the disk that filled up is still full
         print(
-            f"bag_recover: cannot repair {args.bag}: {exc.strerror or exc} (the bag is left as "
+            f"bag_recover: cannot repair {args.bag}: {getattr(exc, 'strerror', None) or exc} "
+            f"(the bag is left as "
             f"it was; copy it to a disk with space and run bag_recover there)",
             file=sys.stderr,
         )
