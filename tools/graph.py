@@ -206,21 +206,34 @@ class InProcessNode:
             self.thread.join(5)
 
 
-def error_line(log: Path) -> str:
-    """The line of a node's log that says why it stopped: its last error, else its last line."""
+def read_log(log: Path, start: int = 0) -> str:
+    """A node's log from byte `start` on (where the launcher's current process of it began);
+    "" if it cannot be read."""
     try:
-        lines = [x.strip() for x in log.read_text(errors="replace").splitlines() if x.strip()]
+        with open(log, "rb") as fh:
+            fh.seek(start)
+            return fh.read().decode(errors="replace")
     except OSError:
         return ""
+
+
+def error_line(log: Path, start: int = 0) -> str:
+    """The line of a node's log (from byte `start`: what its current process printed) that says
+    why it stopped: its last error, else its last line."""
+    lines = [x.strip() for x in read_log(log, start).splitlines() if x.strip()]
     for line in reversed(lines):
         if "[ERROR]" in line or "error" in line.lower():
             return line
     return lines[-1] if lines else ""
 
 
-# exit codes that no restart can mend: a configuration error (2), files that cannot be written
-# (4: a full disk or a read-only folder)
-FINAL_EXIT_CODES = (2, 4)
+EXIT_WRITE_FAILED = 4  # snn_mh_contract.node_support's: a node could not write its files
+# exit codes that no restart can mend, and what they mean: a configuration error (2), files
+# that cannot be written (4: a full disk or a read-only folder)
+FINAL_EXIT_CODES = {
+    2: "configuration error",
+    EXIT_WRITE_FAILED: "cannot write its files (a full disk or a read-only folder)",
+}
 
 
 class NodeFailed(RuntimeError):
@@ -228,7 +241,8 @@ class NodeFailed(RuntimeError):
 
     def __init__(self, node: "SupervisedNode"):
         self.node = node
-        line = error_line(node.log) if node.log else ""
+        # on a full disk the node's own line may not have reached its log: say what the code means
+        line = node.error_line() or FINAL_EXIT_CODES.get(node.proc.returncode, "")
         super().__init__(
             f"{node.name} exited with code {node.proc.returncode}"
             + (f": {line}" if line else "")
@@ -255,6 +269,17 @@ class SupervisedNode:
         self.ros_args, self.log, self.respawn = ros_args, log, respawn
         self.proc: subprocess.Popen | None = None
         self.restarts = 0
+        # where the current process's output begins in the log: logs are appended to (a resumed
+        # run, a restarted node), and only what this process printed may answer a wait
+        self.log_start = 0
+
+    def output(self) -> str:
+        """What the node's current process has printed so far ("" without a log)."""
+        return read_log(self.log, self.log_start) if self.log else ""
+
+    def error_line(self) -> str:
+        """The line of the current process's output that says why it stopped ("" if none)."""
+        return error_line(self.log, self.log_start) if self.log else ""
 
 
 class Supervisor:
@@ -268,7 +293,14 @@ class Supervisor:
         self.running = False  # the run is under way: respawn allowed
 
     def start(self, node: SupervisedNode) -> SupervisedNode:
-        out = open(node.log, "a") if node.log else None
+        out = None
+        if node.log:
+            out = open(node.log, "a")
+            # a header for whoever reads the log; the process's own output starts after it
+            now = time.strftime("%Y-%m-%d %H:%M:%S")
+            out.write(f"----- {now} [launcher] starting {node.name}\n")
+            out.flush()
+            node.log_start = out.tell()
         node.proc = start_node(
             node.package,
             node.executable,
@@ -295,7 +327,7 @@ class Supervisor:
             ):
                 raise NodeFailed(node)
             node.restarts += 1
-            line = error_line(node.log) if node.log else ""
+            line = node.error_line()
             self.say(
                 f"[train] {node.name} exited with code {node.proc.returncode}"
                 + (f" ({line})" if line else "")
@@ -304,11 +336,13 @@ class Supervisor:
             self.start(node)
 
     def wait_for_line(self, node: SupervisedNode, text: str, timeout: float = 30.0) -> None:
-        """Wait for `text` in a node's log while watching every node."""
+        """Wait for `text` in what the node's current process printed (never in an earlier
+        process's lines of the same log: a resumed run's recorder.log holds the first run's
+        "ready" too) while watching every node."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             self.check()
-            if text in node.log.read_text(errors="replace"):
+            if text in node.output():
                 return
             time.sleep(0.05)
         raise RuntimeError(

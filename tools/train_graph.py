@@ -209,6 +209,42 @@ def prepare_run_folder(out: Path) -> str | None:
     return None
 
 
+def run_bags(out: Path) -> list[Path]:
+    """The bags of the run in `out`, in order: bag, bag.1, bag.2, ... (a resumed run, a
+    restarted recorder); `make report` takes them all."""
+    later = [p for p in out.glob("bag.*") if p.is_dir() and p.suffix[1:].isdigit()]
+    first = [out / "bag"] if (out / "bag").is_dir() else []
+    return first + sorted(later, key=lambda p: int(p.suffix[1:]))
+
+
+def check_bags(out: Path, args, env, say) -> None:
+    """bag_check on all bags of the run together, and one warning line if they do not hold
+    every message the nodes published (or cannot be read): the run folder is complete either
+    way, so the launcher's exit code stays 0; `make report` refuses bags that lack the run."""
+    bags = run_bags(out)
+    excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
+    check = subprocess.run(
+        [str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), *map(str, bags)]
+        + [a for t in excluded for a in ("--exclude", t)],
+        env=env,
+    )
+    if len(bags) > 1:
+        print(
+            f'[train] the run is in {len(bags)} bags: make report BAG="{" ".join(map(str, bags))}"',
+            flush=True,
+        )
+    if check.returncode == 1:
+        say(
+            "[train] warning: the bags of this run lack messages the nodes published (bag_check "
+            "above); the run folder is complete, but a report from the bags may be refused"
+        )
+    elif check.returncode != 0:
+        say(
+            f"[train] warning: bag_check could not check the bags of this run (exit code "
+            f"{check.returncode}, above); the run folder is complete"
+        )
+
+
 def next_bag(out: Path) -> Path:
     """bag, then bag.1, bag.2, ...: a resumed run, or a restarted recorder, records a new bag."""
     bag = out / "bag"
@@ -308,6 +344,8 @@ def main(argv=None) -> int:
                     respawn=True,
                 )
             )
+            # a plant starts only once this recorder listens (its own "ready": a resumed
+            # run's recorder.log holds the first run's lines too, which do not count)
             graph_nodes.wait_for_line(recorder, "; ready")
             subscribers = 3  # the sampler starts once the recorder listens too
         namespaces = [f"/w{i}" for i in range(args.workers)] or [""]
@@ -340,7 +378,8 @@ def main(argv=None) -> int:
                         )
                     )
                 )
-        if args.record:  # every message of the run must reach the bag: wait for the matches
+        if args.record:  # every message of the run must reach the bag: the sampler starts
+            # once the recorder has matched every contract topic's publisher
             needed = ["plant/info", "policy/layout", "mh/episode_result"]
             needed += ["plant/state", "policy/action"] if args.record_steps else []
             for ns in namespaces:
@@ -378,6 +417,12 @@ def main(argv=None) -> int:
         else:
             say(f"[train] {exc}")
             rc = exc.node.proc.returncode if isinstance(exc, graph.NodeFailed) else 1
+            if rc == graph.EXIT_WRITE_FAILED and (out / "checkpoint.json").is_file():
+                say(
+                    "[train] the run stopped at its last complete checkpoint: with space on "
+                    "the disk, the same command resumes it"
+                    + (f" and make recover BAG={bags[-1]} repairs its bag" if bags else "")
+                )
             return rc if rc and rc > 0 else 1
     finally:
         workers_and_sampler = [n for n in graph_nodes.nodes if n is not recorder]
@@ -399,14 +444,9 @@ def main(argv=None) -> int:
         flush=True,
     )
     if args.record:
-        excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
         for bag in bags:
             print(f"[train] bag: {bag} ({args.storage})", flush=True)
-            subprocess.run(
-                [str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), str(bag)]
-                + [a for t in excluded for a in ("--exclude", t)],
-                env=env,
-            )
+        check_bags(out, args, env, say)
         if len(bags) > 1:
             print(
                 f"[train] the recorder was restarted: the run is in {len(bags)} bags, with a "

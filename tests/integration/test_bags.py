@@ -3,6 +3,7 @@ report rebuilt from them equals what the live run wrote; SIGKILLed recorders are
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import graph
 import pytest
-from conftest import REPO
+from conftest import REPO, assert_true_chain
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -232,6 +233,8 @@ junk = node.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
 time.sleep(float(sys.argv[1]))
 late = node.create_publisher(Int32, "late_topic", 10)       # appears after the recorder started
 time.sleep(1.0)
+while pub.get_subscription_count() < 1:                     # the recorder hears the decisions
+    time.sleep(0.05)
 i = 0
 while True:
     pub.publish(c.encode_json({"iteration": i}))
@@ -257,7 +260,9 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
         lines = []
         deadline = time.monotonic() + 60
         while len(lines) < 600 and time.monotonic() < deadline:  # ~3 s of messages
-            lines.append(publisher.stdout.readline().split())
+            words = publisher.stdout.readline().split()
+            if len(words) == 2 and words[0].isdigit():  # not a line Fast DDS prints itself
+                lines.append(words)
         assert len(lines) == 600
         recorder.send_signal(signal.SIGKILL)
         killed_at = time.monotonic()
@@ -266,6 +271,18 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
         publisher.kill()
         publisher.wait()
     assert not (bag / "metadata.yaml").exists()
+    # never repaired: the bag tools refuse it with the reason and the repair, no traceback
+    for tool in ("bag_check", "bag_report"):
+        refused = subprocess.run(
+            [str(graph.resolve_executable("snn_mh_bag", tool, nodes.env)), str(bag)],
+            env=nodes.env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+        assert f"{tool}: {bag} was never closed" in refused.stderr, refused.stderr
+        assert f"make recover BAG={bag}" in refused.stderr and ": :" not in refused.stderr
     proc = subprocess.run(
         [str(graph.resolve_executable("snn_mh_bag", "bag_recover", nodes.env)), str(bag)],
         env=nodes.env,
@@ -309,6 +326,164 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
     assert "does not start with its run" in report.stderr and "skipped " in report.stderr
 
 
+BIG_MESSAGES = r"""
+import sys, time, rclpy
+from std_msgs.msg import String
+from snn_mh_contract import contract as c
+rclpy.init()
+node = rclpy.create_node("big_messages")
+pub = node.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
+while pub.get_subscription_count() < 1:
+    time.sleep(0.05)
+payload = "x" * 2000
+while True:  # ~400 kB/s: the recorder's 0.5 s flushes write the chunks, not write()
+    pub.publish(String(data=payload))
+    time.sleep(0.005)
+"""
+
+
+def test_a_full_disk_stops_the_recorder_with_one_line_and_exit_4(tmp_path, nodes):
+    """The bag on a 1 MB filesystem that fills up: the flush (a timer, issue #23) fails first.
+    The recorder stops with one error line and exit code 4, no traceback; bag_recover on the
+    full disk refuses in one line and leaves no scratch folder; on a disk with space it
+    repairs the bag."""
+    small = tmp_path / "small"
+    small.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    publisher = None
+    try:
+        bag = small / "bag"
+        recorder = nodes.start("snn_mh_bag", "recorder_node", {"output_dir": str(bag)})
+        publisher = subprocess.Popen([sys.executable, "-c", BIG_MESSAGES], env=nodes.env)
+        assert recorder.wait(120) == 4, nodes.log("snn_mh_bag")
+        log = nodes.log("snn_mh_bag")
+        errors = [line for line in log.splitlines() if "[ERROR]" in line]
+        assert "Traceback" not in log and len(errors) == 1, log
+        assert "No space left on device" in errors[0] and "bag_recover" in errors[0], errors
+        tool = str(graph.resolve_executable("snn_mh_bag", "bag_recover", nodes.env))
+        in_place = subprocess.run(
+            [tool, str(bag)], env=nodes.env, capture_output=True, text=True, timeout=60
+        )
+        assert in_place.returncode == 2 and "Traceback" not in in_place.stderr, in_place.stderr
+        assert "No space left on device" in in_place.stderr, in_place.stderr
+        assert [p.name for p in small.iterdir()] == ["bag"]  # no .recover-* scratch folder
+        assert [p.name for p in bag.iterdir()] == ["bag.mcap"]  # left as it was
+        copy = tmp_path / "bag_copy"
+        shutil.copytree(bag, copy)
+        elsewhere = subprocess.run(
+            [tool, str(copy)], env=nodes.env, capture_output=True, text=True, timeout=60
+        )
+        assert elsewhere.returncode == 0, elsewhere.stderr
+        with AnyReader([copy], default_typestore=TYPESTORE) as reader:
+            assert sum(x.msgcount for x in reader.connections if x.topic == "/mh/decision") > 100
+    finally:
+        if publisher is not None:
+            publisher.kill()
+            publisher.wait()
+        subprocess.run(["umount", "-l", str(small)], capture_output=True)
+
+
+FORGER = r"""
+import sys, time, rclpy
+from std_msgs.msg import String
+from snn_mh_contract import contract as c
+rclpy.init()
+node = rclpy.create_node("forger")
+pub = node.create_publisher(String, c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS)
+while pub.get_subscription_count() < 3:  # the plant, the policy and the recorder hear it
+    time.sleep(0.05)
+forged = [  # well-formed requests the sampler never sent: ids of the run, and one beyond it
+    c.EpisodeRequest(episode_id=e, attempt=99, proposal_id=e, role="proposal", seed=7 + e,
+                     theta=[0.5] * 16, iteration=1)
+    for e in (1, 2, 3)
+] + [c.EpisodeRequest(episode_id=100000, attempt=0, proposal_id=9, role="current", seed=1,
+                      theta=[0.0] * 16, iteration=2)]
+for req in forged:
+    pub.publish(c.encode_request(req))
+print(len(forged), flush=True)
+time.sleep(0.5)
+node.destroy_publisher(pub)
+node.destroy_node()
+rclpy.shutdown()
+"""
+
+
+def test_forged_requests_in_an_honest_bag_are_skipped_and_counted(tmp_path, domain_id):
+    """A second process sends well-formed forged requests on mh/episode_request mid-run
+    (issue #23): the sampler pauses and the chain stays the true one; the bag then holds
+    requests the sampler never sent, and its report skips them, says how many, and equals
+    the run folder (it used to refuse the bag as "of another run, or altered")."""
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        str(REPO / "tools" / "train_graph.py"),
+        "--seed",
+        "2",
+        "--episodes",
+        "40",
+        "--batch",
+        "4",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain_id),
+        "--record-steps",
+        "0",
+        "--sampler-param",
+        "test_episodes:=4",
+        "--sampler-param",
+        "stop_when_solved:=false",
+        "--sampler-param",
+        "validation:=false",  # no checks: this test is not about them
+    ]
+    log = tmp_path / "launcher.log"
+    with open(log, "w") as fh:
+        launcher = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (out / "checkpoint.json").exists():
+            assert launcher.poll() is None, log.read_text()[-3000:]
+            time.sleep(0.05)
+        env = graph.workspace_env(domain_id)
+        forger = subprocess.run(
+            [sys.executable, "-c", FORGER], env=env, capture_output=True, text=True, timeout=60
+        )
+        assert forger.returncode == 0, forger.stderr[-3000:]
+        launcher.wait(300)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 0, log.read_text()[-3000:]
+    assert_true_chain(out)  # the forger changed nothing in the chain
+    report = tmp_path / "report"
+    proc = subprocess.run(
+        [
+            str(graph.resolve_executable("snn_mh_bag", "bag_report", env)),
+            str(out / "bag"),
+            "--out",
+            str(report),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "skipped 4 message(s)" in proc.stderr, proc.stderr
+    assert "4 on mh/episode_request: not_sent_by_the_sampler" in proc.stderr, proc.stderr
+    for name in ("episodes.csv", "validation.csv"):
+        assert (report / name).read_bytes() == (out / name).read_bytes(), name
+    live, rebuilt = (json.loads((d / "summary.json").read_text()) for d in (out, report))
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == live[key], key
+    assert rebuilt["skipped_messages"] == {"mh/episode_request: not_sent_by_the_sampler": 4}
+
+
 def sampler_pid(out: Path) -> int | None:
     """The mh_sampler process writing into `out` (train_graph starts it with -p output_dir:=out)."""
     for proc in Path("/proc").iterdir():
@@ -324,7 +499,51 @@ def sampler_pid(out: Path) -> int | None:
     return None
 
 
+def children(pid: int) -> dict[str, int]:
+    """{executable name: pid} of the processes `pid` started (its main thread's children)."""
+    found = {}
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return found
+    for kid in kids:
+        try:
+            argv = Path(f"/proc/{kid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        # a node is `python <prefix>/lib/<package>/<executable>` once it runs (not yet: forked)
+        name = next((Path(a.decode()).name for a in argv[:2] if a.endswith(b"_node")), None)
+        if name:
+            found[name] = int(kid)
+    return found
+
+
+NODES = ("recorder_node", "gym_bridge_node", "snn_policy_node", "mh_sampler_node")
+
+
+def start_order(launcher: subprocess.Popen, log: Path, since: int, timeout: float) -> dict:
+    """Watch a launcher start its nodes: for each node, which of the recorder's lines (in `log`
+    from byte `since` on: what this launcher's recorder printed) were there when the node's
+    process first appeared.  Polls every 10 ms until all NODES ran (or the launcher exits)."""
+    seen = {}
+    deadline = time.monotonic() + timeout
+    while launcher.poll() is None and time.monotonic() < deadline and not set(NODES) <= set(seen):
+        for name in children(launcher.pid):  # the process first, then what the log held
+            if name not in seen:
+                with open(log, "rb") as fh:
+                    fh.seek(since)
+                    seen[name] = fh.read().decode(errors="replace")
+        time.sleep(0.01)
+    return seen
+
+
 def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
+    """A sampler SIGKILLed mid-run and the same command again (issue #23: the second launcher
+    took the first recorder's "ready" and "matched" lines in the appended recorder.log for its
+    own, started the plant and the sampler before its recorder listened, and the bags lost
+    results).  The second launcher starts a plant or policy only after its own recorder says
+    ready and the sampler only after that recorder matched every contract topic; bag_check on
+    both bags finds nothing missing, and the report from both equals the run folder."""
     out = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -357,10 +576,32 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
     )
     os.kill(pid, signal.SIGKILL)  # no chance to write anything
     assert first.wait(120) != 0
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=420)  # same --out: resumes
-    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    recorder_log = out / "logs" / "recorder.log"
+    assert "; ready" in recorder_log.read_text()  # the first run's lines, which must not count
+    since = recorder_log.stat().st_size
+    with open(tmp_path / "second.out", "w") as out_fh, open(tmp_path / "second.err", "w") as err_fh:
+        second = subprocess.Popen(cmd, stdout=out_fh, stderr=err_fh)  # same --out: resumes
+        try:
+            order = start_order(second, recorder_log, since, timeout=120)
+            assert set(order) >= set(NODES), order.keys()
+            for node in ("gym_bridge_node", "snn_policy_node"):
+                assert "; ready" in order[node], f"{node} started before the recorder was ready"
+            for topic in ("plant/info", "policy/layout", "mh/episode_result"):
+                assert f"matched /{topic}\n" in order["mh_sampler_node"], (
+                    f"the sampler started before the recorder matched {topic}"
+                )
+            second.wait(420)
+        finally:
+            if second.poll() is None:
+                second.kill()
+                second.wait(30)
+    stdout, stderr = (tmp_path / "second.out").read_text(), (tmp_path / "second.err").read_text()
+    assert second.returncode == 0, stdout[-3000:] + stderr[-3000:]
     live = json.loads((out / "summary.json").read_text())
     assert live["counters"]["resumed"] == 1 and (out / "bag.1" / "metadata.yaml").is_file()
+    # the launcher checked both bags together: complete, no warning
+    assert f'make report BAG="{out / "bag"} {out / "bag.1"}"' in stdout, stdout[-3000:]
+    assert "missing 0" in stdout and "warning" not in stderr, stdout[-3000:] + stderr[-3000:]
     # the later bag alone is not the run: refused with the reason
     env = graph.workspace_env(domain_id)
     bag_report = str(graph.resolve_executable("snn_mh_bag", "bag_report", env))

@@ -155,6 +155,9 @@ def test_a_plant_and_a_recorder_killed_mid_run_are_restarted(tmp_path, domain_id
     assert proc.returncode == 0, stderr[-3000:]
     assert "gym_bridge exited with code -9" in stderr and "restarting it (1 of 5)" in stderr
     assert "recorder exited with code -9" in stderr
+    # the launcher's bag check refuses the killed recorder's bag with the repair, no traceback
+    assert "Traceback" not in stdout + stderr, stderr[-3000:]
+    assert f"make recover BAG={out / 'bag'}" in stderr and "[train] warning" in stderr, stderr
     # the restarted plant cost its episodes, never an episode_timeout_s (60 s) wait
     assert "requesting it again" not in stderr + stdout, stderr[-3000:]
     summary = assert_true_chain(out)
@@ -276,10 +279,13 @@ def test_a_new_run_in_a_finished_folder_moves_the_old_one_aside(tmp_path, domain
 
 
 def test_a_full_disk_mid_run_stops_cleanly_and_keeps_what_is_complete(tmp_path, domain_id):
-    """The run folder on a 2 MB filesystem: the bag fills it mid-run.  The run stops with one
-    line that says so, the last complete checkpoint stays loadable, no partial file is left
-    for a resume to trip on, and the bag can be repaired on a disk with space (bag_recover on
-    the full disk says why it cannot, in one line)."""
+    """The run folder on a 2 MB filesystem: the bag (B = 1, step topics recorded: written by
+    the recorder's timed flushes, issue #23) fills it mid-run.  The recorder (or the sampler,
+    if its checkpoint comes first) stops with exit code 4 and one line, and the launcher ends
+    the run at once, never restarting a node into the full disk; the last complete
+    checkpoint stays loadable, no partial file is left for a resume to trip on, and the bag
+    can be repaired on a disk with space (bag_recover on the full disk says why it cannot,
+    in one line, and leaves no scratch folder)."""
     small = tmp_path / "small"
     small.mkdir()
     mounted = subprocess.run(
@@ -295,7 +301,7 @@ def test_a_full_disk_mid_run_stops_cleanly_and_keeps_what_is_complete(tmp_path, 
             "--episodes",
             "400",
             "--batch",
-            "4",
+            "1",
             "--sampler-param",
             "stop_when_solved:=false",
             out=out,
@@ -303,17 +309,25 @@ def test_a_full_disk_mid_run_stops_cleanly_and_keeps_what_is_complete(tmp_path, 
         )
         text = proc.stdout + proc.stderr
         assert proc.returncode == 4, text[-3000:]
+        assert "restarting" not in text, text[-3000:]  # a restart would fail the same way
         assert "No space left on device" in proc.stderr and "Traceback" not in text, text[-3000:]
+        assert (
+            "recorder exited with code 4" in proc.stderr
+            or "mh_sampler failed with exit code 4" in proc.stderr
+        ), proc.stderr[-3000:]
+        for log in (out / "logs").glob("*.log"):  # every node stopped with its line, if any
+            assert "Traceback" not in log.read_text(errors="replace"), log
         assert list(out.rglob("*.tmp")) == []
         if (out / "checkpoint.json").exists():  # written before the disk filled: intact
-            doc = json.loads((out / "checkpoint.json").read_text())
-            assert doc["format"] == "snn_mh_checkpoint"
+            assert_loadable_checkpoint(out / "checkpoint.json")
+            assert "same command resumes it" in proc.stderr
         env = graph.workspace_env(domain_id)
         recover = str(graph.resolve_executable("snn_mh_bag", "bag_recover", env))
         in_place = subprocess.run(
             [recover, str(out / "bag")], env=env, capture_output=True, text=True, timeout=60
         )
         assert in_place.returncode in (0, 2) and "Traceback" not in in_place.stderr
+        assert [p.name for p in out.iterdir() if p.name.startswith(".recover-")] == []
         copy = tmp_path / "bag_copy"
         subprocess.run(["cp", "-r", str(out / "bag"), str(copy)], check=True)
         elsewhere = subprocess.run(
@@ -323,6 +337,18 @@ def test_a_full_disk_mid_run_stops_cleanly_and_keeps_what_is_complete(tmp_path, 
         assert (copy / "metadata.yaml").is_file()
     finally:
         subprocess.run(["umount", "-l", str(small)], capture_output=True)
+
+
+def assert_loadable_checkpoint(path):
+    """The checkpoint is whole: the sampler's own loader accepts it (format, digest, state)."""
+    from snn_mh_core import checkpoint
+    from snn_mh_core.config import CheckConfig, MHConfig, TrainConfig
+
+    state = json.loads(path.read_text())["state"]
+    cfg = dict(state["config"])
+    config = TrainConfig(check=CheckConfig(**cfg.pop("check")), mh=MHConfig(**cfg.pop("mh")), **cfg)
+    chains = checkpoint.load(str(path), config, state["n_params"], state["seed"])
+    assert chains.episodes_run > 0
 
 
 def test_a_plant_of_your_own_trains_through_the_launcher(tmp_path, domain_id):
