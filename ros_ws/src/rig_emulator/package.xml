@@ -9,7 +9,9 @@
 
   <depend>rclpy</depend>
   <depend>std_msgs</depend>
+  <depend>sensor_msgs</depend>
   <depend>diagnostic_msgs</depend>
+  <depend>snn_mh_core</depend>
   <depend>snn_mh_contract</depend>
   <exec_depend>python3-numpy</exec_depend>
 

@@ -17,3 +17,12 @@
     time_scale: 1.0                     # plant seconds per wall-clock second (1 = real time)
     max_consecutive_misses: 10          # missed deadlines in a row that abort the episode
     reset_duration_s: 0.2               # homing time between episodes [s of plant time]
+    start_timeout_s: 5.0                # first command of an episode must come within this [s, wall clock]
+    mode: episodes                      # episodes: the training contract; robot: /joint_states + effort commands
+    rehome_s: 2.0                       # robot mode: re-home this long after a fall [s of plant time]
+    joint_state_topic: /joint_states    # robot mode: sensor_msgs/JointState readings
+    command_topic: /effort_controller/commands  # robot mode: force commands [N]
+    cart_joint: cart                    # robot mode: the cart's prismatic joint
+    pole_joint: pole                    # robot mode: the pole's revolute joint
+    min_subscribers: 0                  # robot mode: first reading once this many subscribers match
+    publish_velocities: true            # robot mode: false = positions only

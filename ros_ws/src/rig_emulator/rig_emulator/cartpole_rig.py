@@ -180,8 +180,14 @@ class CartPoleRig:
         if not 0 <= int(action) < N_ACTIONS:
             raise ValueError(f"action {action} outside [0, {N_ACTIONS})")
         force = self.config.force_mag_n if int(action) == 1 else -self.config.force_mag_n
+        self.command_force(rig, force, arrival_s)
+
+    def command_force(self, rig: int, force_n: float, arrival_s: float):
+        """A force command of force_n newtons for rig `rig` (robot mode: any force; the caller
+        saturates it), arrived `arrival_s` into the current period (plant time): it acts
+        actuation_delay_s after its arrival and is held until the next one."""
         due = self.time_s + max(0.0, float(arrival_s)) + self.config.actuation_delay_s
-        self.pending[rig].append((due, force))
+        self.pending[rig].append((due, float(force_n)))
 
     def advance(self) -> RigStep:
         """Integrate one control period, then read the sensors."""

@@ -20,6 +20,9 @@ after it arrives.  A state left unanswered at the next tick is a missed deadline
 force is held.  After max_consecutive_misses misses in a row the policy is taken to be gone:
 the episode is aborted (reason policy_timeout) so the sampler re-runs it rather than
 scoring a return the policy did not earn.
+
+With mode:=robot the same rig runs without episodes, as a robot on standard topics
+(/joint_states out, force commands in): rig_emulator.robot_mode.
 """
 
 from __future__ import annotations
@@ -31,11 +34,13 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig, RigConfig
+from rig_emulator.robot_mode import ROBOT_PARAMETERS, RobotMode, RobotSettings
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import (
     ConfigError,
     DropCounters,
     declare,
+    declare_table,
     from_several_senders,
     reject_unknown_parameters,
     run_node,
@@ -138,6 +143,20 @@ class CartPoleRigNode(Node):
             lambda v: 0.0 < v <= 600.0,
             "0 < start_timeout_s <= 600",
         )
+        # mode:=robot runs no episodes: /joint_states and effort commands (robot_mode.py)
+        self.mode = declare(
+            self,
+            "mode",
+            "episodes",
+            "episodes: a plant of the training contract (docs/topics.md); robot: no "
+            "episodes, /joint_states out, force commands in (docs/deploy.md)",
+            lambda v: v in ("episodes", "robot"),
+            "one of episodes, robot",
+        )
+        try:
+            robot_settings = RobotSettings(**declare_table(self, ROBOT_PARAMETERS, False))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
         reject_unknown_parameters(self)
         self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
@@ -146,6 +165,12 @@ class CartPoleRigNode(Node):
                 f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
                 f"wall-clock period must be at least 1 ms"
             )
+        if self.mode == "robot":
+            self.robot = RobotMode(
+                self, self.rig, robot_settings, self.time_scale, self.wall_period_ns
+            )
+            self.counters = self.robot.counters
+            return
         self.info = c.PlantInfo(
             env_id="CartPole-v1",
             obs_dim=N_STATE,
@@ -352,6 +377,9 @@ class CartPoleRigNode(Node):
         )
 
     def close(self):
+        if self.mode == "robot":
+            self.robot.close()  # its final figures, delivered
+            return
         self.counters.publish()  # final counters, for recorders and monitors
 
 
