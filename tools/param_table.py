@@ -17,6 +17,7 @@ from pathlib import Path
 from gym_bridge.settings import PARAMETERS as BRIDGE
 from mh_sampler.evaluator_settings import PARAMETERS as EVALUATOR
 from mh_sampler.settings import PARAMETERS as SAMPLER
+from snn_policy.controller_settings import PARAMETERS as CONTROLLER
 from snn_policy.settings import PARAMETERS as POLICY
 
 # (package, executable, node name, table)
@@ -24,6 +25,7 @@ NODES = [
     ("mh_sampler", "mh_sampler_node", "mh_sampler", SAMPLER),
     ("mh_sampler", "evaluator_node", "evaluator", EVALUATOR),
     ("snn_policy", "snn_policy_node", "snn_policy", POLICY),
+    ("snn_policy", "snn_controller_node", "snn_controller", CONTROLLER),
     ("gym_bridge", "gym_bridge_node", "gym_bridge", BRIDGE),
 ]
 
@@ -34,6 +36,8 @@ def yaml_name(package: str, node: str) -> str:
 
 
 def _literal(value) -> str:
+    if isinstance(value, tuple):  # an array parameter, as a YAML flow sequence
+        return "[" + ", ".join(_literal(v) for v in value) + "]"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float) and math.isnan(value):

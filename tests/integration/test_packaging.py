@@ -44,6 +44,20 @@ def first_lines(proc, timeout):
 EXECUTABLES = [(pkg, exe) for pkg in PACKAGES for exe in console_scripts(pkg)]
 
 
+def a_best_params_file(folder: Path) -> Path:
+    """A best_params.json of a CartPole network (theta all zeros), as a run folder has it."""
+    import json
+
+    from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
+
+    shape = LifShape(4, 2)
+    path = folder / "best_params.json"
+    settings = policy_settings(8, 1.0, DeviceModel())
+    payload = {"layout": shape.layout(), "theta": [0.0] * shape.n_params, "settings": settings}
+    path.write_text(json.dumps({**payload, "env_id": "CartPole-v1"}))
+    return path
+
+
 def test_every_package_is_ament_python_format_3():
     for pkg in PACKAGES:
         root = ET.parse(REPO / "ros_ws" / "src" / pkg / "package.xml").getroot()
@@ -84,6 +98,8 @@ def test_ament_index_resolution_finds_lib_package_executable(
     # (a node refuses parameters it does not have, so only the writers get output_dir)
     writes = package in ("mh_sampler", "snn_mh_bag")
     extra = ["-p", f"output_dir:={tmp_path / 'out'}"] if writes else []
+    if executable == "snn_controller_node":  # a controller needs its network
+        extra = ["-p", f"params_file:={a_best_params_file(tmp_path)}"]
     proc = subprocess.Popen(
         [
             str(path),

@@ -21,6 +21,8 @@ def test_the_yaml_file_gives_every_parameter_its_table_default(package, node, ta
         value = values[spec.name]
         if isinstance(spec.default, float) and math.isnan(spec.default):
             assert isinstance(value, float) and math.isnan(value), spec.name
+        elif isinstance(spec.default, tuple):  # an array parameter: a YAML sequence
+            assert value == list(spec.default), spec.name
         else:
             assert value == spec.default and type(value) is type(spec.default), spec.name
         assert spec.problem(spec.default) is None, spec.name

@@ -3,12 +3,13 @@
 <package format="3">
   <name>snn_policy</name>
   <version>0.1.0</version>
-  <description>LIF spiking-neural-network policy node: answers plant states with discrete actions.</description>
+  <description>LIF spiking-neural-network policy node: answers plant states with discrete actions; and the trained network as a robot controller node (JointState in, effort commands out).</description>
   <maintainer email="maintainers@example.org">MH-SNN maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <depend>rclpy</depend>
   <depend>std_msgs</depend>
+  <depend>sensor_msgs</depend>
   <depend>diagnostic_msgs</depend>
   <depend>snn_mh_core</depend>
   <depend>snn_mh_contract</depend>

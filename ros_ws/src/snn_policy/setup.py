@@ -12,16 +12,21 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="MH-SNN maintainers",
     maintainer_email="maintainers@example.org",
     description=(
-        "LIF spiking-neural-network policy node: answers plant states with discrete actions."
+        "LIF spiking-neural-network policy node: answers plant states with discrete actions; "
+        "and the trained network as a robot controller node (JointState in, effort out)."
     ),
     license="Apache-2.0",
     entry_points={
-        "console_scripts": ["snn_policy_node = snn_policy.policy_node:main"],
+        "console_scripts": [
+            "snn_policy_node = snn_policy.policy_node:main",
+            "snn_controller_node = snn_policy.controller_node:main",
+        ],
     },
 )

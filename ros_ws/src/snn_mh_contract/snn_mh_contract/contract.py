@@ -97,20 +97,24 @@ DROP_REASONS = {
         "any",
         "a required field is missing or of the wrong type, an id or seed is out of range "
         "(ids: integers in [0, 2^53), episode_id >= 1; seed in [0, 2^32)), role/status/timing "
-        "is not one of its values, or a table's id column is negative or not an integer",
+        "is not one of its values, or a table's id column is negative or not an integer; a "
+        "JointState without one of the controller's joints, or naming a joint twice",
     ),
     "wrong_size": (
         "any",
         "a table with 0 rows, the wrong number of columns, a data length other than "
         "rows x columns, or more rows than the plant's batch_size; theta of a length other "
-        "than the layout's n_params (policy, sampler)",
+        "than the layout's n_params (policy, sampler); a JointState whose position or velocity "
+        "array is not one per name, a state array of another size than the network's input, "
+        "a command of the robot-mode rig of other than 1 value (controller, rig)",
     ),
     "bad_layout": (
         "any",
         "a table whose layout is not 2 dims, whose data_offset is not 0 or whose strides "
         "are not (rows x columns, columns); a policy/layout whose block sizes do not add "
         "up to n_params; for a node that reads a table's serialized bytes, bytes that are not "
-        "a serialized table at all (cut short, unreadable header)",
+        "a serialized table at all (cut short, unreadable header), or (controller, rig) not a "
+        "serialized message of the topic's type",
     ),
     "bad_version": ("any", "a plant/info whose contract_version is not of major version 1"),
     # plants: actions
@@ -143,8 +147,9 @@ DROP_REASONS = {
         "sampler: a result for an episode_id that is not outstanding",
     ),
     "stale_state": (
-        "policy",
-        "a state of an earlier attempt, or of an earlier step than the last one answered",
+        "policy, controller",
+        "a state of an earlier attempt, or of an earlier step than the last one answered; "
+        "controller: a JointState stamped no later than the last one used",
     ),
     "step_gap": ("policy", "a state more than one step past the last one answered"),
     "duplicate_state": ("policy", "two rows of the same episode in one state message"),

@@ -1,0 +1,266 @@
+"""snn_controller node: a trained SNN as a robot controller on standard ROS 2 topics.
+
+    sub  state_topic    /joint_states (sensor_msgs/JointState), or a Float64MultiArray state
+    pub  command_topic  /effort_controller/commands (std_msgs/Float64MultiArray)
+    pub  /diagnostics   commands, latency percentiles, watchdog and e-stop events, drops
+
+Every state message is answered in its own callback: the observation is read from it, the
+LIF network steps once (its membrane state carried over from the previous state), and the
+command of the chosen action is published.  The rules -- observation, limits, watchdog,
+membrane resets -- are in snn_policy.controller_core; this node wires them to topics, a
+timer and parameters (snn_policy.controller_settings).  docs/deploy.md tells the whole story.
+
+QoS: the state subscription is best effort, depth 10: it matches reliable and best-effort
+publishers, and every state delivered is stepped, in order, as in training (one LIF step per
+control period); a controller that fell behind catches up within its queue, and the robot
+holds the last command it got.  Commands are reliable, depth 10 (ros2_control's forward
+command controllers subscribe so).
+
+Latency (on /diagnostics, in µs over the whole run): `latency` from the state's source
+timestamp (when the robot's driver wrote it; the same host's clock) to the command's publish,
+`compute` from its arrival at this process to the publish.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from snn_mh_contract.node_support import (
+    ConfigError,
+    DropCounters,
+    declare_table,
+    reject_unknown_parameters,
+    run_node,
+)
+from snn_policy.controller_core import (
+    Controller,
+    JointStateReader,
+    LatencyHistogram,
+    NetworkError,
+    StateRejected,
+    load_network,
+    read_array,
+)
+from snn_policy.controller_settings import PARAMETERS, ControllerSettings
+
+STATE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
+)
+COMMAND_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
+)
+
+
+def declare_settings(node) -> ControllerSettings:
+    """Declare the table's parameters (typed, read-only, described) and validate them.
+
+    The scalar rows go through declare_table; a tuple row is a ROS array, declared here with
+    dynamic typing so that `[1, 2]` means `[1.0, 2.0]` and `[]` (which ROS passes as "no
+    value") means an empty tuple.  A tuple of names is a string array; any other a double
+    array."""
+    scalars = [s for s in PARAMETERS if s.type is not tuple]
+    values = declare_table(node, scalars, check_unknown=False)
+    for spec in (s for s in PARAMETERS if s.type is tuple):
+        names = bool(spec.default) and all(isinstance(x, str) for x in spec.default)
+        descriptor = ParameterDescriptor(
+            name=spec.name,
+            type=ParameterType.PARAMETER_NOT_SET,
+            description=spec.description,
+            read_only=True,
+            additional_constraints=spec.constraint,
+            dynamic_typing=True,
+        )
+        value = node.declare_parameter(spec.name, list(spec.default), descriptor).value
+        value = () if value is None else value
+        if isinstance(value, (str, bytes, bool, int, float)):
+            raise ConfigError(f"parameter {spec.name} must be an array, got {value!r}")
+        value = tuple(value)
+        if not names and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+        ):
+            value = tuple(float(x) for x in value)
+        problem = spec.problem(value)
+        if problem:
+            raise ConfigError(f"parameter {problem}")
+        values[spec.name] = value
+    reject_unknown_parameters(node)
+    try:
+        return ControllerSettings(**values)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+class ControllerCounters(DropCounters):
+    """The node's drop and progress counters, plus the latency percentiles."""
+
+    def __init__(self, node, latency: LatencyHistogram, compute: LatencyHistogram):
+        self.latency, self.compute = latency, compute
+        super().__init__(node, hardware_id="snn_controller")
+
+    def publish_final(self):
+        """The counters at the stop, delivered: a node that exits right after a publish can
+        take unsent data with it, so wait (at most 1 s) until every subscriber has them."""
+        self.publish()
+        self._pub.wait_for_all_acked(Duration(seconds=1.0))
+
+    def snapshot(self) -> dict:
+        out = super().snapshot()
+        for name, hist in (("latency", self.latency), ("compute", self.compute)):
+            for key, value in hist.summary().items():
+                if key != "n" and value is not None:
+                    out[f"{name}_{key}"] = round(value, 1)
+        return out
+
+
+class SnnController(Node):
+    def __init__(self):
+        super().__init__("snn_controller")
+        cfg = self.settings = declare_settings(self)
+        if not cfg.params_file:
+            raise ConfigError(
+                "params_file is required: a run folder, its best_params.json or a policy.nir"
+            )
+        try:
+            self.network = load_network(cfg.params_file)
+        except NetworkError as exc:
+            raise ConfigError(f"params_file: {exc}") from exc
+        net = self.network
+        commands = np.array(cfg.command_table)
+        if len(commands) != net.n_actions:
+            raise ConfigError(
+                f"the network has {net.n_actions} actions, commands has {len(commands)} "
+                f"(command_size {cfg.command_size}): one command per action"
+            )
+        obs_dim = len(cfg.joints) if cfg.state_type == "joint_state" else net.obs_dim
+        if obs_dim != net.obs_dim:
+            raise ConfigError(
+                f"the network takes {net.obs_dim} observations, joints/fields name {obs_dim}"
+            )
+        try:
+            self.controller = Controller(
+                net,
+                commands,
+                cfg.safe_command,
+                cfg.obs_low or None,
+                cfg.obs_high or None,
+            )
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.reader = (
+            JointStateReader(cfg.joints, cfg.fields, cfg.differentiate)
+            if cfg.state_type == "joint_state"
+            else None
+        )
+        self.latency, self.compute = LatencyHistogram(), LatencyHistogram()
+        self.counters = ControllerCounters(self, self.latency, self.compute)
+        self.command_pub = self.create_publisher(Float64MultiArray, cfg.command_topic, COMMAND_QOS)
+        self.serialized: dict[bytes, bytes] = {}  # command values -> its message's bytes
+        self.msg_type = JointState if self.reader is not None else Float64MultiArray
+        # raw: the bytes are deserialized here, so bytes that are no such message are dropped
+        self.create_subscription(self.msg_type, cfg.state_topic, self.on_state, STATE_QOS, raw=True)
+        self.last_state = None  # monotonic time of the last usable state (None: none yet)
+        self.starved = False  # the watchdog has tripped and no state came since
+        self.create_timer(cfg.state_timeout_s / 4, self.watchdog)
+        topics = [self.resolve_topic_name(t) for t in (cfg.state_topic, cfg.command_topic)]
+        self.get_logger().info(
+            f"controlling with {net.describe()}; states on {topics[0]} ({cfg.state_type}), "
+            f"commands on {topics[1]}, "
+            f"{cfg.command_table} by action, safe {list(cfg.safe_command)}"
+        )
+
+    # -- states -> commands -----------------------------------------------------------------------
+    def on_state(self, data: bytes, info: dict):
+        received = time.time_ns()
+        try:
+            msg = deserialize_message(data, self.msg_type)
+        except Exception as exc:  # rclpy raises RMWError on bytes it cannot read
+            self.counters.drop("bad_layout", f"not a serialized {self.msg_type.__name__}: {exc}")
+            return
+        try:
+            if self.reader is not None:
+                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                obs = self.reader.read(
+                    msg.name, msg.position, msg.velocity, stamp or received * 1e-9
+                )
+            else:
+                obs = read_array(msg.data, self.network.obs_dim)
+        except StateRejected as exc:
+            self.counters.drop(exc.reason, exc.detail)
+            return
+        now = time.monotonic()
+        if self.starved:
+            self.get_logger().info(
+                f"states again after {now - self.last_state:.2f} s; the network restarts"
+            )
+            self.starved = False
+        self.last_state = now
+        decision = self.controller.step(obs)
+        if decision.estop == "entered":
+            self.counters.count("estop_events")
+            self.get_logger().warning(
+                f"e-stop: {self.controller.limits_problem(obs)} outside the limits; sending "
+                f"the safe command until the robot is back inside"
+            )
+        elif decision.estop == "inside":
+            self.reader_reset()
+            self.get_logger().info("back inside the limits (re-homed); the network restarts")
+        if decision.action is None:
+            self.counters.count("states_outside_limits")
+        self.publish(decision.command, safe=decision.action is None)
+        sent = time.time_ns()
+        self.latency.add((sent - info["source_timestamp"]) * 1e-9)
+        self.compute.add((sent - received) * 1e-9)
+
+    def publish(self, command: np.ndarray, safe: bool):
+        key = command.tobytes()  # the table's commands are serialized once, at their first use
+        data = self.serialized.get(key)
+        if data is None:
+            data = self.serialized[key] = serialize_message(
+                Float64MultiArray(data=command.tolist())
+            )
+        self.command_pub.publish(data)
+        self.counters.count("commands")
+        if safe:
+            self.counters.count("safe_commands")
+
+    def reader_reset(self):
+        if self.reader is not None:
+            self.reader.reset()
+
+    # -- watchdog ---------------------------------------------------------------------------------
+    def watchdog(self):
+        if self.last_state is None or self.starved:
+            return  # armed by the first state; one event per silence
+        silent = time.monotonic() - self.last_state
+        if silent < self.settings.state_timeout_s:
+            return
+        self.starved = True
+        self.counters.count("watchdog_events")
+        self.controller.restart()
+        self.reader_reset()
+        self.publish(self.controller.safe, safe=True)
+        self.get_logger().warning(
+            f"watchdog: no state for {silent:.3f} s (state_timeout_s "
+            f"{self.settings.state_timeout_s}); sent the safe command "
+            f"{self.controller.safe.tolist()}"
+        )
+
+    def close(self):
+        self.counters.publish_final()  # final counters, for recorders and monitors
+
+
+def main(args=None):
+    raise SystemExit(run_node(SnnController, args, lean=True))
+
+
+if __name__ == "__main__":
+    main()
