@@ -27,7 +27,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate
+.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate deploy
 
 # Commands that import the project's packages run in the sourced colcon workspace.
 WS := . ros_ws/install/setup.sh &&
@@ -91,6 +91,21 @@ evaluate: setup
 	$(WS) $(VPY) tools/evaluate_graph.py --run $(RUN) --plant $(BRIDGE) \
 	    $(if $(call GIVEN,EPISODES),--episodes $(EPISODES)) $(if $(call GIVEN,BATCH),--batch $(BATCH)) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(PLANT_PARAMS),--plant-param $(p))
+
+# Drive a robot with a run's controller (docs/deploy.md): snn_controller_node (the network of
+# RUN: a run folder, its best_params.json or a policy.nir) on the robot-mode rig emulator
+# (ROBOT=rig) or a real robot's topics (ROBOT=none), and a bag -> <run>/deploy.json
+#   make deploy RUN=<run> [DURATION=60 (s; 0 = until Ctrl-C)] [ROBOT=rig|none]
+#     [RIG_PARAMS="name:=value ..."] [CONTROLLER_PARAMS="name:=value ..."]
+DURATION  ?= 60
+ROBOT     ?= rig
+RIG_PARAMS ?=
+CONTROLLER_PARAMS ?=
+deploy: setup
+	@test -n "$(RUN)" || { echo "make deploy needs RUN=<run folder>" >&2; exit 2; }
+	$(WS) $(VPY) tools/deploy_graph.py --run $(RUN) --duration $(DURATION) --robot $(ROBOT) \
+	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(RIG_PARAMS),--rig-param $(p)) \
+	    $(foreach p,$(CONTROLLER_PARAMS),--controller-param $(p))
 
 # Everything CI checks: lint, then every test (real processes over DDS included).
 test: setup lint

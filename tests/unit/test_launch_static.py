@@ -1,16 +1,19 @@
-"""mh_sampler's train.launch.py, checked without `launch` (not installable from PyPI here): it
-parses, it is installed, every package, executable and parameter file it names exists in the
-built workspace, and its arguments are tools/train_graph.py's options, with the same defaults
-and the same plants (the mapping is train_graph.LAUNCH_ARGUMENTS)."""
+"""The launch files, checked without `launch` (not installable from PyPI here): mh_sampler's
+train.launch.py and snn_policy's controller.launch.py parse, are installed, every package,
+executable and parameter file they name exists in the built workspace, and their arguments
+are the options of the tool they mirror (tools/train_graph.py, tools/deploy_graph.py), with
+the same defaults (the mappings are each tool's LAUNCH_ARGUMENTS)."""
 
 import ast
 import os
 
+import deploy_graph
 import pytest
 import train_graph
 from conftest import REPO
 
 SOURCE = REPO / "ros_ws" / "src" / "mh_sampler" / "launch" / "train.launch.py"
+CONTROLLER_SOURCE = REPO / "ros_ws" / "src" / "snn_policy" / "launch" / "controller.launch.py"
 INSTALL = REPO / "ros_ws" / "install"
 
 
@@ -26,7 +29,7 @@ def literal(tree, name):
             name
         ]:
             return ast.literal_eval(node.value)
-    raise AssertionError(f"train.launch.py has no literal {name}")
+    raise AssertionError(f"the launch file has no literal {name}")
 
 
 def calls(tree, func_name):
@@ -121,3 +124,81 @@ def test_a_bad_batch_is_refused_by_the_launcher(capsys):
             train_graph.parse_args(["--out", "x", "--batch", bad])
         assert exit_.value.code == 2
         assert "must be 'auto' or an integer >= 1" in capsys.readouterr().err
+
+
+# -- snn_policy controller.launch.py (tools/deploy_graph.py, `make deploy`) ---------------------
+@pytest.fixture(scope="module")
+def controller_tree():
+    return ast.parse(CONTROLLER_SOURCE.read_text(), filename=str(CONTROLLER_SOURCE))
+
+
+def test_the_controller_launch_file_is_installed_where_ros2_launch_finds_it():
+    installed = INSTALL / "snn_policy" / "share" / "snn_policy" / "launch" / "controller.launch.py"
+    assert installed.is_file(), "run `make setup`"
+    assert installed.read_bytes() == CONTROLLER_SOURCE.read_bytes()  # the build is current
+    compile(CONTROLLER_SOURCE.read_text(), str(CONTROLLER_SOURCE), "exec")
+
+
+def test_the_controller_launch_starts_deploy_graphs_nodes_with_their_files(controller_tree):
+    tables = {name: literal(controller_tree, name) for name in ("RIG", "CONTROLLER", "RECORDER")}
+    assert tables == {name: getattr(deploy_graph, name) for name in tables}
+    files = literal(controller_tree, "PARAM_FILES")
+    assert files == deploy_graph.PARAM_FILES
+    assert set(files) == {node_name for _package, _exe, node_name in tables.values()}
+    for package, executable, node_name in tables.values():
+        exe = INSTALL / package / "lib" / package / executable
+        assert exe.is_file() and os.access(exe, os.X_OK), exe
+        assert (INSTALL / package / "share" / package / files[node_name]).is_file(), node_name
+    for name in ("ROBOTS", "STATE_TOPIC", "COMMAND_TOPIC"):
+        assert literal(controller_tree, name) == getattr(deploy_graph, name), name
+    # the one Node(...) takes its package and executable from those tables
+    (node,) = calls(controller_tree, "Node")
+    kwargs = {k.arg: k.value for k in node.keywords}
+    assert ast.unparse(kwargs["package"]) == "package"
+    assert ast.unparse(kwargs["executable"]) == "executable"
+    assert "ros_arguments" in kwargs
+    # the rig waits for the controller and the recorder, as deploy_graph starts it
+    started = {ast.unparse(c.args[0]): c for c in calls(controller_tree, "node")}
+    assert set(started) == {"RIG", "CONTROLLER", "RECORDER"}
+    assert ast.literal_eval(started["RIG"].args[1]) == {"mode": "robot", "min_subscribers": 2}
+
+
+def test_the_controller_launch_arguments_are_deploy_graphs_options(controller_tree):
+    arguments = literal(controller_tree, "ARGUMENTS")
+    names = [name for name, _default, _description in arguments]
+    assert len(names) == len(set(names)) and set(names) == set(deploy_graph.LAUNCH_ARGUMENTS)
+    (declare,) = calls(controller_tree, "DeclareLaunchArgument")
+    assert ast.unparse(declare.args[0]) == "name"
+    options = {
+        option: action
+        for action in deploy_graph.build_parser()._actions
+        for option in action.option_strings
+    }
+    for name, default, _description in arguments:
+        action = options[deploy_graph.LAUNCH_ARGUMENTS[name]]
+        if action.required or action.default in (None, []):
+            expected = ""
+        else:
+            expected = str(action.default)
+        assert default == expected, name
+        if action.choices:
+            assert default in action.choices, name
+    read = {
+        c.args[0].value
+        for c in calls(controller_tree, "arg")
+        if c.args and isinstance(c.args[0], ast.Constant)
+    }
+    assert read == set(names)
+
+
+def test_the_limits_are_the_rigs_fall_rule():
+    import math
+
+    from rig_emulator.cartpole_rig import RigConfig
+
+    low, high = deploy_graph.cartpole_limits({})
+    cfg = RigConfig()
+    assert high == [cfg.track_limit_m, math.inf, cfg.angle_limit_rad, math.inf]
+    assert low == [-v for v in high]
+    assert deploy_graph.cartpole_limits({"angle_limit_rad": "0.1"})[1][2] == 0.1
+    assert deploy_graph.ros_array(low) == f"[-2.4, -.inf, {-cfg.angle_limit_rad!r}, -.inf]"

@@ -55,6 +55,7 @@ from snn_policy.controller_settings import PARAMETERS, ControllerSettings
 STATE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
 )
+WAITING_S = 5.0  # without any state for this long after the start, say so (once)
 COMMAND_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
 )
@@ -168,6 +169,7 @@ class SnnController(Node):
         # raw: the bytes are deserialized here, so bytes that are no such message are dropped
         self.create_subscription(self.msg_type, cfg.state_topic, self.on_state, STATE_QOS, raw=True)
         self.last_state = None  # monotonic time of the last usable state (None: none yet)
+        self.started, self.waiting_said = time.monotonic(), False
         self.starved = False  # the watchdog has tripped and no state came since
         self.create_timer(cfg.state_timeout_s / 4, self.watchdog)
         topics = [self.resolve_topic_name(t) for t in (cfg.state_topic, cfg.command_topic)]
@@ -238,6 +240,13 @@ class SnnController(Node):
 
     # -- watchdog ---------------------------------------------------------------------------------
     def watchdog(self):
+        if self.last_state is None and not self.waiting_said:
+            if time.monotonic() - self.started > WAITING_S:  # say once why nothing happens
+                self.waiting_said = True
+                self.get_logger().warning(
+                    f"no usable state on {self.resolve_topic_name(self.settings.state_topic)} "
+                    f"after {WAITING_S:g} s: is the robot publishing, on this ROS_DOMAIN_ID?"
+                )
         if self.last_state is None or self.starved:
             return  # armed by the first state; one event per silence
         silent = time.monotonic() - self.last_state

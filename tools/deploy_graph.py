@@ -1,0 +1,396 @@
+#!/usr/bin/env python3
+"""Drive a robot with a trained controller: the robot-mode rig emulator (or a real robot's
+topics), snn_controller_node and a bag recorder, for a while; writes <run>/deploy.json.
+
+    deploy_graph.py --run runs/<run> [--duration 60] [--robot rig|none] [--rig-param ...]
+        [--controller-param ...] [--domain-id N]
+
+This is what `make deploy` calls (docs/deploy.md).  Nodes, as separate processes on loopback
+and one ROS_DOMAIN_ID, started and watched as tools/evaluate_graph.py does (tools/graph.py;
+one that fails to start, or exits, ends the run with its own error line):
+
+    recorder     snn_mh_bag recorder_node: the state and command topics and /diagnostics,
+                 into <run>/deploy_bag (deploy_bag.1, ... if it exists)
+    rig          rig_emulator cartpole_rig_node mode:=robot at real time (--robot rig):
+                 /joint_states out, /effort_controller/commands in; none with --robot none
+                 (a real robot's driver and ros2_control publish and take those topics)
+    controller   snn_policy snn_controller_node params_file:=<the network>, with the
+                 cart-pole's limits (the rig's track and angle limits) unless given
+
+The clock starts when the controller is up; after --duration seconds of wall time (0: until
+Ctrl-C; Ctrl-C ends any run early) the rig and the controller are stopped together, then the
+recorder, which has their final /diagnostics by then.  The figures -- uptime, falls and the
+balance between them (the rig), commands, watchdog and e-stop events and the state->command
+latency percentiles (the controller) -- are read back from the bag, printed, and written
+into <run>/deploy.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import graph
+
+from rig_emulator.cartpole_rig import RigConfig
+from snn_policy.controller_core import NetworkError, load_network
+
+DEPLOY_JSON = "deploy.json"
+ROBOTS = ("rig", "none")
+STATE_TOPIC = "/joint_states"  # the defaults of the controller and the rig
+COMMAND_TOPIC = "/effort_controller/commands"
+RIG = ("rig_emulator", "cartpole_rig_node", "cartpole_rig")
+CONTROLLER = ("snn_policy", "snn_controller_node", "snn_controller")
+RECORDER = ("snn_mh_bag", "recorder_node", "recorder")
+# the installed parameter file of each node, relative to share/<package>/
+PARAM_FILES = {
+    "cartpole_rig": "config/rig_emulator.yaml",
+    "snn_controller": "config/snn_controller.yaml",
+    "recorder": "config/snn_mh_bag.yaml",
+}
+# the launch file's arguments (controller.launch.py) -> this tool's options
+LAUNCH_ARGUMENTS = {
+    "run": "--run",
+    "duration": "--duration",
+    "robot": "--robot",
+    "domain_id": "--domain-id",
+    "rig_params": "--rig-param",
+    "controller_params": "--controller-param",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--run",
+        required=True,
+        help="run folder (its best_params.json), a best_params.json, or a policy.nir",
+    )
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=60.0,
+        help="seconds of wall time to run (0 = until Ctrl-C)",
+    )
+    ap.add_argument(
+        "--robot",
+        default="rig",
+        choices=ROBOTS,
+        help="rig: the robot-mode rig emulator; none: a real robot's topics (no rig started)",
+    )
+    ap.add_argument(
+        "--rig-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="extra parameter of the rig (repeatable)",
+    )
+    ap.add_argument(
+        "--controller-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="extra parameter of snn_controller_node (repeatable; e.g. state_topic:=...)",
+    )
+    ap.add_argument(
+        "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1..200)"
+    )
+    return ap
+
+
+def say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def overrides(items: list[str]) -> dict:
+    """{name: value text} of NAME:=VALUE items (the last one of a name wins, as in ROS)."""
+    return dict(item.split(":=", 1) for item in items if ":=" in item)
+
+
+def cartpole_limits(rig_params: dict) -> tuple[list, list]:
+    """The controller's observation limits: the rig's fall rule, |x| <= track_limit_m and
+    |θ| <= angle_limit_rad (its parameters, else RigConfig's defaults); no velocity limit."""
+    defaults = RigConfig()
+    x = float(rig_params.get("track_limit_m", defaults.track_limit_m))
+    theta = float(rig_params.get("angle_limit_rad", defaults.angle_limit_rad))
+    return [-x, -math.inf, -theta, -math.inf], [x, math.inf, theta, math.inf]
+
+
+def ros_array(values) -> str:
+    """A ROS parameter array literal ([-2.4, -.inf, ...])."""
+    return (
+        "["
+        + ", ".join(
+            ".inf" if v == math.inf else "-.inf" if v == -math.inf else repr(v) for v in values
+        )
+        + "]"
+    )
+
+
+def next_bag(run: Path) -> Path:
+    """deploy_bag, then deploy_bag.1, .2, ...: every deployment keeps its bag."""
+    bag, n = run / "deploy_bag", 0
+    while bag.exists():
+        n += 1
+        bag = run / f"deploy_bag.{n}"
+    return bag
+
+
+# -- the figures, from the bag -----------------------------------------------------------------
+def read_bag(bag: Path, topics: list[str]) -> dict:
+    """Per topic its message count, and the last /diagnostics status of every node."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    counts = {t: 0 for t in topics}
+    status: dict[str, dict] = {}
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _stamp, raw in reader.messages():
+            if conn.topic in counts:
+                counts[conn.topic] += 1
+            if conn.topic == "/diagnostics":
+                for s in reader.deserialize(raw, conn.msgtype).status:
+                    status[s.name] = {kv.key: kv.value for kv in s.values}
+    return {"messages": counts, "status": status}
+
+
+def number(values: dict, key: str, kind=float):
+    value = values.get(key)
+    return None if value is None else kind(float(value))
+
+
+def rig_figures(status: dict | None) -> dict | None:
+    if status is None:
+        return None
+    balances = json.loads(status.get("balances_s", "[]"))
+    current = number(status, "balance_s") or 0.0
+    return {
+        "uptime_s": number(status, "uptime_s"),
+        "plant_time_s": number(status, "plant_time_s"),
+        "falls": number(status, "falls", int),
+        "track_estops": number(status, "track_estops", int),
+        "balances_s": balances,  # every balance ended by a fall, in order
+        "balance_at_stop_s": current,
+        "longest_balance_s": number(status, "longest_balance_s"),
+        "mean_balance_s": (sum(balances) + current) / (len(balances) + 1),  # the last included
+        "state_at_stop": status.get("state"),
+        "commands_received": number(status, "commands_received", int),
+        "commands_ignored": number(status, "commands_ignored", int),
+        "commands_saturated": number(status, "commands_saturated", int),
+        "periods_without_command": number(status, "periods_without_command", int),
+        "joint_states": number(status, "joint_states", int),
+        "tick_overruns": number(status, "tick_overruns", int) or 0,
+        "dropped": {k[8:]: int(v) for k, v in status.items() if k.startswith("dropped.")},
+    }
+
+
+def controller_figures(status: dict | None) -> dict | None:
+    if status is None:
+        return None
+
+    def latency(name):
+        return {q: number(status, f"{name}_{q}_us") for q in ("p50", "p99", "max")}
+
+    return {
+        "commands": number(status, "commands", int) or 0,
+        "safe_commands": number(status, "safe_commands", int) or 0,
+        "watchdog_events": number(status, "watchdog_events", int) or 0,
+        "estop_events": number(status, "estop_events", int) or 0,
+        "states_outside_limits": number(status, "states_outside_limits", int) or 0,
+        "latency_us": latency("latency"),  # state's source timestamp -> command published
+        "compute_us": latency("compute"),  # state's arrival -> command published
+        "dropped": {k[8:]: int(v) for k, v in status.items() if k.startswith("dropped.")},
+    }
+
+
+def summary_lines(report: dict) -> list[str]:
+    lines = []
+    rig, ctl = report["rig"], report["controller"]
+    if rig is not None:
+        balances = rig["balances_s"] + [rig["balance_at_stop_s"]]
+        lines.append(
+            f"up {rig['uptime_s']:.1f} s balancing of {rig['plant_time_s']:.1f} s plant time; "
+            f"falls {rig['falls']}; uptime between falls "
+            + ", ".join(f"{b:.1f}" for b in balances[:12])
+            + (" ..." if len(balances) > 12 else "")
+            + f" s (longest {rig['longest_balance_s']:.1f} s)"
+        )
+    if ctl is not None:
+        lat, comp = ctl["latency_us"], ctl["compute_us"]
+
+        def ms(v):
+            return "n/a" if v is None else f"{v / 1000:.2f} ms"
+
+        lines.append(
+            f"{ctl['commands']} commands; watchdog events {ctl['watchdog_events']}, "
+            f"e-stops {ctl['estop_events']}; state->command latency p50 {ms(lat['p50'])}, "
+            f"p99 {ms(lat['p99'])} (max {ms(lat['max'])}; in the controller p99 "
+            f"{ms(comp['p99'])})"
+        )
+        if not ctl["commands"]:
+            topic = report.get("topics", {}).get("state", STATE_TOPIC)
+            lines.append(
+                f"the controller got no usable state on {topic}: is the robot publishing it, "
+                f"on ROS_DOMAIN_ID={report.get('domain_id')}? (its log: {report.get('logs')})"
+            )
+    else:
+        lines.append("no /diagnostics from the controller in the bag")
+    return lines
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    target = Path(args.run).resolve()
+    try:
+        network = load_network(str(target))  # the controller checks it again
+    except NetworkError as exc:
+        say(f"[deploy] {exc}")
+        return 2
+    run = Path(network.path).parent
+    if args.duration < 0 or not math.isfinite(args.duration):
+        say(f"[deploy] --duration must be >= 0 seconds, got {args.duration}")
+        return 2
+    if not os.access(run, os.W_OK):
+        say(f"[deploy] cannot write deploy.json into {run}: not writable")
+        return 2
+    logs = run / "logs" / f"deploy-{args.robot}"
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        say(f"[deploy] cannot create {logs}: {exc.strerror or exc}")
+        return 2
+    domain = args.domain_id if args.domain_id is not None else graph.pick_domain_id()
+    env = graph.workspace_env(domain)
+    env["ROS_LOG_DIR"] = str(logs / "ros")
+    rig_params, controller_params = overrides(args.rig_param), overrides(args.controller_param)
+    state_topic = controller_params.get("state_topic", STATE_TOPIC)
+    command_topic = controller_params.get("command_topic", COMMAND_TOPIC)
+    if args.robot == "rig":  # the rig's topics are the controller's
+        rig_params.setdefault("joint_state_topic", state_topic)
+        rig_params.setdefault("command_topic", command_topic)
+    low, high = cartpole_limits(rig_params)
+    bag = next_bag(run)
+
+    def node(spec, params: dict, extra: list[str], log: str) -> graph.SupervisedNode:
+        package, executable, name = spec
+        (logs / log).write_text("")  # this deployment's log (the launcher waits for its lines)
+        ros_args = (
+            ["--params-file", str(graph.package_share(package, env) / PARAM_FILES[name])]
+            + graph.param_args(params)
+            + [a for item in extra for a in ("-p", item)]  # later wins
+        )
+        return graph.SupervisedNode(
+            name, package, executable, lambda: ros_args, logs / log, respawn=False
+        )
+
+    recorder = node(
+        RECORDER,
+        {"output_dir": str(bag), "topics": f"[{state_topic}, {command_topic}, /diagnostics]"},
+        [],
+        "recorder.log",
+    )
+    rig = node(
+        RIG,
+        {"mode": "robot", "min_subscribers": 2},  # the controller and the recorder
+        [f"{k}:={v}" for k, v in rig_params.items()],
+        "cartpole_rig.log",
+    )
+    controller = node(
+        CONTROLLER,
+        {"params_file": network.path, "obs_low": ros_array(low), "obs_high": ros_array(high)},
+        args.controller_param,
+        "snn_controller.log",
+    )
+    nodes = graph.Supervisor(env, restart=False, say=say)
+    stop_requested: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, _f: stop_requested.append(signum))
+    signal.signal(signal.SIGTERM, lambda signum, _f: stop_requested.append(signum))
+    how_long = "until Ctrl-C" if args.duration == 0 else f"for {args.duration:g} s"
+    robot = "the robot-mode rig emulator" if args.robot == "rig" else f"the robot on {state_topic}"
+    print(
+        f"[deploy] {network.describe()} driving {robot} {how_long}; ROS_DOMAIN_ID={domain} "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST",
+        flush=True,
+    )
+    started = None
+    try:
+        # recorder, controller, then the rig: every state and every command is in the bag
+        nodes.start(recorder)
+        nodes.wait_for_line(recorder, "ready")
+        nodes.start(controller)
+        nodes.wait_for_line(controller, "controlling with")
+        if args.robot == "rig":
+            nodes.wait_for_line(recorder, f"matched {command_topic}")
+            nodes.wait_for_line(recorder, f"recording {state_topic}")
+            nodes.start(rig)  # it publishes once the controller and the recorder subscribe
+            nodes.wait_for_line(rig, "publishing readings")
+        started = time.monotonic()
+        while not stop_requested and (
+            args.duration == 0 or time.monotonic() - started < args.duration
+        ):
+            nodes.check()
+            time.sleep(0.05)
+    except graph.NodeFailed as exc:
+        nodes.stop()
+        say(f"[deploy] {exc}")
+        rc = exc.node.proc.returncode
+        return rc if rc and rc > 0 else 1
+    except (RuntimeError, FileNotFoundError) as exc:  # a node that did not come up
+        nodes.stop()
+        say(f"[deploy] {exc}")
+        return 1
+    finally:
+        wall_s = time.monotonic() - started if started is not None else 0.0
+        # the robot and its controller stop together (neither outlives the other by more than
+        # a control period), then the recorder, after their final /diagnostics
+        nodes.stop([n for n in (rig, controller) if n.proc is not None])
+        time.sleep(0.5)
+        nodes.stop([recorder] if recorder.proc is not None else [])
+    if recorder.proc.returncode not in (0, 130):
+        say(f"[deploy] the recorder failed ({recorder.proc.returncode}); log {recorder.log}")
+        return 1
+    try:
+        bagged = read_bag(bag, [state_topic, command_topic])
+    except Exception as exc:  # rosbags raises its own errors on a bag it cannot read
+        say(f"[deploy] cannot read the bag {bag}: {exc}")
+        return 1
+    report = {
+        "network": {"file": network.path, "kind": network.kind, "about": network.about},
+        "robot": args.robot,
+        "duration_s": args.duration,
+        "wall_s": round(wall_s, 3),
+        "stopped_by": "signal" if stop_requested else "duration",
+        "rig": rig_figures(bagged["status"].get("/cartpole_rig")) if args.robot == "rig" else None,
+        "controller": controller_figures(bagged["status"].get("/snn_controller")),
+        "rig_params": rig_params if args.robot == "rig" else None,
+        "controller_params": {  # ±inf (no limit) as null: JSON has no infinity
+            "obs_low": [v if math.isfinite(v) else None for v in low],
+            "obs_high": [v if math.isfinite(v) else None for v in high],
+            **controller_params,
+        },
+        "topics": {"state": state_topic, "command": command_topic},
+        "bag": str(bag),
+        "bag_messages": bagged["messages"],
+        "logs": str(logs),
+        "domain_id": domain,
+    }
+    path = run / DEPLOY_JSON
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    for line in summary_lines(report):
+        print(f"[deploy] {line}", flush=True)
+    print(f"[deploy] wrote {path}; bag {bag}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
