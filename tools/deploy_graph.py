@@ -320,7 +320,7 @@ def main(argv=None) -> int:
         f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST",
         flush=True,
     )
-    started = None
+    started, load_at_start = None, os.getloadavg()[0]
     try:
         # recorder, controller, then the rig: every state and every command is in the bag
         nodes.start(recorder)
@@ -381,6 +381,11 @@ def main(argv=None) -> int:
         "bag_messages": bagged["messages"],
         "logs": str(logs),
         "domain_id": domain,
+        "host": {  # latency figures mean something on a quiet machine only
+            "cpus": os.cpu_count(),
+            "load_average_start": load_at_start,
+            "load_average_end": os.getloadavg()[0],
+        },
     }
     path = run / DEPLOY_JSON
     tmp = path.with_name(path.name + ".tmp")
@@ -388,6 +393,13 @@ def main(argv=None) -> int:
     os.replace(tmp, path)
     for line in summary_lines(report):
         print(f"[deploy] {line}", flush=True)
+    busy = max(load_at_start, report["host"]["load_average_end"])
+    if busy > (os.cpu_count() or 1):
+        say(
+            f"[deploy] note: load average {busy:.1f} on {os.cpu_count()} CPUs: a busy machine; "
+            f"timing figures (latency, watchdog events) are as much the machine's as the "
+            f"controller's"
+        )
     print(f"[deploy] wrote {path}; bag {bag}", flush=True)
     return 0
 

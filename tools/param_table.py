@@ -69,7 +69,8 @@ def render() -> str:
         for spec in table:
             description = spec.description.replace("|", "\\|")
             lines.append(
-                f"| `{spec.name}` | {spec.type.__name__} | `{_literal(spec.default)}` | "
+                f"| `{spec.name}` | {'array' if spec.type is tuple else spec.type.__name__} | "
+                f"`{_literal(spec.default)}` | "
                 f"{spec.constraint.replace('|', '/') or '—'} | {description} |"
             )
         lines.append("")

@@ -154,7 +154,9 @@ class CartPoleRigNode(Node):
             "one of episodes, robot",
         )
         try:
-            robot_settings = RobotSettings(**declare_table(self, ROBOT_PARAMETERS, False))
+            robot_settings = RobotSettings(
+                **declare_table(self, ROBOT_PARAMETERS, check_unknown=False)
+            )
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         reject_unknown_parameters(self)
@@ -169,7 +171,6 @@ class CartPoleRigNode(Node):
             self.robot = RobotMode(
                 self, self.rig, robot_settings, self.time_scale, self.wall_period_ns
             )
-            self.counters = self.robot.counters
             return
         self.info = c.PlantInfo(
             env_id="CartPole-v1",
