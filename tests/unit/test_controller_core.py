@@ -306,9 +306,11 @@ def test_holding_until_the_first_command_then_falls_rehoming_and_uptime():
     assert bot.uptime_s == pytest.approx(periods * 0.02) and periods > 5
     assert bot.silent_periods == (periods - 1) // 2  # periods 3, 5, ... had no command
     assert not bot.command(10.0, 0.0) and bot.ignored == 1  # fallen: ignored
-    fallen = bot.reading.copy()
-    for _ in range(4):  # rehome_s 0.1 s = 5 periods: lies still meanwhile
-        np.testing.assert_array_equal(bot.tick(), fallen)
+    x = bot.rig.state[0, 0]
+    for _ in range(4):  # rehome_s 0.1 s = 5 periods: the pole lies on its stop meanwhile
+        reading = bot.tick()
+        assert bot.state == FALLEN and abs(reading[0] - x) < 0.005
+        assert abs(abs(reading[2]) - math.pi / 2) < 0.01  # far outside any angle limit
     bot.tick()
     assert bot.state == HOLDING and bot.force == 0.0  # re-homed
     bot.command(-10.0, 0.0)

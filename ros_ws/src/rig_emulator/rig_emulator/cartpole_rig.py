@@ -151,6 +151,11 @@ class CartPoleRig:
             theta = np.round(theta / cfg.angle_resolution_rad) * cfg.angle_resolution_rad
         return np.stack([x, theta], axis=1)
 
+    def read(self) -> np.ndarray:
+        """The readings (B, 4) of the rigs as they stand, without integrating (a rig at rest,
+        e.g. a fallen pole on its stop in robot mode)."""
+        return self._observe()
+
     def _observe(self) -> np.ndarray:
         reading = self._read_encoders(self.state[:, 0], self.state[:, 2])
         rates = (reading - self.last_reading) / self.config.control_period_s

@@ -20,9 +20,10 @@ of episode mode -- the same CartPoleRig core, the same parameters (rig_node.py):
                    publishes that reading until the first command releases it, as in
                    episode mode; so the clock of the uptime starts with the controller.
     a fall         |θ| > angle_limit_rad, or the cart at an end-of-track switch (|x| >
-                   track_limit_m, an e-stop): counted; the motor is off and the rig lies
-                   still (its last reading is published) for rehome_s of plant time, then
-                   it re-homes.  Commands meanwhile are counted and ignored.
+                   track_limit_m, an e-stop): counted; the motor is off, the pole drops onto
+                   its stop (θ = ±90°, on the side it fell to; the cart stays where it is)
+                   and lies still for rehome_s of plant time -- the encoders go on reading
+                   it -- then the rig re-homes.  Commands meanwhile are counted and ignored.
     uptime         plant time balancing (released and not fallen); the balance intervals
                    between falls are reported one by one.
 
@@ -52,6 +53,7 @@ ROBOT_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE
 )
 MAX_INTERVALS = 1000  # balance intervals kept for /diagnostics (the most recent)
+POLE_STOP_RAD = math.pi / 2  # a fallen pole lies on the track, far outside any limit
 
 
 def _name():
@@ -156,8 +158,15 @@ class RobotRig:
                 self.estops += int(out.estop[0])
                 self.intervals = (self.intervals + [self.balance_s])[-MAX_INTERVALS:]
                 self.balance_s, self.state, self.fallen_at = 0.0, FALLEN, self.plant_time_s
-        elif self.state == FALLEN and self.plant_time_s - self.fallen_at >= self.rehome_s - 1e-9:
-            self.home()
+                x, theta = self.rig.state[0, 0], self.rig.state[0, 2]
+                self.rig.state[0] = (x, 0.0, math.copysign(POLE_STOP_RAD, theta), 0.0)
+                self.rig.force[0] = 0.0
+                self.rig.pending[0].clear()
+        elif self.state == FALLEN:
+            if self.plant_time_s - self.fallen_at >= self.rehome_s - 1e-9:
+                self.home()
+            else:
+                self.reading = self.rig.read()[0]  # the pole on its stop
         return self.reading
 
     @property
