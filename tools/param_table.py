@@ -20,6 +20,7 @@ from mh_sampler.evaluator_settings import PARAMETERS as EVALUATOR
 from mh_sampler.settings import PARAMETERS as SAMPLER
 from rig_emulator.settings import PARAMETERS as RIG
 from snn_mh_bag.settings import PARAMETERS as RECORDER
+from snn_policy.controller_settings import PARAMETERS as CONTROLLER
 from snn_policy.settings import PARAMETERS as POLICY
 
 # (package, executable, node name, table): every node of the workspace
@@ -27,6 +28,7 @@ NODES = [
     ("mh_sampler", "mh_sampler_node", "mh_sampler", SAMPLER),
     ("mh_sampler", "evaluator_node", "evaluator", EVALUATOR),
     ("snn_policy", "snn_policy_node", "snn_policy", POLICY),
+    ("snn_policy", "snn_controller_node", "snn_controller", CONTROLLER),
     ("gym_bridge", "gym_bridge_node", "gym_bridge", BRIDGE),
     ("rig_emulator", "cartpole_rig_node", "cartpole_rig", RIG),
     ("snn_mh_bag", "recorder_node", "recorder", RECORDER),
@@ -41,8 +43,14 @@ def yaml_name(package: str, node: str) -> str:
 
 
 def _literal(value) -> str:
-    if isinstance(value, (list, tuple)):
-        return json.dumps(list(value))
+    if isinstance(value, (list, tuple)):  # an array parameter, as a YAML flow sequence
+        return (
+            "["
+            + ", ".join(json.dumps(v) if isinstance(v, str) else _literal(v) for v in value)
+            + "]"
+        )
+    if isinstance(value, float) and math.isinf(value):
+        return ".inf" if value > 0 else "-.inf"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float) and math.isnan(value):
@@ -74,7 +82,8 @@ def render() -> str:
         for spec in table:
             description = spec.description.replace("|", "\\|")
             lines.append(
-                f"| `{spec.name}` | {spec.type.__name__} | `{_literal(spec.default)}` | "
+                f"| `{spec.name}` | {'array' if spec.type is tuple else spec.type.__name__} | "
+                f"`{_literal(spec.default)}` | "
                 f"{spec.constraint.replace('|', '/') or '—'} | {description} |"
             )
         lines.append("")

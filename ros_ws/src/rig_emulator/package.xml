@@ -9,6 +9,7 @@
 
   <depend>rclpy</depend>
   <depend>std_msgs</depend>
+  <depend>sensor_msgs</depend>
   <depend>diagnostic_msgs</depend>
   <depend>snn_mh_core</depend>
   <depend>snn_mh_contract</depend>

@@ -24,6 +24,9 @@ scoring a return the policy did not earn.
 The contract side -- topics, request queue and cache, the action rule, results, counters -- is
 snn_mh_contract.plant.PlantNode; this node keeps the rig's clock.  Its parameters are one table
 (rig_emulator.settings: the rig's RigConfig plus the node's own).
+
+With mode:=robot the same rig runs without episodes, as a robot on standard topics
+(/joint_states out, force commands in): rig_emulator.robot_mode.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig
+from rig_emulator.robot_mode import RobotMode
 from rig_emulator.settings import PARAMETERS, RigSettings
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, declare_table, run_node
@@ -52,6 +56,7 @@ class CartPoleRigNode(PlantNode):
         self.max_consecutive_misses = settings.max_consecutive_misses
         self.reset_duration_s = settings.reset_duration_s
         self.start_timeout_s = settings.start_timeout_s
+        self.mode = settings.mode
         self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
         if self.wall_period_ns < 1_000_000:  # a Python timer cannot keep a sub-millisecond period
@@ -59,6 +64,11 @@ class CartPoleRigNode(PlantNode):
                 f"control_period_s / time_scale = {self.wall_period_ns / 1e6:.3f} ms: the "
                 f"wall-clock period must be at least 1 ms"
             )
+        if self.mode == "robot":  # no episodes, no contract topics (robot_mode.py)
+            self.robot = RobotMode(
+                self, self.rig, settings.robot, self.time_scale, self.wall_period_ns
+            )
+            return
         info = c.PlantInfo(
             env_id="CartPole-v1",
             obs_dim=N_STATE,
@@ -205,6 +215,12 @@ class CartPoleRigNode(PlantNode):
         self.ready_ns = self.get_clock().now().nanoseconds + int(
             self.reset_duration_s / self.time_scale * 1e9
         )
+
+    def close(self):
+        if self.mode == "robot":
+            self.robot.close()  # its final figures, delivered
+            return
+        super().close()
 
 
 def main(args=None):

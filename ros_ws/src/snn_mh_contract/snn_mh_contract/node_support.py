@@ -53,6 +53,9 @@ def declare_table(node, specs, check_unknown: bool = True) -> dict:
     """
     values = {}
     for spec in specs:
+        if spec.type is tuple:
+            values[spec.name] = _declare_array(node, spec)
+            continue
         dynamic = spec.type is float  # accept 1 as well as 1.0; checked below
         descriptor = ParameterDescriptor(
             name=spec.name,
@@ -73,6 +76,32 @@ def declare_table(node, specs, check_unknown: bool = True) -> dict:
     if check_unknown:  # a typo, or a parameter of another node: refuse it, never ignore it
         reject_unknown_parameters(node)
     return values
+
+
+def _declare_array(node, spec) -> tuple:
+    """A tuple row of a table is a ROS array, declared with dynamic typing so that `[1, 2]`
+    means `[1.0, 2.0]` and `[]` (which ROS passes as "no value") means an empty tuple.  A
+    tuple of names is a string array; any other a double array."""
+    names = bool(spec.default) and all(isinstance(x, str) for x in spec.default)
+    descriptor = ParameterDescriptor(
+        name=spec.name,
+        type=ParameterType.PARAMETER_NOT_SET,
+        description=spec.description,
+        read_only=True,
+        additional_constraints=spec.constraint,
+        dynamic_typing=True,
+    )
+    value = node.declare_parameter(spec.name, list(spec.default), descriptor).value
+    value = () if value is None else value
+    if isinstance(value, (str, bytes, bool, int, float)):
+        raise ConfigError(f"parameter {spec.name} must be an array, got {value!r}")
+    value = tuple(value)
+    if not names and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+        value = tuple(float(x) for x in value)
+    problem = spec.problem(value)
+    if problem:
+        raise ConfigError(f"parameter {problem}")
+    return value
 
 
 def reject_unknown_parameters(node) -> None:
