@@ -37,18 +37,19 @@ def run_with_tracker(chains, tracker, clock, step_s=0.5, until=None):
             before = tracker.snapshot(chains, clock[0], len(jobs) - n + 1)
             clock[0] += step_s
             assert chains.record_result(job.episode_id, fake_return(job), 10)
-            tracker.record(job.role, clock[0])
+            tracker.record(job.role, clock[0], 10)
             after = tracker.snapshot(chains, clock[0], len(jobs) - n)
             moved = (after.plant_episodes + after.test_episodes) - (
                 before.plant_episodes + before.test_episodes
             )
             assert moved == 1  # every result counts at once, not only at the generation's end
             snaps.append(after)
-        # a generation's end: the tracker's counts are the chain set's
+        # a generation's end: the tracker's counts are the chain set's, its steps too
         assert (tracker.training, tracker.validation) == (
             chains.episodes_run,
             chains.validation_run,
         )
+        assert tracker.steps == chains.plant_steps()["total"]
     return snaps
 
 
@@ -134,6 +135,27 @@ def test_reports_come_at_most_every_2_s_and_at_least_every_10_s():
     assert pr.PERIOD_S in gaps and any(g < pr.PERIOD_S for g in gaps)  # both kinds happened
 
 
+def test_plant_time_is_every_step_so_far_times_the_control_period(tmp_path):
+    chains = ChainSet(SOLVABLE, 3, 2, reward_threshold=95.0)
+    clock = [0.0]
+    run_with_tracker(
+        chains, ProgressTracker(chains, 0.0, 0.02), clock, until=lambda c: c.iterations >= 3
+    )
+    checkpoint.save(tmp_path / "checkpoint.json", chains)  # a resumed run counts on
+    chains = checkpoint.load(tmp_path / "checkpoint.json", SOLVABLE, 3, 2)
+    tracker = ProgressTracker(chains, clock[0], 0.02)
+    before = chains.plant_steps()["total"]
+    assert before > 0 and tracker.snapshot(chains, clock[0], 0).plant_time_s == pytest.approx(
+        before * 0.02
+    )
+    snaps = run_with_tracker(chains, tracker, clock)
+    last = snaps[-1]
+    assert last.plant_time_s == pytest.approx(chains.plant_steps()["total"] * 0.02)
+    assert [s.plant_time_s for s in snaps] == sorted(s.plant_time_s for s in snaps)
+    assert f"{last.plant_time_s:.0f} s of plant time" in last.line()
+    assert ProgressTracker(chains, 0.0).snapshot(chains, 0.0, 0).plant_time_s is None
+
+
 def test_the_message_is_one_json_object_and_the_line_names_the_figures():
     chains = ChainSet(SOLVABLE, 3, 2, reward_threshold=95.0)
     clock = [0.0]
@@ -168,7 +190,9 @@ def test_the_message_is_one_json_object_and_the_line_names_the_figures():
         "elapsed_s",
         "since_result_s",
         "eta_s",
+        "plant_time_s",
     }
+    assert back["plant_time_s"] is None  # the plant announced no control period
     line = p.line()
     assert line.startswith("progress: test | ")
     for part in (

@@ -14,7 +14,9 @@ reporting too: the figures stop moving and `since_result_s` grows.
 Counts: training and validation episodes are the chain set's counts at the start (a resumed
 run's, from its checkpoint) plus every result used since, so they move within a generation
 (ChainSet counts a generation's episodes only at its end); test episodes likewise.  At every
-generation's end they equal the chain set's own counts (unit test).
+generation's end they equal the chain set's own counts (unit test).  Plant time likewise: the
+chain set's plant steps at the start plus the steps of every result since, times the plant's
+control period (plant/info `control_period_s`; none announced: no plant time).
 
 Rates and the estimate:
     episodes_per_s = results in the last RATE_WINDOW_S / min(RATE_WINDOW_S, time since start)
@@ -30,6 +32,7 @@ import math
 from collections import deque
 from dataclasses import asdict, dataclass
 
+from snn_mh_core.run_folder import duration_text
 from snn_mh_core.seeds import TRAINING_ROLES, Role
 
 MIN_PERIOD_S = 2.0  # never report more often (the console and the topic stay low-rate)
@@ -68,6 +71,7 @@ class Progress:
     elapsed_s: float  # since training started (in this process: a resumed run restarts it)
     since_result_s: float  # since the last result used (or since training started)
     eta_s: float | None  # test phase only, see the module docstring
+    plant_time_s: float | None = None  # every role's steps x control_period_s (None: unknown)
 
     def to_json(self) -> dict:
         out = asdict(self)
@@ -77,6 +81,8 @@ class Progress:
             out["best_score"] = round(out["best_score"], 3)
         if out["eta_s"] is not None:
             out["eta_s"] = round(out["eta_s"], 1)
+        if out["plant_time_s"] is not None:
+            out["plant_time_s"] = round(out["plant_time_s"], 3)
         return out
 
     def line(self) -> str:
@@ -87,7 +93,13 @@ class Progress:
         text = (
             f"progress: {self.phase} | {self.plant_episodes}/{self.budget} episodes "
             f"({self.training_episodes} training + {self.validation_episodes} validation"
-            f"{checks}), test {self.test_episodes}/{self.test_budget} | best {best}, "
+            f"{checks}), test {self.test_episodes}/{self.test_budget}"
+            + (
+                ""
+                if self.plant_time_s is None
+                else f", {duration_text(self.plant_time_s)} of plant time"
+            )
+            + f" | best {best}, "
             f"acceptance {self.acceptance_rate:.2f} over {self.iterations} iterations | "
             f"{self.episodes_per_s:.1f} episodes/s, {self.elapsed_s:.0f} s elapsed"
         )
@@ -115,8 +127,10 @@ def phase_of(chains) -> str:
 class ProgressTracker:
     """Counts, rates and the report cadence of one sampler process (times: time.monotonic())."""
 
-    def __init__(self, chains, now: float):
+    def __init__(self, chains, now: float, control_period_s: float | None = None):
         self.started_at = now
+        self.control_period_s = control_period_s
+        self.steps = chains.plant_steps()["total"]  # a resumed run's plant steps so far
         self.training = chains.episodes_run  # a resumed run's counts so far
         self.validation = chains.validation_run
         self.test = 0
@@ -126,8 +140,10 @@ class ProgressTracker:
         self.last_report_at: float | None = None
         self.last_key = None
 
-    def record(self, role: str, now: float) -> None:
-        """One result the sampler used (each episode once, whatever its attempts)."""
+    def record(self, role: str, now: float, steps: int = 0) -> None:
+        """One result the sampler used (each episode once, whatever its attempts), `steps`
+        plant steps long."""
+        self.steps += int(steps)
         if role in TRAINING_ROLES:
             self.training += 1
         elif role == Role.VALIDATION:
@@ -177,6 +193,9 @@ class ProgressTracker:
             elapsed_s=now - self.started_at,
             since_result_s=now - self.last_result_at,
             eta_s=self.eta_s(config.test_episodes, now) if phase == Phase.TEST else None,
+            plant_time_s=(
+                None if not self.control_period_s else self.steps * self.control_period_s
+            ),
         )
 
     @staticmethod

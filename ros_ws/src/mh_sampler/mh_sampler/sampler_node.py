@@ -108,7 +108,7 @@ class MhSampler(RequesterNode):
             )
         )
         self.train_started_at = time.monotonic()
-        self.progress = ProgressTracker(self.trainer, self.train_started_at)
+        self.progress = ProgressTracker(self.trainer, self.train_started_at, plant.control_period_s)
         self.get_logger().info(
             f"training {plant.env_id} on plant {plant.plant}: {layout['n_params']} parameters, "
             f"{layout['n_neurons']} neurons"
@@ -127,7 +127,7 @@ class MhSampler(RequesterNode):
 
     def take(self, job, res: c.EpisodeResult, worker: str) -> None:
         if self.trainer.record_result(res.episode_id, res.episode_return, res.steps):
-            self.progress.record(job.role, time.monotonic())
+            self.progress.record(job.role, time.monotonic(), res.steps)
         # decisions go out before the checkpoint: killed in between, the resumed run publishes
         # the same decision again (harmless for a bag), instead of never (a hole in the bag)
         self.publish_decisions()

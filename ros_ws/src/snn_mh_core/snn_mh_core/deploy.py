@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, LifShape, policy_settings
-from snn_mh_core.run_folder import constrained_values
+from snn_mh_core.run_folder import constrained_values, test_interval
 from snn_mh_core.seeds import SEED_RULES, STREAM_SIZE, TEST_SEED_BASE
 
 EVALUATION_JSON = "evaluation.json"
@@ -288,7 +288,7 @@ def evaluation_report(
 ) -> dict:
     """evaluation.json.  `continuous` (the episodes=0 mode, stopped by a signal) adds the
     uptime: {"unfinished_steps": steps of the episode running at the stop, "stopped_by": ...}.
-    Plant time is steps x control_period_s on a realtime plant (None on a lockstep one)."""
+    Plant time is steps x the plant's control_period_s (None if it announced none)."""
     episodes = sorted(episodes, key=lambda e: e.episode_id)  # arrival order never matters
     returns = np.array([e.episode_return for e in episodes], dtype=np.float64)
     steps = np.array([e.steps for e in episodes], dtype=np.int64)
@@ -313,6 +313,7 @@ def evaluation_report(
         "std": stat(np.std),
         "min": stat(np.min),
         "max": stat(np.max),
+        "mean_interval": test_interval(returns, plant.get("return_bounds")),
         "returns": returns.tolist(),  # in episode order: episode i ran on seed 4.1e9 + i
         "reward_threshold": threshold,
         "failures": None if threshold is None else int(np.sum(returns < threshold)),

@@ -47,8 +47,24 @@ def _return_bounds(env_id: str, max_steps: int | None):
     )
 
 
+def control_period_of(env) -> float | None:
+    """Plant time per step of a Gymnasium env [s], from the unwrapped env: its integration
+    step `tau` (CartPole) or `dt` (Acrobot, Pendulum, MuJoCo), else 1 / metadata["render_fps"]
+    (the real-time rate it renders at), else None (unknown: the run reports no plant time)."""
+    env = env.unwrapped
+    for name in ("tau", "dt"):
+        value = getattr(env, name, None)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0:
+            return float(value)
+    fps = (getattr(env, "metadata", None) or {}).get("render_fps")
+    if isinstance(fps, (int, float)) and not isinstance(fps, bool) and fps > 0:
+        return 1.0 / float(fps)
+    return None
+
+
 def env_info(env, env_id: str) -> dict:
-    """What a plant announces about itself (obs/action sizes, limits, solve threshold)."""
+    """What a plant announces about itself (obs/action sizes, limits, solve threshold, plant
+    time per step)."""
     spec = env.spec
     threshold = spec.reward_threshold if spec is not None else None
     return {
@@ -60,6 +76,7 @@ def env_info(env, env_id: str) -> dict:
         else None,
         "reward_threshold": float(threshold) if threshold is not None else None,
         "seedable": True,
+        "control_period_s": control_period_of(env),
         "return_bounds": _return_bounds(
             env_id, int(spec.max_episode_steps) if spec and spec.max_episode_steps else None
         ),
@@ -228,6 +245,7 @@ class CartPoleBatch(NumpyBatch):
                 "n_actions": 2,
                 "max_episode_steps": max_episode_steps,
                 "reward_threshold": 475.0,
+                "control_period_s": self.TAU,
             },
             batch_size,
             4,
@@ -296,6 +314,7 @@ class AcrobotBatch(NumpyBatch):
                 "n_actions": 3,
                 "max_episode_steps": max_episode_steps,
                 "reward_threshold": -100.0,
+                "control_period_s": self.DT,
             },
             batch_size,
             4,
@@ -402,16 +421,23 @@ def require_randomizable(env_id: str) -> None:
         )
 
 
-def make_batch(env_id: str, batch_size: int, vectorised: bool | None = None, randomization=None):
+def make_batch(
+    env_id: str,
+    batch_size: int,
+    vectorised: bool | None = None,
+    randomization=None,
+    spec: str | None = None,
+):
     """A batch of `batch_size` episode slots: the numpy CartPole / Acrobot for those ids (from
     VECTORISED_FROM slots on, unless `vectorised` says otherwise), else Gymnasium envs.
     Both give the same numbers bit for bit.  With a `randomization`
-    (snn_mh_core.randomization.Randomization): CartPole-v1 on a rig drawn per episode."""
+    (snn_mh_core.randomization.Randomization): CartPole-v1 on a rig drawn per episode; `spec`,
+    the string it was parsed from, goes into info `details.randomization.randomize`."""
     if randomization is not None:
         from snn_mh_core.randomization import RandomizedCartPoleBatch  # it builds on this module
 
         require_randomizable(env_id)
-        return RandomizedCartPoleBatch(batch_size, randomization)
+        return RandomizedCartPoleBatch(batch_size, randomization, spec=spec)
     if vectorised is None:
         vectorised = batch_size >= VECTORISED_FROM
     numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)

@@ -127,7 +127,6 @@ def main(argv=None) -> int:
             "seedable": True,
             "contract_version": 1,
             "timing": "lockstep",
-            "control_period_s": None,
             "batch_size": 1,
             "details": (
                 {}

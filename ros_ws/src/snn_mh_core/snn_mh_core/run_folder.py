@@ -13,6 +13,7 @@ import os
 
 import numpy as np
 
+from snn_mh_core import confidence
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.seeds import SEED_RULES, TEST_SEED_BASE
 
@@ -48,6 +49,30 @@ def constrained_values(layout: dict, theta) -> dict:
     return out
 
 
+NO_PLANT_TIME = "the plant announced no control_period_s (plant/info)"
+
+
+def plant_time(steps: dict, control_period_s: float | None) -> dict | None:
+    """Plant time [s] by role: plant_steps x the plant's control period (None: unknown)."""
+    if not control_period_s:
+        return None
+    return {role: n * control_period_s for role, n in steps.items()}
+
+
+def test_interval(returns, return_bounds) -> dict | None:
+    """The test mean's confidence interval (snn_mh_core.confidence) from the announced
+    return bounds; None without bounds or test episodes."""
+    interval = confidence.mean_interval(returns, return_bounds)
+    if interval is None:
+        return None
+    return {
+        "level": confidence.LEVEL,
+        "low": interval[0],
+        "high": interval[1],
+        "rule": confidence.describe(),
+    }
+
+
 def summarize(
     trainer: ChainSet,
     plant: dict,
@@ -58,7 +83,9 @@ def summarize(
     counters: dict | None = None,
 ) -> dict:
     """summary.json.  Every plant episode is counted by role: `plant_episodes` and
-    `plant_steps` (training, validation, test, total); `plant_episodes_to_solve` is training +
+    `plant_steps` (training, validation, test, total) and `plant_time_s` (the steps x the
+    plant's `control_period_s`; null, with `plant_time_note`, if it announced none);
+    `plant_episodes_to_solve` is training +
     validation episodes until the first passing check (what a rig operator pays);
     `training_episodes_to_solve` the training episodes run when that candidate became best.
     `test_*` and `solved` come from the test episodes, which no decision reads."""
@@ -83,6 +110,8 @@ def summarize(
         "acceptance_rate": trainer.acceptance_rate,
         "plant_episodes": episodes,
         "plant_steps": steps,
+        "plant_time_s": plant_time(steps, plant.get("control_period_s")),
+        "plant_time_note": None if plant.get("control_period_s") else NO_PLANT_TIME,
         "plant_episodes_to_solve": trainer.plant_episodes_to_solve,
         "training_episodes_to_solve": trainer.episodes_to_solve,
         "episodes_at_solve": (
@@ -107,6 +136,7 @@ def summarize(
         "test_mean_return": final["mean"],
         "test_std_return": final["std"],
         "test_min_return": final["min"],
+        "test_mean_interval": test_interval(final["returns"], plant.get("return_bounds")),
         "test_seeds": {
             "first": TEST_SEED_BASE if test_n else None,
             "last": TEST_SEED_BASE + test_n - 1 if test_n else None,
@@ -148,23 +178,41 @@ def check_rule(trainer: ChainSet) -> str:
     )
 
 
+def duration_text(seconds: float) -> str:
+    """Plant time for a person: '42 s' under two minutes, else '12.5 min'."""
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
 def budget_line(summary: dict) -> str:
-    """The run's last console line: what the plant paid and what the untouched test says."""
-    e = summary["plant_episodes"]
+    """The run's last console line: what the plant paid (episodes and plant time) and what the
+    untouched test says (mean ± std, its confidence interval, its plant time)."""
+    e, time_s = summary["plant_episodes"], summary.get("plant_time_s")
+    paid = ""
+    if time_s is not None:
+        paid = f"{duration_text(time_s['training'] + time_s['validation'])} of plant time"
     if summary["validated"]:
         at = summary["episodes_at_solve"]
         head = f"trained in {at['training']} training + {at['validation']} validation episodes"
+        if (at["training"], at["validation"]) != (e["training"], e["validation"]):
+            paid += f"{', ' if paid else ''}{e['training']} + {e['validation']} run in all"
+        if paid:
+            head += f" ({paid})"
     else:
         head = (
             f"not validated within the budget ({e['training']} training + "
-            f"{e['validation']} validation episodes)"
+            f"{e['validation']} validation episodes{', ' + paid if paid else ''})"
         )
     if not summary["test_episodes"]:
         return head + "; no test episodes"
-    return (
-        f"{head}; test {summary['test_mean_return']:.1f} ± {summary['test_std_return']:.1f} "
-        f"over {summary['test_episodes']} episodes (never used for a decision)"
-    )
+    test = f"test {summary['test_mean_return']:.1f} ± {summary['test_std_return']:.1f} over "
+    test += f"{summary['test_episodes']} episodes"
+    interval = summary.get("test_mean_interval")
+    if interval is not None:
+        low, high, level = interval["low"], interval["high"], interval["level"]
+        test += f", {level * 100:g} % CI [{low:.1f}, {high:.1f}]"
+    if time_s is not None:
+        test += f" in {duration_text(time_s['test'])} of plant time"
+    return f"{head}; {test} (never used for a decision)"
 
 
 def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
