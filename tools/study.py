@@ -205,6 +205,13 @@ def order_stats(values, budget: int):
     return fin(q50), [fin(q25), fin(q75)]
 
 
+def _median_known(values) -> float | None:
+    """Median of the values, None if any is unknown."""
+    if not values or any(v is None for v in values):
+        return None
+    return float(np.median(values))
+
+
 def aggregate(runs: list[dict], budget: int) -> dict:
     """Figures over the seeds (per_seed keeps every run's own, without its training curve)."""
     med_p, iqr_p = order_stats([r["plant_episodes_to_solve"] for r in runs], budget)
@@ -236,6 +243,9 @@ def aggregate(runs: list[dict], budget: int) -> dict:
         "test_max": float(test.max()),
         "checks_mean": float(np.mean([len(r["checks"]) for r in runs])),
         "plant_episodes_mean": float(np.mean([r["plant_episodes"] for r in runs])),
+        # plant time per run, training + validation (a validated run stopped at its pass);
+        # None where a method does not count steps (DQN)
+        "median_plant_time_s": _median_known([r.get("plant_time_s") for r in runs]),
         "validation_episodes_mean": float(np.mean([r["validation_episodes"] for r in runs])),
         "best_train_episode_max": float(best_ep.max()),
         "best_train_episode_median": float(np.median(best_ep)),
@@ -401,6 +411,11 @@ def _median_iqr(med, lo, hi, budget) -> str:
     return f"{_num(med)} ({iqr})"
 
 
+def _plant_time_text(seconds) -> str:
+    """A median plant time in minutes ('—' where a method does not count steps)."""
+    return "—" if seconds is None else f"{seconds / 60:.1f} min"
+
+
 def _precision(agg) -> str:
     p = agg["precision"]
     if not p["passed"]:
@@ -533,15 +548,17 @@ def render_markdown(doc: dict, images: list[str]) -> str:
             f"## {env_id}",
             "",
             "| method | seeds | solved on test | median plant episodes to solve (IQR) | "
+            "median plant time per run | "
             "median training episodes to solve | test mean (min … max) | validation precision | "
             "wall time |",
-            "|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for name, a in methods.items():
             med, iqr = a["median_plant_episodes_to_solve"], a["iqr_plant_episodes_to_solve"]
             L.append(
                 f"| {a['label']} (`{name}`) | {a['seeds']} | {a['solved']}/{a['seeds']} "
                 f"({a['success_rate']:.0%}) | {_median_iqr(med, *iqr, a['budget'])} | "
+                f"{_plant_time_text(a.get('median_plant_time_s'))} | "
                 f"{_num(a['median_training_episodes_to_solve'])} | "
                 f"{a['test_mean']:.1f} ({a['test_min']:.1f} … {a['test_max']:.1f}) | "
                 f"{_precision(a)} | {a['wall_time_s']:.0f} s |"

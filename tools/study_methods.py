@@ -256,6 +256,17 @@ class Protocol:
         }
 
 
+def plant_time(training_steps: int, validation_steps: int, control_period_s) -> dict:
+    """A run's plant steps and plant time (training + validation: what the budget pays) [s],
+    with the env's control period (snn_mh_core.episode_runner.control_period_of)."""
+    steps = {"training": int(training_steps), "validation": int(validation_steps)}
+    total = steps["training"] + steps["validation"]
+    return {
+        "plant_steps": steps,
+        "plant_time_s": total * control_period_s if control_period_s else None,
+    }
+
+
 def _result(seed, threshold, counts: dict, returned_key, train_returns, test_returns, extra):
     """One run's figures (the same keys for every method)."""
     test = np.asarray(test_returns, dtype=np.float64)
@@ -300,6 +311,7 @@ class TrainerRun:
         self.engine, self.seed = engine, seed
         info = engine.info
         self.threshold = info["reward_threshold"]
+        self.control_period_s = info.get("control_period_s")
         self.trainer = ChainSet(
             train_config(cfg, budget, test_episodes),
             engine.n_params,
@@ -351,6 +363,8 @@ class TrainerRun:
             "training_episodes_to_solve": t.episodes_to_solve,
             "checks": list(checks.values()),
         }
+        steps = t.plant_steps()
+        counts.update(plant_time(steps["training"], steps["validation"], self.control_period_s))
         chain = t.best_chain
         extra = {
             "acceptance_rate": t.acceptance_rate,
@@ -490,6 +504,8 @@ class ProtocolRun:
         info = engine.info
         self.threshold = info["reward_threshold"]
         self.protocol = Protocol(self.threshold, info.get("return_bounds"), budget, check_config)
+        self.control_period_s = info.get("control_period_s")
+        self.steps = {"training": 0, "validation": 0}
         self.test_episodes = test_episodes
         self.train_returns: list[float] = []
         self.returned_key = None
@@ -507,14 +523,16 @@ class ProtocolRun:
         else:
             self._test()
 
-    def _trained(self, returns, _steps):
+    def _trained(self, returns, steps):
+        self.steps["training"] += sum(steps)
         m = self.method
         self.train_returns += returns
         m.tell(returns)
         self.protocol.trained(returns, (m.best_key, m.best_theta, m.best_score))
         self._step()
 
-    def _validated(self, returns, _steps):
+    def _validated(self, returns, steps):
+        self.steps["validation"] += sum(steps)
         self.protocol.validated_block(returns)
         self._step()
 
@@ -539,7 +557,12 @@ class ProtocolRun:
         return _result(
             self.seed,
             self.threshold,
-            self.protocol.summary(),
+            {
+                **self.protocol.summary(),
+                **plant_time(
+                    self.steps["training"], self.steps["validation"], self.control_period_s
+                ),
+            },
             self.returned_key,
             self.train_returns,
             self.test_returns,

@@ -348,6 +348,13 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
                     assert r["checks"][-1]["verdict"] == "pass"
                     assert r["training_episodes_to_solve"] <= r["training_episodes"]
                 assert r["validation_episodes"] == sum(c["episodes"] for c in r["checks"])
+                # plant time: every training + validation step at the env's own step
+                steps = r["plant_steps"]
+                assert steps["training"] >= r["training_episodes"] > 0
+                assert r["plant_time_s"] == pytest.approx(
+                    (steps["training"] + steps["validation"])
+                    * {"CartPole-v1": 0.02, "Acrobot-v1": 0.2}[env_id]
+                )
             assert agg["solved"] == sum(r["solved"] for r in runs)
             assert agg["success_rate"] == pytest.approx(agg["solved"] / 2)
             assert agg["test_mean"] == pytest.approx(np.mean([r["test_mean"] for r in runs]))
@@ -372,6 +379,9 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
                 agg["median_plant_episodes_to_solve"], *agg["iqr_plant_episodes_to_solve"], budget
             )
             assert f"| {mi} |" in row
+            median_time = float(np.median([r["plant_time_s"] for r in runs]))
+            assert agg["median_plant_time_s"] == pytest.approx(median_time)
+            assert f"| {median_time / 60:.1f} min |" in row
             assert f"| {study._num(agg['median_training_episodes_to_solve'])} |" in row
     assert data["results"]["CartPole-v1"]["ablation_no_independence"]["validated"] >= 1  # seed 0
     if "mh_paper" in methods:
@@ -406,6 +416,8 @@ def test_precision_and_markdown_of_a_known_aggregate():
     assert agg["iqr_plant_episodes_to_solve"] == [65.0, None]
     assert agg["median_training_episodes_to_solve"] == 40.0
     assert "train_returns" not in agg["per_seed"][0]
+    assert agg["median_plant_time_s"] is None  # runs that did not count their steps
+    assert study._plant_time_text(None) == "—" and study._plant_time_text(750.0) == "12.5 min"
 
 
 def test_dqn_study_path(tmp_path):
