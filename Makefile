@@ -17,6 +17,7 @@ PLANT_PARAMS ?=
 POLICY_PARAMS ?=
 TEST_EPISODES ?=
 PLANT_CMD ?=
+RANDOMIZE ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
 RECORD_STEPS ?= 1
@@ -53,8 +54,8 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 train: setup
 ifeq ($(TRANSPORT),inprocess)
 	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
-	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(SAMPLER_PARAMS) \
-	    $(if $(TEST_EPISODES),test_episodes:=$(TEST_EPISODES))
+	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)') \
+	    $(SAMPLER_PARAMS) $(if $(TEST_EPISODES),test_episodes:=$(TEST_EPISODES))
 else ifeq ($(TRANSPORT),ros2)
 	$(WS) $(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
 	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(or $(BATCH),auto) \
@@ -62,7 +63,8 @@ else ifeq ($(TRANSPORT),ros2)
 	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
 	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
 	    $(if $(WORKERS),--workers $(WORKERS)) \
-	    --restart $(RESTART) $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)')
+	    --restart $(RESTART) $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)') \
+	    $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)')
 else
 	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2
 endif

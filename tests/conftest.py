@@ -46,10 +46,19 @@ def assert_true_chain(run: Path) -> dict:
 
     from snn_mh_core.config import TrainConfig
     from snn_mh_core.inprocess import train_inprocess
+    from snn_mh_core.randomization import parse_randomize
 
     summary = json.loads((run / "summary.json").read_text())
+    # a randomised plant: the same settings, rebuilt from the spec the plant announced
+    recorded = summary["config"]["plant"]["details"].get("randomization")
+    randomization = None if recorded is None else parse_randomize(recorded["randomize"])
+    if randomization is not None:
+        assert randomization.details(recorded["randomize"]) == recorded
     ref = train_inprocess(
-        summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"])
+        summary["env_id"],
+        summary["seed"],
+        TrainConfig.from_flat(summary["config"]),
+        randomization=randomization,
     )
     with open(run / "episodes.csv") as fh:
         rows = [

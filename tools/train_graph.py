@@ -139,6 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--plant-param values as --ros-args -p and announces its own batch_size)",
     )
     ap.add_argument(
+        "--randomize",
+        default="",
+        metavar="SPEC",
+        help="domain randomisation on gym_bridge (its randomize parameter): rig, "
+        "rig:force_n=8..12, ... (docs/randomization.md); not with the emulator or --plant-cmd",
+    )
+    ap.add_argument(
         "--batch",
         type=batch_arg,
         default="auto",
@@ -225,7 +232,16 @@ def main(argv=None) -> int:
             print("[train] --plant-cmd: the plant announces its own batch_size", file=sys.stderr)
             return 2
         plant_package, plant_executable, plant_name, plant_params = None, None, "plant", {}
-    elif args.plant == "emulator" and args.batch != 1:
+    if args.randomize and (plant_cmd or args.plant != "gym"):
+        print(
+            "[train] --randomize (RANDOMIZE) perturbs gym_bridge's simulation; a real plant "
+            "(--plant emulator, --plant-cmd) is not randomised",
+            file=sys.stderr,
+        )
+        return 2
+    if args.randomize:
+        plant_params["randomize"] = args.randomize
+    if not plant_cmd and args.plant == "emulator" and args.batch != 1:
         print("[train] the emulator is one rig: --batch must be 1 (or auto)", file=sys.stderr)
         return 2
     if not plant_cmd and args.plant == "emulator" and args.env != "CartPole-v1":

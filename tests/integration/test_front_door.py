@@ -29,17 +29,19 @@ def one_clear_line(proc):
 
 
 @pytest.mark.parametrize(
-    "env_id, reason",
+    "args, reason",
     [
-        ("NoSuchEnv-v0", "cannot create Gymnasium environment 'NoSuchEnv-v0'"),
-        ("Pendulum-v1", "action space must be Discrete"),
+        (["--env", "NoSuchEnv-v0"], "cannot create Gymnasium environment 'NoSuchEnv-v0'"),
+        (["--env", "Pendulum-v1"], "action space must be Discrete"),
+        (["--randomize", "rig:mass=2"], "randomize: unknown setting 'mass' (known: "),
+        (["--env", "Acrobot-v1", "--randomize", "rig"], "defined for CartPole-v1 only"),
     ],
 )
 def test_a_plant_that_cannot_start_ends_the_run_with_its_own_error(
-    tmp_path, domain_id, env_id, reason
+    tmp_path, domain_id, args, reason
 ):
     started = time.monotonic()
-    proc = launch(tmp_path, domain_id, "--env", env_id)
+    proc = launch(tmp_path, domain_id, *args)
     err = one_clear_line(proc)
     assert proc.returncode == 2 and "gym_bridge exited with code 2" in err and reason in err, err
     # the launcher did not sit out the recorder's 30 s start-up wait

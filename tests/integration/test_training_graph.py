@@ -8,7 +8,7 @@ import sys
 
 import graph
 import pytest
-from conftest import REPO
+from conftest import REPO, assert_true_chain
 
 from snn_mh_bag.report import reeval
 from snn_mh_core.config import TrainConfig
@@ -42,7 +42,9 @@ SUMMARY_KEYS = (
 )
 
 
-def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1, timeout=420):
+def train(
+    tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1, timeout=420, extra=()
+):
     out = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -59,6 +61,7 @@ def train(tmp_path, domain_id, env_id, seed, episodes, *sampler_params, batch=1,
         str(domain_id),
         "--batch",
         str(batch),
+        *extra,
     ]
     for p in sampler_params:
         cmd += ["--sampler-param", p]
@@ -176,12 +179,49 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         "training_episodes_to_solve",
         "best_proposal_id",
         "solved",
+        "plant_time_s",
+        "test_mean_interval",
     ):
         assert si[key] == s[key], key
+    assert s["plant_time_s"]["total"] == pytest.approx(s["plant_steps"]["total"] * 0.02)
+    assert s["test_mean_interval"]["low"] <= s["test_mean_return"]
     assert (
         json.loads((inproc / "best_params.json").read_text())["theta"]
         == json.loads((out / "best_params.json").read_text())["theta"]
     )
+
+
+def test_a_randomised_run_is_the_same_chain_over_ros_and_in_process(tmp_path, domain_id):
+    from snn_mh_core.inprocess import main as train_inprocess_main
+
+    spec = "rig:force_n=8..12,actuation_delay_s=0..0.025"  # a profile and overrides, via -p
+    out, s, rows = train(
+        tmp_path,
+        domain_id,
+        "CartPole-v1",
+        5,
+        40,
+        "test_episodes:=16",
+        batch=16,
+        extra=("--record", "0", "--randomize", spec),
+    )
+    randomization = s["config"]["plant"]["details"]["randomization"]
+    assert randomization["randomize"] == spec and randomization["force_n"] == [8.0, 12.0]
+    assert_true_chain(out)  # train_inprocess with the recorded randomisation, B = 1
+    assert_every_plant_episode_counted(out, s, rows)
+    # the in-process command with the same spec writes the same run folder, plant time included
+    inproc = tmp_path / "inprocess"
+    args = ["--seed", "5", "--episodes", "40", "--out", str(inproc), "--batch-size", "16"]
+    assert train_inprocess_main([*args, "--randomize", spec, "test_episodes:=16"]) == 0
+    assert (inproc / "episodes.csv").read_bytes() == (out / "episodes.csv").read_bytes()
+    si = json.loads((inproc / "summary.json").read_text())
+    assert si["config"]["plant"]["details"] == s["config"]["plant"]["details"]
+    for key in ("plant_steps", "plant_time_s", "test_mean_return", "test_mean_interval"):
+        assert si[key] == s[key], key
+    # and it is not the plain CartPole-v1 chain (its first iteration: the same seeds and theta)
+    first = {**s["config"], "episodes": 2, "test_episodes": 0}
+    plain = train_inprocess("CartPole-v1", 5, TrainConfig.from_flat(first))
+    assert [r.episode_return for r in plain.rows] != [float(r["return"]) for r in rows[:2]]
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):

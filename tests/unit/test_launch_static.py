@@ -115,6 +115,15 @@ def test_the_default_batch_resolves_by_plant(argv):
     assert args.batch == (1 if "emulator" in argv else train_graph.AUTO_BATCH)
 
 
+@pytest.mark.parametrize("plant", [["--plant", "emulator"], ["--plant-cmd", "my_plant"]])
+def test_randomize_is_refused_for_a_plant_that_is_not_gym_bridge(tmp_path, capsys, plant):
+    out = tmp_path / "run"
+    assert train_graph.main(["--out", str(out), "--randomize", "rig", *plant]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--randomize (RANDOMIZE)" in err[0] and "not randomised" in err[0]
+    assert not out.exists()  # refused before anything started
+
+
 def test_a_bad_batch_is_refused_by_the_launcher(capsys):
     for bad in ("0", "-3", "many"):
         with pytest.raises(SystemExit) as exit_:

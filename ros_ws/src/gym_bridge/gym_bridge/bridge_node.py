@@ -7,7 +7,8 @@ step), applies them, and publishes each episode's result when it ends.  Everythi
 contract asks of a plant -- topics, request queue, action rule, re-sends, aborts, results,
 counters -- is snn_mh_contract.plant.LockstepPlant; this node only makes the envs
 (snn_mh_core.episode_runner.make_batch: CartPole-v1 and Acrobot-v1 as numpy batches, any other
-id as Gymnasium envs, the same numbers either way) and reads its parameters.
+id as Gymnasium envs, the same numbers either way; with `randomize`, CartPole-v1 on a rig drawn
+per episode: snn_mh_core.randomization) and reads its parameters.
 
     sub  mh/episode_request  (CONTROL_QOS)   queue an episode
     sub  policy/action       (STEP_QOS)      the action for the awaited state
@@ -24,6 +25,7 @@ from snn_mh_contract.node_support import ConfigError, declare_table, run_node
 from snn_mh_contract.plant import LockstepPlant
 from snn_mh_core.episode_runner import EnvSpecError, make_batch
 from snn_mh_core.params import from_flat
+from snn_mh_core.randomization import parse_randomize
 
 
 class GymBridge(LockstepPlant):
@@ -31,14 +33,22 @@ class GymBridge(LockstepPlant):
         super().__init__("gym_bridge")
         try:
             settings = from_flat(BridgeSettings, declare_table(self, PARAMETERS))
-            envs = make_batch(settings.env_id, settings.batch_size)
+            randomization = parse_randomize(settings.randomize)
+            envs = make_batch(
+                settings.env_id,
+                settings.batch_size,
+                randomization=randomization,
+                spec=settings.randomize,
+            )
         except (ValueError, EnvSpecError) as exc:
             raise ConfigError(str(exc)) from exc
         info = c.PlantInfo(plant="gym_bridge", batch_size=settings.batch_size, **envs.info)
         self.open_lockstep(envs, info, settings.lockstep, f"gym_bridge:{settings.env_id}")
         self.get_logger().info(
             f"plant {info.env_id}: obs_dim={info.obs_dim} n_actions={info.n_actions} "
-            f"threshold={info.reward_threshold} batch_size={info.batch_size}"
+            f"threshold={info.reward_threshold} batch_size={info.batch_size} "
+            f"control_period_s={info.control_period_s}"
+            + (f" randomize={settings.randomize}" if randomization is not None else "")
         )
 
 

@@ -21,6 +21,11 @@ class BridgeSettings:
         "contract a hardware rig speaks)",
         in_range(1, 4096),
     )
+    randomize: str = param(
+        "",
+        "domain randomisation of each episode (CartPole-v1 only): PROFILE[:NAME=VALUE,...], "
+        "e.g. rig or rig:force_n=8..12; '' or none = the plain env (docs/randomization.md)",
+    )
     lockstep: LockstepSettings = field(default_factory=LockstepSettings)
 
     def __post_init__(self):
