@@ -119,6 +119,9 @@ def test_evaluate_on_the_rig_emulator(trained, tmp_path, domain_id):
     # +1 per control period: the returns are the episode lengths, in plant time T = 0.02 s each
     assert ev["steps"] == sum(ev["returns"]) and all(1 <= r <= 500 for r in ev["returns"])
     assert ev["plant_time_s"] == pytest.approx(ev["steps"] * 0.02)
+    # the mean's 95 % interval from the rig's announced return bounds [0, 500]
+    interval = ev["mean_interval"]
+    assert 0.0 <= interval["low"] <= ev["mean"] <= interval["high"] <= 500.0
     assert ev["deadline_misses"] == ev["counters"]["plant_deadline_misses"] >= 0
     assert 0 <= ev["failures"] <= 2 and (run / "evaluation.png").read_bytes()[:8] == PNG_MAGIC
 

@@ -56,7 +56,7 @@ def plant_time(steps: dict, control_period_s: float | None) -> dict | None:
     """Plant time [s] by role: plant_steps x the plant's control period (None: unknown)."""
     if not control_period_s:
         return None
-    return {role: n * control_period_s for role, n in steps.items()}
+    return {role: round(n * control_period_s, 9) for role, n in steps.items()}
 
 
 def test_interval(returns, return_bounds) -> dict | None:
