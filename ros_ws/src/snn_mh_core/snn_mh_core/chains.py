@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import IterationRecord, MHChain
 from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, chain_seed
 from snn_mh_core.trainer import EpisodeJob, EpisodeRow, Next, Trainer, ValidationRow
+
+if TYPE_CHECKING:  # only the type: warm_start reads run folders, which import chains
+    from snn_mh_core.warm_start import WarmStart
 
 
 @dataclass
@@ -49,6 +53,9 @@ class ChainSet:
     the one with the highest training score (Trainer best rule; ties: lower index).  With
     stop_when_solved the first pass ends training for every chain.  Only the leading chain's
     best is tested, so test results never choose between chains.
+
+    Start: each chain's W_0 is a draw from the prior with its own seed, or with `init` (a warm
+    start, snn_mh_core.warm_start) the same theta_init for every chain.
     """
 
     def __init__(
@@ -58,6 +65,7 @@ class ChainSet:
         seed: int,
         reward_threshold: float | None,
         return_bounds=None,
+        init: WarmStart | None = None,
     ):
         limit = MAX_CHAIN_SEED // config.chains
         if not 0 <= seed < limit:
@@ -74,9 +82,11 @@ class ChainSet:
                 chain_seed(seed, config.chains, c),
                 reward_threshold,
                 return_bounds,
+                init,
             )
             for c in range(config.chains)
         ]
+        self.init = init  # every chain starts at init's theta (None: each at a prior draw)
         self._proposal_ids = {(c, 0): c for c in range(config.chains)}  # (chain, own) -> run id
         self._iterations: dict[tuple[int, int], int] = {}
         # per chain: its training episodes at a generation's end -> the run's

@@ -5,12 +5,14 @@ it when the run finishes; started again on that folder it resumes exactly the ch
 running (same ids, seeds, parameters and random stream).  The file holds plain data only:
 
     {"format": "snn_mh_checkpoint", "version": 5, "sha256": <digest of "state">,
-     "state": {"config": {...}, "seed": S, "n_params": P, "chain_set": {...}}}
+     "state": {"config": {...}, "seed": S, "n_params": P, "init": null | {...},
+               "chain_set": {...}}}
 
 Arrays are lists of floats (JSON keeps every float64 exactly); non-finite floats are written
 as {"$float": "-inf"}; the numpy PCG64 generator is its `bit_generator.state`.  Loading checks
 the format, version and digest, then that the file belongs to this run (same config, seed and
-parameter count), and raises CheckpointError with the reason otherwise.  The digest catches
+parameter count, and the same warm start `init`, snn_mh_core.warm_start; a file without `init`
+is a run from the prior), and raises CheckpointError with the reason otherwise.  The digest catches
 edits and truncation; it is not a signature (whoever can write the run folder can also write
 a consistent file), but nothing in the file can run code: the worst a forged file can do is
 start the chain from another state.
@@ -27,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +39,9 @@ from snn_mh_core.mh import IterationRecord, MHChain
 from snn_mh_core.seeds import Role
 from snn_mh_core.trainer import Candidate, EpisodeRow, Phase, Trainer, ValidationRow
 from snn_mh_core.validation import SequentialCheck
+
+if TYPE_CHECKING:  # only the type: warm_start reads run folders, which import chains
+    from snn_mh_core.warm_start import WarmStart
 
 FORMAT = "snn_mh_checkpoint"
 VERSION = 5
@@ -70,6 +76,7 @@ def save(path: str, chain_set: ChainSet) -> None:
         "config": dataclasses.asdict(chain_set.config),
         "seed": chain_set.seed,
         "n_params": chain_set.n_params,
+        "init": None if chain_set.init is None else chain_set.init.as_dict(),
         "chain_set": _chain_set_state(chain_set),
     }
     state = _encode_floats(state)
@@ -213,8 +220,11 @@ def _chain_set_state(cs: ChainSet) -> dict:
 
 
 # -- reading -------------------------------------------------------------------------------------
-def load(path: str, config: TrainConfig, n_params: int, seed: int) -> ChainSet:
-    """The saved ChainSet, after checking the file is intact and belongs to this run."""
+def load(
+    path: str, config: TrainConfig, n_params: int, seed: int, init: WarmStart | None = None
+) -> ChainSet:
+    """The saved ChainSet, after checking the file is intact and belongs to this run (`init`:
+    the warm start it was started with, None: from the prior)."""
     try:
         with open(path) as fh:
             doc = json.load(fh)
@@ -247,8 +257,16 @@ def load(path: str, config: TrainConfig, n_params: int, seed: int) -> ChainSet:
             f"{path} was written by a run with another config, seed or parameter "
             f"count; use another run folder, or the same settings to resume"
         )
+    saved_init = state.get("init")  # a file without the entry: a run from the prior
+    if saved_init != (None if init is None else init.as_dict()):
+        was = "from the prior" if saved_init is None else f"from {saved_init.get('run')}"
+        now = "from the prior" if init is None else f"from {init.run}"
+        raise CheckpointError(
+            f"{path} was written by a run warm-started {was}, this one starts {now}; resume "
+            f"with the same init_from (INIT=), or use another run folder"
+        )
     try:
-        return _restore_chain_set(state["chain_set"], config, n_params, seed)
+        return _restore_chain_set(state["chain_set"], config, n_params, seed, init)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise CheckpointError(f"{path}: malformed state ({type(exc).__name__}: {exc})") from exc
 
@@ -330,8 +348,10 @@ def _restore_trainer(s: dict, config, n_params) -> Trainer:
     return t
 
 
-def _restore_chain_set(s: dict, config: TrainConfig, n_params: int, seed: int) -> ChainSet:
-    cs = ChainSet(config, n_params, seed, None, None)
+def _restore_chain_set(
+    s: dict, config: TrainConfig, n_params: int, seed: int, init: WarmStart | None
+) -> ChainSet:
+    cs = ChainSet(config, n_params, seed, None, None, init)
     if len(s["trainers"]) != len(cs.trainers):
         raise ValueError(f"{len(s['trainers'])} chains saved, the config has {len(cs.trainers)}")
     cs.trainers = [_restore_trainer(t, cs.trainers[0].config, n_params) for t in s["trainers"]]

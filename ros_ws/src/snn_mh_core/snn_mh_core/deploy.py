@@ -211,10 +211,10 @@ def check_against(net: DeployedNetwork, plant: dict) -> str | None:
     return None
 
 
-def check_layout(net: DeployedNetwork, layout: dict) -> str | None:
-    """Why the policy that announced `layout` does not run `net` as the file says, or None:
-    same layout, same settings (its capacity max_episodes aside) and, if it announces a
-    deployed network, the same theta."""
+def check_shape(net: DeployedNetwork, layout: dict) -> str | None:
+    """Why `net`'s theta does not fit the parameters of the policy that announced `layout`
+    (kind, sizes, blocks), or None; the settings may differ (a warm start may train on another
+    chip than its source's)."""
     expected = net.shape.layout()
     for key in ("kind", "obs_dim", "n_actions", "n_params", "blocks"):
         if layout.get(key) != expected[key]:
@@ -222,6 +222,16 @@ def check_layout(net: DeployedNetwork, layout: dict) -> str | None:
                 f"the policy announces a layout with {key}={layout.get(key)!r}; "
                 f"{net.path} needs {expected[key]!r}"
             )
+    return None
+
+
+def check_layout(net: DeployedNetwork, layout: dict) -> str | None:
+    """Why the policy that announced `layout` does not run `net` as the file says, or None:
+    same layout, same settings (its capacity max_episodes aside) and, if it announces a
+    deployed network, the same theta."""
+    problem = check_shape(net, layout)
+    if problem:
+        return problem
     settings = {k: v for k, v in layout.get("settings", {}).items() if k != "max_episodes"}
     if settings != net.settings():
         return (

@@ -8,7 +8,7 @@ whose episode ends takes the next job at once.  This is the speed limit the ROS 
 measured against, and a fast path for users who only want the algorithm.
 
     train_inprocess --env CartPole-v1 --seed 0 --out runs/x [--batch-size 64] [--randomize rig]
-        [name:=value ...]
+        [--init RUN] [name:=value ...]
     python -m snn_mh_core.inprocess ...          (the same, with only this package installed)
 """
 
@@ -25,6 +25,8 @@ from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env, require
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
 from snn_mh_core.randomization import Randomization, parse_randomize
+from snn_mh_core.warm_start import WarmStart, WarmStartError, summary_line
+from snn_mh_core.warm_start import load as load_warm_start
 
 
 def train_inprocess(
@@ -36,8 +38,10 @@ def train_inprocess(
     device: DeviceModel | None = None,
     batch_size: int = 1,
     randomization: Randomization | None = None,
+    init: WarmStart | None = None,
 ) -> ChainSet:
-    """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only)."""
+    """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only;
+    with `init`: every chain starts at that warm start's theta, snn_mh_core.warm_start)."""
     evaluator = BatchEvaluator(
         env_id, batch_size, sim_steps, input_scale, device, randomization=randomization
     )
@@ -49,6 +53,7 @@ def train_inprocess(
             seed,
             info["reward_threshold"],
             info.get("return_bounds"),
+            init,
         )
         while not trainer.done:
             evaluator.run(
@@ -91,6 +96,12 @@ def main(argv=None) -> int:
         default="",
         metavar="SPEC",
         help="domain randomisation: rig, rig:force_n=8..12, ... (docs/randomization.md)",
+    )
+    ap.add_argument(
+        "--init",
+        default="",
+        metavar="RUN",
+        help="warm start: every chain starts at that run folder's best theta (docs/model.md)",
     )
     ap.add_argument("params", nargs="*", metavar="NAME:=VALUE", help="mh_sampler parameters")
     args = ap.parse_args(argv)
@@ -138,12 +149,15 @@ def main(argv=None) -> int:
         env.close()
         params = resolve_reward_shift(params, info["max_episode_steps"])
         config = TrainConfig.from_flat(params)
-    except (EnvSpecError, ValueError, TypeError) as exc:
+        shape = LifShape(info["obs_dim"], info["n_actions"])
+        layout = shape.layout()
+        layout["settings"] = policy_settings(args.sim_steps, args.input_scale, DeviceModel())
+        init = load_warm_start(args.init) if args.init else None
+        if init is not None and init.mismatch(info, layout):
+            raise WarmStartError(init.mismatch(info, layout))
+    except (EnvSpecError, ValueError, TypeError) as exc:  # WarmStartError is a ValueError
         print(f"configuration error: {exc}", file=sys.stderr)
         return 2
-    shape = LifShape(info["obs_dim"], info["n_actions"])
-    layout = shape.layout()
-    layout["settings"] = policy_settings(args.sim_steps, args.input_scale, DeviceModel())
     started = time.monotonic()
     trainer = train_inprocess(
         args.env,
@@ -153,6 +167,7 @@ def main(argv=None) -> int:
         args.input_scale,
         batch_size=args.batch_size,
         randomization=randomization,
+        init=init,
     )
     wall = time.monotonic() - started
     run_config = {
@@ -160,6 +175,7 @@ def main(argv=None) -> int:
         "batch_size": args.batch_size,
         "policy_settings": layout["settings"],
         "plant": info,
+        "init": None if init is None else init.as_dict(),
     }
     summary = summarize(
         trainer,
@@ -177,6 +193,8 @@ def main(argv=None) -> int:
         f"{wall:.1f} s, {trainer.env_steps / wall:,.0f} env steps/s"
     )
     print(f"[train] run folder: {args.out}")
+    if summary_line(summary):
+        print(f"[train] {summary_line(summary)}")
     print(f"[train] {budget_line(summary)}")
     return 0
 

@@ -52,6 +52,10 @@ Proposal options (all off by default, which is the proposal above):
         used the independence kernel.  (Adaptation makes the chain inhomogeneous; eta_n -> 0
         is Vihola's diminishing-adaptation condition.)
 
+Warm start (`MHChain.warm_start`, snn_mh_core.warm_start): W_0 is another run's best instead
+of a prior draw, and s_0 (S_0) the proposal that run ended with if it adapted one; the chain is
+otherwise the same (W_0 is scored as the current sample of iteration 1, n counts from 1 again).
+
 Everything random comes from one numpy Generator seeded with `seed`: the same seed and the
 same returns give the same chain.
 """
@@ -204,6 +208,42 @@ class MHChain:
         init_rng = np.random.default_rng([seed, 0x5EED])
         return cls(config, init_rng.normal(0.0, config.prior_std, n_params), seed)
 
+    @classmethod
+    def warm_start(
+        cls,
+        config: MHConfig,
+        theta0,
+        seed: int,
+        proposal_scale: float | None = None,
+        proposal_chol=None,
+    ) -> "MHChain":
+        """W_0 = theta0 (another run's best) and, if given, the proposal that run ended with:
+        s_0 = proposal_scale (with adaptation "none" the fixed std), S_0 = proposal_chol, else
+        s_0 I ("ram").  Without them it is the config's proposal_std, as from the prior."""
+        chain = cls(config, theta0, seed)
+        if proposal_scale is not None:
+            chain.proposal_scale = float(proposal_scale)
+        if config.adaptation == "ram":
+            chain.proposal_chol = (
+                np.eye(chain.theta.size) * chain.proposal_scale
+                if proposal_chol is None
+                else np.array(proposal_chol, dtype=np.float64)
+            )
+            if chain.proposal_chol.shape != (chain.theta.size,) * 2:
+                raise ValueError(f"proposal_chol must be {chain.theta.size} x {chain.theta.size}")
+        return chain
+
+    def proposal_state(self) -> dict:
+        """The proposal the chain would draw from now, as a run folder keeps it for a warm
+        start: its adaptation, the scale s (for "ram" the RMS step per coordinate,
+        sqrt(tr(S S^T) / d)) and S ("ram" only)."""
+        if self.config.adaptation == "ram":
+            scale = float(np.linalg.norm(self.proposal_chol) / math.sqrt(self.theta.size))
+            chol = self.proposal_chol.tolist()
+        else:
+            scale, chol = float(self.proposal_scale), None
+        return {"adaptation": self.config.adaptation, "scale": scale, "chol": chol}
+
     def next_iteration(self) -> tuple[int, np.ndarray, np.ndarray]:
         """Start iteration n: (proposal_id, W', W_{n-1}).  Call complete_iteration next."""
         if self._pending is not None:
@@ -222,8 +262,8 @@ class MHChain:
             proposal = self.theta + self.proposal_chol @ U
         elif cfg.adaptation == "scale":
             proposal = self.theta + self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
-        else:
-            proposal = self.theta + self.rng.normal(0.0, cfg.proposal_std, self.theta.shape)
+        else:  # s_n = s_0: proposal_std, or the scale a warm start brought along
+            proposal = self.theta + self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
         self._pending = (proposal_id, proposal, independent, U)
         return proposal_id, proposal.copy(), self.theta.copy()
 

@@ -61,7 +61,8 @@ def summarize(
     `plant_steps` (training, validation, test, total); `plant_episodes_to_solve` is training +
     validation episodes until the first passing check (what a rig operator pays);
     `training_episodes_to_solve` the training episodes run when that candidate became best.
-    `test_*` and `solved` come from the test episodes, which no decision reads."""
+    `test_*` and `solved` come from the test episodes, which no decision reads.  `init`
+    names a warm start's source with its own figures, which are never added to these."""
     final = trainer.final_eval
     rows = trainer.rows
     test_n = len(final["returns"])
@@ -126,6 +127,8 @@ def summarize(
         "transport": transport,
         "plant": plant.get("plant"),
         "clamped_likelihoods": trainer.clamped_likelihoods,
+        # a warm start's source and what it cost (snn_mh_core.warm_start); None: from the prior
+        "init": None if trainer.init is None else trainer.init.describe(),
         "chains": trainer.chain_summaries(),
         "counters": counters or {},
         "config": config,
@@ -178,6 +181,8 @@ def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
         "theta": [float(x) for x in theta],
         "values": constrained_values(layout, theta),
         "settings": layout.get("settings", {}),
+        # the leading chain's final proposal, for a warm start from this run
+        "proposal": trainer.best_chain.proposal_state(),
     }
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,9 @@ from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import MHChain
 from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, seeds_for_test, train_seed, validation_seed
 from snn_mh_core.validation import SequentialCheck, Verdict
+
+if TYPE_CHECKING:  # only the type: warm_start reads run folders, which import chains
+    from snn_mh_core.warm_start import WarmStart
 
 
 class Phase(StrEnum):
@@ -112,15 +116,24 @@ class Trainer:
         seed: int,
         reward_threshold: float | None,
         return_bounds=None,
+        init: WarmStart | None = None,
     ):
+        """`init`: start the chain at another run's best (snn_mh_core.warm_start), not at a
+        draw from the prior."""
         if not 0 <= seed < MAX_CHAIN_SEED:
             raise ValueError(f"seed must be in [0, {MAX_CHAIN_SEED}), got {seed}")
+        if init is not None and init.n_params != n_params:
+            raise ValueError(f"the warm start has {init.n_params} parameters, not {n_params}")
         self.config = config
         self.seed = seed
         self.n_params = n_params
         self.reward_threshold = reward_threshold
         self.return_bounds = None if return_bounds is None else tuple(return_bounds)
-        self.chain = MHChain.from_prior(config.mh, n_params, seed)
+        self.chain = (
+            MHChain.from_prior(config.mh, n_params, seed)
+            if init is None
+            else init.chain(config.mh, seed)
+        )
         self.rows: list[EpisodeRow] = []
         self.validation_rows: list[ValidationRow] = []
         self.episodes_run = 0  # training episodes
