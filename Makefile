@@ -17,6 +17,7 @@ PLANT_PARAMS ?=
 POLICY_PARAMS ?=
 TEST_EPISODES ?=
 PLANT_CMD ?=
+INIT      ?=
 RECORD    ?= 1
 STORAGE   ?= mcap
 RECORD_STEPS ?= 1
@@ -50,16 +51,18 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 # BATCH= episodes per plant round; empty:
 # auto, tools/train_graph.py's AUTO_BATCH for gym, 1 for the real-time emulator);
 # TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH= episodes at once; empty: 1).
+# INIT=<run folder>: warm start, every chain at that run's best theta (docs/model.md#warm-start).
 train: setup
 ifeq ($(TRANSPORT),inprocess)
 	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
-	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(SAMPLER_PARAMS) \
+	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(if $(INIT),--init $(INIT)) $(SAMPLER_PARAMS) \
 	    $(if $(TEST_EPISODES),test_episodes:=$(TEST_EPISODES))
 else ifeq ($(TRANSPORT),ros2)
 	$(WS) $(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
 	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(or $(BATCH),auto) \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
 	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
+	    $(if $(INIT),--sampler-param init_from:=$(abspath $(INIT))) \
 	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
 	    $(if $(WORKERS),--workers $(WORKERS)) \
 	    --restart $(RESTART) $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)')

@@ -46,10 +46,14 @@ def assert_true_chain(run: Path) -> dict:
 
     from snn_mh_core.config import TrainConfig
     from snn_mh_core.inprocess import train_inprocess
+    from snn_mh_core.warm_start import from_run_config
 
     summary = json.loads((run / "summary.json").read_text())
     ref = train_inprocess(
-        summary["env_id"], summary["seed"], TrainConfig.from_flat(summary["config"])
+        summary["env_id"],
+        summary["seed"],
+        TrainConfig.from_flat(summary["config"]),
+        init=from_run_config(summary["config"]),
     )
     with open(run / "episodes.csv") as fh:
         rows = [

@@ -30,6 +30,7 @@ import graph
 
 from snn_mh_core import run_folder
 from snn_mh_core.run_folder import budget_line
+from snn_mh_core.warm_start import summary_line
 
 # --plant choice -> (package, executable, log name); ros2 run <package> <executable>
 PLANTS = {
@@ -410,6 +411,8 @@ def main(argv=None) -> int:
                 flush=True,
             )
     print(f"[train] run folder: {out}", flush=True)
+    if summary_line(s):  # a warm start's source, beside (never in) this run's figures
+        print(f"[train] {summary_line(s)}", flush=True)
     print(f"[train] {budget_line(s)}", flush=True)  # what the plant paid, and the test
     return 0
 

@@ -29,7 +29,7 @@ def plant_params(batch):
     return {"action_timeout_s": 0.3, "max_state_resends": 1, "batch_size": batch}
 
 
-def start_graph(nodes, probe, run, seed, batch=1, chains=1):
+def start_graph(nodes, probe, run, seed, batch=1, chains=1, init_from=""):
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     nodes.start("gym_bridge", "gym_bridge_node", plant_params(batch))
@@ -38,7 +38,7 @@ def start_graph(nodes, probe, run, seed, batch=1, chains=1):
     nodes.start(
         "mh_sampler",
         "mh_sampler_node",
-        {**SAMPLER, "seed": seed, "output_dir": str(run), "chains": chains},
+        {**SAMPLER, "seed": seed, "output_dir": str(run), "chains": chains, "init_from": init_from},
     )
     return results
 
@@ -115,21 +115,29 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
 
 
 def test_killed_sampler_resumes_from_its_checkpoint(nodes, probe, tmp_path):
+    """A warm-started run (init_from) killed and resumed is the uninterrupted warm-started run."""
+    from snn_mh_core.inprocess import main as train_inprocess
+
+    source = tmp_path / "source"  # a barely trained source: its episodes stay short
+    assert (
+        train_inprocess(
+            ["--out", str(source), "--seed", "1", "--episodes", "4", "test_episodes:=1"]
+            + ["adaptation:=scale"]
+        )
+        == 0
+    )
     run = tmp_path / "run"
-    results = start_graph(nodes, probe, run, seed=7, **BATCHED)
+    sampler = {**SAMPLER, "seed": 7, "output_dir": str(run), "chains": BATCHED["chains"]}
+    sampler["init_from"] = str(source)
+    results = start_graph(nodes, probe, run, seed=7, init_from=str(source), **BATCHED)
     probe.wait_for(lambda: len(results) >= 10, timeout=60, what="training under way")
     nodes.kill("mh_sampler")  # SIGKILL: no chance to write anything
     assert (run / "checkpoint.json").stat().st_size > 0 and not (run / "summary.json").exists()
-    nodes.start(
-        "mh_sampler",
-        "mh_sampler_node",
-        {**SAMPLER, "seed": 7, "output_dir": str(run), "chains": BATCHED["chains"]},
-        name="mh_sampler_2",
-    )
+    nodes.start("mh_sampler", "mh_sampler_node", sampler, name="mh_sampler_2")
     assert nodes.procs["mh_sampler_2"].wait(240) == 0, nodes.log("mh_sampler_2")
     assert "resuming from" in nodes.log("mh_sampler_2")
     summary = assert_true_chain(run)  # the chain of an uninterrupted run
-    assert summary["counters"]["resumed"] == 1
+    assert summary["counters"]["resumed"] == 1 and summary["init"]["run"] == str(source)
     # the counters cover the whole run, the episodes before the kill included
     assert summary["counters"]["env_steps"] == summary["plant_steps"]["total"]
     assert not (run / "checkpoint.json").exists()  # finished: nothing left to resume

@@ -53,6 +53,7 @@ def test_a_plant_that_cannot_start_ends_the_run_with_its_own_error(
         ("stop_when_sovled:=false", "unknown parameter(s) 'stop_when_sovled'"),
         ("proposal_std:=-1", "proposal_std must be > 0 and finite, got -1.0"),
         ("validation_alpha:=2", "validation_alpha must be in (0.0, 1.0), got 2.0"),
+        ("init_from:=/no/such/run", "init_from /no/such/run: no such run folder"),
     ],
 )
 def test_a_bad_sampler_parameter_is_refused_with_its_reason(tmp_path, domain_id, param, reason):
@@ -60,6 +61,22 @@ def test_a_bad_sampler_parameter_is_refused_with_its_reason(tmp_path, domain_id,
     err = one_clear_line(proc)
     assert proc.returncode == 2 and "mh_sampler failed with exit code 2" in err, err
     assert reason in err, err
+
+
+def test_a_warm_start_that_does_not_fit_the_plant_is_refused_before_training(tmp_path, domain_id):
+    from snn_mh_core.inprocess import main as train_inprocess
+
+    source = tmp_path / "source"  # a CartPole network, 8 episodes in one process
+    assert train_inprocess(["--out", str(source), "--episodes", "8", "test_episodes:=1"]) == 0
+    proc = launch(
+        tmp_path, domain_id, "--record", "0", "--env", "Acrobot-v1", "--sampler-param",
+        f"init_from:={source}",
+    )  # fmt: skip
+    err = one_clear_line(proc)
+    assert proc.returncode == 2 and "mh_sampler failed with exit code 2" in err, err
+    assert f"configuration error: cannot warm-start from {source}: " in err, err
+    assert "but plant gym_bridge runs Acrobot-v1 (6 observations, 3 actions)" in err, err
+    assert not (tmp_path / "run" / "episodes.csv").exists()
 
 
 def test_a_bad_plant_parameter_is_refused(tmp_path, domain_id):

@@ -206,9 +206,24 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
     assert s["test_episodes"] == 20
 
 
-def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_id):
+def test_emulated_device_warm_started_runs_the_same_over_ros_in_process_and_bag(
+    tmp_path, domain_id
+):
+    """Chip-in-the-loop training warm-started from an ideal run (INIT=, the sampler's
+    init_from): the graph's chain is the in-process one, and its bag replays it."""
+    from snn_mh_bag import bag_run
+    from snn_mh_core.inprocess import main as train_inprocess_main
     from snn_mh_core.lif import DeviceModel
+    from snn_mh_core.warm_start import from_run_config
 
+    source = tmp_path / "source"  # ideal, adapted scale: 16 episodes in one process
+    assert (
+        train_inprocess_main(
+            ["--out", str(source), "--seed", "2", "--episodes", "16", "--batch-size", "16"]
+            + ["test_episodes:=2", "adaptation:=scale"]
+        )
+        == 0
+    )
     out = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -216,19 +231,23 @@ def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_
         "--seed",
         "3",
         "--episodes",
-        "40",
+        "20",
         "--out",
         str(out),
         "--domain-id",
         str(domain_id),
-        "--record",
+        "--batch",
+        "16",
+        "--record-steps",
         "0",
         "--sampler-param",
-        "test_episodes:=10",
+        "test_episodes:=4",
         "--sampler-param",
         "stop_when_solved:=false",
         "--sampler-param",
         "validation:=false",  # no checks: this test is not about them
+        "--sampler-param",
+        f"init_from:={source}",
     ]
     for p in ("weight_bits:=6", "mismatch_std:=0.2", "membrane_noise_std:=0.05", "device_seed:=4"):
         cmd += ["--policy-param", p]
@@ -242,10 +261,26 @@ def test_emulated_device_runs_the_same_over_ros_and_in_process(tmp_path, domain_
         "membrane_noise_std": 0.05,
         "device_seed": 4,
     }
+    src = json.loads((source / "summary.json").read_text())
+    assert s["init"]["run"] == str(source) and s["init"]["plant_episodes"] == src["plant_episodes"]
+    assert f"[train] warm-started from {source}" in proc.stdout
     ref = train_inprocess(
-        "CartPole-v1", 3, TrainConfig.from_flat(s["config"]), device=DeviceModel(**device)
+        "CartPole-v1",
+        3,
+        TrainConfig.from_flat(s["config"]),
+        device=DeviceModel(**device),
+        init=from_run_config(s["config"]),
     )
     with open(out / "episodes.csv") as fh:
         rows = [(int(r["episode"]), float(r["return"])) for r in csv.DictReader(fh)]
     assert rows == [(r.episode, r.episode_return) for r in ref.rows]
     assert json.loads((out / "best_params.json").read_text())["settings"]["device"] == device
+    # the first current sample is the source's theta, and the bag rebuilds the run
+    theta = json.loads((source / "best_params.json").read_text())["theta"]
+    run = bag_run.load(out / "bag")
+    assert [(r.episode, r.episode_return) for r in run.rows] == rows
+    rebuilt = bag_run.summary(run)
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == s[key], key
+    first_current = next(r for _, r in sorted(run.requests.items()) if r.role == "current")
+    assert list(first_current.theta) == theta and first_current.proposal_id == 0

@@ -35,6 +35,7 @@ from mh_sampler.progress import ProgressTracker
 from mh_sampler.settings import PARAMETERS, resolve_test_episodes, split
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import (
+    EXIT_CONFIG_ERROR,
     EXIT_OK,
     EXIT_WRITE_FAILED,
     ConfigError,
@@ -42,7 +43,7 @@ from snn_mh_contract.node_support import (
     run_node,
 )
 from snn_mh_contract.requester import EXIT_FAILED, RequesterNode
-from snn_mh_core import checkpoint
+from snn_mh_core import checkpoint, warm_start
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, resolve_reward_shift
 from snn_mh_core.run_folder import best_params, budget_line, summarize, write_run_folder
@@ -69,6 +70,10 @@ class MhSampler(RequesterNode):
             )
         self.settings = settings
         self.seed, self.output_dir = settings.seed, settings.output_dir
+        try:  # a source that cannot start the run is refused before any graph is up
+            self.init = warm_start.load(settings.init_from) if settings.init_from else None
+        except warm_start.WarmStartError as exc:
+            raise ConfigError(str(exc)) from exc
         self.params = dict(sorted(values.items()))  # what the run was started with
 
         self.decision_pub = self.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
@@ -94,6 +99,10 @@ class MhSampler(RequesterNode):
             resolve_reward_shift(self.params, plant.max_episode_steps), plant.timing
         )
         self.train_config = TrainConfig.from_flat(self.params)
+        why = self.init and self.init.mismatch(plant.__dict__, layout)
+        if why:
+            self.client.fail(EXIT_CONFIG_ERROR, why)
+            return False
         self.trainer = self.new_or_resumed_trainer(plant, layout)
         if self.trainer is None:
             return False
@@ -112,6 +121,7 @@ class MhSampler(RequesterNode):
         self.get_logger().info(
             f"training {plant.env_id} on plant {plant.plant}: {layout['n_params']} parameters, "
             f"{layout['n_neurons']} neurons"
+            + ("" if self.init is None else f", every chain from {self.init.run}'s best")
         )
         return True
 
@@ -156,11 +166,14 @@ class MhSampler(RequesterNode):
                 self.seed,
                 plant.reward_threshold,
                 plant.return_bounds,
+                self.init,
             )
             trainer.run_id = uuid.uuid4().hex  # names this run in mh/run_info and its bags
             return trainer
         try:
-            trainer = checkpoint.load(path, self.train_config, layout["n_params"], self.seed)
+            trainer = checkpoint.load(
+                path, self.train_config, layout["n_params"], self.seed, self.init
+            )
         except checkpoint.CheckpointError as exc:
             self.client.fail(EXIT_FAILED, f"cannot resume: {exc}")
             return None
@@ -251,6 +264,7 @@ class MhSampler(RequesterNode):
             **self.params,
             "policy_settings": self.client.layout.get("settings", {}),
             "plant": self.client.plant.__dict__,
+            "init": None if self.init is None else self.init.as_dict(),  # rebuilds the start
         }
 
     # -- end ---------------------------------------------------------------------------------------

@@ -38,6 +38,11 @@ class SamplerSettings:
         f"continue from {CHECKPOINT_HINT} if it exists (an unfinished "
         f"run; a finished run removes it)",
     )
+    init_from: str = param(
+        "",
+        "warm start: a finished run folder; every chain starts at its best_params.json theta "
+        "(and adapted proposal scale); empty = from the prior",
+    )
     requester: RequesterSettings = field(default_factory=RequesterSettings)
 
     def __post_init__(self):

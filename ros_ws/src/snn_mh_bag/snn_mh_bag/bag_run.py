@@ -19,6 +19,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from snn_mh_contract import contract as c
+from snn_mh_core import warm_start
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.run_folder import best_params as run_folder_best_params
@@ -63,6 +64,7 @@ SUMMARY_KEYS = (
     "n_neurons",
     "n_params",
     "plant",
+    "init",
     "config",
 )
 
@@ -211,6 +213,7 @@ def replay(run: BagRun) -> ChainSet:
         run.run_info["seed"],
         run.plant.get("reward_threshold"),
         run.plant.get("return_bounds"),
+        warm_start.from_run_config(config),  # a warm start's theta_init, as the run began
     )
     while not chains.done:
         jobs = chains.next_jobs()
