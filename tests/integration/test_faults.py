@@ -29,7 +29,8 @@ def plant_params(batch):
     return {"action_timeout_s": 0.3, "max_state_resends": 1, "batch_size": batch}
 
 
-def start_graph(nodes, probe, run, seed, batch=1, chains=1, init_from=""):
+def start_graph(nodes, probe, run, seed, batch=1, chains=1, **sampler):
+    """Plant, policy, then the sampler (`sampler`: more of its parameters, e.g. init_from)."""
     results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
     infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
     nodes.start("gym_bridge", "gym_bridge_node", plant_params(batch))
@@ -38,7 +39,7 @@ def start_graph(nodes, probe, run, seed, batch=1, chains=1, init_from=""):
     nodes.start(
         "mh_sampler",
         "mh_sampler_node",
-        {**SAMPLER, "seed": seed, "output_dir": str(run), "chains": chains, "init_from": init_from},
+        {**SAMPLER, "seed": seed, "output_dir": str(run), "chains": chains, **sampler},
     )
     return results
 
