@@ -47,6 +47,7 @@ def assert_true_chain(run: Path) -> dict:
     from snn_mh_core.config import TrainConfig
     from snn_mh_core.inprocess import train_inprocess
     from snn_mh_core.randomization import parse_randomize
+    from snn_mh_core.warm_start import from_run_config
 
     summary = json.loads((run / "summary.json").read_text())
     # a randomised plant: the same settings, rebuilt from the spec the plant announced
@@ -59,6 +60,7 @@ def assert_true_chain(run: Path) -> dict:
         summary["seed"],
         TrainConfig.from_flat(summary["config"]),
         randomization=randomization,
+        init=from_run_config(summary["config"]),
     )
     with open(run / "episodes.csv") as fh:
         rows = [

@@ -22,6 +22,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from snn_mh_contract import contract as c
+from snn_mh_core import warm_start
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.run_folder import best_params as run_folder_best_params
@@ -66,6 +67,7 @@ SUMMARY_KEYS = (
     "n_neurons",
     "n_params",
     "plant",
+    "init",
     "config",
 )
 
@@ -279,6 +281,7 @@ def replay(run: BagRun) -> ChainSet:
         run.run_info["seed"],
         run.plant.get("reward_threshold"),
         run.plant.get("return_bounds"),
+        warm_start.from_run_config(config),  # a warm start's theta_init, as the run began
     )
     issued = set()
     while not chains.done:
