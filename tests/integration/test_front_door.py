@@ -56,6 +56,7 @@ def test_a_plant_that_cannot_start_ends_the_run_with_its_own_error(
         ("proposal_std:=-1", "proposal_std must be > 0 and finite, got -1.0"),
         ("validation_alpha:=2", "validation_alpha must be in (0.0, 1.0), got 2.0"),
         ("init_from:=/no/such/run", "init_from /no/such/run: no such run folder"),
+        ("init_from:=", "Couldn't parse parameter override rule: '-p init_from:='"),
     ],
 )
 def test_a_bad_sampler_parameter_is_refused_with_its_reason(tmp_path, domain_id, param, reason):

@@ -332,7 +332,17 @@ def run_node(node_factory, args=None, until_finished: bool = False, lean: bool =
         received.append(signum)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rcl could not parse the command line, e.g. `-p name:=` (empty)
+        reason = str(exc).split(", at ")[0].replace("failed to initialize rcl: ", "")
+        print(
+            f"[ERROR] configuration error: {reason} (a parameter needs a value: -p name:=value; "
+            f"an empty string is -p \"name:=''\")",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_CONFIG_ERROR
     node = loop = None
     interrupted = 130 if until_finished else 0
     code = 0
