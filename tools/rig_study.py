@@ -7,6 +7,10 @@ graph; the training config is TrainConfig's defaults of the code this runs with)
   gym         trained on Gymnasium's CartPole-v1;
   randomized  trained on CartPole-v1 randomised per episode (snn_mh_core.randomization,
               profile `rig` unless --randomize says otherwise);
+  rig         trained on the default rig (its model in lockstep) from the prior;
+  warm        trained on the default rig, every chain starting at the same seed's
+              `randomized` controller (a warm start, as make train INIT= does): what the rig
+              time to a rig-validated controller is once simulation has done its part;
 
 each seed's returned controller evaluated on
   * the gym test: plain CartPole-v1 on the 100 test seeds (snn_mh_core.seeds.seeds_for_test);
@@ -54,6 +58,7 @@ from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
 from snn_mh_core.lif import DeviceModel  # noqa: E402
 from snn_mh_core.randomization import RandomizedCartPoleBatch, parse_randomize  # noqa: E402
 from snn_mh_core.seeds import seeds_for_test  # noqa: E402
+from snn_mh_core.warm_start import WarmStart  # noqa: E402
 
 ENV_ID = "CartPole-v1"
 PERIOD_S = 0.02  # CartPole-v1's τ and the rig's control period
@@ -81,6 +86,8 @@ class Recipe:
     randomize: str = ""
     train_episode_steps: int = 500  # max_episode_steps of the training plant
     description: str = ""
+    plant: str = "gym"  # gym: CartPole-v1 (randomised or not); rig: the default rig's model
+    init_from: str = ""  # a recipe whose controller of the same seed starts every chain
 
 
 def recipes(randomize: str) -> dict[str, Recipe]:
@@ -90,6 +97,13 @@ def recipes(randomize: str) -> dict[str, Recipe]:
             "randomized",
             randomize,
             description=f"trained on CartPole-v1 randomised per episode (`{randomize}`)",
+        ),
+        "rig": Recipe("rig", plant="rig", description="trained on the rig from the prior"),
+        "warm": Recipe(
+            "warm",
+            plant="rig",
+            init_from="randomized",
+            description="trained on the rig, warm-started from the randomised controller",
         ),
     }
 
@@ -114,13 +128,23 @@ def run_episodes(theta, envs, seeds) -> tuple[np.ndarray, np.ndarray]:
     return np.array([out[s][0] for s in seeds]), np.array([out[s][1] for s in seeds])
 
 
-def train(recipe: Recipe, seed: int, episodes: int | None, test_episodes: int | None = None):
+def train(
+    recipe: Recipe,
+    seed: int,
+    episodes: int | None,
+    test_episodes: int | None = None,
+    init_theta=None,
+):
     """One in-process run of the recipe (TrainConfig defaults; `episodes`, `test_episodes` if
-    given): the ChainSet, trained and tested."""
+    given; every chain at `init_theta` if given, a warm start): the ChainSet, trained and
+    tested.  On the rig (recipe.plant "rig") the runs are the rig's model in lockstep, so a
+    step is 0.02 s of rig time."""
     changes = {"episodes": episodes, "test_episodes": test_episodes}
     config = TrainConfig(**{k: v for k, v in changes.items() if v is not None})
     randomization = parse_randomize(recipe.randomize)
-    if randomization is None:
+    if recipe.plant == "rig":
+        envs = RigLockstepBatch(BATCH, RIGS["rig"])
+    elif randomization is None:
         envs = CartPoleBatch(BATCH, max_episode_steps=recipe.train_episode_steps)
     else:
         envs = RandomizedCartPoleBatch(
@@ -129,7 +153,13 @@ def train(recipe: Recipe, seed: int, episodes: int | None, test_episodes: int | 
     info = envs.info
     threshold = THRESHOLD * recipe.train_episode_steps / 500  # 95 % of the episode, as 475/500
     evaluator = BatchEvaluator(ENV_ID, BATCH, envs=envs)
-    trainer = ChainSet(config, evaluator.shape.n_params, seed, threshold, info["return_bounds"])
+    init = None
+    if init_theta is not None:  # as make train INIT= starts it (no proposal adapted by default)
+        theta = tuple(float(v) for v in init_theta)
+        init = WarmStart(f"{recipe.init_from} seed {seed}", theta, None, None, None, {})
+    trainer = ChainSet(
+        config, evaluator.shape.n_params, seed, threshold, info["return_bounds"], init=init
+    )
     while not trainer.done:
         evaluator.run(
             trainer.next_jobs(),
@@ -166,9 +196,9 @@ def evaluate(
     return out
 
 
-def seed_task(recipe: Recipe, seed: int, args: dict) -> dict:
+def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
     started = time.monotonic()
-    trainer = train(recipe, seed, args["episodes"], args["test_episodes"])
+    trainer = train(recipe, seed, args["episodes"], args["test_episodes"], init_theta)
     theta = trainer.chosen_best()[1]
     steps = trainer.plant_steps()
     row = {
@@ -185,6 +215,7 @@ def seed_task(recipe: Recipe, seed: int, args: dict) -> dict:
             "training_validation": (steps["training"] + steps["validation"]) * PERIOD_S,
             "test": steps["test"] * PERIOD_S,
         },
+        "plant": recipe.plant,
         "own_test_mean": trainer.final_eval["mean"],  # on the plant it trained on
         "theta": [float(v) for v in theta],
         **evaluate(
@@ -323,7 +354,12 @@ def render(doc: dict, image: str | None) -> str:
         f"({meta['rig_episodes']} episodes "
         "each, the rig emulator's model in lockstep: `rig_emulator.lockstep`, command "
         f"latency {meta['command_latency_s'] * 1000:.1f} ms). Randomised training: "
-        f"`randomize={meta['randomize']}` ([randomization.md](randomization.md)).",
+        f"`randomize={meta['randomize']}` ([randomization.md](randomization.md)). The rows "
+        "trained on the rig train on the default rig's model in lockstep (its own test too), "
+        "so their plant time is rig time; the warm-started rows start every chain at the "
+        "same seed's randomised controller (`make train INIT=`), whose simulated cost is its "
+        "own row's, not added to theirs. A passing check needs at least 24 full episodes "
+        "(4 min of rig time).",
         "",
         "Second rig: " + ", ".join(f"`{k}` {v}" for k, v in meta["rig_2_changes"].items()) + ".",
         "",
@@ -472,7 +508,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs", help="folder for rig.md, rig.json, img/")
     ap.add_argument("--seeds", type=int, default=10, help="training seeds per recipe")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first..first+N-1")
-    ap.add_argument("--recipes", nargs="+", default=["gym", "randomized"])
+    ap.add_argument("--recipes", nargs="+", default=["gym", "randomized", "rig", "warm"])
     ap.add_argument("--randomize", default="rig", help="the randomized row's spec")
     ap.add_argument("--episodes", type=int, default=None, help="plant budget (default: config's)")
     ap.add_argument(
@@ -532,11 +568,21 @@ def main(argv=None) -> int:
         "hold_steps": args.hold_steps,
     }
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    work = [(table[name], s, options) for name in args.recipes for s in seeds]
+    missing = {table[r].init_from for r in args.recipes} - set(args.recipes) - {""}
+    if missing:
+        ap.error(f"recipes {sorted(missing)} must run too: others start from their controllers")
+    independent = [r for r in args.recipes if not table[r].init_from]
+    rows = []
     with get_context("fork").Pool(max(1, args.jobs)) as pool:
-        rows = pool.starmap(seed_task, work)
+        work = [(table[n], s, options) for n in independent for s in seeds]
+        rows += pool.starmap(seed_task, work)
+        theta = {(r["recipe"], r["seed"]): r["theta"] for r in rows}
+        then = [r for r in args.recipes if table[r].init_from]
+        work = [(table[n], s, options, theta[(table[n].init_from, s)]) for n in then for s in seeds]
+        rows += pool.starmap(seed_task, work)
+    rows.sort(key=lambda r: (args.recipes.index(r["recipe"]), r["seed"]))
     controllers = {}
-    for name in args.recipes:  # the first seed's controller of each recipe
+    for name in (r for r in args.recipes if table[r].plant == "gym"):  # first seed's, per recipe
         first = next(r for r in rows if r["recipe"] == name)
         controllers[f"{name} seed {first['seed']}"] = np.array(first["theta"])
     substeps = (
