@@ -56,12 +56,18 @@ def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
     md = (tmp_path / "rig.md").read_text()
     assert md.startswith("# From simulator to rig") and "do not edit by hand" in md
     assert (tmp_path / "img" / "rig_study.png").stat().st_size > 1000
+    recipes = ("gym", "randomized", "rig", "warm")
     assert [(r["recipe"], r["seed"]) for r in doc["rows"]] == [
-        ("gym", 5),
-        ("gym", 6),
-        ("randomized", 5),
-        ("randomized", 6),
+        (n, s) for n in recipes for s in (5, 6)
     ]
+    rows = {(r["recipe"], r["seed"]): r for r in doc["rows"]}
+    for seed in (5, 6):  # a warm row trained on the rig from its seed's randomised controller
+        warm, source = rows[("warm", seed)], rows[("randomized", seed)]
+        again = rig_study.train(
+            rig_study.recipes("rig")["warm"], seed, 6, test_episodes=3, init_theta=source["theta"]
+        )
+        assert list(again.chosen_best()[1]) == warm["theta"] and warm["plant"] == "rig"
+        assert again.init.theta == tuple(source["theta"])  # every chain started there
     for row in doc["rows"]:  # the figures are the controller's on the rig model, re-measured
         theta = np.array(row["theta"])
         returns, _ = rig_study.run_episodes(
