@@ -349,5 +349,8 @@ class Supervisor:
             f"{node.name} not ready after {timeout} s (no {text.strip()!r} in {node.log})"
         )
 
-    def stop(self, nodes=None, sig=signal.SIGINT, timeout: float = 10.0) -> None:
+    def stop(self, nodes=None, sig=signal.SIGTERM, timeout: float = 10.0) -> None:
+        # SIGTERM, not SIGINT: a node still importing when the run ends (another node failed at
+        # start) dies quietly instead of printing a KeyboardInterrupt traceback; a running node
+        # shuts down the same way on either (node_support.run_node)
         stop([n.proc for n in (self.nodes if nodes is None else nodes) if n.proc], sig, timeout)

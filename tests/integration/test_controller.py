@@ -8,6 +8,7 @@ is read back with rosbags and replayed through best_params.json and policy.nir."
 
 import json
 import math
+import re
 import subprocess
 import sys
 import threading
@@ -168,13 +169,22 @@ def test_killing_the_rig_makes_the_watchdog_send_the_safe_command(robot):
     )
     with robot.lock:
         last_state = robot.states[-1][0]  # (when the probe heard the rig's last reading)
+
+    def after():
+        return [(t, list(m.data)) for t, m in robot.commands if t > last_state]
+
+    # the probe may lag behind on a busy VM: wait for the safe command rather than a fixed time
+    robot.probe.wait_for(lambda: [0.0] in [d for _, d in after()], 10, "the safe command")
     time.sleep(1.0)  # silence goes on: still one event, one warning
     with robot.lock:
-        after = [(t, list(m.data)) for t, m in robot.commands if t > last_state]
-    safe = [t for t, data in after if data == [0.0]]
-    assert safe, after
-    assert STATE_TIMEOUT_S - 0.05 <= safe[-1] - last_state <= STATE_TIMEOUT_S + 1.0, after
-    assert after[-1][1] == [0.0]  # nothing but the safe command since
+        since = after()
+    assert since[-1][1] == [0.0], since  # nothing but the safe command since
+    # when it came, by the controller's own clock: state_timeout_s after the last state (its
+    # watchdog looks every state_timeout_s / 4), not at once and not much later
+    silent = float(
+        re.search(r"watchdog: no state for ([0-9.]+) s", robot.nodes.log("controller"))[1]
+    )
+    assert STATE_TIMEOUT_S <= silent <= STATE_TIMEOUT_S + 0.5, silent
     assert robot.counter("snn_controller", "watchdog_events") == 1
     assert robot.nodes.log("controller").count("watchdog: no state for") == 1
     robot.start_rig()

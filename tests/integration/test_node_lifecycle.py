@@ -23,7 +23,12 @@ NODES = [
 def test_nodes_exit_cleanly_on_signal(nodes, sig):
     for pkg, exe, _ in NODES:  # the sampler writes into the test's folder, not runs/
         nodes.start(
-            pkg, exe, {"output_dir": str(nodes.tmp_path / "run")} if pkg == "mh_sampler" else None
+            pkg,
+            exe,
+            {"output_dir": str(nodes.tmp_path / "run")} if pkg == "mh_sampler" else None,
+            # the rig in a namespace of its own: a second plant on the sampler's topics would
+            # end the run (a different plant announced itself) before the signal comes
+            extra_args=["-r", "__ns:=/rig"] if pkg == "rig_emulator" else [],
         )
     time.sleep(2.0)
     for pkg, exe, expected in NODES:

@@ -335,9 +335,9 @@ def run_node(node_factory, args=None, until_finished: bool = False, lean: bool =
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rcl could not parse the command line, e.g. `-p name:=` (empty)
-        reason = str(exc).split(", at ")[0].replace("failed to initialize rcl: ", "")
+        why = str(exc).split(", at ")[0].replace("failed to initialize rcl: ", "")
         print(
-            f"[ERROR] configuration error: {reason} (a parameter needs a value: -p name:=value; "
+            f"[ERROR] configuration error: {why} (a parameter needs a value: -p name:=value; "
             f"an empty string is -p \"name:=''\")",
             file=sys.stderr,
             flush=True,
