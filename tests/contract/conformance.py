@@ -867,6 +867,26 @@ def check_queue(client, episode_id=51):
     )
 
 
+def malformed_requests(base: dict) -> list[tuple[str, str]]:
+    """(drop reason, request text) of the malformed requests both suites send (P17, Q4):
+    `base` is a valid request, each entry breaks one field of it."""
+    theta = base["theta"]
+    return [
+        ("malformed_json", "{not json"),
+        ("malformed_json", "[1, 2]"),
+        ("non_finite", json.dumps({**base, "theta": [float("nan")] * len(theta)})),
+        ("bad_field", json.dumps({**base, "episode_id": -4})),
+        ("bad_field", json.dumps({**base, "episode_id": 0})),
+        ("bad_field", json.dumps({**base, "episode_id": 2**53})),
+        ("bad_field", json.dumps({**base, "attempt": -1})),
+        ("bad_field", json.dumps({**base, "role": "boss"})),
+        ("bad_field", json.dumps({**base, "seed": 2**32})),
+        ("bad_field", json.dumps({**base, "seed": 1.5})),
+        ("bad_field", json.dumps({**base, "theta": "0"})),
+        ("bad_field", json.dumps({k: v for k, v in base.items() if k != "proposal_id"})),
+    ]
+
+
 def check_bad_requests(client, episode_id=61):
     """P17: a valid request of every role runs, each malformed request is dropped under its
     reason and starts no episode; P19 the plant counts them as dropped requests and reports
@@ -886,20 +906,7 @@ def check_bad_requests(client, episode_id=61):
     base = dict(
         episode_id=episode_id, attempt=0, proposal_id=1, role="proposal", seed=3, theta=[0.0]
     )
-    bad = [
-        ("malformed_json", "{not json"),
-        ("malformed_json", "[1, 2]"),
-        ("non_finite", json.dumps({**base, "theta": [float("nan")]})),
-        ("bad_field", json.dumps({**base, "episode_id": -4})),
-        ("bad_field", json.dumps({**base, "episode_id": 0})),
-        ("bad_field", json.dumps({**base, "episode_id": 2**53})),
-        ("bad_field", json.dumps({**base, "attempt": -1})),
-        ("bad_field", json.dumps({**base, "role": "boss"})),
-        ("bad_field", json.dumps({**base, "seed": 2**32})),
-        ("bad_field", json.dumps({**base, "seed": 1.5})),
-        ("bad_field", json.dumps({**base, "theta": "0"})),
-        ("bad_field", json.dumps({k: v for k, v in base.items() if k != "proposal_id"})),
-    ]
+    bad = malformed_requests(base)
     for _, text in bad:
         client.request_json(text)
     wanted = Counter(reason for reason, _ in bad)

@@ -30,6 +30,7 @@ from conformance import (
     expect_graph,
     expect_latched,
     expect_running,
+    malformed_requests,
     run_concurrently,  # noqa: F401  (the test modules run the checks with it)
     second_request_publisher,
     table,
@@ -399,20 +400,8 @@ def check_bad_requests(client, episode_id=700):
     base = dict(
         episode_id=episode_id, attempt=0, proposal_id=1, role="proposal", seed=3, theta=[0.5] * n
     )
-    bad = [
-        ("malformed_json", "{not json"),
-        ("malformed_json", "[1, 2]"),
-        ("non_finite", json.dumps({**base, "theta": [float("nan")] * n})),
+    bad = malformed_requests(base) + [
         ("non_finite", json.dumps(base).replace("0.5]", "1e999]")),  # inf
-        ("bad_field", json.dumps({**base, "episode_id": -4})),
-        ("bad_field", json.dumps({**base, "episode_id": 0})),
-        ("bad_field", json.dumps({**base, "episode_id": 2**53})),
-        ("bad_field", json.dumps({**base, "attempt": -1})),
-        ("bad_field", json.dumps({**base, "role": "boss"})),
-        ("bad_field", json.dumps({**base, "seed": 2**32})),
-        ("bad_field", json.dumps({**base, "seed": 1.5})),
-        ("bad_field", json.dumps({**base, "theta": "0"})),
-        ("bad_field", json.dumps({k: v for k, v in base.items() if k != "proposal_id"})),
         ("wrong_size", json.dumps({**base, "theta": [0.5] * (n + 1)})),
         ("wrong_size", json.dumps({**base, "theta": []})),
     ]
