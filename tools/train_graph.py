@@ -344,6 +344,16 @@ def main(argv=None) -> int:
         }
         return ros_args("snn_mh_bag", params, [])
 
+    def say_how_to_resume(rc) -> None:
+        """A node that could not write (exit 4: the sampler at a checkpoint, or the recorder)
+        left the run at its last complete checkpoint."""
+        if rc == graph.EXIT_WRITE_FAILED and (out / "checkpoint.json").is_file():
+            say(
+                "[train] the run stopped at its last complete checkpoint: with space on "
+                "the disk, the same command resumes it"
+                + (f" and make recover BAG={bags[-1]} repairs its bag" if bags else "")
+            )
+
     try:
         subscribers = 2
         if args.record:
@@ -430,12 +440,7 @@ def main(argv=None) -> int:
         else:
             say(f"[train] {exc}")
             rc = exc.node.proc.returncode if isinstance(exc, graph.NodeFailed) else 1
-            if rc == graph.EXIT_WRITE_FAILED and (out / "checkpoint.json").is_file():
-                say(
-                    "[train] the run stopped at its last complete checkpoint: with space on "
-                    "the disk, the same command resumes it"
-                    + (f" and make recover BAG={bags[-1]} repairs its bag" if bags else "")
-                )
+            say_how_to_resume(rc)
             return rc if rc and rc > 0 else 1
     finally:
         workers_and_sampler = [n for n in graph_nodes.nodes if n is not recorder]
@@ -448,6 +453,7 @@ def main(argv=None) -> int:
     summary = out / "summary.json"
     if code != 0 or not summary.is_file():
         say(f"[train] mh_sampler failed with exit code {code}; logs in {logs}")
+        say_how_to_resume(code)
         return code or 1
     s = json.loads(summary.read_text())
     print(
