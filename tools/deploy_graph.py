@@ -44,6 +44,10 @@ from snn_policy.controller_core import NetworkError, load_network
 DEPLOY_JSON = "deploy.json"
 ROBOTS = ("rig", "none")
 STATE_TOPIC = "/joint_states"  # the defaults of the controller and the rig
+# SCHED_FIFO priority the rig (the robot's driver) and the controller ask for, as ros2_control's
+# controller_manager does (thread_priority 50); realtime_priority:=0 in RIG_PARAMS /
+# CONTROLLER_PARAMS turns it off.  The nodes' own default is 0 (docs/deploy.md says why).
+REALTIME_PRIORITY = 50
 COMMAND_TOPIC = "/effort_controller/commands"
 RIG = ("rig_emulator", "cartpole_rig_node", "cartpole_rig")
 CONTROLLER = ("snn_policy", "snn_controller_node", "snn_controller")
@@ -160,6 +164,20 @@ def read_bag(bag: Path, topics: list[str]) -> dict:
                 for s in reader.deserialize(raw, conn.msgtype).status:
                     status[s.name] = {kv.key: kv.value for kv in s.values}
     return {"messages": counts, "status": status}
+
+
+def realtime_report(nodes: dict, params: dict) -> dict:
+    """Per node the SCHED_FIFO priority it asked for and whether the OS granted it (its log
+    says: node_support.set_realtime_priority)."""
+    out = {}
+    for name, node in nodes.items():
+        priority = int(params[name].get("realtime_priority", REALTIME_PRIORITY))
+        log = node.log.read_text() if node.log.exists() else ""
+        out[name] = {
+            "priority": priority,
+            "applied": priority > 0 and f"SCHED_FIFO priority {priority} on" in log,
+        }
+    return out
 
 
 def number(values: dict, key: str, kind=float):
@@ -299,13 +317,19 @@ def main(argv=None) -> int:
     )
     rig = node(
         RIG,
-        {"mode": "robot", "min_subscribers": 2},  # the controller and the recorder
+        # min_subscribers: the controller and the recorder
+        {"mode": "robot", "min_subscribers": 2, "realtime_priority": REALTIME_PRIORITY},
         [f"{k}:={v}" for k, v in rig_params.items()],
         "cartpole_rig.log",
     )
     controller = node(
         CONTROLLER,
-        {"params_file": network.path, "obs_low": ros_array(low), "obs_high": ros_array(high)},
+        {
+            "params_file": network.path,
+            "obs_low": ros_array(low),
+            "obs_high": ros_array(high),
+            "realtime_priority": REALTIME_PRIORITY,
+        },
         args.controller_param,
         "snn_controller.log",
     )
@@ -383,6 +407,12 @@ def main(argv=None) -> int:
         "domain_id": domain,
         "host": {  # latency figures mean something on a quiet machine only
             "cpus": os.cpu_count(),
+            "realtime": realtime_report(
+                {"rig": rig, "controller": controller}
+                if args.robot == "rig"
+                else {"controller": controller},
+                {"rig": rig_params, "controller": controller_params},
+            ),
             "load_average_start": load_at_start,
             "load_average_end": os.getloadavg()[0],
         },

@@ -8,7 +8,9 @@ is read back with rosbags and replayed through best_params.json and policy.nir."
 
 import json
 import math
+import os
 import re
+import shutil
 import subprocess
 import sys
 import threading
@@ -228,6 +230,43 @@ def test_a_controller_that_does_not_fit_is_refused_with_one_line(trained, tmp_pa
         assert proc.stderr.strip().count("\n") == 0 and text in proc.stderr, proc.stderr
 
 
+def test_realtime_priority_is_applied_to_every_thread_or_refused_with_one_line(trained, tmp_path):
+    """realtime_priority:=N puts every thread of the node (its loop and the middleware's) under
+    SCHED_FIFO; where the OS refuses (here: without CAP_SYS_NICE, as a user without rights)
+    the node says so in one line and runs on at normal priority."""
+    env = graph.workspace_env(new_domain_id())
+    exe = str(graph.resolve_executable("snn_policy", "snn_controller_node", env))
+    cmd = [exe, "--ros-args", "-p", f"params_file:={trained}", "-p", "realtime_priority:=10"]
+    refused = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
+    cases = []
+    if os.geteuid() == 0:
+        cases.append(("granted", cmd))
+        if shutil.which("setpriv"):
+            cases.append(("refused", refused + cmd))
+    else:
+        cases.append(("refused", cmd))  # no rtprio limit by default
+    for case, args in cases:
+        log = tmp_path / f"{case}.log"
+        with open(log, "w") as out:
+            proc = subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            graph.wait_for_line(log, "controlling with", proc, timeout=30)
+            text = log.read_text()
+            if case == "granted":
+                assert "SCHED_FIFO priority 10 on" in text, text
+                tids = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+                assert len(tids) > 1 and all(
+                    os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids
+                )
+            else:
+                assert text.count("the OS refused SCHED_FIFO") == 1, text
+                assert os.sched_getscheduler(proc.pid) == os.SCHED_OTHER
+            assert proc.poll() is None and "Traceback" not in text
+        finally:
+            proc.terminate()
+            proc.wait(timeout=20)
+
+
 # -- make deploy --------------------------------------------------------------------------------
 def bag_states_and_commands(bag):
     """The bag's joint states [(names, positions, velocities, stamp_s)] and commands."""
@@ -277,6 +316,13 @@ def test_make_deploy_writes_deploy_json_and_a_bag_that_replays_through_both_netw
     assert ctl["latency_us"]["p50"] <= ctl["latency_us"]["p99"] <= ctl["latency_us"]["max"]
     assert f"falls {rig['falls']};" in proc.stdout and "watchdog events 0," in proc.stdout
     assert "p99" in proc.stdout and "wrote" in proc.stdout
+    # both asked for SCHED_FIFO 50, as ros2_control's controller manager does
+    realtime = report["host"]["realtime"]
+    assert {r["priority"] for r in realtime.values()} == {50} and set(realtime) == {
+        "rig",
+        "controller",
+    }
+    assert all(r["applied"] == (os.geteuid() == 0) for r in realtime.values()), realtime
     # the bag reads back: every state the rig published and every command the controller sent
     states, commands = bag_states_and_commands(run / "deploy_bag")
     assert report["bag_messages"] == {

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.typesys import Stores, get_typestore
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension
 
 from snn_mh_contract import cdr
@@ -371,3 +372,106 @@ def test_decoded_tables_are_native_writable_copies():
 def test_the_codec_module_needs_no_rclpy():
     code = "import sys, snn_mh_contract.cdr; assert 'rclpy' not in sys.modules, 'rclpy imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --- sensor_msgs/JointState (the controller's state topic) -----------------------------------
+JS = "sensor_msgs/msg/JointState"
+
+
+def random_joint_states(n, seed=0):
+    """JointStates of every shape a driver may send: 0..5 joints with names of 0..40 characters
+    (non-ASCII too, so strings of odd byte lengths shift the alignment of what follows), frame
+    ids of 0..9 characters, empty or full velocity and effort arrays, any doubles."""
+    rng = np.random.default_rng(seed)
+    alphabet = list("abcxyz_09") + ["é", "θ", "日"]
+    for k in range(n):
+        joints = int(rng.integers(0, 6))
+        names = ["".join(rng.choice(alphabet, int(rng.integers(0, 41)))) for _ in range(joints)]
+        msg = JointState(name=names)
+        msg.header.frame_id = "".join(rng.choice(alphabet[:6], int(rng.integers(0, 10))))
+        msg.header.stamp.sec = int(rng.integers(-(2**31), 2**31))
+        msg.header.stamp.nanosec = int(rng.integers(0, 10**9))
+        values = lambda: rng.normal(size=joints) * 10.0 ** rng.integers(-300, 300, joints)  # noqa: E731
+        msg.position = values().tolist()
+        msg.velocity = values().tolist() if k % 3 else []  # every third one: no velocities
+        msg.effort = values().tolist() if k % 2 else []
+        yield msg
+
+
+def fields_of(msg):
+    s = msg.header.stamp
+    return s.sec, s.nanosec, tuple(msg.name), tuple(msg.position), tuple(msg.velocity)
+
+
+def test_joint_state_bytes_decode_as_rclpys_deserializer_reads_them():
+    """Against rclpy's serialize_message (little endian) and the rosbags codec (also big
+    endian), on many messages; the cache of the last names must never leak into the next."""
+    decoded = 0
+    for msg in random_joint_states(300):
+        want = fields_of(msg)
+        raw = serialize_message(msg)
+        assert fields_of(deserialize_message(raw, JointState)) == want  # the reference itself
+        got = cdr.decode_joint_state(raw)
+        assert got == want and all(type(v) is float for v in got[3] + got[4])
+        assert c.decode_joint_state(raw) == want
+        bag = STORE.types[JS](
+            header=STORE.types["std_msgs/msg/Header"](
+                stamp=STORE.types["builtin_interfaces/msg/Time"](
+                    sec=msg.header.stamp.sec, nanosec=msg.header.stamp.nanosec
+                ),
+                frame_id=msg.header.frame_id,
+            ),
+            name=list(msg.name),
+            position=np.array(msg.position),
+            velocity=np.array(msg.velocity),
+            effort=np.array(msg.effort),
+        )
+        for little in (True, False):
+            assert (
+                cdr.decode_joint_state(bytes(STORE.serialize_cdr(bag, JS, little_endian=little)))
+                == want
+            )
+        decoded += 1
+    assert decoded == 300
+
+
+def test_a_driver_repeating_its_joints_reuses_the_parse_and_only_then():
+    a = JointState(name=["cart", "pole"], position=[1.0, 2.0], velocity=[3.0, 4.0])
+    b = JointState(name=["cart", "polf"], position=[5.0, 6.0])
+    c_ = JointState(name=["cart", "pole"], position=[7.0, 8.0])
+    c_.header.frame_id = "x"  # the same names after another frame_id
+    for msg in (a, b, a, c_, a, a):
+        assert cdr.decode_joint_state(serialize_message(msg)) == fields_of(msg)
+
+
+def test_bytes_that_are_no_joint_state_are_a_bad_layout_never_a_crash():
+    msg = JointState(name=["cart", "pole"], position=[0.1, 0.2], velocity=[0.3, 0.4])
+    msg.effort = [1.0, 0.0]
+    raw = serialize_message(msg)
+    cut = [raw[:n] for n in range(len(raw) - 7)]  # the last doubles cut short (or more)
+    rng = np.random.default_rng(4)
+    noise = [b"\x00\x01\x00\x00" + rng.bytes(int(rng.integers(0, 80))) for _ in range(300)]
+    huge = raw[:4] + struct.pack("<iII", 0, 1, 0) + struct.pack("<I", 2**31)  # 2^31 names
+    for bad in cut + [huge, b"\x00\x01\x00\x00 these bytes are no JointState"]:
+        with pytest.raises(cdr.CdrError):
+            cdr.decode_joint_state(bad)
+        assert reason_of(c.decode_joint_state, bad)[0] == "bad_layout"
+    for bad in noise:  # random bytes: refused as above, or (rarely) some JointState
+        try:
+            sec, nanosec, names, positions, velocities = c.decode_joint_state(bad)
+        except c.ContractError as exc:
+            assert exc.reason == "bad_layout"
+        else:
+            assert all(type(v) is float for v in positions + velocities)
+    # trailing bytes (a payload padded to 4) are ignored, as Fast-CDR ignores them
+    assert cdr.decode_joint_state(raw + b"\x55" * 4) == fields_of(msg)
+
+
+def test_another_encoding_of_a_joint_state_goes_to_the_middlewares_deserializer():
+    """An encapsulation cdr does not read (here: an unknown one) is handed to rclpy, whose
+    refusal is a bad_layout too."""
+    raw = serialize_message(JointState(name=["cart"], position=[0.5]))
+    with pytest.raises(cdr.CdrError) as exc:
+        cdr.decode_joint_state(b"\x00\x0b" + raw[2:])
+    assert exc.value.unsupported
+    assert reason_of(c.decode_joint_state, b"\x00\x0b" + raw[2:])[0] == "bad_layout"

@@ -144,6 +144,34 @@ def test_the_network_is_the_trained_lif_with_its_membrane_carried_over(run):
     assert 0 < sum(actions) < len(actions)  # both actions: the test below can see a difference
 
 
+def test_a_noisy_device_runs_through_the_general_path_and_a_plain_one_through_lif_single(
+    tmp_path,
+):
+    """The node's per-state step is LifSingle where it is bit for bit LifNetwork.step (tested
+    in test_lif.py), the batched general path with membrane noise."""
+    theta = np.random.default_rng(7).normal(0.0, 3.0, LifShape(4, 2).n_params)
+    plain = load_network(str(write_run(tmp_path / "plain", theta)))
+    assert plain.single is not None
+    noisy_run = write_run(tmp_path / "noisy", theta)
+    best = json.loads((noisy_run / "best_params.json").read_text())
+    best["settings"]["device"]["membrane_noise_std"] = 0.05
+    (noisy_run / "best_params.json").write_text(json.dumps(best))
+    noisy = load_network(str(noisy_run))
+    assert noisy.single is None
+    ref = LifNetwork(LifShape(4, 2), theta, 8, device=DeviceModel(membrane_noise_std=0.05))
+    obs = observations()
+    assert [noisy.act(o) for o in obs] == [int(ref.step(o[None])[0][0]) for o in obs]
+
+
+def test_a_driver_that_reorders_its_joints_is_read_by_name_every_time():
+    r = reader()
+    assert r.read(["cart", "pole"], [1.0, 0.1], [2.0, 0.2], 1.0) == [1.0, 2.0, 0.1, 0.2]
+    assert r.read(["pole", "cart"], [0.3, 1.5], [0.4, 2.5], 1.1) == [1.5, 2.5, 0.3, 0.4]
+    with pytest.raises(StateRejected, match="lacks joint"):
+        r.read(["pole", "wheel"], [0.3, 1.5], [0.4, 2.5], 1.2)
+    assert r.read(["pole", "cart"], [0.5, 1.0], [0.6, 3.0], 1.3) == [1.0, 3.0, 0.5, 0.6]
+
+
 def test_the_nir_file_gives_the_actions_of_best_params(run):
     export_run(run)
     net, nir_net = (

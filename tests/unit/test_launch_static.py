@@ -158,7 +158,7 @@ def test_the_controller_launch_starts_deploy_graphs_nodes_with_their_files(contr
         exe = INSTALL / package / "lib" / package / executable
         assert exe.is_file() and os.access(exe, os.X_OK), exe
         assert (INSTALL / package / "share" / package / files[node_name]).is_file(), node_name
-    for name in ("ROBOTS", "STATE_TOPIC", "COMMAND_TOPIC"):
+    for name in ("ROBOTS", "STATE_TOPIC", "COMMAND_TOPIC", "REALTIME_PRIORITY"):
         assert literal(controller_tree, name) == getattr(deploy_graph, name), name
     # the one Node(...) takes its package and executable from those tables
     (node,) = calls(controller_tree, "Node")
@@ -167,9 +167,19 @@ def test_the_controller_launch_starts_deploy_graphs_nodes_with_their_files(contr
     assert ast.unparse(kwargs["executable"]) == "executable"
     assert "ros_arguments" in kwargs
     # the rig waits for the controller and the recorder, as deploy_graph starts it
+    # and both ask for deploy_graph's real-time priority
     started = {ast.unparse(c.args[0]): c for c in calls(controller_tree, "node")}
     assert set(started) == {"RIG", "CONTROLLER", "RECORDER"}
-    assert ast.literal_eval(started["RIG"].args[1]) == {"mode": "robot", "min_subscribers": 2}
+    rig_params = next(
+        a.value
+        for a in ast.walk(controller_tree)
+        if isinstance(a, ast.Assign) and ast.unparse(a.targets[0]) == "rig"
+    )
+    assert ast.unparse(started["RIG"].args[1]) == "rig"
+    assert ast.unparse(rig_params) == (
+        "{'mode': 'robot', 'min_subscribers': 2, 'realtime_priority': REALTIME_PRIORITY}"
+    )
+    assert "'realtime_priority': REALTIME_PRIORITY" in ast.unparse(started["CONTROLLER"].args[1])
 
 
 def test_the_controller_launch_arguments_are_deploy_graphs_options(controller_tree):

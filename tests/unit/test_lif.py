@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape, logit, pack, readout, unpack
+from snn_mh_core.lif import (
+    DeviceModel,
+    LifNetwork,
+    LifShape,
+    LifSingle,
+    logit,
+    pack,
+    readout,
+    unpack,
+)
 
 
 def net_of(W_in, W_lat, alpha, mu, M):
@@ -186,3 +195,61 @@ def test_pool_steps_many_episodes_exactly_like_one_network_each(device):
         got = pool.step([slot_of[i] for i in active], obs)
         want = [int(singles[i].step(obs[k][None, :])[0][0]) for k, i in enumerate(active)]
         assert got.tolist() == want
+
+
+def random_network(rng, device=None):
+    """A network of random size, weights strong enough to spike, random sim_steps and scale."""
+    shape = LifShape(int(rng.integers(1, 7)), int(rng.integers(2, LifSingle.MAX_ACTIONS + 1)))
+    theta = rng.normal(0.0, float(rng.choice([0.3, 1.0, 3.0, 10.0])), shape.n_params)
+    scale, sim_steps = rng.uniform(0.5, 2.0, shape.obs_dim), int(rng.integers(1, 12))
+    return lambda: LifNetwork(shape, theta, sim_steps, scale, device)
+
+
+@pytest.mark.parametrize(
+    "device", [None, DeviceModel(weight_bits=4), DeviceModel(mismatch_std=0.1, device_seed=3)]
+)
+def test_the_single_network_step_is_simulate_bit_for_bit(device):
+    """LifSingle (the controller's per-state step) against LifNetwork.step on many random
+    networks and observations: the same action, and the same V and u to the last bit, step
+    after step (the membrane carried over), across a reset, on a device's programmed weights."""
+    rng = np.random.default_rng(11)
+    spikes = actions = 0
+    for _ in range(120):
+        make = random_network(rng, device)
+        ref, single = make(), LifSingle(make())
+        for k in range(40):
+            if k == 25:
+                ref.reset()
+                single.reset()
+            obs = rng.normal(0.0, 1.0, ref.shape.obs_dim) * 10.0 ** rng.integers(-2, 3)
+            want, counts = ref.step(obs[None])
+            got = single.act(obs.tolist() if k % 2 else obs)  # a list (the reader's) or an array
+            assert got == int(want[0])
+            assert np.array(single.V).tobytes() == ref.V[0].tobytes()
+            assert np.array(single.u).tobytes() == ref.u[0].tobytes()
+            spikes += int(counts.sum())
+            actions += got
+    assert spikes > 1000 and actions > 100  # the comparison saw spiking, deciding networks
+
+
+def test_the_single_network_step_takes_over_a_running_network_and_knows_its_limits():
+    rng = np.random.default_rng(2)
+    make = random_network(rng)
+    ref, net = make(), make()
+    for _ in range(5):  # some membrane state to take over
+        obs = rng.normal(size=ref.shape.obs_dim)[None] * 5.0
+        ref.step(obs)
+        net.step(obs)
+    single = LifSingle(net)
+    obs = rng.normal(size=ref.shape.obs_dim) * 5.0
+    assert single.act(obs) == int(ref.step(obs[None])[0][0])
+    assert np.array(single.V).tobytes() == ref.V[0].tobytes()
+    shape = LifShape(4, 2)
+    theta = np.zeros(shape.n_params)
+    noisy = LifNetwork(shape, theta, device=DeviceModel(membrane_noise_std=0.1))
+    big = LifNetwork(LifShape(2, LifSingle.MAX_ACTIONS + 1), np.zeros(LifShape(2, 9).n_params))
+    batch = LifNetwork(shape, np.zeros((3, shape.n_params)))
+    for general in (noisy, big, batch):  # these run through the general path
+        assert not LifSingle.supports(general)
+        with pytest.raises(ValueError, match="LifSingle runs one noise-free network"):
+            LifSingle(general)

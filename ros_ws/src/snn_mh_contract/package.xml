@@ -10,6 +10,7 @@
   <depend>rclpy</depend>
   <depend>std_msgs</depend>
   <depend>diagnostic_msgs</depend>
+  <depend>sensor_msgs</depend>
   <depend>rcl_interfaces</depend>
   <depend>snn_mh_core</depend>
   <exec_depend>python3-numpy</exec_depend>

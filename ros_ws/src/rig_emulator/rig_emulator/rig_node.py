@@ -37,7 +37,12 @@ from rig_emulator.cartpole_rig import N_ACTIONS, N_STATE, CartPoleRig
 from rig_emulator.robot_mode import RobotMode
 from rig_emulator.settings import PARAMETERS, RigSettings
 from snn_mh_contract import contract as c
-from snn_mh_contract.node_support import ConfigError, declare_table, run_node
+from snn_mh_contract.node_support import (
+    ConfigError,
+    declare_table,
+    run_node,
+    set_realtime_priority,
+)
 from snn_mh_contract.plant import PlantNode, action_problem
 from snn_mh_core.episode_runner import EpisodeOutcome
 from snn_mh_core.params import from_flat
@@ -57,6 +62,7 @@ class CartPoleRigNode(PlantNode):
         self.reset_duration_s = settings.reset_duration_s
         self.start_timeout_s = settings.start_timeout_s
         self.mode = settings.mode
+        set_realtime_priority(self, settings.realtime_priority)  # as ros2_control's loop
         self.rig = CartPoleRig(self.config, batch=1)  # unseeded: resets are the rig's own
         self.wall_period_ns = int(round(self.config.control_period_s / self.time_scale * 1e9))
         if self.wall_period_ns < 1_000_000:  # a Python timer cannot keep a sub-millisecond period

@@ -7,7 +7,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from rig_emulator.cartpole_rig import RigConfig
-from snn_mh_core.params import ParamSpec, in_range, one_of, param, param_table, validate
+from snn_mh_core.params import (
+    ParamSpec,
+    in_range,
+    one_of,
+    param,
+    param_table,
+    realtime_priority_param,
+    validate,
+)
 
 
 def _name():
@@ -79,6 +87,7 @@ class RigSettings:
         one_of(("episodes", "robot")),
     )
     robot: RobotSettings = field(default_factory=RobotSettings)
+    realtime_priority: int = realtime_priority_param("rig emulator")
 
     def __post_init__(self):
         validate(self)

@@ -26,6 +26,9 @@ same functions below on a message's fields: `check_layout` (bad_layout, wrong_si
 not such a table at all (cut short, an unknown encapsulation) raise `CdrError`: a message
 object can never be like that, the middleware would not have delivered it.
 
+The controller's state topic, `sensor_msgs/JointState`, is read here too (decode_joint_state):
+its fields as Python values, without a message object.
+
 Pure numpy and struct: no rclpy here (snn_mh_contract.contract wraps it for the nodes).
 """
 
@@ -198,6 +201,104 @@ def decode_action_table(buf) -> np.ndarray:
     table = data.reshape(rows, cols).astype(np.int64)  # a native-order, writable copy
     check_action_ids(table)
     return table
+
+
+# --- sensor_msgs/JointState -------------------------------------------------------------------
+# Layout of its plain-CDR bytes (offsets counted after the 4-byte encapsulation header, as above):
+#
+#     int32 stamp.sec; uint32 stamp.nanosec                      header.stamp
+#     uint32 len; char frame_id[len]                             header.frame_id (len: NUL too)
+#     pad to 4; uint32 n_names; n_names x { pad to 4; uint32 len; char name[len] }
+#     pad to 4; uint32 n; pad to 8 (if n); n x float64           position
+#     (the same for velocity and effort)
+#
+# Bytes after the effort sequence are ignored (the middleware pads a payload to 4 bytes), as
+# Fast-CDR does.
+_JS_CACHE: dict = {}  # endian -> (bytes from frame_id to the first sequence of doubles, names, pos)
+_DOUBLES: dict[tuple, struct.Struct] = {}  # (endian, n) -> its Struct
+
+
+def _doubles(endian: str, n: int) -> struct.Struct:
+    key = (endian, n)
+    packer = _DOUBLES.get(key)
+    if packer is None:
+        packer = _DOUBLES[key] = struct.Struct(f"{endian}{n}d")
+    return packer
+
+
+def decode_joint_state(buf):
+    """The fields of a sensor_msgs/JointState's plain-CDR bytes, as Python values:
+
+        (stamp_sec, stamp_nanosec, names tuple[str], positions tuple[float],
+         velocities tuple[float])
+
+    (effort is checked for length, not returned: a controller does not read it).  CdrError
+    for bytes that are no JointState (cut short, a sequence longer than the bytes, an unknown
+    encapsulation: `unsupported`).  A message whose frame_id and names
+    are the same bytes as the last one's (a driver sends the same joints every time) reuses
+    their parse.
+    """
+    if not isinstance(buf, bytes):
+        buf = bytes(buf)
+    n = len(buf)
+    endian = _ENCAPSULATIONS.get(buf[0:2]) if n >= 4 else None
+    if endian is None:
+        if n < 4:
+            raise CdrError(f"{n} bytes: no CDR encapsulation header")
+        raise CdrError(f"encapsulation {buf[0:4].hex()} is not plain CDR", unsupported=True)
+    try:
+        sec, nanosec = struct.unpack_from(endian + "iI", buf, 4)
+        cached = _JS_CACHE.get(endian)
+        if cached is not None and buf.startswith(cached[0], 12):
+            _, names, pos = cached
+        else:
+            names, pos = _joint_names(buf, endian)
+            _JS_CACHE[endian] = (buf[12:pos], names, pos)
+        sequences = []
+        for _ in range(3):  # position, velocity, effort
+            pos += -(pos - 4) % 4
+            (count,) = struct.unpack_from(endian + "I", buf, pos)
+            pos += 4
+            if count:
+                pos += -(pos - 4) % 8
+                if count > (n - pos) // 8:
+                    raise CdrError(f"a sequence of {count} doubles in {n} bytes")
+                sequences.append(_doubles(endian, count).unpack_from(buf, pos))
+                pos += 8 * count
+            else:
+                sequences.append(())
+    except struct.error as exc:
+        raise CdrError(f"JointState cut short ({n} bytes): {exc}") from None
+    return sec, nanosec, names, sequences[0], sequences[1]
+
+
+def _joint_names(buf, endian: str):
+    """(names, offset after them) of a JointState's bytes: header.frame_id is skipped."""
+    u32 = struct.Struct(endian + "I").unpack_from
+    n = len(buf)
+    pos = 12
+    (length,) = u32(buf, pos)
+    pos += 4 + length
+    if pos > n:
+        raise CdrError(f"frame_id of {length} bytes in {n} bytes")
+    pos += -(pos - 4) % 4
+    (count,) = u32(buf, pos)
+    pos += 4
+    if count > (n - pos) // 4:  # each name takes at least its 4-byte length
+        raise CdrError(f"{count} joint names in {n} bytes")
+    names = []
+    for _ in range(count):
+        pos += -(pos - 4) % 4
+        (length,) = u32(buf, pos)
+        pos += 4
+        if pos + length > n:
+            raise CdrError(f"a joint name of {length} bytes in {n} bytes")
+        raw = buf[pos : pos + length]
+        pos += length
+        # the length counts the closing NUL (0: an empty string from another writer); bytes
+        # that are not UTF-8 are replaced, as rclpy's deserializer does
+        names.append((raw[:-1] if raw.endswith(b"\0") else raw).decode(errors="replace"))
+    return tuple(names), pos
 
 
 # --- table -> bytes -------------------------------------------------------------------------

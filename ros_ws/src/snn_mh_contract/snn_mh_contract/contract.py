@@ -618,6 +618,19 @@ def decode_action_table(buf) -> np.ndarray:
     return np.array([(r.episode_id, r.attempt, r.step, r.action) for r in rows], dtype=np.int64)
 
 
+def decode_joint_state(buf):
+    """(stamp_sec, stamp_nanosec, names, positions, velocities) of sensor_msgs/JointState bytes
+    (cdr.decode_joint_state); ContractError bad_layout for bytes that are no JointState."""
+    try:
+        return cdr.decode_joint_state(buf)
+    except cdr.CdrError as exc:
+        from sensor_msgs.msg import JointState  # only for an encoding cdr does not read
+
+        msg = _deserialized(buf, JointState, exc)
+    stamp = msg.header.stamp
+    return stamp.sec, stamp.nanosec, tuple(msg.name), tuple(msg.position), tuple(msg.velocity)
+
+
 def _deserialized(buf, msg_type, exc: cdr.CdrError):
     """An encoding cdr does not read (e.g. XCDR2 from another middleware): the middleware's own
     deserializer; bytes that are no such message at all are a bad_layout."""

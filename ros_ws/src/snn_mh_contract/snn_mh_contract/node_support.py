@@ -117,6 +117,31 @@ def reject_unknown_parameters(node) -> None:
         )
 
 
+def set_realtime_priority(node, priority: int) -> bool:
+    """Run every thread of this process (the node's wait loop and the middleware's receive
+    threads, which hand it the messages) under SCHED_FIFO at `priority` (1..99; 0: leave the
+    scheduling alone), as ros2_control's controller_manager does with its `thread_priority`:
+    a ready real-time thread runs before any normal one, so other work on the machine cannot
+    delay a state's delivery or its answer.  Threads started later inherit it.  If the OS
+    refuses (no root, CAP_SYS_NICE or RLIMIT_RTPRIO; not Linux) the node logs one line and
+    runs at normal priority; True if it was applied."""
+    if priority <= 0:
+        return False
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+        for tid in threads:  # the policy is per thread on Linux
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # EPERM; no /proc or no sched_setscheduler
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        node.get_logger().warning(
+            f"realtime_priority {priority}: the OS refused SCHED_FIFO ({why}; it needs root, "
+            f"CAP_SYS_NICE or an rtprio limit); running at normal priority"
+        )
+        return False
+    node.get_logger().info(f"SCHED_FIFO priority {priority} on {len(threads)} threads")
+    return True
+
+
 class DropCounters:
     """Counts dropped/abnormal inputs by reason, logs them (throttled) and reports them on
     /diagnostics together with the node's progress counters.

@@ -334,6 +334,98 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
     return readout(counts, V), counts, V, u
 
 
+class LifSingle:
+    """One network of a LifNetwork (B = 1) stepped with Python floats: the same actions, V and
+    u as LifNetwork.step / simulate, bit for bit, at a fraction of the cost for a small network
+    (a deployed controller steps one network per state message; simulate's numpy calls cost
+    more than the arithmetic they do).
+
+    Bit for bit because every operation is the one simulate does, in its order, on the same
+    doubles: the input current W_in · s is simulate's own einsum; the lateral current
+    W_lateral · u[m-1] takes only 2^A values, one per spike pattern u in {0, 1}^A, each computed
+    once by simulate's own einsum; the rest is elementwise (one rounding per operation, in
+    numpy as in Python):
+
+        J = drive + lateral[u]        V = alpha · V + (1 - alpha) · J
+        fired = V >= mu               V = 0 where fired;  counts += fired
+
+    and the readout is readout()'s (ties: larger V; NaN wins, as argmax has it).  Membrane
+    noise draws from a generator, so a device with membrane_noise_std runs through the general
+    path (supports() says which networks qualify); so does a network of more than MAX_ACTIONS
+    actions (2^A patterns).  V and u start from the LifNetwork's current state.
+    """
+
+    MAX_ACTIONS = 8
+
+    @classmethod
+    def supports(cls, net: "LifNetwork") -> bool:
+        """A single noise-free network of at most MAX_ACTIONS actions."""
+        return net.batch == 1 and not net.noise_std and net.shape.n_actions <= cls.MAX_ACTIONS
+
+    def __init__(self, net: "LifNetwork"):
+        if not self.supports(net):
+            raise ValueError(
+                f"LifSingle runs one noise-free network of <= {self.MAX_ACTIONS} actions; got "
+                f"batch {net.batch}, {net.shape.n_actions} actions, noise {net.noise_std}"
+            )
+        p, A = net.params, net.shape.n_actions
+        self.W_in, self.sim_steps = p.W_in, net.sim_steps
+        self.input_scale = net.input_scale.reshape(1, -1)
+        self.s = np.zeros((1, net.shape.obs_dim))  # the scaled observation, (1, O) as simulate's
+        self.alpha, self.mu = p.alpha[0].tolist(), p.mu[0].tolist()
+        self.leak = (1.0 - p.alpha)[0].tolist()  # simulate's leak, the same doubles
+        # the lateral current of spike pattern k (neuron a fired <=> bit a of k), by simulate's
+        # einsum on simulate's shapes
+        self.lateral = []
+        for k in range(2**A):
+            u = np.array([[float(k >> a & 1) for a in range(A)]])
+            self.lateral.append(np.einsum("bak,bk->ba", p.W_lateral, u)[0].tolist())
+        self.neurons = range(A)
+        self.V = net.V[0].tolist()
+        self.pattern = sum(1 << a for a in range(A) if net.u[0, a] != 0.0)
+
+    def reset(self) -> None:
+        """Membrane potentials and spikes back to zero (the start of an episode)."""
+        self.V = [0.0] * len(self.V)
+        self.pattern = 0
+
+    @property
+    def u(self) -> list[float]:
+        """The spikes of the last simulation step (0.0 / 1.0 per neuron)."""
+        return [float(self.pattern >> a & 1) for a in self.neurons]
+
+    def act(self, obs) -> int:
+        """One environment step on obs (O,): M LIF steps, the readout's action."""
+        s = self.s
+        s[0] = obs
+        np.multiply(s, self.input_scale, out=s)  # s = obs · input_scale
+        drive = np.einsum("bao,bo->ba", self.W_in, s)[0].tolist()  # W_in · s, simulate's
+        alpha, leak, mu, lateral = self.alpha, self.leak, self.mu, self.lateral
+        neurons = self.neurons
+        V, pattern = self.V, self.pattern
+        counts = [0] * len(V)
+        for _ in range(self.sim_steps):
+            lat, pattern = lateral[pattern], 0
+            for a in neurons:
+                v = alpha[a] * V[a] + leak[a] * (drive[a] + lat[a])  # V[m] = αV[m-1] + (1-α)J[m]
+                if v >= mu[a]:  # a spike, and the reset to 0
+                    pattern |= 1 << a
+                    counts[a] += 1
+                    v = 0.0
+                V[a] = v
+        self.pattern = pattern
+        # readout(): most spikes; ties -> larger V (argmax: the first maximum, NaN first)
+        top = max(counts)
+        best, best_score = 0, None
+        for a in neurons:
+            score = V[a] if counts[a] == top else -math.inf
+            if score != score:  # NaN: argmax takes the first one
+                return a
+            if best_score is None or score > best_score:
+                best, best_score = a, score
+        return best
+
+
 class LifPool:
     """The networks of many concurrent episodes in one set of arrays, stepped together.
 

@@ -129,5 +129,19 @@ def in_range(lo, hi, lo_open: bool = False, hi_open: bool = False):
     return check, f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
 
 
+def realtime_priority_param(who: str):
+    """The `realtime_priority` row of a node that sits on a robot's control path (the
+    controller; the rig emulator, which is the robot's driver in `make deploy`): as
+    ros2_control's controller_manager `thread_priority`, applied by
+    snn_mh_contract.node_support.set_realtime_priority."""
+    return param(
+        0,
+        f"SCHED_FIFO priority of every thread of the {who} (1..99, as ros2_control's "
+        "thread_priority 50; needs root or CAP_SYS_NICE, else one log line and normal "
+        "priority); 0 = normal scheduling",
+        in_range(0, 99),
+    )
+
+
 def one_of(choices):
     return (lambda v: v in choices), f"one of {', '.join(map(str, choices))}"

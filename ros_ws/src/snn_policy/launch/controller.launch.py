@@ -54,6 +54,7 @@ ARGUMENTS = [
 ROBOTS = ("rig", "none")
 STATE_TOPIC = "/joint_states"  # the defaults of the controller and the rig
 COMMAND_TOPIC = "/effort_controller/commands"
+REALTIME_PRIORITY = 50  # SCHED_FIFO of the rig and the controller, as tools/deploy_graph.py
 # node -> (package, executable, node name): tools/deploy_graph.py RIG, CONTROLLER, RECORDER
 RIG = ("rig_emulator", "cartpole_rig_node", "cartpole_rig")
 CONTROLLER = ("snn_policy", "snn_controller_node", "snn_controller")
@@ -138,6 +139,7 @@ def setup(context):
                 "params_file": run,
                 "obs_low": ros_array([-x, -math.inf, -theta, -math.inf]),
                 "obs_high": ros_array([x, math.inf, theta, math.inf]),
+                "realtime_priority": REALTIME_PRIORITY,
             },
             controller_params,
         ),
@@ -145,7 +147,8 @@ def setup(context):
     if robot == "rig":
         rig_params.setdefault("joint_state_topic", state_topic)
         rig_params.setdefault("command_topic", command_topic)
-        actions.append(node(RIG, {"mode": "robot", "min_subscribers": 2}, rig_params))
+        rig = {"mode": "robot", "min_subscribers": 2, "realtime_priority": REALTIME_PRIORITY}
+        actions.append(node(RIG, rig, rig_params))
     if duration > 0:
         actions.append(
             TimerAction(

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from snn_mh_core.deploy import BestParamsError, load_best_params
-from snn_mh_core.lif import LifNetwork
+from snn_mh_core.lif import LifNetwork, LifSingle
 
 FIELDS = ("position", "velocity")
 BEST_PARAMS = "best_params.json"
@@ -64,16 +64,25 @@ class Network:
     def __init__(self, path: str, kind: str, engine, obs_dim: int, n_actions: int, about: str):
         self.path, self.kind, self.engine = path, kind, engine
         self.obs_dim, self.n_actions, self.about = obs_dim, n_actions, about
+        # best_params.json: LifSingle, bit for bit LifNetwork.step and cheaper, when it can
+        # (no membrane noise, at most LifSingle.MAX_ACTIONS actions); else the engine itself
+        self.single = (
+            LifSingle(engine) if kind == "best_params" and LifSingle.supports(engine) else None
+        )
 
     def reset(self) -> None:
         """Membrane potentials and spikes back to zero (the start of an episode)."""
-        self.engine.reset()
+        if self.single is not None:
+            self.single.reset()
+        else:
+            self.engine.reset()
 
-    def act(self, obs: np.ndarray) -> int:
+    def act(self, obs) -> int:
         """One environment step: hold obs (O,) for sim_steps simulation steps, read out."""
-        actions, _counts = (
-            self.engine.act(obs[None]) if self.kind == "nir" else self.engine.step(obs[None])
-        )
+        if self.single is not None:
+            return self.single.act(obs)
+        obs = np.asarray(obs, dtype=np.float64)[None]
+        actions, _counts = self.engine.act(obs) if self.kind == "nir" else self.engine.step(obs)
         return int(actions[0])
 
     def describe(self) -> str:
@@ -130,10 +139,10 @@ class JointStateReader:
     """The observation vector of a JointState: entry i is joints[i]'s fields[i].
 
     `read(names, positions, velocities, stamp_s)` checks the message (StateRejected) and
-    returns obs (O,).  Velocities a joint does not report (an empty velocity array, or NaN
-    for that joint; every one with `differentiate`) are finite differences of its positions
-    between two accepted messages, over their header stamps; 0 on the first message after
-    start or reset().
+    returns obs (O,), a list of floats.  Velocities a joint does not report (an empty velocity
+    array, or NaN for that joint; every one with `differentiate`) are finite differences of its
+    positions between two accepted messages, over their header stamps; 0 on the first message
+    after start or reset().
     """
 
     def __init__(self, joints, fields, differentiate: bool = False):
@@ -148,8 +157,9 @@ class JointStateReader:
             raise ValueError(f"fields must be {' or '.join(FIELDS)}, got {bad}")
         self.joints, self.fields, self.differentiate = joints, fields, bool(differentiate)
         self.used = tuple(dict.fromkeys(joints))  # each joint once, in first-use order
-        self.entry_joint = np.array([self.used.index(j) for j in joints], dtype=np.intp)
-        self.is_velocity = np.array([f == "velocity" for f in fields])
+        self.entry_joint = [self.used.index(j) for j in joints]
+        self.is_velocity = [f == "velocity" for f in fields]
+        self.last_names, self.rows = None, []  # the last message's names and their used rows
         self.reset()
 
     @property
@@ -158,10 +168,14 @@ class JointStateReader:
 
     def reset(self) -> None:
         """Forget the previous positions: the next velocity estimates start from 0."""
-        self.last_positions: np.ndarray | None = None
+        self.last_positions: list[float] | None = None
         self.last_stamp: float | None = None
 
-    def read(self, names, positions, velocities, stamp_s: float) -> np.ndarray:
+    def read(self, names, positions, velocities, stamp_s: float) -> list[float]:
+        """The observation (O,) as a list of floats, or StateRejected (nothing changes then).
+
+        Plain Python floats, no numpy: a state is a handful of values, and the node reads one
+        per control period (the arithmetic is numpy's elementwise one, the same doubles)."""
         n = len(names)
         if len(positions) != n or (len(velocities) and len(velocities) != n):
             raise StateRejected(
@@ -169,6 +183,34 @@ class JointStateReader:
                 f"JointState with {n} names, {len(positions)} positions and {len(velocities)} "
                 f"velocities (each must be one per name, velocities may be empty)",
             )
+        names = tuple(names)
+        if names != self.last_names:  # a driver sends the same joints in the same order
+            self.rows, self.last_names = self._rows(names), names
+        rows = self.rows
+        p = [float(positions[i]) for i in rows]
+        if not all(map(math.isfinite, p)):
+            raise StateRejected("non_finite", f"JointState positions of {self.used}: {p}")
+        last_stamp = self.last_stamp
+        if not math.isfinite(stamp_s) or (last_stamp is not None and stamp_s <= last_stamp):
+            raise StateRejected(
+                "stale_state", f"JointState stamped {stamp_s:.6f} s, the last one {last_stamp}"
+            )
+        if self.last_positions is None:  # the first message: no estimate yet
+            estimated = [0.0] * len(rows)
+        else:  # v = (p[k] - p[k-1]) / (t[k] - t[k-1])
+            dt = stamp_s - last_stamp
+            estimated = [(x - x0) / dt for x, x0 in zip(p, self.last_positions)]
+        if len(velocities) and not self.differentiate:  # NaN / ±inf: not reported
+            reported = [float(velocities[i]) for i in rows]
+            v = [r if math.isfinite(r) else e for r, e in zip(reported, estimated)]
+        else:
+            v = estimated
+        self.last_positions, self.last_stamp = p, stamp_s
+        return [v[j] if vel else p[j] for j, vel in zip(self.entry_joint, self.is_velocity)]
+
+    def _rows(self, names: tuple) -> list[int]:
+        """The row of every used joint in a message naming `names`; StateRejected (bad_field)
+        for a joint named twice or missing."""
         index = {}
         for i, name in enumerate(names):
             if index.setdefault(name, i) != i:
@@ -178,27 +220,7 @@ class JointStateReader:
             raise StateRejected(
                 "bad_field", f"JointState lacks joint(s) {missing} (it has {list(names)})"
             )
-        rows = [index[j] for j in self.used]
-        p = np.array([positions[i] for i in rows], dtype=np.float64)
-        if not np.isfinite(p).all():
-            raise StateRejected("non_finite", f"JointState positions of {self.used}: {p.tolist()}")
-        if not math.isfinite(stamp_s) or (
-            self.last_stamp is not None and stamp_s <= self.last_stamp
-        ):
-            raise StateRejected(
-                "stale_state", f"JointState stamped {stamp_s:.6f} s, the last one {self.last_stamp}"
-            )
-        reported = (
-            np.array([velocities[i] for i in rows], dtype=np.float64)
-            if len(velocities) and not self.differentiate
-            else np.full(len(rows), np.nan)
-        )
-        estimated = np.zeros(len(rows))
-        if self.last_positions is not None:  # v = (p[k] - p[k-1]) / (t[k] - t[k-1])
-            estimated = (p - self.last_positions) / (stamp_s - self.last_stamp)
-        v = np.where(np.isfinite(reported), reported, estimated)  # NaN / ±inf: not reported
-        self.last_positions, self.last_stamp = p, stamp_s
-        return np.where(self.is_velocity, v[self.entry_joint], p[self.entry_joint])
+        return [index[j] for j in self.used]
 
 
 def read_array(values, obs_dim: int) -> np.ndarray:
@@ -233,6 +255,7 @@ class Controller:
     def __init__(self, network: Network, commands, safe, low=None, high=None):
         self.network = network
         self.commands = np.asarray(commands, dtype=np.float64)
+        self.command_rows = list(self.commands)  # row a: the command of action a (no indexing)
         self.safe = np.asarray(safe, dtype=np.float64)
         if self.commands.ndim != 2 or self.commands.shape[0] != network.n_actions:
             raise ValueError(
@@ -251,20 +274,30 @@ class Controller:
                     f"{name} has {lim.size} values, the network takes {network.obs_dim}"
                 )
         self.outside = False  # the last state was outside the limits (an e-stop is on)
+        # the limits as floats (±inf: none), for a check per state without numpy
+        n = network.obs_dim
+        self.bounds = list(
+            zip(
+                [-math.inf] * n if self.low is None else self.low.tolist(),
+                [math.inf] * n if self.high is None else self.high.tolist(),
+            )
+        )
 
-    def limits_problem(self, obs: np.ndarray) -> str:
+    def limits_problem(self, obs) -> str:
         """'' if obs is inside the limits, else which entries are outside."""
-        bad = np.zeros(obs.shape, dtype=bool)
-        if self.low is not None:
-            bad |= obs < self.low
-        if self.high is not None:
-            bad |= obs > self.high
-        if not bad.any():
-            return ""
-        return ", ".join(f"obs[{i}] = {obs[i]:.4g}" for i in np.flatnonzero(bad))
+        bad = [i for i, (v, (lo, hi)) in enumerate(zip(obs, self.bounds)) if v < lo or v > hi]
+        return ", ".join(f"obs[{i}] = {obs[i]:.4g}" for i in bad)
 
-    def step(self, obs: np.ndarray) -> Decision:
-        if self.limits_problem(obs):
+    def inside(self, obs) -> bool:
+        """obs (O,) within the limits (NaN is: only the reader's non_finite refuses it)."""
+        for v, (lo, hi) in zip(obs, self.bounds):
+            if v < lo or v > hi:
+                return False
+        return True
+
+    def step(self, obs) -> Decision:
+        """The decision on obs (O,): a list of floats (JointStateReader) or an array."""
+        if not self.inside(obs):
             entered, self.outside = not self.outside, True
             return Decision(self.safe, None, "entered" if entered else "")
         back = self.outside
@@ -272,7 +305,7 @@ class Controller:
             self.outside = False
             self.network.reset()
         action = self.network.act(obs)
-        return Decision(self.commands[action], action, "inside" if back else "")
+        return Decision(self.command_rows[action], action, "inside" if back else "")
 
     def restart(self) -> None:
         """After a watchdog event: the network starts again from rest."""
@@ -296,24 +329,48 @@ def replay(network: Network, reader: JointStateReader, controller: Controller, s
 # -- latency ------------------------------------------------------------------------------------
 class LatencyHistogram:
     """Percentiles of a run's latencies in bounded memory: 1 µs bins up to `max_s`, one
-    overflow bin above (a percentile that falls there is reported as the largest value)."""
+    overflow bin above (a percentile that falls there is reported as the largest value).
+
+    Plain lists, a fine level (1 µs) and a coarse one (BLOCK µs, the sums of the fine bins):
+    `add` is a few list operations per state, and a percentile walks the coarse bins to its
+    block, then that block's fine bins (a publish of /diagnostics, every second, would
+    otherwise hold up the next state for a cumulative sum over every bin)."""
+
+    BLOCK = 1000  # fine bins per coarse bin
 
     def __init__(self, max_s: float = 0.1):
-        self.bins = np.zeros(int(round(max_s * 1e6)) + 1, dtype=np.int64)
+        size = int(round(max_s * 1e6)) + 1
+        self.bins = [0] * size
+        self.blocks = [0] * (size // self.BLOCK + 1)
+        self.last = size - 1  # the overflow bin
         self.n, self.max_us = 0, 0.0
 
     def add(self, seconds: float) -> None:
-        us = max(0.0, seconds * 1e6)
-        self.bins[min(int(us), self.bins.size - 1)] += 1
+        us = seconds * 1e6
+        if us < 0.0:
+            us = 0.0
+        k = int(us) if us < self.last else self.last
+        self.bins[k] += 1
+        self.blocks[k // self.BLOCK] += 1
         self.n += 1
-        self.max_us = max(self.max_us, us)
+        if us > self.max_us:
+            self.max_us = us
 
     def percentile_us(self, q: float) -> float | None:
         """The q-th percentile (0..100) in µs (upper edge of its bin); None without samples."""
         if not self.n:
             return None
-        k = int(np.searchsorted(np.cumsum(self.bins), math.ceil(q / 100.0 * self.n)))
-        return self.max_us if k >= self.bins.size - 1 else min(float(k + 1), self.max_us)
+        rank, seen = math.ceil(q / 100.0 * self.n), 0  # the rank-th smallest sample
+        for b, count in enumerate(self.blocks):
+            if seen + count >= rank:
+                break
+            seen += count
+        k = b * self.BLOCK
+        for k in range(b * self.BLOCK, min((b + 1) * self.BLOCK, len(self.bins))):
+            seen += self.bins[k]
+            if seen >= rank:
+                break
+        return self.max_us if k >= self.last else min(float(k + 1), self.max_us)
 
     def summary(self) -> dict:
         return {

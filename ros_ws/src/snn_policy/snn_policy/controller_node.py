@@ -33,11 +33,13 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from snn_mh_contract.contract import ContractError, decode_joint_state
 from snn_mh_contract.node_support import (
     ConfigError,
     DropCounters,
     declare_table,
     run_node,
+    set_realtime_priority,
 )
 from snn_policy.controller_core import (
     Controller,
@@ -74,6 +76,7 @@ class ControllerCounters(DropCounters):
 
     def __init__(self, node, latency: LatencyHistogram, compute: LatencyHistogram):
         self.latency, self.compute = latency, compute
+        self.commands = self.safe_commands = 0  # counted per state: plain attributes
         super().__init__(node, hardware_id="snn_controller")
 
     def publish_final(self):
@@ -83,6 +86,9 @@ class ControllerCounters(DropCounters):
         self._pub.wait_for_all_acked(Duration(seconds=1.0))
 
     def snapshot(self) -> dict:
+        for name in ("commands", "safe_commands"):  # as the other counters: once counted
+            if getattr(self, name):
+                self.stats[name] = getattr(self, name)
         out = super().snapshot()
         for name, hist in (("latency", self.latency), ("compute", self.compute)):
             for key, value in hist.summary().items():
@@ -133,8 +139,14 @@ class SnnController(Node):
         self.latency, self.compute = LatencyHistogram(), LatencyHistogram()
         self.counters = ControllerCounters(self, self.latency, self.compute)
         self.command_pub = self.create_publisher(Float64MultiArray, cfg.command_topic, COMMAND_QOS)
-        self.serialized: dict[bytes, bytes] = {}  # command values -> its message's bytes
+        # every command the controller can send (its table's rows and the safe command, which
+        # live as long as it does), serialized once: id of the array -> its message's bytes
+        self.serialized = {
+            id(row): serialize_message(Float64MultiArray(data=row.tolist()))
+            for row in (*self.controller.command_rows, self.controller.safe)
+        }
         self.msg_type = JointState if self.reader is not None else Float64MultiArray
+        set_realtime_priority(self, cfg.realtime_priority)  # before the first state
         # raw: the bytes are deserialized here, so bytes that are no such message are dropped
         self.create_subscription(self.msg_type, cfg.state_topic, self.on_state, STATE_QOS, raw=True)
         self.last_state = None  # monotonic time of the last usable state (None: none yet)
@@ -151,17 +163,22 @@ class SnnController(Node):
     # -- states -> commands -----------------------------------------------------------------------
     def on_state(self, data: bytes, info: dict):
         received = time.time_ns()
-        try:
-            msg = deserialize_message(data, self.msg_type)
-        except Exception as exc:  # rclpy raises RMWError on bytes it cannot read
-            self.counters.drop("bad_layout", f"not a serialized {self.msg_type.__name__}: {exc}")
-            return
+        if self.reader is not None:
+            try:  # the bytes read by hand (snn_mh_contract.cdr): no message object
+                sec, nanosec, names, positions, velocities = decode_joint_state(data)
+            except ContractError as exc:
+                self.counters.drop(exc.reason, exc.detail)
+                return
+        else:
+            try:
+                msg = deserialize_message(data, Float64MultiArray)
+            except Exception as exc:  # rclpy raises RMWError on bytes it cannot read
+                self.counters.drop("bad_layout", f"not a serialized Float64MultiArray: {exc}")
+                return
         try:
             if self.reader is not None:
-                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-                obs = self.reader.read(
-                    msg.name, msg.position, msg.velocity, stamp or received * 1e-9
-                )
+                stamp = sec + nanosec * 1e-9
+                obs = self.reader.read(names, positions, velocities, stamp or received * 1e-9)
             else:
                 obs = read_array(msg.data, self.network.obs_dim)
         except StateRejected as exc:
@@ -192,16 +209,13 @@ class SnnController(Node):
         self.compute.add((sent - received) * 1e-9)
 
     def publish(self, command: np.ndarray, safe: bool):
-        key = command.tobytes()  # the table's commands are serialized once, at their first use
-        data = self.serialized.get(key)
-        if data is None:
-            data = self.serialized[key] = serialize_message(
-                Float64MultiArray(data=command.tolist())
-            )
+        data = self.serialized.get(id(command))  # the table's rows and the safe command
+        if data is None:  # any other array (none today): serialized for this publish
+            data = serialize_message(Float64MultiArray(data=command.tolist()))
         self.command_pub.publish(data)
-        self.counters.count("commands")
+        self.counters.commands += 1  # attributes, not a Counter: nothing to hash per state
         if safe:
-            self.counters.count("safe_commands")
+            self.counters.safe_commands += 1
 
     def reader_reset(self):
         if self.reader is not None:

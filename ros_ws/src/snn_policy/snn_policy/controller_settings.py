@@ -11,7 +11,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from snn_mh_core.params import ParamSpec, in_range, one_of, param, param_table, validate
+from snn_mh_core.params import (
+    ParamSpec,
+    in_range,
+    one_of,
+    param,
+    param_table,
+    realtime_priority_param,
+    validate,
+)
 from snn_policy.controller_core import FIELDS
 
 STATE_TYPES = ("joint_state", "array")
@@ -109,6 +117,7 @@ class ControllerSettings:
         "e-stop event, coming back restarts the network",
         _floats(allow_inf=True),
     )
+    realtime_priority: int = realtime_priority_param("controller")
 
     def __post_init__(self):
         validate(self)
