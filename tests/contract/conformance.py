@@ -695,7 +695,7 @@ def check_seeds(client, episode_id=21, seed=9):
         "P9",
         sent,
         f"returns {first.episode_return} / {second.episode_return}, first observations "
-        f"{list(obs[episode_id][0])} / {list(obs[episode_id + 1][0])}",
+        f"{[list(o[0]) if o else None for o in (obs[episode_id], obs[episode_id + 1])]}",
     )
 
 
@@ -835,6 +835,8 @@ def check_queue(client, episode_id=51):
     for i, r in client.state_rows():
         if r.episode_id in ids:
             first_message.setdefault(r.episode_id, i)
+    unseen = [e for e in ids if e not in first_message]
+    expect(not unseen, "P13", sent, f"results but no state of episode(s) {unseen}")
     order = sorted(ids, key=lambda e: first_message[e])
     expect(
         [first_message[e] for e in ids] == sorted(first_message[e] for e in ids),

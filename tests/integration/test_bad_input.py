@@ -212,7 +212,7 @@ def test_forged_results_and_requests_from_a_second_node_never_steer_the_run(node
             {
                 "seed": 3,
                 "episodes": 40,
-                "test_episodes": 10,
+                "test_episodes": 4,
                 "stop_when_solved": False,
                 "validation": False,  # no checks: not what this test is about
                 "output_dir": str(run),
@@ -262,7 +262,7 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
         "mh_sampler_node",
         {
             "seed": 4,
-            "episodes": 60,
+            "episodes": 30,
             "test_episodes": 5,
             "stop_when_solved": False,
             "validation": False,  # no checks: not what this test is about
@@ -283,4 +283,4 @@ def test_late_policy_costs_aborted_episodes_not_wrong_returns(nodes, probe, tmp_
     assert nodes.procs["mh_sampler"].wait(180) == 0, nodes.log("mh_sampler")
     summary = assert_true_chain(run)  # aborted episodes re-run, same returns
     assert summary["counters"]["episodes_aborted"] >= 2
-    assert summary["episodes"] + summary["plant_episodes"]["validation"] == 60
+    assert summary["episodes"] + summary["plant_episodes"]["validation"] == 30

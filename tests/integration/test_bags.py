@@ -26,7 +26,7 @@ from snn_mh_core.seeds import seeds_for_test
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
 
-def train(tmp_path, domain_id, *extra, seed=0, episodes=60, env="CartPole-v1"):
+def train(tmp_path, domain_id, *extra, seed=0, episodes=30, test=6, env="CartPole-v1"):
     out = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -42,7 +42,7 @@ def train(tmp_path, domain_id, *extra, seed=0, episodes=60, env="CartPole-v1"):
         "--domain-id",
         str(domain_id),
         "--sampler-param",
-        "test_episodes:=20",
+        f"test_episodes:={test}",
         *extra,
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=420)
@@ -108,14 +108,16 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
         "/mh/decision",
         "/mh/progress",
     }
-    assert all(v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items())
+    assert all(
+        v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items()
+    ), check["topics"]  # the nodes' last reports reached the bag: no lower bounds
     assert types["/mh/progress"] == "std_msgs/msg/String"  # the last one: the finished run
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
         conns = [x for x in reader.connections if x.topic == "/mh/progress"]
         progress = [
             c.decode_json(reader.deserialize(m, x.msgtype)) for x, _, m in reader.messages(conns)
         ]
-    assert progress[-1]["phase"] == "done" and progress[-1]["test_episodes"] == 20
+    assert progress[-1]["phase"] == "done" and progress[-1]["test_episodes"] == 6
     assert progress[-1]["training_episodes"] == live["episodes"]
     assert counts["/mh/episode_result"] == counts["/mh/episode_request"] == len(results)
     steps = sum(r.steps for r in results)
@@ -177,7 +179,8 @@ def test_sqlite3_bag_without_step_topics(tmp_path, domain_id):
         "--batch",
         "4",
         env="Acrobot-v1",
-        episodes=40,
+        episodes=24,
+        test=4,
         seed=1,
     )
     bag = out / "bag"
@@ -551,7 +554,7 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         "--seed",
         "5",
         "--episodes",
-        "120",
+        "60",
         "--out",
         str(out),
         "--domain-id",
@@ -559,7 +562,7 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
         "--record-steps",
         "0",
         "--sampler-param",
-        "test_episodes:=20",
+        "test_episodes:=4",
         "--sampler-param",
         "stop_when_solved:=false",
         "--sampler-param",

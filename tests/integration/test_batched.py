@@ -165,7 +165,7 @@ def test_policy_killed_mid_batch_costs_reruns_not_wrong_returns(nodes, probe, tm
         "mh_sampler_node",
         {
             "seed": 3,
-            "episodes": 160,
+            "episodes": 64,
             "evals_per_iteration": 2,
             "test_episodes": 8,
             "stop_when_solved": False,

@@ -31,7 +31,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         "--sampler-param",
         "test_episodes:=3",
         "--plant-param",
-        "time_scale:=4.0",
+        "time_scale:=8.0",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -44,7 +44,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         False,
         0.02,
     )
-    assert plant["details"]["time_scale"] == 4.0 and plant["details"]["actuation_delay_s"] == 0.005
+    assert plant["details"]["time_scale"] == 8.0 and plant["details"]["actuation_delay_s"] == 0.005
     with open(out / "episodes.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert (

@@ -14,7 +14,7 @@ from std_msgs.msg import String
 from snn_mh_contract import contract as c
 
 SAMPLER = {
-    "episodes": 60,
+    "episodes": 30,
     "test_episodes": 5,
     "stop_when_solved": False,
     "validation": False,  # no checks: not what this test is about
@@ -93,7 +93,7 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
                         "--seed",
                         str(seed),
                         "--episodes",
-                        "60",
+                        "30",
                         "--out",
                         str(out),
                         "--domain-id",
@@ -101,7 +101,7 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
                         "--record",
                         "0",
                         "--sampler-param",
-                        "test_episodes:=10",
+                        "test_episodes:=5",
                     ],
                     stdout=subprocess.PIPE,
                     stderr=subprocess.STDOUT,

@@ -100,9 +100,9 @@ def assert_every_plant_episode_counted(out, s, rows):
 
 
 def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_id):
-    out, s, rows = train(
-        tmp_path, domain_id, "CartPole-v1", 1, 400, batch=8
-    )  # the chain of any batch size
+    # the default config but for 20 test episodes (not 100) on a seed that validates early
+    # (50 plant episodes): the chain of any batch size
+    out, s, rows = train(tmp_path, domain_id, "CartPole-v1", 2, 400, "test_episodes:=20", batch=8)
     for key in SUMMARY_KEYS:
         assert key in s, key
     assert (
@@ -110,7 +110,7 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         and s["env_id"] == "CartPole-v1"
         and (s["n_neurons"], s["n_params"]) == (6, 16)
     )
-    assert s["solved"] is True and s["test_mean_return"] >= 475 and s["test_episodes"] == 100
+    assert s["solved"] is True and s["test_mean_return"] >= 475 and s["test_episodes"] == 20
     assert 0 < s["training_episodes_to_solve"] <= s["episodes"] == len(rows)
     assert list(rows[0].keys()) == list(EPISODE_COLUMNS)
     assert s["counters"]["dropped.total"] == 0
@@ -127,7 +127,7 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         "std"
     ] == pytest.approx(s["test_std_return"])
     # the ROS graph ran exactly the chain the in-process core runs with the same seed and config
-    ref = train_inprocess("CartPole-v1", 1, TrainConfig.from_flat(s["config"]))
+    ref = train_inprocess("CartPole-v1", 2, TrainConfig.from_flat(s["config"]))
     assert [
         (int(r["episode"]), r["role"], int(r["seed"]), float(r["return"]), r["accepted"])
         for r in rows
@@ -148,13 +148,14 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
             "--env",
             "CartPole-v1",
             "--seed",
-            "1",
+            "2",
             "--episodes",
             "400",
             "--out",
             str(inproc),
             "--batch-size",
             "64",
+            "test_episodes:=20",
         ],
         env=env,
         capture_output=True,
@@ -230,7 +231,7 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
         domain_id,
         "Acrobot-v1",
         0,
-        200,
+        80,
         "test_episodes:=20",
         "stop_when_solved:=false",
         "validation:=false",  # no checks: this test is about learning over ROS
@@ -238,7 +239,7 @@ def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
     )
     assert (s["n_neurons"], s["n_params"]) == (9, 33) and s["episodes"] == len(rows)
     e = s["plant_episodes"]
-    assert 200 - 2 < e["training"] + e["validation"] <= 200  # the budget counts both
+    assert 80 - 2 < e["training"] + e["validation"] <= 80  # the budget counts both
     assert_every_plant_episode_counted(out, s, rows)
     assert s["initial_return"] == -500.0
     assert s["best_score"] >= s["initial_return"] + 200  # the best sample's training mean

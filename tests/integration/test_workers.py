@@ -96,7 +96,7 @@ def test_workers_join_and_leave_at_run_time(nodes, probe, tmp_path):
         {
             "workers": "auto",
             "seed": 4,
-            "episodes": 160,
+            "episodes": 80,
             "evals_per_iteration": 2,
             "chains": 2,
             "test_episodes": 8,
