@@ -26,6 +26,7 @@ BAG       ?=
 BAGS      ?=
 SEEDS     ?=
 PYTEST_ARGS ?=
+TEST_WORKERS ?= 2
 
 WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null)
 DEPS_STAMP := $(VENV)/.deps-installed
@@ -117,9 +118,16 @@ deploy: setup
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(RIG_PARAMS),--rig-param $(p)) \
 	    $(foreach p,$(CONTROLLER_PARAMS),--controller-param $(p))
 
-# Everything CI checks: lint, then every test (real processes over DDS included).
+# Everything CI checks: lint, then every test (real processes over DDS included): most of
+# them on TEST_WORKERS pytest-xdist workers (a file per worker at a time, disjoint domain ids),
+# then the timing-sensitive ones alone (`solo`, tests/conftest.py).  Both passes always run;
+# "no test selected" (exit 5, e.g. a PYTEST_ARGS -k that only one pass matches) is no failure.
 test: setup lint
-	$(WS) $(VPY) -m pytest tests $(PYTEST_ARGS)
+	@rc=0; \
+	$(WS) $(VPY) -m pytest tests -m "not solo" -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS) \
+	    || rc=$$?; [ $$rc -eq 5 ] && rc=0; \
+	$(WS) $(VPY) -m pytest tests -m solo $(PYTEST_ARGS) || { s=$$?; [ $$s -eq 5 ] || rc=$$s; }; \
+	exit $$rc
 
 # The edit loop: lint and the unit tests only (no DDS, no node processes).
 check: setup lint

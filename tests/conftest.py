@@ -31,11 +31,35 @@ import graph  # noqa: E402  (tools/, on pytest's pythonpath)
 _domains = itertools.count(
     int(os.environ.get("TEST_DOMAIN_START", random.SystemRandom().randint(0, 199)))
 )
+# pytest-xdist's workers (make test runs two) take disjoint residues of the ids: worker i of n
+# only ids = i (mod n), so two tests running at once never share a domain
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+
+# Tests that run alone, after the others (make test's second pass, `-m solo`): real-time
+# plants and the controller's latency and watchdog timing, the conformance suites' timeouts,
+# the broken suites' 30-odd node processes, and a 12 ms publisher whose discovery is timed.
+SOLO_FILES = {
+    "tests/contract",
+    "tests/integration/test_controller.py",
+    "tests/integration/test_deploy.py",
+    "tests/integration/test_emulator.py",
+    "tests/integration/test_lean_loop.py",
+    "tests/integration/test_requester.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        path = Path(item.path).relative_to(REPO).as_posix()
+        if any(path == s or path.startswith(s + "/") for s in SOLO_FILES):
+            item.add_marker(pytest.mark.solo)
 
 
 def new_domain_id() -> int:
-    """A domain id per test, in 1..200, so tests never hear each other or a user's run."""
-    return next(_domains) % 200 + 1
+    """A domain id per test, in 1..200, so tests never hear each other or a user's run (nor,
+    under pytest-xdist, a test on another worker)."""
+    return (next(_domains) * _WORKERS + _WORKER) % 200 + 1
 
 
 def assert_true_chain(run: Path) -> dict:

@@ -104,7 +104,7 @@ def catch_every_break(breaks, script, params, make_client, checks, tmp_path, wha
         )
     finally:
         probe.close()
-        graph.stop(list(procs.values()), signal.SIGINT, timeout=3.0)  # a broken one may ignore SIGINT
+        graph.stop(list(procs.values()), signal.SIGINT, timeout=3.0)  # some ignore SIGINT
     missed, wrong = [], []
     for name, exc in outcome.items():
         rule = breaks[name][0]

@@ -108,9 +108,9 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
         "/mh/decision",
         "/mh/progress",
     }
-    assert all(
-        v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items()
-    ), check["topics"]  # the nodes' last reports reached the bag: no lower bounds
+    assert all(v["published"] == v["recorded"] == counts[t] for t, v in check["topics"].items()), (
+        check["topics"]
+    )  # the nodes' last reports reached the bag: no lower bounds
     assert types["/mh/progress"] == "std_msgs/msg/String"  # the last one: the finished run
     with AnyReader([bag], default_typestore=TYPESTORE) as reader:
         conns = [x for x in reader.connections if x.topic == "/mh/progress"]
