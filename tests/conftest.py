@@ -39,20 +39,23 @@ _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 # Tests that run alone, after the others (make test's second pass, `-m solo`): real-time
 # plants and the controller's latency and watchdog timing, the conformance suites' timeouts,
 # the broken suites' 30-odd node processes, and a 12 ms publisher whose discovery is timed.
-SOLO_FILES = {
+# A folder, a file, or one test (file::name).
+SOLO = {
     "tests/contract",
     "tests/integration/test_controller.py",
     "tests/integration/test_deploy.py",
     "tests/integration/test_emulator.py",
     "tests/integration/test_lean_loop.py",
-    "tests/integration/test_requester.py",
+    "tests/integration/test_requester.py"
+    "::test_request_conflicts_reported_by_the_plant_rerun_what_is_in_flight",
 }
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         path = Path(item.path).relative_to(REPO).as_posix()
-        if any(path == s or path.startswith(s + "/") for s in SOLO_FILES):
+        test = f"{path}::{item.originalname}"
+        if any(s in (path, test) or path.startswith(s + "/") for s in SOLO):
             item.add_marker(pytest.mark.solo)
 
 
