@@ -549,8 +549,26 @@ def check_diagnostics(client, wait: bool = True):
         )
 
 
+EPISODE_TRIES = 3  # an abort for a late action is the suite's lateness, not the plant's fault
+
+
 def check_episode(client, episode_id=11, seed=5):
-    """P3 step 0, P4 tables, P5 lockstep, P7 no state after the end, P8 the result."""
+    """P3 step 0, P4 tables, P5 lockstep, P7 no state after the end, P8 the result.
+
+    A plant may abort an episode whose actions come late (P6); on a loaded machine the suite's
+    own answers can be that late, so an `action_timeout` abort is run again under a new id, up
+    to EPISODE_TRIES times: a plant that aborts every time still fails P8."""
+    for k in range(EPISODE_TRIES):
+        try_id = episode_id + 100 * k
+        req, first, res = _one_episode(client, try_id, seed)
+        if not (res.status == "aborted" and res.reason == "action_timeout"):
+            break
+    _check_episode_result(client, try_id, req, first, res)
+
+
+def _one_episode(client, episode_id, seed):
+    """Request one episode, check its opening (P3, P5), answer push to every state and return
+    (request, first state, result)."""
     req = client.request(episode_id, seed=seed, role="validation", proposal_id=4)
     first = client.wait_state(episode_id, 0, sent=f"request {req}")
     opening = client.rows(episode_id)[0]
@@ -565,7 +583,11 @@ def check_episode(client, episode_id=11, seed=5):
             f"states of steps {ahead[:5]} before step 0 was answered",
         )
     client.play([episode_id], push)
-    res = client.wait_result(episode_id)
+    return req, first, client.wait_result(episode_id)
+
+
+def _check_episode_result(client, episode_id, req, first, res):
+    """P7 and P8 (and P3's initial_obs, P5's order) of one episode's states and result."""
     time.sleep(0.3)  # anything published after the result would show up by now
     rows = client.rows(episode_id)
     steps = [r.step for r in rows]
