@@ -31,7 +31,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         "--sampler-param",
         "test_episodes:=3",
         "--plant-param",
-        "time_scale:=8.0",
+        "time_scale:=4.0",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -44,7 +44,7 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
         False,
         0.02,
     )
-    assert plant["details"]["time_scale"] == 8.0 and plant["details"]["actuation_delay_s"] == 0.005
+    assert plant["details"]["time_scale"] == 4.0 and plant["details"]["actuation_delay_s"] == 0.005
     with open(out / "episodes.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert (
@@ -54,7 +54,11 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     for r in rows:  # +1 per control period: the return is the episode length
         assert float(r["return"]) == int(r["steps"]) and 1 <= int(r["steps"]) <= 500
     assert s["counters"]["plant_deadline_misses"] >= 0
-    assert s["best_score"] > s["initial_return"]  # it learns through the rig
+    # it learns through the rig (a real-time plant: actions that come late count as misses)
+    assert s["best_score"] > s["initial_return"], (
+        f"best {s['best_score']} after initial {s['initial_return']}, "
+        f"{s['counters']['plant_deadline_misses']} deadline misses"
+    )
     # the bag alone still rebuilds the run, and knows the plant
     rebuilt = bag_run.load(out / "bag")
     assert rebuilt.plant["plant"] == "cartpole_rig"
