@@ -71,6 +71,44 @@ def ablation(**change):
     return make
 
 
+def check_variant(
+    futility_episodes: int, gate_episodes: int = 1, gate_z: float = 0.0, futility_z: float = 1.0
+):
+    """The project default with another futility rule (validation_futility_episodes, 0 = off;
+    validation_futility_z) and candidate gate (candidate_min_episodes, candidate_z; 1 and 0 =
+    off)."""
+
+    def make(env_id):
+        return {
+            **project_default_config(env_id),
+            "check": CheckConfig(
+                validation_futility_episodes=futility_episodes, validation_futility_z=futility_z
+            ),
+            "candidate_min_episodes": gate_episodes,
+            "candidate_z": gate_z,
+        }
+
+    return make
+
+
+def _describe_check(cfg: dict) -> str:
+    """The futility rule and the candidate gate of an MH method, as make train would run them."""
+    t = sm.train_config(cfg, 2, 1)
+    first = t.check.validation_futility_episodes
+    futility = (
+        f"futility after {first} episodes (z {t.check.validation_futility_z:g})"
+        if first
+        else "no futility"
+    )
+    gated = t.candidate_min_episodes > 1 or t.candidate_z > 0
+    gate = (
+        f"candidate gate {t.candidate_min_episodes} episodes, z {t.candidate_z:g}"
+        if gated
+        else "no candidate gate"
+    )
+    return f"{futility}, {gate}"
+
+
 def _describe_mh(cfg: dict) -> str:
     mh = cfg["mh"]
     base = MHConfig(
@@ -84,6 +122,7 @@ def _describe_mh(cfg: dict) -> str:
     parts += [
         f"evals_per_iteration={cfg.get('evals_per_iteration', 1)}",
         f"common_random_numbers={cfg.get('common_random_numbers', True)}",
+        _describe_check(cfg),
     ]
     return ", ".join(parts) or "MHConfig() defaults"
 
@@ -120,6 +159,16 @@ METHODS = {
         "label": "default + adaptive proposal scale (target acceptance 0.234)",
         "kind": "snn",
         "make": ablation(adaptation="scale"),
+    },
+    "ablation_no_futility": {
+        "label": "default with the previous check (no futility rule, no candidate gate)",
+        "kind": "snn",
+        "make": check_variant(0),
+    },
+    "ablation_candidate_gate": {
+        "label": "default + candidate gate (2 training episodes, z 0)",
+        "kind": "snn",
+        "make": check_variant(CheckConfig().validation_futility_episodes, 2, 0.0),
     },
     "mh_2chains": {
         "label": "MH, project default with 2 chains",
@@ -162,7 +211,28 @@ METHODS["ablation_temperature_3"] = {
     "kind": "snn",
     "make": ablation(temperature=3.0),
 }
-DEFAULT_METHODS = [m for m in METHODS if m != "ablation_temperature_3"]
+# Opt-in tuning variants of the futility rule and the candidate gate (issue #25; measured on the
+# tuning seeds, --first-seed 100): tune_f<futility episodes>[z<futility z>]_g<gate episodes>
+# [_z<gate z>].
+TUNING = {
+    "tune_f0_g1": (0, 1, 0.0, 1.0),
+    "tune_f4_g1": (4, 1, 0.0, 1.0),
+    "tune_f2_g1": (2, 1, 0.0, 1.0),
+    "tune_f4_g2": (4, 2, 0.0, 1.0),
+    "tune_f4_g3": (4, 3, 0.0, 1.0),
+    "tune_f2_g2": (2, 2, 0.0, 1.0),
+    "tune_f0_g2": (0, 2, 0.0, 1.0),
+    "tune_f4_g3_z1": (4, 3, 1.0, 1.0),
+    "tune_f4z0.5_g1": (4, 1, 0.0, 0.5),
+    "tune_f4z2_g1": (4, 1, 0.0, 2.0),
+}
+for _name, (_f, _g, _z, _fz) in TUNING.items():
+    METHODS[_name] = {
+        "label": f"default with futility {_f} (z {_fz:g}), candidate gate {_g} (z {_z:g})",
+        "kind": "snn",
+        "make": check_variant(_f, _g, _z, _fz),
+    }
+DEFAULT_METHODS = [m for m in METHODS if m != "ablation_temperature_3" and m not in TUNING]
 
 
 def available(method: str) -> bool:
@@ -247,6 +317,10 @@ def aggregate(runs: list[dict], budget: int) -> dict:
         # None where a method does not count steps (DQN)
         "median_plant_time_s": _median_known([r.get("plant_time_s") for r in runs]),
         "validation_episodes_mean": float(np.mean([r["validation_episodes"] for r in runs])),
+        # the part of each run's plant episodes (training + validation) its checks took
+        "median_validation_share": float(
+            np.median([r["validation_episodes"] / max(r["plant_episodes"], 1) for r in runs])
+        ),
         "best_train_episode_max": float(best_ep.max()),
         "best_train_episode_median": float(np.median(best_ep)),
         "median_first_train_episode_at_threshold": med_first,
@@ -255,13 +329,19 @@ def aggregate(runs: list[dict], budget: int) -> dict:
 
 
 # -- running --------------------------------------------------------------------------------------
-def _run_task(env_id: str, method: str, seed, seeds: int, budget: int, test_episodes: int):
-    """One unit of work: an SNN method on all seeds (one Engine), or one DQN seed."""
+def _run_task(
+    env_id: str, method: str, seed, seeds: int, budget: int, test_episodes: int, first: int = 0
+):
+    """One unit of work: an SNN method on all seeds first.. (one Engine), or one DQN seed."""
     t0 = time.time()
     m = METHODS[method]
     if m["kind"] == "snn":
         runs = sm.run_snn_method(
-            env_id, m["make"](env_id), range(seeds), budget, test_episodes=test_episodes
+            env_id,
+            m["make"](env_id),
+            range(first, first + seeds),
+            budget,
+            test_episodes=test_episodes,
         )
     else:
         runs = [sm.run_dqn(env_id, seed, m["arch"](env_id), budget, test_episodes=test_episodes)]
@@ -292,6 +372,7 @@ def run_study(
     test_episodes: int = sm.TEST_EPISODES,
     jobs: int = 1,
     log=print,
+    first_seed: int = 0,
 ) -> dict:
     """Run every (env, method) and write the outputs.  jobs > 1 runs independent tasks (an SNN
     method on all seeds, or one DQN seed) in that many worker processes; results do not depend
@@ -310,11 +391,11 @@ def run_study(
                 )
                 continue
             if m["kind"] == "snn":
-                tasks.append((env_id, method, None, seeds, env_budget, test_episodes))
+                tasks.append((env_id, method, None, seeds, env_budget, test_episodes, first_seed))
             else:
                 tasks += [
-                    (env_id, method, s, seeds, env_budget, test_episodes)
-                    for s in range(min(seeds, dqn_seeds))
+                    (env_id, method, s, seeds, env_budget, test_episodes, first_seed)
+                    for s in range(first_seed, first_seed + min(seeds, dqn_seeds))
                 ]
     for method, why in skipped.items():
         log(f"[study] {method}: skipped ({why})")
@@ -373,6 +454,7 @@ def run_study(
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
         "seeds": seeds,
+        "first_seed": first_seed,
         "dqn_seeds": min(seeds, dqn_seeds),
         "envs": list(envs),
         "methods": list(methods),
@@ -414,6 +496,10 @@ def _median_iqr(med, lo, hi, budget) -> str:
 def _plant_time_text(seconds) -> str:
     """A median plant time in minutes ('—' where a method does not count steps)."""
     return "—" if seconds is None else f"{seconds / 60:.1f} min"
+
+
+def _share_text(share) -> str:
+    return "—" if share is None else f"{share:.0%}"
 
 
 def _precision(agg) -> str:
@@ -465,6 +551,17 @@ def _bounds_text(b) -> str:
     return "none (fixed-size check)" if b is None else f"[{_num(b[0])}, {_num(b[1])}]"
 
 
+def _futility_text(chk: dict) -> str:
+    first = chk.get("validation_futility_episodes", 0)
+    if not first:
+        return ""
+    return (
+        f"; futility: after {first} episodes a check fails once its pass capital is not "
+        "expected to reach 1/α by the last episode even at the upper confidence bound mean + "
+        f"{chk.get('validation_futility_z', 1.0):g}·s/√n"
+    )
+
+
 def protocol_text(meta: dict) -> str:
     """The protocol paragraph of results.md, from the run's own settings."""
     chk, envp = meta["check"], meta["env_protocol"]
@@ -496,8 +593,10 @@ def protocol_text(meta: dict) -> str:
         f"P(pass | true mean below the threshold) ≤ α = {chk['validation_alpha']:g}, "
         f"P(early fail | mean at the threshold) ≤ β = {chk['validation_beta']:g}, "
         f"{chk['validation_min_episodes']}..{chk['validation_max_episodes']} episodes in blocks "
-        f"of {chk['validation_block']}) runs it on validation seeds until it passes or fails "
-        f"({per_env}; thresholds are Gymnasium's reward_threshold). The first pass stops the run: "
+        f"of {chk['validation_block']}{_futility_text(chk)}) runs it on validation seeds until "
+        f"it passes or fails ({per_env}; thresholds are Gymnasium's reward_threshold); an MH "
+        "method with a candidate gate (see Configs) checks instead the held sample whose lower "
+        "bound of its training mean reaches the threshold. The first pass stops the run: "
         "*plant episodes to solve* = training + validation episodes run until that pass, "
         "*training episodes to solve* = training episodes run when the passed candidate became "
         "the then-best. *Test*: the run returns the passed candidate, else its final then-best, "
@@ -515,6 +614,7 @@ def protocol_text(meta: dict) -> str:
 
 def render_markdown(doc: dict, images: list[str]) -> str:
     meta, results = doc["meta"], doc["results"]
+    first = meta.get("first_seed", 0)
     L = [
         "# Sample-efficiency study: every plant episode counted, an untouched test",
         "",
@@ -525,9 +625,9 @@ def render_markdown(doc: dict, images: list[str]) -> str:
         "",
         protocol_text(meta),
         "",
-        f"Seeds: {meta['seeds']} per SNN method (0..{meta['seeds'] - 1}), "
+        f"Seeds: {meta['seeds']} per SNN method ({first}..{first + meta['seeds'] - 1}), "
         + (
-            f"{meta['dqn_seeds']} per DQN variant (0..{meta['dqn_seeds'] - 1})"
+            f"{meta['dqn_seeds']} per DQN variant ({first}..{first + meta['dqn_seeds'] - 1})"
             if meta["dqn_seeds"]
             else "none per DQN variant"
         )
@@ -548,10 +648,10 @@ def render_markdown(doc: dict, images: list[str]) -> str:
             f"## {env_id}",
             "",
             "| method | seeds | solved on test | median plant episodes to solve (IQR) | "
-            "median plant time per run | "
+            "median plant time per run | median validation share | "
             "median training episodes to solve | test mean (min … max) | validation precision | "
             "wall time |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, a in methods.items():
             med, iqr = a["median_plant_episodes_to_solve"], a["iqr_plant_episodes_to_solve"]
@@ -559,6 +659,7 @@ def render_markdown(doc: dict, images: list[str]) -> str:
                 f"| {a['label']} (`{name}`) | {a['seeds']} | {a['solved']}/{a['seeds']} "
                 f"({a['success_rate']:.0%}) | {_median_iqr(med, *iqr, a['budget'])} | "
                 f"{_plant_time_text(a.get('median_plant_time_s'))} | "
+                f"{_share_text(a.get('median_validation_share'))} | "
                 f"{_num(a['median_training_episodes_to_solve'])} | "
                 f"{a['test_mean']:.1f} ({a['test_min']:.1f} … {a['test_max']:.1f}) | "
                 f"{_precision(a)} | {a['wall_time_s']:.0f} s |"
@@ -679,6 +780,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--seeds", type=int, default=20, help="training seeds per SNN method (0..N-1)")
     ap.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="first training seed (the study's are 0..; tuning seeds are 100..)",
+    )
+    ap.add_argument(
         "--dqn-seeds", type=int, default=5, help="seeds per DQN variant (at most --seeds)"
     )
     ap.add_argument("--envs", nargs="+", default=list(sm.ENVS), choices=list(sm.ENVS))
@@ -721,6 +828,7 @@ def main(argv=None) -> int:
         args.budget,
         test_episodes=args.test_episodes,
         jobs=args.jobs,
+        first_seed=args.first_seed,
     )
     print(
         f"[study] wrote {Path(args.out) / 'results.md'} and results.json in "

@@ -293,13 +293,18 @@ def _result(seed, threshold, counts: dict, returned_key, train_returns, test_ret
 def train_config(cfg: dict, budget: int, test_episodes: int) -> TrainConfig:
     """make train's TrainConfig for an MH method of the study: the method's chain settings, the
     study's budget and test size; validation, stop_when_solved and the check are the project
-    defaults (chains too, unless the method sets them)."""
+    defaults (chains, the check and the candidate gate too, unless the method sets them)."""
     return TrainConfig(
         episodes=budget,
         evals_per_iteration=int(cfg.get("evals_per_iteration", 1)),
         common_random_numbers=bool(cfg.get("common_random_numbers", True)),
         test_episodes=test_episodes,
         chains=int(cfg.get("chains", 1)),
+        candidate_min_episodes=int(
+            cfg.get("candidate_min_episodes", TrainConfig.candidate_min_episodes)
+        ),
+        candidate_z=float(cfg.get("candidate_z", TrainConfig.candidate_z)),
+        check=cfg.get("check", CheckConfig()),
         mh=cfg["mh"],
     )
 

@@ -31,6 +31,7 @@ CONFIGS = {
     "one chain": TrainConfig(episodes=60, evals_per_iteration=2, test_episodes=3),
     "two chains": TrainConfig(episodes=60, evals_per_iteration=2, test_episodes=3, chains=2),
     "ram": TrainConfig(episodes=40, test_episodes=3, mh=MHConfig(adaptation="ram")),
+    "gated": TrainConfig(episodes=80, test_episodes=3, candidate_min_episodes=3, candidate_z=1.0),
     "scale, shifted": TrainConfig(
         episodes=40,
         test_episodes=3,

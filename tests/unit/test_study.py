@@ -314,6 +314,8 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
         "validation_min_episodes": 1,
         "validation_max_episodes": 50,
         "validation_block": 2,
+        "validation_futility_episodes": CheckConfig().validation_futility_episodes,
+        "validation_futility_z": CheckConfig().validation_futility_z,
     }
     assert meta["env_protocol"]["CartPole-v1"]["return_bounds"] == [0.0, 500.0]
     assert meta["env_protocol"]["Acrobot-v1"]["threshold"] == -100.0
@@ -327,6 +329,7 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
         "1..50 episodes in blocks of 2",
         f"once on {test_n} test seeds; no decision reads a test return",
         "*validation precision*",
+        "median validation share",
     ):
         assert phrase in md, phrase
     for env_id in ("CartPole-v1", "Acrobot-v1"):

@@ -2,6 +2,7 @@
 checks, the untouched test, several chains at once."""
 
 import dataclasses
+import math
 import random
 
 import numpy as np
@@ -286,3 +287,55 @@ def test_inprocess_chains_in_one_batch():
         alone = train_inprocess("CartPole-v1", 12 + c, TrainConfig(episodes=12, **cfg))
         assert rows_of(run.rows, 12 + c) == rows_of(alone.rows, 12 + c)
     assert run.env_steps >= sum(r.steps for r in run.rows)
+
+
+GATED = dataclasses.replace(SOLVABLE, candidate_min_episodes=3, candidate_z=1.0)
+
+
+def test_the_candidate_gate_checks_only_samples_whose_lower_bound_clears_the_threshold():
+    """With a gate, every candidate is a held sample with >= 3 training episodes whose lower
+    bound mean - z s / sqrt(n) (s^2 pooled over the held samples, by hand) had reached the
+    threshold when its check was queued; without one, the first candidate is a 1-episode best."""
+    queued = []
+
+    class Spy(Trainer):
+        def _new_candidate(self):
+            found = super()._new_candidate()
+            if found is not None:
+                stats = self.chain.sample_stats
+                spread = sum(sq - tot * tot / n for _, tot, n, sq in stats.values() if n >= 2)
+                dof = sum(n - 1 for _, _, n, _ in stats.values() if n >= 2)
+                _, total, n, _ = stats[found[0]]
+                queued.append((total / n - math.sqrt(spread / dof) / math.sqrt(n), n))
+            return found
+
+    t = drive(Spy(GATED, 3, 2, reward_threshold=95.0))
+    assert t.checks_run == len(queued) > 0 and t.validated is not None
+    assert all(n >= 3 and lower >= 95.0 for lower, n in queued)
+    assert t.validated.found_at <= t.episodes_run
+    ungated = dataclasses.replace(
+        SOLVABLE, mh=dataclasses.replace(SOLVABLE.mh, best_min_episodes=1)
+    )
+    plain = drive(Trainer(ungated, 3, 2, 95.0))
+    first = plain.validation_rows[0].after_training_episodes
+    assert first < t.validation_rows[0].after_training_episodes  # the gate waits for evidence
+
+
+def test_the_gate_with_z_0_checks_the_best_held_sample_with_enough_episodes():
+    cfg = dataclasses.replace(SOLVABLE, candidate_min_episodes=2, candidate_z=0.0)
+    t = Trainer(cfg, 3, 2, reward_threshold=95.0)
+    while t.checks_run == 0 and not t.done:
+        for job in t.next_jobs():
+            t.record_result(job.episode_id, fake_return(job), 10)
+    cand = t.candidates[0]
+    _, total, n, _ = t.chain.sample_stats[cand.proposal_id]
+    assert n >= 2 and total / n >= 95.0
+    means = [tot / k for _, tot, k, _ in t.chain.sample_stats.values() if k >= 2]
+    assert total / n == max(means)
+    np.testing.assert_array_equal(cand.theta, t.chain.sample_stats[cand.proposal_id][0])
+
+
+def test_gate_settings_are_validated():
+    for bad in (dict(candidate_min_episodes=0), dict(candidate_z=-1.0)):
+        with pytest.raises(ValueError):
+            TrainConfig(**bad)

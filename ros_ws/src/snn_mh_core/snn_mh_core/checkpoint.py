@@ -4,7 +4,7 @@ The sampler writes `checkpoint.json` into the run folder after every generation 
 it when the run finishes; started again on that folder it resumes exactly the chain it was
 running (same ids, seeds, parameters and random stream).  The file holds plain data only:
 
-    {"format": "snn_mh_checkpoint", "version": 5, "sha256": <digest of "state">,
+    {"format": "snn_mh_checkpoint", "version": 6, "sha256": <digest of "state">,
      "state": {"config": {...}, "seed": S, "n_params": P, "init": null | {...},
                "chain_set": {...}}}
 
@@ -17,8 +17,9 @@ edits and truncation; it is not a signature (whoever can write the run folder ca
 a consistent file), but nothing in the file can run code: the worst a forged file can do is
 start the chain from another state.
 
-Version 5 added the validation and test bookkeeping; a version-4 file is refused like any
-other version.  A checkpoint from before version 4 (`checkpoint.pkl`) is never read: that
+Version 5 added the validation and test bookkeeping, version 6 the sum of squared training
+returns of every held sample (the candidate gate's pooled variance); a file of another version
+is refused.  A checkpoint from before version 4 (`checkpoint.pkl`) is never read: that
 format could run code when loaded.  Its presence is reported by `legacy_checkpoint()`.
 """
 
@@ -44,7 +45,7 @@ if TYPE_CHECKING:  # only the type: warm_start reads run folders, which import c
     from snn_mh_core.warm_start import WarmStart
 
 FORMAT = "snn_mh_checkpoint"
-VERSION = 5
+VERSION = 6
 FILE_NAME = "checkpoint.json"
 LEGACY_FILE_NAMES = ("checkpoint.pkl",)  # versions 1-3, never loaded
 
@@ -148,7 +149,8 @@ def _chain_state(chain: MHChain) -> dict:
         "proposal_chol": _array(chain.proposal_chol),
         "independent_proposals": chain.independent_proposals,
         "sample_stats": [
-            [pid, _array(theta), total, n] for pid, (theta, total, n) in chain.sample_stats.items()
+            [pid, _array(theta), total, n, squares]
+            for pid, (theta, total, n, squares) in chain.sample_stats.items()
         ],
     }
 
@@ -294,8 +296,8 @@ def _restore_chain(s: dict, config) -> MHChain:
         raise ValueError(f"random generator {s['rng'].get('bit_generator')!r}, expected PCG64")
     chain.rng.bit_generator.state = s["rng"]
     chain.sample_stats = {
-        pid: [np.asarray(theta, dtype=np.float64), total, n]
-        for pid, theta, total, n in s["sample_stats"]
+        pid: [np.asarray(theta, dtype=np.float64), total, n, squares]
+        for pid, theta, total, n, squares in s["sample_stats"]
     }
     return chain
 

@@ -199,8 +199,9 @@ class MHChain:
             else None
         )  # S_n ("ram")
         self.independent_proposals = 0
-        # per held sample: proposal_id -> [theta, sum of returns, number of episodes]
-        self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0]}
+        # per held sample: proposal_id -> [theta, sum of returns, number of episodes,
+        # sum of squared returns]
+        self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0, 0.0]}
 
     @classmethod
     def from_prior(cls, config: MHConfig, n_params: int, seed: int) -> "MHChain":
@@ -305,6 +306,7 @@ class MHChain:
         stats = self.sample_stats[self.current_proposal_id]
         stats[1] += float(current_returns.sum())
         stats[2] += current_returns.size
+        stats[3] += float(np.square(current_returns).sum())
         if independent:  # q(W') = P(W'): the prior ratio cancels against the proposal ratio
             lp_proposal = lp_current = 0.0
             self.independent_proposals += 1
@@ -327,6 +329,7 @@ class MHChain:
                 proposal.copy(),
                 float(proposal_returns.sum()),
                 proposal_returns.size,
+                float(np.square(proposal_returns).sum()),
             ]
         if self.config.best == "proposal_return":
             new_best = r_proposal > self.best_return
@@ -377,6 +380,27 @@ class MHChain:
         if changed or mean != self.best_return or count != self.best_episodes:
             self._set_best(pid, theta, mean, count)
         return changed
+
+    def pooled_variance(self) -> float:
+        """Within-sample variance of the training returns, pooled over every held sample with
+        >= 2 episodes (0 before there is one):
+            s^2 = sum_k sum_i (R_ki - mean_k)^2 / sum_k (n_k - 1)"""
+        spread, dof = 0.0, 0
+        for _, total, n, squares in self.sample_stats.values():
+            if n >= 2:
+                spread += max(squares - total * total / n, 0.0)
+                dof += n - 1
+        return spread / dof if dof else 0.0
+
+    def lower_bounds(self, min_episodes: int, z: float) -> list[tuple[float, int, int]]:
+        """(mean - z s / sqrt(n), n, proposal_id) of every held sample with >= min_episodes
+        training episodes, s^2 = pooled_variance(): the chain's evidence for each in one number."""
+        s = math.sqrt(self.pooled_variance()) if z > 0 else 0.0
+        return [
+            (total / n - z * s / math.sqrt(n), n, pid)
+            for pid, (_, total, n, _) in self.sample_stats.items()
+            if n >= max(min_episodes, 1)
+        ]
 
     @property
     def acceptance_rate(self) -> float:

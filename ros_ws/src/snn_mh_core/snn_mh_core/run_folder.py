@@ -178,6 +178,18 @@ def check_rule(trainer: ChainSet) -> str:
         f"<= {cfg.validation_alpha:g}, early-fail error <= {cfg.validation_beta:g}, "
         f"{cfg.validation_min_episodes}..{cfg.validation_max_episodes} episodes in blocks of "
         f"{cfg.validation_block}"
+        + (
+            f", futility after {cfg.validation_futility_episodes} episodes "
+            f"(z {cfg.validation_futility_z:g})"
+            if cfg.validation_futility_episodes
+            else ""
+        )
+        + (
+            f"; candidate gate {trainer.config.candidate_min_episodes} training episodes "
+            f"(z {trainer.config.candidate_z:g})"
+            if trainer.config.candidate_min_episodes > 1 or trainer.config.candidate_z > 0
+            else ""
+        )
     )
 
 

@@ -15,7 +15,13 @@ Every episode the plant runs is counted, by role (snn_mh_core.seeds has the seed
               (snn_mh_core.validation) runs it on fresh validation seeds, block by block
               between training batches.  The first candidate that passes is the chain's
               validated best; with stop_when_solved it ends training.  Training and
-              validation share the budget `episodes` (plant episodes);
+              validation share the budget `episodes` (plant episodes).  With the candidate
+              gate (candidate_min_episodes > 1 or candidate_z > 0) the candidate is instead
+              the held sample, never checked before, with the highest lower bound
+                  LB = mean - candidate_z * s / sqrt(n)      (n >= candidate_min_episodes)
+              of its training returns (s^2: the chain's pooled within-sample variance,
+              MHChain.pooled_variance), once LB reaches the threshold: a check is spent
+              only where the training evidence makes a pass likely;
   test        at the end, the chosen best (the validated one, else the best by training
               score) runs `test_episodes` episodes on the test seeds, once, for the report.
               No decision reads a test return: the chain, the checks, the stop and the
@@ -302,27 +308,52 @@ class Trainer:
             )
         if record.new_best:
             self.best_found_at = self.episodes_run
-        best_id = self.chain.best_proposal_id
-        if (
-            self.config.validation
-            and self.validated is None
-            and best_id is not None
-            and self.reward_threshold is not None
-            and self.chain.best_return >= self.reward_threshold
-            and best_id not in self.checked
-        ):
-            self.checked.add(best_id)
+        if not self.config.validation or self.validated is not None:
+            return
+        if self.reward_threshold is None:
+            return
+        found = self._new_candidate()
+        if found is not None:
+            proposal_id, theta, found_at = found
+            self.checked.add(proposal_id)
             self.checks_run += 1
             check = SequentialCheck(self.config.check, self.reward_threshold, self.return_bounds)
             self.candidates.append(
-                Candidate(
-                    self.checks_run,
-                    best_id,
-                    self.chain.best_theta.copy(),
-                    self.best_found_at,
-                    check,
-                )
+                Candidate(self.checks_run, proposal_id, theta.copy(), found_at, check)
             )
+
+    @property
+    def gated(self) -> bool:
+        """Whether candidates come from the lower-bound gate rather than the chain's best."""
+        return self.config.candidate_min_episodes > 1 or self.config.candidate_z > 0
+
+    def _new_candidate(self) -> tuple[int, np.ndarray, int] | None:
+        """(proposal_id, theta, found_at) of a sample to check now, or None.  Without the
+        gate: the chain's best once its training score reaches the threshold (found_at: when
+        it became best); with it: the unchecked held sample with the highest lower bound once
+        that reaches the threshold (found_at: now; ties: more episodes, then the older)."""
+        chain = self.chain
+        if not self.gated:
+            best_id = chain.best_proposal_id
+            if (
+                best_id is None
+                or chain.best_return < self.reward_threshold
+                or best_id in self.checked
+            ):
+                return None
+            return best_id, chain.best_theta, self.best_found_at
+        cfg = self.config
+        bounds = [
+            b
+            for b in chain.lower_bounds(cfg.candidate_min_episodes, cfg.candidate_z)
+            if b[2] not in self.checked
+        ]
+        if not bounds:
+            return None
+        lower, _, pid = max(bounds, key=lambda b: (b[0], b[1], -b[2]))
+        if lower < self.reward_threshold:
+            return None
+        return pid, chain.sample_stats[pid][0], self.episodes_run
 
     def _complete_validation(self, batch, returns):
         cand = self.candidates[0]

@@ -24,11 +24,22 @@ Ville's inequality the test is valid at any stopping time, block boundaries incl
         FAIL  if K-_n >= 1 / beta                               (confidently below m)
         FAIL  if K+_n * (1 + c (1 - m) / m)^(max_episodes - n) < 1 / alpha
               (cannot reach 1 / alpha within max_episodes even if every episode returns high)
+        FAIL  if n >= futility_episodes and                                     (futility)
+                 log K+_n + (max_episodes - n) g(mu_u) < log(1 / alpha)
+              (not expected to reach 1 / alpha within max_episodes even if the mean were
+              its upper confidence bound mu_u = xbar + z sqrt(s2 / n), z = futility_z):
+                  xbar = sum_i x_i / n,  s2 = (n0 v0 + sum_i (x_i - xbar)^2) / (n0 + n - 1)
+                  e = mu_u - m,  l = min(e / (s2 + e^2), c / m)          (the bet at mu_u)
+                  g = log(1 + l e) - l^2 s2 / (2 (1 + l e)^2)   (E log(1 + l (x - m)), delta
+                  g = 0 if e <= 0                                 method, floored at 0)
         else  run min(block, max_episodes - n) more episodes
 
 Error rates, for independent episodes of one candidate with mean return mu:
     P(PASS | mu <= threshold) <= alpha          (any block sizes, any stopping)
     P(FAIL by K- | mu >= threshold) <= beta     (a wrong fail only costs more training)
+The futility rule only adds FAIL decisions, so the pass bound alpha holds as it is; its wrong
+fails (a good candidate dropped early) are not bounded, only measured (docs/results.md): they
+cost training episodes, never a wrong pass.
 Passing needs at least n_min = ceil(log(1/alpha) / log(1 + c (1 - m)/m)) episodes even if
 every one returns `high` (CartPole, m = 0.95, c = 0.99: 24 at alpha = 0.3).  `alpha` bounds
 the error of one check of one candidate; a run checks several candidates, and the measured
@@ -76,6 +87,18 @@ class CheckConfig:
     validation_block: int = param(
         2, "validation episodes run at once between two decisions of a check", in_range(1, 100000)
     )
+    validation_futility_episodes: int = param(
+        4,
+        "validation episodes after which a check fails once the pass capital is not expected "
+        "to reach 1 / alpha by validation_max_episodes even at the upper confidence bound of "
+        "the mean (futility; 0 = never)",
+        in_range(0, 100000),
+    )
+    validation_futility_z: float = param(
+        1.0,
+        "z of the futility rule's upper confidence bound mean + z * std / sqrt(n)",
+        in_range(0.0, 100.0),
+    )
 
     def __post_init__(self):
         validate(self)
@@ -116,6 +139,8 @@ class SequentialCheck:
             self.log_k_fail = [0.0] * len(FAIL_BETS)
             self.mean_x = 1.0  # optimistic prior: the bet starts by backing a pass
             self.sq_err = PRIOR_VARIANCE * PRIOR_EPISODES
+            self.sum_x = 0.0  # of the rescaled returns (futility rule)
+            self.sum_x2 = 0.0
 
     @property
     def n(self) -> int:
@@ -156,6 +181,8 @@ class SequentialCheck:
             k + math.log1p(-g * (x - self.m)) for k, g in zip(self.log_k_fail, self.fail_bets)
         ]
         self.sq_err += (x - self.mean_x) ** 2
+        self.sum_x += x
+        self.sum_x2 += x * x
         self.mean_x = (self.mean_x * (PRIOR_EPISODES + n) + x) / (PRIOR_EPISODES + n + 1)
 
     def _decide(self) -> Verdict | None:
@@ -175,7 +202,28 @@ class SequentialCheck:
         left = cfg.validation_max_episodes - self.n
         if self.log_k_pass + left * self.log_best_step < self.log_pass:
             return Verdict.FAIL  # cannot pass any more, even with every episode at `high`
+        if self.futile():
+            return Verdict.FAIL
         return None
+
+    def futile(self) -> bool:
+        """The futility rule: after validation_futility_episodes episodes, the pass capital is
+        not expected to reach 1 / alpha by validation_max_episodes even if the mean were its
+        upper confidence bound (the growth g per episode of the module docstring)."""
+        n, first = self.n, self.config.validation_futility_episodes
+        if self.bounds is None or first == 0 or n < first:
+            return False
+        mean = self.sum_x / n
+        spread = max(self.sum_x2 - n * mean * mean, 0.0)  # sum of squared deviations
+        s2 = (PRIOR_EPISODES * PRIOR_VARIANCE + spread) / (PRIOR_EPISODES + n - 1)
+        edge = mean + self.config.validation_futility_z * math.sqrt(s2 / n) - self.m
+        growth = 0.0
+        if edge > 0:  # the aGRAPA bet at mu_u, and its expected log gain per episode
+            bet = min(edge / (s2 + edge * edge), self.max_bet)
+            gain = 1.0 + bet * edge
+            growth = max(math.log(gain) - bet * bet * s2 / (2.0 * gain * gain), 0.0)
+        left = self.config.validation_max_episodes - n
+        return self.log_k_pass + left * growth < self.log_pass
 
     def min_episodes_to_pass(self) -> int:
         """Fewest episodes that can pass (every return at `high`)."""
