@@ -93,7 +93,7 @@ def check_variant(
 
 def _describe_check(cfg: dict) -> str:
     """The futility rule and the candidate gate of an MH method, as make train would run them."""
-    t = sm.train_config(cfg, 2, 1)
+    t = sm.train_config(cfg, 1000, 1)  # any budget that fits every chain count
     first = t.check.validation_futility_episodes
     futility = (
         f"futility after {first} episodes (z {t.check.validation_futility_z:g})"

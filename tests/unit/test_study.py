@@ -486,3 +486,14 @@ def test_a_candidate_is_a_copy_of_the_then_best():
             "verdict": None,
         }
     ]
+
+
+def test_every_method_describes_its_config():
+    """results.md lists each method's config; building it must work for every method (the
+    2-chain one included), and the MH ones name their futility rule and candidate gate."""
+    for env_id in sm.ENVS:
+        for name, m in study.METHODS.items():
+            text = study.method_config_text(name, env_id)
+            assert text
+            if m["kind"] == "snn" and "mh" in str(m["make"](env_id).get("kind")):
+                assert "futility" in text and "candidate gate" in text, name
