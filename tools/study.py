@@ -160,6 +160,11 @@ METHODS = {
         "kind": "snn",
         "make": ablation(adaptation="scale"),
     },
+    "ablation_ram": {
+        "label": "default + robust adaptive Metropolis (adaptation ram)",
+        "kind": "snn",
+        "make": ablation(adaptation="ram"),
+    },
     "ablation_no_futility": {
         "label": "default with the previous check (no futility rule, no candidate gate)",
         "kind": "snn",
