@@ -35,6 +35,7 @@ import study_methods as sm  # noqa: E402
 from snn_mh_core.episode_runner import make_batch  # noqa: E402
 from snn_mh_core.mh import MHConfig  # noqa: E402
 from snn_mh_core.seeds import SEED_RULES  # noqa: E402
+from snn_mh_core.task_defaults import GENERIC_INPUT_SCALE, input_scale_for  # noqa: E402
 from snn_mh_core.validation import CheckConfig, SequentialCheck  # noqa: E402
 
 
@@ -170,6 +171,12 @@ METHODS = {
         "kind": "snn",
         "make": check_variant(0),
     },
+    "ablation_input_scale_1": {
+        "label": "default with the generic input_scale 1.0",
+        "kind": "snn",
+        "make": lambda env: {**project_default_config(env), "input_scale": GENERIC_INPUT_SCALE},
+        "envs": [e for e in sm.ENVS if input_scale_for(e) != GENERIC_INPUT_SCALE],
+    },
     "ablation_candidate_gate": {
         "label": "default + candidate gate (2 training episodes, z 0)",
         "kind": "snn",
@@ -260,9 +267,13 @@ def method_config_text(method: str, env_id: str) -> str:
         )
         return f"net_arch={m['arch'](env_id)}, rl-zoo: {zoo}"
     cfg = m["make"](env_id)
+    scale = f"input_scale={cfg.get('input_scale', input_scale_for(env_id))}"
     if cfg["kind"] == "mh":
-        return _describe_mh(cfg) + (f", chains={cfg['chains']}" if cfg.get("chains", 1) > 1 else "")
-    return ", ".join(f"{k}={v}" for k, v in cfg.items() if k != "kind")
+        chains = f", chains={cfg['chains']}" if cfg.get("chains", 1) > 1 else ""
+        return f"{_describe_mh(cfg)}{chains}, {scale}"
+    return ", ".join(
+        [f"{k}={v}" for k, v in cfg.items() if k not in ("kind", "input_scale")] + [scale]
+    )
 
 
 # -- aggregation -----------------------------------------------------------------------------------
@@ -285,6 +296,12 @@ def _median_known(values) -> float | None:
     if not values or any(v is None for v in values):
         return None
     return float(np.median(values))
+
+
+def _total_steps(run: dict) -> int | None:
+    """A run's plant steps, training + validation (None where a method does not count them)."""
+    steps = run.get("plant_steps")
+    return None if steps is None else steps["training"] + steps["validation"]
 
 
 def aggregate(runs: list[dict], budget: int) -> dict:
@@ -321,6 +338,7 @@ def aggregate(runs: list[dict], budget: int) -> dict:
         # plant time per run, training + validation (a validated run stopped at its pass);
         # None where a method does not count steps (DQN)
         "median_plant_time_s": _median_known([r.get("plant_time_s") for r in runs]),
+        "median_plant_steps": _median_known([_total_steps(r) for r in runs]),
         "validation_episodes_mean": float(np.mean([r["validation_episodes"] for r in runs])),
         # the part of each run's plant episodes (training + validation) its checks took
         "median_validation_share": float(
@@ -390,6 +408,8 @@ def run_study(
         env_budget = budget or sm.ENVS[env_id]["budget"]
         for method in methods:
             m = METHODS[method]
+            if env_id not in m.get("envs", [env_id]):
+                continue  # (a method that only differs from another on some envs)
             if not available(method):
                 skipped[method] = (
                     f"python module {m['needs']!r} not installed (make study installs it)"
@@ -496,6 +516,11 @@ def _median_iqr(med, lo, hi, budget) -> str:
         return "—"
     iqr = f"{_num(lo)}–{_num(hi) if hi is not None else '>' + str(budget)}"
     return f"{_num(med)} ({iqr})"
+
+
+def _steps_text(steps) -> str:
+    """A median plant step count ('—' where a method does not count steps)."""
+    return "—" if steps is None else f"{steps:,.0f}"
 
 
 def _plant_time_text(seconds) -> str:
@@ -653,16 +678,18 @@ def render_markdown(doc: dict, images: list[str]) -> str:
             f"## {env_id}",
             "",
             "| method | seeds | solved on test | median plant episodes to solve (IQR) | "
-            "median plant time per run | median validation share | "
+            "median plant steps per run | median plant time per run | "
+            "median validation share | "
             "median training episodes to solve | test mean (min … max) | validation precision | "
             "wall time |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, a in methods.items():
             med, iqr = a["median_plant_episodes_to_solve"], a["iqr_plant_episodes_to_solve"]
             L.append(
                 f"| {a['label']} (`{name}`) | {a['seeds']} | {a['solved']}/{a['seeds']} "
                 f"({a['success_rate']:.0%}) | {_median_iqr(med, *iqr, a['budget'])} | "
+                f"{_steps_text(a.get('median_plant_steps'))} | "
                 f"{_plant_time_text(a.get('median_plant_time_s'))} | "
                 f"{_share_text(a.get('median_validation_share'))} | "
                 f"{_num(a['median_training_episodes_to_solve'])} | "

@@ -92,7 +92,7 @@ class Engine:
     submit(jobs, callback): jobs = [(theta, seed), ...]; callback(returns, steps) once all are
     done, in job order (it may submit more).  run() steps until no job is left."""
 
-    def __init__(self, env_id: str, batch_size: int = 64, sim_steps: int = 8, input_scale=1.0):
+    def __init__(self, env_id: str, batch_size: int = 64, sim_steps: int = 8, input_scale=None):
         # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium)
         self.evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, vectorised=True)
         self.info = self.evaluator.info
@@ -587,7 +587,7 @@ def run_snn_method(
 ) -> list[dict]:
     """All seeds of one SNN method on one env, together in one Engine."""
     budget = budget or ENVS[env_id]["budget"]
-    scale = method.get("input_scale", 1.0) if input_scale is None else input_scale
+    scale = method.get("input_scale") if input_scale is None else input_scale  # None: the task's
     engine = (engine_factory or Engine)(env_id, batch_size, input_scale=scale)
     try:
         if method["kind"] == "mh":
@@ -611,9 +611,11 @@ def run_snn_method(
 def paper_config(env_id: str) -> dict:
     """Algorithm 1 as written: ratio R(W')/R(W_{n-1}) on shifted returns (c = 0 for CartPole, c =
     max_episode_steps + 1 = 501 for Acrobot), best = the proposal with the highest single return,
-    one episode per role, independent episodes for W' and W_{n-1}; sigma 0.3, prior N(0, 1)."""
+    one episode per role, independent episodes for W' and W_{n-1}; sigma 0.3, prior N(0, 1); the
+    raw observation into W_in (input_scale 1: the paper scales nothing)."""
     return {
         "kind": "mh",
+        "input_scale": 1.0,
         "common_random_numbers": False,
         "evals_per_iteration": 1,
         "mh": MHConfig(
@@ -671,23 +673,26 @@ ZOO_DQN = {
 DQN_EVAL_EVERY = 10  # the greedy network is a then-best every this many training episodes
 
 
-def evaluate_policy(env_id: str, act, seeds) -> list[float]:
+def evaluate_policy(env_id: str, act, seeds, steps: list | None = None) -> list[float]:
     """Returns of the batch policy act(obs (R, O)) -> actions (R,) on the given seeds, all at once
-    in the study's numpy env batch (the same envs and seeds as the SNN methods' episodes)."""
+    in the study's numpy env batch (the same envs and seeds as the SNN methods' episodes); each
+    episode's step count is appended to `steps` if given."""
     if not len(seeds):
         return []
     envs = make_batch(env_id, len(seeds), vectorised=True)
     obs = np.stack([envs.begin(i, s) for i, s in enumerate(seeds)])
     active = np.arange(len(seeds))
-    returns = [None] * len(seeds)
+    outcomes = [None] * len(seeds)
     while active.size:
         o, done = envs.step(active, act(obs[active]))
         obs[active] = o
         for slot in active[done].tolist():
-            returns[slot] = envs.outcome(slot).episode_return
+            outcomes[slot] = envs.outcome(slot)
         active = active[~done]
     envs.close()
-    return returns
+    if steps is not None:
+        steps.extend(o.steps for o in outcomes)
+    return [o.episode_return for o in outcomes]
 
 
 def run_dqn(
@@ -719,6 +724,7 @@ def run_dqn(
         def __init__(self, env):
             super().__init__(env)
             self.k, self.episodes, self.returns, self._ret = 0, 0, [], 0.0
+            self.steps = 0  # training steps on the plant
 
         def reset(self, **kwargs):
             kwargs["seed"] = train_seed(seed, self.k)
@@ -728,6 +734,7 @@ def run_dqn(
 
         def step(self, action):
             out = self.env.step(action)
+            self.steps += 1
             self._ret += float(out[1])
             if out[2] or out[3]:
                 self.episodes += 1
@@ -756,6 +763,7 @@ def run_dqn(
         return q.argmax(dim=1).numpy()
 
     passed: dict = {}
+    validation_steps: list[int] = []
 
     class Step(BaseCallback):
         def _on_step(self) -> bool:
@@ -766,7 +774,7 @@ def run_dqn(
                     best = (n, None, float(np.mean(env.returns[-eval_every:])))
                 protocol.trained(env.returns[protocol.training : n], best)
                 while seeds := protocol.next_block():  # training paused meanwhile
-                    protocol.validated_block(evaluate_policy(env_id, act, seeds))
+                    protocol.validated_block(evaluate_policy(env_id, act, seeds, validation_steps))
                 if protocol.validated is not None and not passed:
                     passed["q_net"] = copy.deepcopy(model.q_net.state_dict())
             return protocol.can_train(1)
@@ -776,10 +784,14 @@ def run_dqn(
         model.q_net.load_state_dict(passed["q_net"])
     returned = protocol.validated.key if passed else env.episodes
     test = evaluate_policy(env_id, act, seeds_for_test(test_episodes))
+    counts = {
+        **protocol.summary(),
+        **plant_time(env.steps, sum(validation_steps), info.get("control_period_s")),
+    }
     return _result(
         seed,
         threshold,
-        protocol.summary(),
+        counts,
         returned,
         env.returns,
         test,

@@ -83,7 +83,9 @@ def assert_report_equals_live(out: Path):
 
 
 def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
-    out = train(tmp_path, domain_id, "--batch", "1")  # one state message per step
+    # one state message per step; seed 2 passes its check at 48 plant episodes, so the bag
+    # holds a run that validated
+    out = train(tmp_path, domain_id, "--batch", "1", seed=2, episodes=48)
     bag = out / "bag"
     assert (bag / "metadata.yaml").is_file() and (bag / "bag.mcap").is_file()
     types, hashes, counts, results = bag_counts(bag)
@@ -95,6 +97,7 @@ def test_mcap_bag_of_a_training_run(tmp_path, domain_id):
     for topic, msgtype in types.items():  # the hash the publishers offered
         assert hashes[topic] == TYPESTORE.hash_rihs01(msgtype), topic
     live = json.loads((out / "summary.json").read_text())
+    assert live["validated"], live["plant_episodes"]
     # counts against what the nodes published: requests and decisions by the sampler's own
     # counters; every request got one result; one state and one action per step run
     assert counts["/mh/episode_request"] == live["counters"]["published.mh/episode_request"]

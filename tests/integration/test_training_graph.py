@@ -15,6 +15,7 @@ from snn_mh_core.config import TrainConfig
 from snn_mh_core.inprocess import train_inprocess
 from snn_mh_core.run_folder import EPISODE_COLUMNS, RUN_FILES, budget_line
 from snn_mh_core.seeds import seeds_for_test
+from snn_mh_core.task_defaults import input_scale_for
 
 SUMMARY_KEYS = (
     "env_id",
@@ -186,10 +187,13 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         assert si[key] == s[key], key
     assert s["plant_time_s"]["total"] == pytest.approx(s["plant_steps"]["total"] * 0.02)
     assert s["test_mean_interval"]["low"] <= s["test_mean_return"]
-    assert (
-        json.loads((inproc / "best_params.json").read_text())["theta"]
-        == json.loads((out / "best_params.json").read_text())["theta"]
+    ros_best, inproc_best = (
+        json.loads((d / "best_params.json").read_text()) for d in (out, inproc)
     )
+    assert inproc_best["theta"] == ros_best["theta"]
+    # both took the task's input_scale from one table (the policy node from plant/info's env)
+    assert ros_best["settings"] == inproc_best["settings"]
+    assert ros_best["settings"]["input_scale"] == input_scale_for("CartPole-v1")
 
 
 def test_a_randomised_run_is_the_same_chain_over_ros_and_in_process(tmp_path, domain_id):

@@ -31,6 +31,7 @@ from snn_mh_core.nir_export import (
 )
 from snn_mh_core.nir_export import main as export_main
 from snn_mh_core.nir_sim import NirPolicy
+from snn_mh_core.task_defaults import input_scale_for
 
 
 def best_params_of(shape: LifShape, theta, sim_steps=8, input_scale=1.0) -> dict:
@@ -200,16 +201,21 @@ def test_export_nir_on_a_run_folder_written_by_train_inprocess(tmp_path, domain_
     env = graph.workspace_env(domain_id)
     done = run_export(run, env)
     assert done.returncode == 0, done.stderr
-    assert f"{run / NIR_FILE}" in done.stdout and "5 nodes" in done.stdout
-    g = nir.read(str(run / NIR_FILE))
     best = json.loads((run / "best_params.json").read_text())
+    scale = best["settings"]["input_scale"]
+    assert scale == input_scale_for("CartPole-v1")  # the task's default, recorded in the file
+    # a Scale node only when the observation is scaled
+    assert f"{run / NIR_FILE}" in done.stdout and f"{5 + (scale != 1)} nodes" in done.stdout
+    g = nir.read(str(run / NIR_FILE))
     shape = LifShape(best["layout"]["obs_dim"], best["layout"]["n_actions"])
     p = unpack(shape, best["theta"])
     assert np.array_equal(g.nodes["w_in"].weight, p.W_in[0])
     assert np.array_equal(g.nodes["w_lateral"].weight, p.W_lateral[0])
     assert g.metadata["source"]["proposal_id"] == best["proposal_id"]
     # the exported best acts as the policy on one real episode
-    (observations, actions) = record_episodes("CartPole-v1", shape, best["theta"], [5])[0]
+    (observations, actions) = record_episodes(
+        "CartPole-v1", shape, best["theta"], [5], input_scale=scale
+    )[0]
     assert replay(NirPolicy(g), observations)[0].tolist() == actions.tolist()
     # bad run folders: one error line, exit code 2 (through the command, and in-process)
     (tmp_path / "empty").mkdir()

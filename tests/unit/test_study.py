@@ -384,7 +384,13 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
             assert f"| {mi} |" in row
             median_time = float(np.median([r["plant_time_s"] for r in runs]))
             assert agg["median_plant_time_s"] == pytest.approx(median_time)
-            assert f"| {median_time / 60:.1f} min |" in row
+            median_steps = float(
+                np.median(
+                    [r["plant_steps"]["training"] + r["plant_steps"]["validation"] for r in runs]
+                )
+            )
+            assert agg["median_plant_steps"] == median_steps
+            assert f"| {median_steps:,.0f} | {median_time / 60:.1f} min |" in row
             assert f"| {study._num(agg['median_training_episodes_to_solve'])} |" in row
     assert data["results"]["CartPole-v1"]["ablation_no_independence"]["validated"] >= 1  # seed 0
     if "mh_paper" in methods:
@@ -420,6 +426,8 @@ def test_precision_and_markdown_of_a_known_aggregate():
     assert agg["median_training_episodes_to_solve"] == 40.0
     assert "train_returns" not in agg["per_seed"][0]
     assert agg["median_plant_time_s"] is None  # runs that did not count their steps
+    assert agg["median_plant_steps"] is None and study._steps_text(None) == "—"
+    assert study._steps_text(12345.0) == "12,345"
     assert study._plant_time_text(None) == "—" and study._plant_time_text(750.0) == "12.5 min"
 
 
@@ -443,7 +451,15 @@ def test_dqn_study_path(tmp_path):
     r = agg["per_seed"][0]
     assert agg["seeds"] == 1 and r["plant_episodes"] <= 20 and r["test_episodes"] == 5
     assert r["plant_episodes"] == r["training_episodes"] + r["validation_episodes"]
-    assert "dqn_small" in (tmp_path / "results.md").read_text()
+    # DQN's plant steps are counted too: its training steps are SB3's own timestep count
+    steps = r["plant_steps"]
+    assert steps["training"] == r["env_steps"] >= r["training_episodes"] > 0
+    assert (steps["validation"] > 0) == (r["validation_episodes"] > 0)
+    total = steps["training"] + steps["validation"]
+    assert agg["median_plant_steps"] == total
+    assert r["plant_time_s"] == pytest.approx(total * 0.02)
+    row = _row((tmp_path / "results.md").read_text(), "CartPole-v1", "dqn_small")
+    assert f"| {total:,} | {total * 0.02 / 60:.1f} min |" in row
 
 
 def test_the_studys_project_default_is_what_make_train_runs():

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, LifShape, policy_settings
+from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, LifShape, policy_settings, scale_text
 from snn_mh_core.run_folder import constrained_values, test_interval
 from snn_mh_core.seeds import SEED_RULES, STREAM_SIZE, TEST_SEED_BASE
 
@@ -56,7 +56,7 @@ class DeployedNetwork:
     shape: LifShape
     theta: tuple  # n_params floats, exactly as stored
     sim_steps: int
-    input_scale: float
+    input_scale: float | tuple  # one factor for every observation, or one per observation
     device: DeviceModel
 
     @property
@@ -87,7 +87,7 @@ class DeployedNetwork:
             f"{self.path}: proposal {self.proposal_id} of {self.env_id or 'an unnamed task'}, "
             f"{self.shape.obs_dim} inputs, {self.shape.n_actions} actions, "
             f"{self.shape.n_params} parameters, sim_steps={self.sim_steps}, "
-            f"input_scale={self.input_scale:g}"
+            f"input_scale={scale_text(self.input_scale)}"
             + ("" if self.device.ideal else f", device {self.device.as_dict()}")
         )
 
@@ -163,12 +163,19 @@ def from_payload(payload, path: str = "best_params.json") -> DeployedNetwork:
     lo, hi = SIM_STEPS_RANGE
     if isinstance(sim_steps, bool) or not isinstance(sim_steps, int) or not lo <= sim_steps <= hi:
         raise bad(f"settings.sim_steps must be an integer in [{lo}, {hi}], got {sim_steps!r}")
+    scales = input_scale if isinstance(input_scale, list) else [input_scale]
     if (
-        isinstance(input_scale, bool)
-        or not isinstance(input_scale, (int, float))
-        or not 0.0 < input_scale < math.inf
+        not scales
+        or (isinstance(input_scale, list) and len(scales) != shape.obs_dim)
+        or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v < math.inf
+            for v in scales
+        )
     ):
-        raise bad(f"settings.input_scale must be a number > 0 and finite, got {input_scale!r}")
+        raise bad(
+            "settings.input_scale must be a number > 0 and finite, or a list of one such "
+            f"number per observation ({shape.obs_dim}), got {input_scale!r}"
+        )
     readout = settings.get("readout", READOUT)
     if readout != READOUT:
         raise bad(f"settings.readout {readout!r} is not this policy's ({READOUT!r})")
@@ -188,7 +195,9 @@ def from_payload(payload, path: str = "best_params.json") -> DeployedNetwork:
         shape=shape,
         theta=theta,
         sim_steps=sim_steps,
-        input_scale=float(input_scale),
+        input_scale=float(input_scale)
+        if not isinstance(input_scale, list)
+        else tuple(float(v) for v in input_scale),
         device=chip,
     )
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from snn_mh_core.episode_runner import make_batch
 from snn_mh_core.lif import DeviceModel, LifPool, LifShape
+from snn_mh_core.task_defaults import resolve_input_scale
 
 
 class BatchEvaluator:
@@ -22,7 +23,7 @@ class BatchEvaluator:
         env_id: str,
         batch_size: int = 1,
         sim_steps: int = 8,
-        input_scale: float = 1.0,
+        input_scale: float | None = None,
         device: DeviceModel | None = None,
         vectorised: bool | None = None,
         randomization=None,
@@ -30,15 +31,17 @@ class BatchEvaluator:
     ):
         """`randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
         any batch of `batch_size` slots with the numpy batches' interface (e.g. the rig model,
-        rig_emulator.lockstep) to run instead of make_batch's."""
+        rig_emulator.lockstep) to run instead of make_batch's; `input_scale` None (or 0): the
+        task's default (snn_mh_core.task_defaults)."""
         self.envs = (
             envs if envs is not None else make_batch(env_id, batch_size, vectorised, randomization)
         )  # same numbers whether vectorised or not
         self.batch_size = batch_size
         self.info = self.envs.info
         self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"])
+        self.input_scale = resolve_input_scale(input_scale, self.info["env_id"])
         self.pool = LifPool(
-            self.shape, batch_size, sim_steps=sim_steps, input_scale=input_scale, device=device
+            self.shape, batch_size, sim_steps=sim_steps, input_scale=self.input_scale, device=device
         )
         self.steps = 0
 

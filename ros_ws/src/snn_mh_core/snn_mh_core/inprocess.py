@@ -25,6 +25,7 @@ from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env, require
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
 from snn_mh_core.randomization import Randomization, parse_randomize
+from snn_mh_core.task_defaults import AUTO, check_input_scale, resolve_input_scale
 from snn_mh_core.warm_start import WarmStart, WarmStartError, summary_line
 from snn_mh_core.warm_start import load as load_warm_start
 
@@ -34,14 +35,15 @@ def train_inprocess(
     seed: int,
     config: TrainConfig,
     sim_steps: int = 8,
-    input_scale: float = 1.0,
+    input_scale: float | None = None,
     device: DeviceModel | None = None,
     batch_size: int = 1,
     randomization: Randomization | None = None,
     init: WarmStart | None = None,
 ) -> ChainSet:
     """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only;
-    with `init`: every chain starts at that warm start's theta, snn_mh_core.warm_start)."""
+    with `init`: every chain starts at that warm start's theta, snn_mh_core.warm_start;
+    `input_scale` None: the task's, snn_mh_core.task_defaults)."""
     evaluator = BatchEvaluator(
         env_id, batch_size, sim_steps, input_scale, device, randomization=randomization
     )
@@ -90,7 +92,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--batch-size", type=int, default=1, help="episodes evaluated at once")
     ap.add_argument("--sim-steps", type=int, default=8)
-    ap.add_argument("--input-scale", type=float, default=1.0)
+    ap.add_argument(
+        "--input-scale",
+        type=float,
+        default=AUTO,
+        help="observation gain into the LIF inputs (0, the default: the task's, "
+        "snn_mh_core.task_defaults)",
+    )
     ap.add_argument(
         "--randomize",
         default="",
@@ -150,7 +158,10 @@ def main(argv=None) -> int:
         config = TrainConfig.from_flat(params)
         shape = LifShape(info["obs_dim"], info["n_actions"])
         layout = shape.layout()
-        layout["settings"] = policy_settings(args.sim_steps, args.input_scale, DeviceModel())
+        if not check_input_scale(args.input_scale):
+            raise ValueError(f"--input-scale must be 0 (the task's) or > 0, got {args.input_scale}")
+        input_scale = resolve_input_scale(args.input_scale, args.env)
+        layout["settings"] = policy_settings(args.sim_steps, input_scale, DeviceModel())
         init = load_warm_start(args.init) if args.init else None
         if init is not None and init.mismatch(info, layout):
             raise WarmStartError(init.mismatch(info, layout))
@@ -163,7 +174,7 @@ def main(argv=None) -> int:
         args.seed,
         config,
         args.sim_steps,
-        args.input_scale,
+        input_scale,
         batch_size=args.batch_size,
         randomization=randomization,
         init=init,

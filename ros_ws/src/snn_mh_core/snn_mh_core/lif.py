@@ -236,11 +236,23 @@ class DeviceModel:
         return out
 
 
+def input_scale_setting(input_scale) -> float | list:
+    """An input_scale as a settings entry: one number, or a list of one per observation."""
+    scale = np.asarray(input_scale, dtype=np.float64)
+    return float(scale) if scale.ndim == 0 else [float(v) for v in scale.ravel()]
+
+
+def scale_text(input_scale) -> str:
+    """An input_scale for a log line: '0.5' or '(1, 1, 1, 1, 2, 2)'."""
+    scale = input_scale_setting(input_scale)
+    return f"{scale:g}" if isinstance(scale, float) else f"({', '.join(f'{v:g}' for v in scale)})"
+
+
 def policy_settings(sim_steps: int, input_scale, device: "DeviceModel") -> dict:
     """The settings a policy announces with its layout (and best_params.json stores)."""
     return {
         "sim_steps": int(sim_steps),
-        "input_scale": input_scale,
+        "input_scale": input_scale_setting(input_scale),
         "readout": READOUT,
         "membrane_state": "reset at episode start",
         "device": device.as_dict(),

@@ -49,7 +49,8 @@ from snn_mh_contract.node_support import (
     run_node,
 )
 from snn_mh_core.deploy import BestParamsError, DeployedNetwork, check_against, load_best_params
-from snn_mh_core.lif import LifPool, LifShape, policy_settings
+from snn_mh_core.lif import LifPool, LifShape, policy_settings, scale_text
+from snn_mh_core.task_defaults import AUTO, resolve_input_scale
 from snn_policy.settings import PARAMETERS, split
 
 MAX_ORPHANS = 256
@@ -117,7 +118,7 @@ class SnnPolicy(Node):
                 ("input_scale", self.input_scale, net.input_scale),
                 ("device", self.device.as_dict(), net.device.as_dict()),
             )
-            if mine != theirs
+            if mine != theirs and not (name == "input_scale" and mine == AUTO)
         ]
         self.deployed = net
         self.sim_steps, self.input_scale, self.device = net.sim_steps, net.input_scale, net.device
@@ -147,16 +148,18 @@ class SnnPolicy(Node):
             return
         self.shape = shape
         self.reset_slots()
+        # input_scale 0: the task's default (a deployed file always brings its own)
+        input_scale = resolve_input_scale(self.input_scale, info.env_id)
         self.pool = LifPool(
             shape,
             self.max_episodes,
             sim_steps=self.sim_steps,
-            input_scale=self.input_scale,
+            input_scale=input_scale,
             device=self.device,
         )
         self.layout = shape.layout()
         self.layout["settings"] = {
-            **policy_settings(self.sim_steps, self.input_scale, self.device),
+            **policy_settings(self.sim_steps, input_scale, self.device),
             "max_episodes": self.max_episodes,
         }
         if self.deployed is not None:
@@ -164,7 +167,7 @@ class SnnPolicy(Node):
         self.layout_pub.publish(c.encode_layout(self.layout))
         self.get_logger().info(
             f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
-            f"{shape.n_params} parameters; layout announced"
+            f"{shape.n_params} parameters, input_scale {scale_text(input_scale)}; layout announced"
         )
 
     # -- episode parameters -------------------------------------------------------------------

@@ -7,15 +7,17 @@ from dataclasses import dataclass
 
 from snn_mh_core.lif import DeviceModel
 from snn_mh_core.params import ParamSpec, in_range, param, param_table, validate
+from snn_mh_core.task_defaults import AUTO, check_input_scale
 
 
 @dataclass(frozen=True)
 class PolicySettings:
     sim_steps: int = param(8, "LIF simulation steps M per environment step", in_range(1, 1000))
     input_scale: float = param(
-        1.0,
-        "factor applied to every observation before W_in",
-        (lambda v: 0.0 < v < float("inf"), "> 0 and finite"),
+        AUTO,
+        "factor applied to every observation before W_in (0 = the task's default, from "
+        "snn_mh_core.task_defaults for the env plant/info names)",
+        (check_input_scale, "0 or > 0 and finite"),
     )
     max_episodes: int = param(
         1024,

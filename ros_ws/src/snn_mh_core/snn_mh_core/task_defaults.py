@@ -1,0 +1,51 @@
+"""Per-task defaults of the policy network: the one table of settings tuned for one env.
+
+rl-baselines3-zoo keeps one tuned hyperparameter table per algorithm and env; this is ours, for
+what the sample-efficiency study found to depend on the task.  A task not in the table gets the
+generic value.  Every place that builds the policy network for a task without being given a
+value reads it here: the snn_policy node (`input_scale` 0, from the env its plant/info names),
+the in-process trainer, BatchEvaluator (make evaluate, the bag tools, the studies).  What a run
+used is written to its run folder (best_params.json `settings`), and a deployed network takes
+it from there, never from this table.
+
+input_scale  s in  J = W_in (s ⊙ obs) + ...: the observation's gain into the LIF inputs, one
+             number for every input or one per input.  Chosen on the tuning seeds (100-159,
+             never the study's) by the number of plant episodes to a validated controller:
+             CartPole-v1 [x, ẋ, θ, θ̇]: every input halved.
+             Acrobot-v1 [cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2]: the angular velocities (up to
+             4π and 9π rad/s) count 4× the four bounded cos/sin terms; scaling every input
+             alike, or only the velocities down, was worse than 1.
+             docs/results.md's `ablation_input_scale_1` (the generic 1 on every input) is the
+             evidence on the study's own seeds.
+"""
+
+from __future__ import annotations
+
+import math
+
+GENERIC_INPUT_SCALE = 1.0
+
+INPUT_SCALE: dict[str, float | tuple[float, ...]] = {
+    "CartPole-v1": 0.5,
+    "Acrobot-v1": (0.5, 0.5, 0.5, 0.5, 2.0, 2.0),
+}
+
+AUTO = 0.0  # an input_scale of 0 asks for the task's value from this table
+
+
+def input_scale_for(env_id: str) -> float | tuple[float, ...]:
+    """The default input_scale of `env_id` (GENERIC_INPUT_SCALE for a task not in the table)."""
+    return INPUT_SCALE.get(env_id, GENERIC_INPUT_SCALE)
+
+
+def resolve_input_scale(value, env_id: str):
+    """`value` as given (a number > 0, or a per-input sequence), or the task's default when it
+    is None or AUTO (0)."""
+    if value is None or (isinstance(value, (int, float)) and value == AUTO):
+        return input_scale_for(env_id)
+    return value
+
+
+def check_input_scale(value: float) -> bool:
+    """The constraint of an input_scale parameter: AUTO (0) or a finite number > 0."""
+    return value == AUTO or 0.0 < value < math.inf
