@@ -191,8 +191,9 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
         json.loads((d / "best_params.json").read_text()) for d in (out, inproc)
     )
     assert inproc_best["theta"] == ros_best["theta"]
-    # both took the task's input_scale from one table (the policy node from plant/info's env)
-    assert ros_best["settings"] == inproc_best["settings"]
+    # both took the task's input_scale from one table (the policy node from plant/info's env);
+    # the node adds its own max_episodes
+    assert {k: ros_best["settings"][k] for k in inproc_best["settings"]} == inproc_best["settings"]
     assert ros_best["settings"]["input_scale"] == input_scale_for("CartPole-v1")
 
 
