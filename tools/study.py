@@ -175,7 +175,6 @@ METHODS = {
         "label": "default with the generic input_scale 1.0",
         "kind": "snn",
         "make": lambda env: {**project_default_config(env), "input_scale": GENERIC_INPUT_SCALE},
-        "envs": [e for e in sm.ENVS if input_scale_for(e) != GENERIC_INPUT_SCALE],
     },
     "ablation_candidate_gate": {
         "label": "default + candidate gate (2 training episodes, z 0)",
@@ -408,8 +407,6 @@ def run_study(
         env_budget = budget or sm.ENVS[env_id]["budget"]
         for method in methods:
             m = METHODS[method]
-            if env_id not in m.get("envs", [env_id]):
-                continue  # (a method that only differs from another on some envs)
             if not available(method):
                 skipped[method] = (
                     f"python module {m['needs']!r} not installed (make study installs it)"

@@ -724,7 +724,6 @@ def run_dqn(
         def __init__(self, env):
             super().__init__(env)
             self.k, self.episodes, self.returns, self._ret = 0, 0, [], 0.0
-            self.steps = 0  # training steps on the plant
 
         def reset(self, **kwargs):
             kwargs["seed"] = train_seed(seed, self.k)
@@ -734,7 +733,6 @@ def run_dqn(
 
         def step(self, action):
             out = self.env.step(action)
-            self.steps += 1
             self._ret += float(out[1])
             if out[2] or out[3]:
                 self.episodes += 1
@@ -786,7 +784,8 @@ def run_dqn(
     test = evaluate_policy(env_id, act, seeds_for_test(test_episodes))
     counts = {
         **protocol.summary(),
-        **plant_time(env.steps, sum(validation_steps), info.get("control_period_s")),
+        # training steps: SB3's own count of env steps
+        **plant_time(model.num_timesteps, sum(validation_steps), info.get("control_period_s")),
     }
     return _result(
         seed,

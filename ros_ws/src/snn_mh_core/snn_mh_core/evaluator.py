@@ -39,9 +39,12 @@ class BatchEvaluator:
         self.batch_size = batch_size
         self.info = self.envs.info
         self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"])
-        self.input_scale = resolve_input_scale(input_scale, self.info["env_id"])
         self.pool = LifPool(
-            self.shape, batch_size, sim_steps=sim_steps, input_scale=self.input_scale, device=device
+            self.shape,
+            batch_size,
+            sim_steps=sim_steps,
+            input_scale=resolve_input_scale(input_scale, self.info["env_id"]),
+            device=device,
         )
         self.steps = 0
 

@@ -14,7 +14,7 @@ input_scale  s in  J = W_in (s ⊙ obs) + ...: the observation's gain into the L
              CartPole-v1 [x, ẋ, θ, θ̇]: every input halved.
              Acrobot-v1 [cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2]: the angular velocities (up to
              4π and 9π rad/s) count 4× the four bounded cos/sin terms; scaling every input
-             alike, or only the velocities down, was worse than 1.
+             alike was no better than 1, and only the velocities down was far worse.
              docs/results.md's `ablation_input_scale_1` (the generic 1 on every input) is the
              evidence on the study's own seeds.
 """
