@@ -107,7 +107,7 @@ def _describe_check(cfg: dict) -> str:
         if gated
         else "no candidate gate"
     )
-    return f"{futility}, {gate}"
+    return f"{futility}, {gate}, candidate margin {t.candidate_margin:g}"
 
 
 def _describe_mh(cfg: dict) -> str:
@@ -175,6 +175,12 @@ METHODS = {
         "label": "default with the generic input_scale 1.0",
         "kind": "snn",
         "make": lambda env: {**project_default_config(env), "input_scale": GENERIC_INPUT_SCALE},
+    },
+    "ablation_candidate_margin_0": {
+        "label": "default with candidate_margin 0 (a best is checked once it reaches the "
+        "threshold)",
+        "kind": "snn",
+        "make": lambda env: {**project_default_config(env), "candidate_margin": 0.0},
     },
     "ablation_candidate_gate": {
         "label": "default + candidate gate (2 training episodes, z 0)",
@@ -497,11 +503,12 @@ def run_study(
 
 # -- outputs ---------------------------------------------------------------------------------------
 TARGETS = {
-    "CartPole-v1": "20/20 seeds solved on the untouched test, median plant episodes to solve "
-    "<= 100 (budget 400)",
-    "Acrobot-v1": "20/20 seeds test mean >= -100, mean over the seeds >= -85, within 500 plant "
-    "episodes (9 neurons); and how far from -75",
+    "CartPole-v1": "20/20 seeds hold on the untouched test, median plant episodes to a validated "
+    "controller <= 80, median validation share <= 40% (budget 400)",
+    "Acrobot-v1": "20/20 seeds validated within 500 plant episodes, untouched-test mean over the "
+    "seeds >= -80, every seed >= -90, median validation share <= 40% (9 neurons)",
 }
+MAX_VALIDATION_SHARE = 0.4
 
 
 def _num(x, fmt="{:.0f}"):
@@ -537,21 +544,29 @@ def _precision(agg) -> str:
 
 
 def target_verdict(env_id: str, agg: dict) -> tuple[bool, str]:
-    """The targets of the honest-budget issue: CartPole 20/20 seeds pass the untouched test
-    with a median of <= 100 plant episodes to solve; Acrobot 20/20 seeds test >= -100 and a
-    mean over seeds >= -85 within the 500-episode plant budget (and how far from -75)."""
+    """The sample-efficiency issue's targets (TARGETS), each judged from the aggregate: all met,
+    and a text giving every figure against its target."""
+    share = agg.get("median_validation_share")
+    share_ok = share is not None and share <= MAX_VALIDATION_SHARE
+    share_text = f"validation share {_share_text(share)} (target <= 40%)"
+    full = agg["seeds"] >= 20
     if env_id == "CartPole-v1":
         median = agg["median_plant_episodes_to_solve"]
-        ok = agg["solved"] == agg["seeds"] >= 20 and median is not None and median <= 100
-        return ok, (
-            f"{agg['solved']}/{agg['seeds']} solved on test, median "
-            f"{_num(median)} plant episodes to solve (target 20/20 and <= 100)"
+        held = agg["solved"] == agg["seeds"]
+        fast = median is not None and median <= 80
+        return full and held and fast and share_ok, (
+            f"{agg['solved']}/{agg['seeds']} hold on test (target 20/20), median {_num(median)} "
+            f"plant episodes to a validated controller (target <= 80), {share_text}"
         )
     if env_id == "Acrobot-v1":
-        ok = agg["solved"] == agg["seeds"] >= 20 and agg["test_mean"] >= -85.0
-        return ok, (
-            f"{agg['solved']}/{agg['seeds']} seeds test >= -100, test mean {agg['test_mean']:.1f} "
-            f"over the seeds (target >= -85; {agg['test_mean'] + 75:+.1f} from -75)"
+        validated = agg["validated"] == agg["seeds"]
+        means = [r["test_mean"] for r in agg.get("per_seed", [])]
+        at_90 = sum(m >= -90.0 for m in means)
+        good = agg["test_mean"] >= -80.0 and at_90 == len(means) > 0
+        return full and validated and good and share_ok, (
+            f"{agg['validated']}/{agg['seeds']} validated (target 20/20), test mean "
+            f"{agg['test_mean']:.1f} over the seeds (target >= -80), {at_90}/{len(means)} seeds "
+            f">= -90 (target all), {share_text}"
         )
     return False, "no target"
 
@@ -637,6 +652,11 @@ def protocol_text(meta: dict) -> str:
         "the threshold (k/n; α bounds the error of one check, a run may check several "
         "candidates)."
     )
+
+
+def plot_path(img_dir: Path, env_id: str) -> Path:
+    """Where the study's plot of one env goes."""
+    return img_dir / f"study_{env_id.split('-')[0].lower()}.png"
 
 
 def render_markdown(doc: dict, images: list[str]) -> str:
@@ -792,7 +812,7 @@ def plot(img_dir: Path, doc: dict, curves: dict) -> list[str]:
         )
         axes[2].legend(fontsize=7)
         fig.tight_layout()
-        path = img_dir / f"study_{env_id.split('-')[0].lower()}.png"
+        path = plot_path(img_dir, env_id)
         fig.savefig(path, dpi=90)
         plt.close(fig)
         made.append(str(path))
@@ -838,7 +858,8 @@ def main(argv=None) -> int:
     if args.render_only:  # results.md again from results.json (text only; plots stay)
         out = Path(args.out)
         doc = json.loads((out / "results.json").read_text())
-        images = sorted(str(p) for p in (out / "img").glob("study_*.png"))
+        paths = (plot_path(out / "img", env_id) for env_id in doc["results"])
+        images = [str(p) for p in paths if p.exists()]
         (out / "results.md").write_text(render_markdown(doc, images))
         print(f"[study] rewrote {out / 'results.md'} from {out / 'results.json'}")
         return 0

@@ -18,7 +18,8 @@ identically to every method:
   covers it, a validation block is cut to the budget left;
 * a method exposes its then-best (what it would return if stopped now) and that best's
   training score.  After a training step, a then-best not checked before whose training score
-  reaches the env's reward_threshold becomes a candidate: the method is paused and a
+  reaches the candidate bar (`snn_mh_core.trainer.candidate_bar`: the Trainer's own rule, with
+  the default candidate_margin) becomes a candidate: the method is paused and a
   `snn_mh_core.validation.SequentialCheck` with the project default `CheckConfig()` runs it on
   validation seeds, block by block, until PASS or FAIL (or the budget ends).  The first PASS
   stops the run; plant episodes to solve = training + validation episodes run until it;
@@ -46,6 +47,7 @@ from snn_mh_core.episode_runner import env_info, make_batch
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.mh import MHConfig
 from snn_mh_core.seeds import seeds_for_test, train_seed, validation_seed
+from snn_mh_core.trainer import candidate_bar
 from snn_mh_core.validation import CheckConfig, SequentialCheck, Verdict
 
 TEST_EPISODES = 1000
@@ -164,6 +166,7 @@ class Protocol:
         self.bounds = None if bounds is None else tuple(bounds)
         self.budget = int(budget)
         self.config = CheckConfig() if config is None else config
+        self.bar = candidate_bar(self.threshold, self.bounds, TrainConfig.candidate_margin)
         self.training = 0
         self.validation = 0
         self.best_key = None
@@ -197,7 +200,7 @@ class Protocol:
             self.validated is None
             and self.threshold is not None
             and score is not None
-            and score >= self.threshold
+            and score >= self.bar
             and key not in self.checked
         ):
             self.checked.add(key)
@@ -304,6 +307,7 @@ def train_config(cfg: dict, budget: int, test_episodes: int) -> TrainConfig:
             cfg.get("candidate_min_episodes", TrainConfig.candidate_min_episodes)
         ),
         candidate_z=float(cfg.get("candidate_z", TrainConfig.candidate_z)),
+        candidate_margin=float(cfg.get("candidate_margin", TrainConfig.candidate_margin)),
         check=cfg.get("check", CheckConfig()),
         mh=cfg["mh"],
     )

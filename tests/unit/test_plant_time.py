@@ -68,6 +68,7 @@ def test_the_in_process_summary_has_plant_time_and_the_test_interval(tmp_path, c
     assert main([*args, "--randomize", "rig"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["plant"]["control_period_s"] == 0.02
+    assert s["validation"]["candidate_bar"] == 480.0  # 475 + 0.2 * (500 - 475)
     steps, time_s = s["plant_steps"], s["plant_time_s"]
     assert set(time_s) == {"training", "validation", "test", "total"}
     for role, n in steps.items():

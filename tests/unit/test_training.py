@@ -24,7 +24,7 @@ from snn_mh_core.seeds import (
     train_seed,
     validation_seed,
 )
-from snn_mh_core.trainer import Trainer
+from snn_mh_core.trainer import Trainer, candidate_bar
 
 
 def test_budget_is_counted_in_episodes_with_both_roles():
@@ -287,6 +287,43 @@ def test_inprocess_chains_in_one_batch():
         alone = train_inprocess("CartPole-v1", 12 + c, TrainConfig(episodes=12, **cfg))
         assert rows_of(run.rows, 12 + c) == rows_of(alone.rows, 12 + c)
     assert run.env_steps >= sum(r.steps for r in run.rows)
+
+
+def test_the_candidate_bar_is_a_fraction_of_the_way_from_the_threshold_to_the_best_return():
+    assert candidate_bar(475.0, (0.0, 500.0), 0.2) == 480.0  # CartPole-v1
+    assert candidate_bar(-100.0, (-500.0, 0.0), 0.2) == -80.0  # Acrobot-v1
+    assert candidate_bar(-100.0, (-500.0, 0.0), 0.0) == -100.0
+    assert candidate_bar(95.0, None, 0.5) == 95.0  # no bounds: the threshold itself
+    assert candidate_bar(95.0, (0.0, 90.0), 0.5) == 95.0  # bounds that do not hold it
+    assert candidate_bar(None, (0.0, 1.0), 0.5) is None
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError):
+            dataclasses.replace(SOLVABLE, candidate_margin=bad)
+
+
+def test_a_best_is_checked_only_once_its_training_score_clears_the_candidate_bar():
+    """Returns in [0, 110], threshold 95: with margin 0.5 every candidate's training score had
+    reached 102.5 when its check was queued, and the check still tests 95; with margin 0 the
+    first check comes earlier, on a best between the threshold and that bar."""
+    queued = []
+
+    class Spy(Trainer):
+        def _new_candidate(self):
+            found = super()._new_candidate()
+            if found is not None:
+                queued.append(self.chain.best_return)
+            return found
+
+    cfg = dataclasses.replace(SOLVABLE, candidate_margin=0.5)
+    t = drive(Spy(cfg, 3, 2, reward_threshold=95.0, return_bounds=(0.0, 110.0)))
+    assert t.candidate_bar == 102.5 and t.validated is not None
+    assert len(queued) == t.checks_run > 0 and min(queued) >= 102.5
+    assert t.validated.check.threshold == 95.0
+    queued.clear()
+    plain = drive(Spy(dataclasses.replace(cfg, candidate_margin=0.0), 3, 2, 95.0, (0.0, 110.0)))
+    assert plain.candidate_bar == 95.0 and 95.0 <= queued[0] < 102.5
+    first = plain.validation_rows[0].after_training_episodes
+    assert first < t.validation_rows[0].after_training_episodes
 
 
 GATED = dataclasses.replace(SOLVABLE, candidate_min_episodes=3, candidate_z=1.0)

@@ -29,20 +29,30 @@ class TrainConfig:
     validation: bool = param(
         True,
         "check a new best on fresh validation seeds once its training score reaches the "
-        "threshold (gives plant_episodes_to_solve; a passed candidate is the run's best)",
+        "candidate bar (candidate_margin; gives plant_episodes_to_solve; a passed candidate is "
+        "the run's best)",
     )
     candidate_min_episodes: int = param(
         1,
         "training episodes a held sample needs before it can be a candidate for a check "
         "(the candidate gate, with candidate_z; 1 and 0.0 = no gate: the best, once its "
-        "training score reaches the threshold)",
+        "training score reaches the candidate bar)",
         in_range(1, 10000),
     )
     candidate_z: float = param(
         0.0,
         "the candidate gate: a held sample's lower bound mean - z * s / sqrt(n) of its "
-        "training returns (s: the chain's pooled within-sample std) must reach the threshold",
+        "training returns (s: the chain's pooled within-sample std) must reach the candidate "
+        "bar",
         in_range(0.0, 100.0),
+    )
+    candidate_margin: float = param(
+        0.2,
+        "the candidate bar, threshold + candidate_margin * (high - threshold): the training "
+        "score a best (with the gate: the lower bound a held sample) needs before it is "
+        "checked against the threshold; a fraction of the way from the threshold to the "
+        "plant's best return (return_bounds high; no bounds: bar = threshold)",
+        in_range(0.0, 1.0, hi_open=True),
     )
     stop_when_solved: bool = param(True, "end training once a validation check passes")
     test_episodes: int = param(

@@ -126,6 +126,8 @@ def summarize(
             "passed": trainer.checks_passed,
             "episodes": trainer.validation_run,
             "rule": check_rule(trainer),
+            # the training score a best needed to be checked (TrainConfig.candidate_margin)
+            "candidate_bar": trainer.trainers[0].candidate_bar,
             "seeds": SEED_RULES["validation"],
         },
         "best_episode_return": max((r.episode_return for r in rows), default=None),

@@ -10,17 +10,22 @@ Every episode the plant runs is counted, by role (snn_mh_core.seeds has the seed
   training    each iteration of Algorithm 1 scores the proposal W' and the current sample
               W_{n-1} on `evals_per_iteration` episodes each (1 = the paper); with common
               random numbers both use the same seeds;
-  validation  when a new best appears whose training score reaches the env's
-              reward_threshold, it becomes a candidate and a sequential check
-              (snn_mh_core.validation) runs it on fresh validation seeds, block by block
-              between training batches.  The first candidate that passes is the chain's
-              validated best; with stop_when_solved it ends training.  Training and
+  validation  when a new best appears whose training score reaches the candidate bar
+                  bar = threshold + candidate_margin * (high - threshold)
+              (threshold: the env's reward_threshold; high: the best return its
+              return_bounds allow; no bounds: bar = threshold), it becomes a candidate and a
+              sequential check (snn_mh_core.validation) runs it on fresh validation seeds
+              against the threshold, block by block between training batches.  One lucky
+              episode just over the threshold rarely belongs to a sample that passes; the
+              margin keeps the checks for samples whose training score makes a pass
+              likely.  The first candidate that passes is the chain's validated best;
+              with stop_when_solved it ends training.  Training and
               validation share the budget `episodes` (plant episodes).  With the candidate
               gate (candidate_min_episodes > 1 or candidate_z > 0) the candidate is instead
               the held sample, never checked before, with the highest lower bound
                   LB = mean - candidate_z * s / sqrt(n)      (n >= candidate_min_episodes)
               of its training returns (s^2: the chain's pooled within-sample variance,
-              MHChain.pooled_variance), once LB reaches the threshold: a check is spent
+              MHChain.pooled_variance), once LB reaches the bar: a check is spent
               only where the training evidence makes a pass likely;
   test        at the end, the chosen best (the validated one, else the best by training
               score) runs `test_episodes` episodes on the test seeds, once, for the report.
@@ -114,6 +119,15 @@ class Candidate:
     check: SequentialCheck
 
 
+def candidate_bar(threshold: float | None, bounds, margin: float) -> float | None:
+    """The training score a sample needs to become a candidate for a check:
+    threshold + margin * (high - threshold), or the threshold where the plant announces no
+    bounds that hold it strictly inside (as the check itself, snn_mh_core.validation)."""
+    if threshold is None or bounds is None or not bounds[0] < threshold < bounds[1]:
+        return threshold
+    return threshold + margin * (bounds[1] - threshold)
+
+
 class Trainer:
     def __init__(
         self,
@@ -135,6 +149,9 @@ class Trainer:
         self.n_params = n_params
         self.reward_threshold = reward_threshold
         self.return_bounds = None if return_bounds is None else tuple(return_bounds)
+        self.candidate_bar = candidate_bar(
+            reward_threshold, self.return_bounds, config.candidate_margin
+        )
         self.chain = (
             MHChain.from_prior(config.mh, n_params, seed)
             if init is None
@@ -329,17 +346,13 @@ class Trainer:
 
     def _new_candidate(self) -> tuple[int, np.ndarray, int] | None:
         """(proposal_id, theta, found_at) of a sample to check now, or None.  Without the
-        gate: the chain's best once its training score reaches the threshold (found_at: when
+        gate: the chain's best once its training score reaches the candidate bar (found_at: when
         it became best); with it: the unchecked held sample with the highest lower bound once
-        that reaches the threshold (found_at: now; ties: more episodes, then the older)."""
+        that reaches the bar (found_at: now; ties: more episodes, then the older)."""
         chain = self.chain
         if not self.gated:
             best_id = chain.best_proposal_id
-            if (
-                best_id is None
-                or chain.best_return < self.reward_threshold
-                or best_id in self.checked
-            ):
+            if best_id is None or chain.best_return < self.candidate_bar or best_id in self.checked:
                 return None
             return best_id, chain.best_theta, self.best_found_at
         cfg = self.config
@@ -351,7 +364,7 @@ class Trainer:
         if not bounds:
             return None
         lower, _, pid = max(bounds, key=lambda b: (b[0], b[1], -b[2]))
-        if lower < self.reward_threshold:
+        if lower < self.candidate_bar:
             return None
         return pid, chain.sample_stats[pid][0], self.episodes_run
 
