@@ -96,7 +96,10 @@ def test_workers_join_and_leave_at_run_time(nodes, probe, tmp_path):
         {
             "workers": "auto",
             "seed": 4,
-            "episodes": 80,
+            # long enough that the run is still training when the second worker is ready: on
+            # a quiet machine one worker ran the 80 episodes this had in ~3 s, before the
+            # second one joined (it joins ~2.5 s in, at about episode 60 of these 160)
+            "episodes": 160,
             "evals_per_iteration": 2,
             "chains": 2,
             "test_episodes": 8,
