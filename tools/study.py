@@ -548,7 +548,9 @@ def target_verdict(env_id: str, agg: dict) -> tuple[bool, str]:
     and a text giving every figure against its target."""
     share = agg.get("median_validation_share")
     share_ok = share is not None and share <= MAX_VALIDATION_SHARE
-    share_text = f"validation share {_share_text(share)} (target <= 40%)"
+    share_text = (
+        f"validation share {_share_text(share)} (target <= {_share_text(MAX_VALIDATION_SHARE)})"
+    )
     full = agg["seeds"] >= 20
     if env_id == "CartPole-v1":
         median = agg["median_plant_episodes_to_solve"]

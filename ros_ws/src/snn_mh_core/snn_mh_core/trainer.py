@@ -45,7 +45,7 @@ import numpy as np
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import MHChain
 from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, seeds_for_test, train_seed, validation_seed
-from snn_mh_core.validation import SequentialCheck, Verdict
+from snn_mh_core.validation import SequentialCheck, Verdict, usable_bounds
 
 if TYPE_CHECKING:  # only the type: warm_start reads run folders, which import chains
     from snn_mh_core.warm_start import WarmStart
@@ -122,10 +122,9 @@ class Candidate:
 def candidate_bar(threshold: float | None, bounds, margin: float) -> float | None:
     """The training score a sample needs to become a candidate for a check:
     threshold + margin * (high - threshold), or the threshold where the plant announces no
-    bounds that hold it strictly inside (as the check itself, snn_mh_core.validation)."""
-    if threshold is None or bounds is None or not bounds[0] < threshold < bounds[1]:
-        return threshold
-    return threshold + margin * (bounds[1] - threshold)
+    bounds that hold it strictly inside (the check's own rule, validation.usable_bounds)."""
+    usable = usable_bounds(threshold, bounds)
+    return threshold if usable is None else threshold + margin * (usable[1] - threshold)
 
 
 class Trainer:

@@ -112,20 +112,25 @@ PRIOR_VARIANCE = 0.01  # v0 (in rescaled units)
 FAIL_BETS = (0.5, 0.25, 0.125, 0.0625)
 
 
+def usable_bounds(threshold, bounds) -> tuple[float, float] | None:
+    """The return bounds as (low, high) if they hold the threshold strictly inside (what the
+    betting test needs), else None: the check is then the fixed-size one."""
+    if threshold is None or bounds is None:
+        return None
+    low, high = float(bounds[0]), float(bounds[1])
+    return (low, high) if low < float(threshold) < high else None
+
+
 class SequentialCheck:
     """One candidate's validation: add() each block's returns, read the verdict."""
 
     def __init__(self, config: CheckConfig, threshold: float, bounds=None):
         self.config = config
         self.threshold = float(threshold)
-        self.bounds = None if bounds is None else (float(bounds[0]), float(bounds[1]))
+        self.bounds = usable_bounds(self.threshold, bounds)
         self.returns: list[float] = []
         self.blocks: list[int] = []  # sizes of the blocks added so far (for a checkpoint)
         self.verdict: Verdict | None = None
-        if self.bounds is not None:
-            low, high = self.bounds
-            if not low < self.threshold < high:  # the test needs a threshold inside the bounds
-                self.bounds = None
         if self.bounds is not None:
             low, high = self.bounds
             self.span = high - low
