@@ -32,7 +32,7 @@ WS_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/_
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := ros_ws/install/.colcon-built
 
-.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate rig-study deploy
+.PHONY: setup train test check lint params-doc bench bench-workers report compare reeval recover clean study export evaluate rig-study ceiling deploy
 
 # Commands that import the project's packages run in the sourced colcon workspace.
 WS := . ros_ws/install/setup.sh &&
@@ -165,6 +165,12 @@ $(STUDY_STAMP): requirements.txt requirements-study.txt constraints.txt
 	@touch $@
 study: $(STUDY_STAMP) setup
 	$(WS) nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)
+
+# How far the SNN goes whatever the budget (issue #25; not part of `make test`): docs/ceiling.{md,json}.
+# CMA-ES without validation, up to ~150x the study's budget; CEILING_ARGS="--max-episodes 1600" for a quick look.
+CEILING_ARGS ?=
+ceiling: setup
+	$(WS) nice -n $(STUDY_NICE) $(VPY) tools/ceiling.py --out docs $(CEILING_ARGS)
 
 # From simulator to rig (issue #21; not part of `make test`): docs/rig.{md,json}, docs/img/rig_study.png.
 # In-process: gym-trained and randomised-trained controllers on the rig emulator's model in lockstep.
