@@ -8,8 +8,8 @@ of the study) trains the same SNN (the same Engine, task input scale and trainin
 as the study) for up to ~150 times the study's budget, and at fixed checkpoints its
 distribution mean (xfavorite) runs on the test seeds.  No validation and no decision: the
 optimiser never sees a test return, the test is read for this report only.  If the network
-plateaus below a target with that budget, no training procedure of it reaches the target
-within the study's budget.
+plateaus below a target with that budget, a better training procedure of it cannot be expected
+to meet the target within the study's budget.
 
 Probes (PROBES):
 
