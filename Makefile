@@ -167,7 +167,7 @@ study: $(STUDY_STAMP) setup
 	$(WS) nice -n $(STUDY_NICE) $(STUDY_VENV)/bin/python tools/study.py --out docs $(STUDY_ARGS)
 
 # How far the SNN goes whatever the budget (issue #25; not part of `make test`): docs/ceiling.{md,json}.
-# CMA-ES without validation, up to ~150x the study's budget; CEILING_ARGS="--max-episodes 1600" for a quick look.
+# CMA-ES without validation, up to ~150x the study's budget; quick look: CEILING_ARGS="--out /tmp/ceiling --max-episodes 1600".
 CEILING_ARGS ?=
 ceiling: setup
 	$(WS) nice -n $(STUDY_NICE) $(VPY) tools/ceiling.py --out docs $(CEILING_ARGS)

@@ -64,7 +64,7 @@ class Probe:
     popsize: int
     episodes_per_candidate: int
     checkpoints: tuple[int, ...]  # training episodes
-    sigma0: float = 1.0  # the study's CMA-ES: x0 a prior draw (std 1), sigma0 1
+    sigma0: float = 1.0  # as the study's CMA-ES method
     label: str = ""
 
     @property
@@ -93,17 +93,14 @@ def _evaluate(engine: sm.Engine, jobs) -> list[float]:
 def run_probe(env_id: str, probe: Probe, seed: int, test_episodes: int, max_episodes=None):
     """One CMA-ES run of `probe` on `env_id` from `seed`: a row per checkpoint (up to
     max_episodes training episodes) with the tested distribution mean (theta) and its test."""
-    import cma
-
     for c in probe.checkpoints:
         if c % probe.generation_episodes:
             raise ValueError(f"checkpoint {c} is not a whole number of generations")
     checkpoints = [c for c in probe.checkpoints if max_episodes is None or c <= max_episodes]
     engine = sm.Engine(env_id, 64)
-    x0 = np.random.default_rng([seed, 0x5EED]).normal(0.0, 1.0, engine.n_params)
-    es = cma.CMAEvolutionStrategy(
-        x0, probe.sigma0, {"seed": seed + 1, "popsize": probe.popsize, "verbose": -9}
-    )
+    # the study's CMA-ES start (x0 a prior draw, its seeds), this probe's popsize and sigma0
+    cfg = {"prior_std": 1.0, "sigma0": probe.sigma0, "popsize": probe.popsize}
+    es = sm.CMAES(cfg, engine.n_params, seed).es
     test_seeds = seeds_for_test(test_episodes)
     used, rows = 0, []
     while checkpoints and used < checkpoints[-1]:
