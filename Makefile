@@ -4,11 +4,16 @@ VENV      ?= .venv
 VPY       := $(VENV)/bin/python
 ENV       ?= CartPole-v1
 SEED      ?= 0
-EPISODES  ?= 400
+EPISODES  ?=
 OUT       ?= runs/$(ENV)-seed$(SEED)-$(shell date +%Y%m%d-%H%M%S)
 DOMAIN    ?=
 SAMPLER_PARAMS ?=
-BRIDGE    ?= gym
+# PLANT=gym|emulator; BRIDGE= is its old name, still taken (with a one-line note)
+BRIDGE    ?=
+PLANT     ?= $(or $(BRIDGE),gym)
+ifneq ($(BRIDGE),)
+$(warning BRIDGE= is deprecated: use PLANT=$(BRIDGE))
+endif
 TRANSPORT ?= ros2
 BATCH     ?=
 WORKERS   ?=
@@ -49,25 +54,28 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 	    --log-base log build --build-base build --install-base install --event-handlers console_cohesion- summary-
 	@touch $@
 
-# TRANSPORT=ros2: the node graph (BRIDGE=gym|emulator, or PLANT_CMD="your plant's command";
-# BATCH= episodes per plant round; empty:
-# auto, tools/train_graph.py's AUTO_BATCH for gym, 1 for the real-time emulator);
-# TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH= episodes at once; empty: 1).
-# INIT=<run folder>: warm start, every chain at that run's best theta (docs/model.md#warm-start).
+# TRANSPORT=ros2: the node graph (PLANT=gym|emulator, or PLANT_CMD="your plant's command";
+# BATCH= episodes per plant round; empty: auto, snn_mh_launch.tables AUTO_BATCH for gym, 1 for
+# the real-time emulator); TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH=
+# episodes at once; empty: 1).  INIT=<run folder>: warm start, every chain at that run's best
+# theta (docs/model.md#warm-start).  EPISODES= empty: the sampler's `episodes` default.
+# The front doors (ros2 run snn_mh_launch train|evaluate|deploy) exit with the codes of
+# docs/faults.md and name the code in their last line; make itself then ends with its exit 2.
+LAUNCH = $(WS) ros_ws/install/snn_mh_launch/lib/snn_mh_launch
 train: setup
 ifeq ($(TRANSPORT),inprocess)
-	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) --episodes $(EPISODES) \
+	$(call RUN_TOOL_OF,snn_mh_core,train_inprocess) --env $(ENV) --seed $(SEED) $(if $(EPISODES),--episodes $(EPISODES)) \
 	    --out $(OUT) $(if $(BATCH),--batch-size $(BATCH)) $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)') \
 	    $(if $(INIT),--init $(INIT)) $(SAMPLER_PARAMS) $(if $(TEST_EPISODES),test_episodes:=$(TEST_EPISODES))
 else ifeq ($(TRANSPORT),ros2)
-	$(WS) $(VPY) tools/train_graph.py --env $(ENV) --seed $(SEED) --episodes $(EPISODES) --out $(OUT) \
-	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) --plant $(BRIDGE) --batch $(or $(BATCH),auto) \
-	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
+	$(LAUNCH)/train --env $(ENV) --seed '$(SEED)' $(if $(EPISODES),--episodes '$(EPISODES)') --out $(OUT) \
+	    --record '$(RECORD)' --storage '$(STORAGE)' --record-steps '$(RECORD_STEPS)' --plant '$(PLANT)' --batch '$(or $(BATCH),auto)' \
+	    $(if $(DOMAIN),--domain-id '$(DOMAIN)') $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
 	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
 	    $(if $(INIT),--sampler-param init_from:=$(abspath $(INIT))) \
 	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
-	    $(if $(WORKERS),--workers $(WORKERS)) \
-	    --restart $(RESTART) $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)') \
+	    $(if $(WORKERS),--workers '$(WORKERS)') \
+	    --restart '$(RESTART)' $(if $(PLANT_CMD),--plant-cmd '$(PLANT_CMD)') \
 	    $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)')
 else
 	@echo "TRANSPORT must be ros2 or inprocess, not $(TRANSPORT)" >&2; exit 2
@@ -94,13 +102,12 @@ export: setup
 
 # Deploy a run's best_params.json through the graph (docs/deploy.md): plant + snn_policy
 # (params_file) + evaluator on the test seeds -> <run>/evaluation.{json,png}.
-#   make evaluate RUN=<run folder> [BRIDGE=emulator] [EPISODES=N]   (N: default the run's
+#   make evaluate RUN=<run folder> [PLANT=emulator] [EPISODES=N]   (N: default the run's
 #   test_episodes; 0 = until Ctrl-C, then uptime and falls) [BATCH=B] [PLANT_PARAMS=...]
-GIVEN = $(filter command line environment,$(origin $(1)))
 evaluate: setup
 	@test -n "$(RUN)" || { echo "make evaluate needs RUN=<run folder>" >&2; exit 2; }
-	$(WS) $(VPY) tools/evaluate_graph.py --run $(RUN) --plant $(BRIDGE) \
-	    $(if $(call GIVEN,EPISODES),--episodes $(EPISODES)) $(if $(call GIVEN,BATCH),--batch $(BATCH)) \
+	$(LAUNCH)/evaluate --run $(RUN) --plant '$(PLANT)' \
+	    $(if $(EPISODES),--episodes '$(EPISODES)') $(if $(BATCH),--batch '$(BATCH)') \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(PLANT_PARAMS),--plant-param $(p))
 
 # Drive a robot with a run's controller (docs/deploy.md): snn_controller_node (the network of
@@ -114,7 +121,7 @@ RIG_PARAMS ?=
 CONTROLLER_PARAMS ?=
 deploy: setup
 	@test -n "$(RUN)" || { echo "make deploy needs RUN=<run folder>" >&2; exit 2; }
-	$(WS) $(VPY) tools/deploy_graph.py --run $(RUN) --duration $(DURATION) --robot $(ROBOT) \
+	$(LAUNCH)/deploy --run $(RUN) --duration '$(DURATION)' --robot '$(ROBOT)' \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(RIG_PARAMS),--rig-param $(p)) \
 	    $(foreach p,$(CONTROLLER_PARAMS),--controller-param $(p))
 

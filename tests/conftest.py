@@ -24,7 +24,10 @@ os.environ.setdefault(
     "FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "tests" / "fastdds_short_lease.xml")
 )
 
-import graph  # noqa: E402  (tools/, on pytest's pythonpath)
+from snn_mh_launch import graph  # noqa: E402  (the sourced workspace: make test)
+
+# the installed front doors, as `make train / evaluate / deploy` run them
+FRONT_DOORS = REPO / "ros_ws" / "install" / "snn_mh_launch" / "lib" / "snn_mh_launch"
 
 # TEST_DOMAIN_START (0..199) fixes where the ids start: two suites run side by side on one
 # machine then use disjoint ids if they start far enough apart
@@ -57,6 +60,17 @@ def pytest_collection_modifyitems(config, items):
         test = f"{path}::{item.originalname}"
         if any(s in (path, test) or path.startswith(s + "/") for s in SOLO):
             item.add_marker(pytest.mark.solo)
+
+
+def launcher(tool: str, *args, **options) -> list[str]:
+    """The command line of a front door (train, evaluate or deploy: what make runs): args as
+    given, then `--name value` per option (out=..., domain_id=... -> --out, --domain-id; a list
+    or tuple repeats the option, so sampler_param=["a:=1", "b:=2"] gives two)."""
+    cmd = [str(FRONT_DOORS / tool), *map(str, args)]
+    for name, value in options.items():
+        for item in value if isinstance(value, (list, tuple)) else [value]:
+            cmd += [f"--{name.replace('_', '-')}", str(item)]
+    return cmd
 
 
 def new_domain_id() -> int:

@@ -22,7 +22,7 @@ Writes <out>/results.json (flat keys naming figure, transport and batch, e.g.
 
 Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST on its own ROS_DOMAIN_ID.
 
-`make train`'s default batch (BATCH empty = `--batch auto`, tools/train_graph.py AUTO_BATCH) is
+`make train`'s default batch (BATCH empty = `--batch auto`, snn_mh_launch.tables AUTO_BATCH) is
 stated in the header of results.md, with the reason: these figures.  If <out>/baseline.json
 exists (the results.json of an earlier run, e.g. before a change), results.md shows its
 figures next to the new ones.
@@ -46,14 +46,14 @@ REPO = Path(__file__).resolve().parents[1]
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 # E402: everything below is imported only after the environment above is set, on purpose
-import graph  # noqa: E402
 import numpy as np  # noqa: E402
-from train_graph import AUTO_BATCH  # noqa: E402
 
 from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
 from snn_mh_core.inprocess import train_inprocess  # noqa: E402
 from snn_mh_core.trainer import EpisodeJob  # noqa: E402
+from snn_mh_launch import graph  # noqa: E402
+from snn_mh_launch.tables import AUTO_BATCH  # noqa: E402
 
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 

@@ -23,7 +23,6 @@ import os
 import statistics
 import time
 
-import graph
 import numpy as np
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -32,6 +31,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from snn_mh_contract.cdr import decode_joint_state
+from snn_mh_launch import graph
 from snn_policy.controller_core import Controller, JointStateReader, LatencyHistogram, load_network
 
 CARTPOLE = (["cart", "cart", "pole", "pole"], ["position", "velocity"] * 2)

@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import graph  # noqa: E402
+from snn_mh_launch import graph  # noqa: E402
 
 PUBLISHER = r"""
 import sys, time, rclpy

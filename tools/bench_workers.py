@@ -22,14 +22,13 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-import graph  # noqa: E402
+from snn_mh_launch import graph  # noqa: E402
 
 
 def run(n_workers: int, args, logs: Path) -> dict:
     out = logs / f"workers-{n_workers}"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        str(graph.resolve_executable("snn_mh_launch", "train", os.environ)),
         "--seed",
         "0",
         "--episodes",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,12 +27,12 @@ from rig_emulator.cartpole_rig import CartPoleRig, RigConfig  # noqa: E402
 from snn_mh_bag.report import reeval  # noqa: E402
 from snn_mh_core.lif import LifNetwork, LifShape  # noqa: E402
 from snn_mh_core.seeds import seeds_for_test  # noqa: E402
+from snn_mh_launch import graph  # noqa: E402
 
 
 def train(plant: str, seed: int, out: Path, time_scale: float, episodes: int, heldout: int) -> dict:
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        str(graph.resolve_executable("snn_mh_launch", "train", os.environ)),
         "--plant",
         plant,
         "--seed",

@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
 """The rig emulator node, recording when each command arrives into its control period.
 
-A plant command for tools/train_graph.py (--plant-cmd): it runs cartpole_rig_node unchanged
+A plant command for the train front door (--plant-cmd): it runs cartpole_rig_node unchanged
 and, at exit, writes every command's arrival time into its period (plant seconds after the
 tick that published the state it answers, i.e. the graph's state -> action round trip plus the
 tick's own work) to --log as JSON.  rig_emulator.lockstep's command latency is this figure.
 
-    .venv/bin/python tools/train_graph.py --env CartPole-v1 --seed 0 --episodes 20 \\
+    ros_ws/install/snn_mh_launch/lib/snn_mh_launch/train --env CartPole-v1 --seed 0 --episodes 20 \\
         --out runs/latency --record 0 --sampler-param test_episodes:=0 \\
         --plant-cmd ".venv/bin/python tools/rig_latency.py --log runs/latency/arrivals.json"
 """

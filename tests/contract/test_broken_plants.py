@@ -11,9 +11,10 @@ import sys
 
 import broken_plants
 import conformance
-import graph
 from conftest import REPO, Probe, new_domain_id
 from test_plant_conformance import start
+
+from snn_mh_launch import graph
 
 CHECKS = {f.__name__: f for f in conformance.CHECKS}
 

@@ -25,9 +25,10 @@ import subprocess
 import sys
 
 import conformance
-import graph
 import pytest
 from conftest import REPO, Probe, new_domain_id
+
+from snn_mh_launch import graph
 
 PYTHON = sys.executable  # the plant template runs on the interpreter of the suite
 TEMPLATE = REPO / "examples" / "plant_template.py"

@@ -23,11 +23,12 @@ what came back.
 import os
 import signal
 
-import graph
 import policy_conformance
 import pytest
 from conftest import REPO, Probe, new_domain_id
 from test_plant_conformance import node_command, report, start
+
+from snn_mh_launch import graph
 
 TEMPLATE = REPO / "examples" / "policy_template.py"
 QUICK = {"orphan_timeout_s": 1.0}  # a held state is dropped after 1 s (default 2 s)

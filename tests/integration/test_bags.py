@@ -11,9 +11,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import graph
 import pytest
-from conftest import REPO, assert_true_chain
+from conftest import assert_true_chain, launcher
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
@@ -22,6 +21,7 @@ from snn_mh_bag.report import reeval, write_report
 from snn_mh_contract import contract as c
 from snn_mh_core.run_folder import read_episodes_csv
 from snn_mh_core.seeds import seeds_for_test
+from snn_mh_launch import graph
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -29,8 +29,7 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 def train(tmp_path, domain_id, *extra, seed=0, episodes=30, test=6, env="CartPole-v1"):
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--env",
         env,
         "--seed",
@@ -425,8 +424,7 @@ def test_forged_requests_in_an_honest_bag_are_skipped_and_counted(tmp_path, doma
     the run folder (it used to refuse the bag as "of another run, or altered")."""
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--seed",
         "2",
         "--episodes",
@@ -446,25 +444,25 @@ def test_forged_requests_in_an_honest_bag_are_skipped_and_counted(tmp_path, doma
         "--sampler-param",
         "validation:=false",  # no checks: this test is not about them
     ]
-    log = tmp_path / "launcher.log"
+    log = tmp_path / "train.log"
     with open(log, "w") as fh:
-        launcher = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+        train = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not (out / "checkpoint.json").exists():
-            assert launcher.poll() is None, log.read_text()[-3000:]
+            assert train.poll() is None, log.read_text()[-3000:]
             time.sleep(0.05)
         env = graph.workspace_env(domain_id)
         forger = subprocess.run(
             [sys.executable, "-c", FORGER], env=env, capture_output=True, text=True, timeout=60
         )
         assert forger.returncode == 0, forger.stderr[-3000:]
-        launcher.wait(300)
+        train.wait(300)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-    assert launcher.returncode == 0, log.read_text()[-3000:]
+        if train.poll() is None:
+            train.kill()
+            train.wait()
+    assert train.returncode == 0, log.read_text()[-3000:]
     assert_true_chain(out)  # the forger changed nothing in the chain
     report = tmp_path / "report"
     proc = subprocess.run(
@@ -552,8 +550,7 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
     both bags finds nothing missing, and the report from both equals the run folder."""
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--seed",
         "5",
         "--episodes",

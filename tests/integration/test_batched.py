@@ -5,18 +5,17 @@ several chains at once gives exactly the in-process chains of B = 1."""
 
 import json
 import subprocess
-import sys
 import time
 
-import graph
 import numpy as np
 import pytest
-from conftest import REPO, assert_true_chain
+from conftest import assert_true_chain, launcher
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_bag import bag_run
 from snn_mh_contract import contract as c
 from snn_mh_core.episode_runner import EpisodeRunner, run_episode
+from snn_mh_launch import graph
 
 ZEROS16 = [0.0] * 16
 
@@ -87,8 +86,7 @@ def test_ragged_batch_keeps_every_episode_moving_and_exact(nodes, probe):
 def test_two_chains_batched_over_ros_are_the_b1_chains(tmp_path, domain_id):
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--seed",
         "2",
         "--episodes",

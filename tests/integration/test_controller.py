@@ -12,13 +12,11 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import threading
 import time
 
-import graph
 import pytest
-from conftest import REPO, NodeProcs, Probe, new_domain_id
+from conftest import NodeProcs, Probe, launcher, new_domain_id
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -27,6 +25,7 @@ from std_msgs.msg import Float64MultiArray
 
 from snn_mh_core.inprocess import main as train_inprocess
 from snn_mh_core.nir_export import export_run
+from snn_mh_launch import graph
 from snn_policy.controller_core import Controller, JointStateReader, load_network, replay
 
 STATE_TIMEOUT_S = 0.5  # a busy VM can stall a process for a good part of a second
@@ -301,7 +300,7 @@ def test_make_deploy_writes_deploy_json_and_a_bag_that_replays_through_both_netw
     run.mkdir()
     for name in ("best_params.json", "policy.nir"):
         (run / name).write_bytes((trained / name).read_bytes())
-    cmd = [sys.executable, str(REPO / "tools" / "deploy_graph.py"), "--run", str(run)]
+    cmd = [*launcher("deploy"), "--run", str(run)]
     cmd += ["--duration", "4", "--domain-id", str(new_domain_id()), "--rig-param", "rehome_s:=0.2"]
     cmd += ["--controller-param", "state_timeout_s:=1.0"]  # a busy VM stalls for 0.1 s
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)

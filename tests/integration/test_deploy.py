@@ -7,21 +7,20 @@ import json
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-import graph
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import launcher
 
 from snn_mh_core import deploy
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.inprocess import main as train_inprocess
 from snn_mh_core.seeds import TEST_SEED_BASE, seeds_for_test
+from snn_mh_launch import graph
 
-LAUNCHER = [sys.executable, str(REPO / "tools" / "evaluate_graph.py")]
+LAUNCHER = launcher("evaluate")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -179,15 +178,17 @@ def test_a_file_that_cannot_be_deployed_is_one_line(trained, tmp_path, domain_id
     empty = tmp_path / "empty"
     empty.mkdir()
     proc = launch(empty, domain_id)
-    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0, proc.stderr
-    assert "cannot read" in proc.stderr and "No such file" in proc.stderr
+    reason, code = proc.stderr.strip().splitlines()  # the reason, then the exit code's meaning
+    assert proc.returncode == 2 and code.startswith("[evaluate] exit code 2: configuration"), code
+    assert "cannot read" in reason and "No such file" in reason
     run = copy_run(trained, "CartPole-v1", tmp_path)
     params = json.loads((run / "best_params.json").read_text())
     params["theta"][0] += 1.0  # theta edited, values not: which one is the network?
     (run / "best_params.json").write_text(json.dumps(params))
     proc = launch(run, domain_id)
-    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0, proc.stderr
-    assert "values.W_in does not follow from theta" in proc.stderr
+    reason, code = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and code.startswith("[evaluate] exit code 2: configuration"), code
+    assert "values.W_in does not follow from theta" in reason
     env = graph.workspace_env(domain_id)
     policy = subprocess.run(
         [

@@ -6,9 +6,10 @@ import re
 import shlex
 from pathlib import Path
 
-import graph
 import yaml
 from conftest import REPO
+
+from snn_mh_launch import graph
 
 DOCKER = REPO / "docker"
 

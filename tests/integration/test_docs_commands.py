@@ -25,11 +25,17 @@ import sys
 from functools import cache
 from pathlib import Path
 
-import graph
 import param_table
 import pytest
 from conftest import REPO
 
+from snn_mh_launch import graph, tables
+
+# each launch file declares its front door's arguments that have a launch name
+LAUNCH_FILES = {
+    "train.launch.py": tables.TRAIN_ARGUMENTS,
+    "controller.launch.py": tables.DEPLOY_ARGUMENTS,
+}
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 SETUP_WORDS = {".", "source", "export", "cd", "colcon", "rosdep"}
 USER_PLACEHOLDERS = ("my_",)  # `ros2 run my_rig rig_node`: the user's own package
@@ -182,13 +188,18 @@ def check(command: str, where: str) -> None:
     elif program == "ros2" and args[0] == "run":
         if args[1].startswith(USER_PLACEHOLDERS):
             return
+        if args[1] == "snn_mh_launch":  # a front door: its options
+            exe = graph.resolve_executable(args[1], args[2], workspace_env())
+            check_flags((str(exe),), args[3:], where)
+            return
         check_ros_args(args[1], args[2], args[3:], where)
     elif program == "ros2" and args[0] == "launch":
         share = graph.package_share(args[1], workspace_env())
-        launch = (share / "launch" / args[2]).read_text()
+        assert (share / "launch" / args[2]).is_file(), f"{where}: no {args[2]} installed"
+        declared = {a.launch for a in LAUNCH_FILES[args[2]] if a.launch}
         for arg in args[3:]:
             name = arg.split(":=", 1)[0]
-            assert f'"{name}"' in launch, f"{where}: {args[2]} declares no {name!r}"
+            assert name in declared, f"{where}: {args[2]} declares no {name!r}"
     elif program == "pip":
         path = next(a for a in args[1:] if not a.startswith("-"))
         assert (REPO / path).exists(), f"{where}: no {path}"

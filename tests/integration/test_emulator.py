@@ -4,9 +4,8 @@ to sampler or policy; and a policy killed mid-episode on the rig."""
 import csv
 import json
 import subprocess
-import sys
 
-from conftest import REPO
+from conftest import launcher
 from std_msgs.msg import String
 
 from snn_mh_bag import bag_run
@@ -16,8 +15,7 @@ from snn_mh_contract import contract as c
 def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--plant",
         "emulator",
         "--seed",

@@ -5,10 +5,9 @@ exactly the chain the in-process core computes for the same seed and config."""
 
 import signal
 import subprocess
-import sys
 
 import pytest
-from conftest import REPO, assert_true_chain, new_domain_id
+from conftest import assert_true_chain, launcher, new_domain_id
 from std_msgs.msg import String
 
 from snn_mh_contract import contract as c
@@ -88,8 +87,7 @@ def test_two_trainings_on_two_domains_do_not_interfere(tmp_path):
                 out,
                 subprocess.Popen(
                     [
-                        sys.executable,
-                        str(REPO / "tools" / "train_graph.py"),
+                        *launcher("train"),
                         "--seed",
                         str(seed),
                         "--episodes",

@@ -8,11 +8,12 @@ import subprocess
 import sys
 import time
 
-import graph
 import pytest
-from conftest import REPO, assert_true_chain
+from conftest import REPO, assert_true_chain, launcher
 
-LAUNCHER = [sys.executable, str(REPO / "tools" / "train_graph.py")]
+from snn_mh_launch import graph
+
+LAUNCHER = launcher("train")
 
 
 def launch(tmp_path, domain_id, *args, out=None, timeout=120):
@@ -93,8 +94,60 @@ def test_a_run_folder_that_cannot_be_created_is_one_line(tmp_path, domain_id):
     blocker.write_text("not a folder")
     proc = launch(tmp_path, domain_id, out=blocker / "run")
     err = one_clear_line(proc)
-    assert proc.returncode == 2 and err.strip().count("\n") == 0, err
-    assert "cannot use run folder" in err and "Not a directory" in err, err
+    reason, code = err.strip().splitlines()  # the reason, and the exit code it gives
+    assert proc.returncode == 2 and code == EXIT_2, err
+    assert "cannot use run folder" in reason and "Not a directory" in reason, err
+
+
+EXIT_2 = "[train] exit code 2: configuration error (a bad argument or parameter)"
+
+
+@pytest.mark.parametrize(
+    "variables, reason",
+    [
+        (["SEED=abc"], "[train] argument --seed: invalid int value: 'abc'"),
+        (["EPISODES=many"], "[train] argument --episodes: invalid int value: 'many'"),
+        (["BATCH=0"], "[train] argument --batch: must be 'auto' or an integer >= 1, not '0'"),
+        (["PLANT=robot"], "[train] argument --plant: invalid choice: 'robot'"),
+        (["WORKERS=-1"], "[train] --workers must be >= 0, not -1"),
+        (["RECORD=yes"], "[train] argument --record: invalid int value: 'yes'"),
+    ],
+)
+def test_make_train_with_a_bad_variable_says_so_in_one_line_and_names_the_exit_code(
+    tmp_path, domain_id, variables, reason
+):
+    """The front door through make, as a user types it: the reason on one line (never
+    argparse's usage block), the exit code and its meaning on the next, and make's own line
+    naming the same code last."""
+    proc = subprocess.run(
+        ["make", "--no-print-directory", "train", f"OUT={tmp_path / 'run'}", f"DOMAIN={domain_id}"]
+        + variables,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = proc.stderr.strip().splitlines()  # (after colcon's, if make rebuilt first)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    said = [line for line in lines if line.startswith("[train]")]
+    assert len(said) == 2 and said[0].startswith(reason) and said[1] == EXIT_2, lines
+    assert lines[-2:] == said[1:] + [lines[-1]] and lines[-1].endswith("train] Error 2"), lines
+    assert "usage:" not in proc.stdout + proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_bridge_is_the_old_name_of_plant_and_still_works(tmp_path):
+    proc = subprocess.run(
+        ["make", "-n", "--no-print-directory", "train", "BRIDGE=emulator", f"OUT={tmp_path}"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "--plant 'emulator'" in proc.stdout
+    (note,) = proc.stderr.strip().splitlines()
+    assert note.endswith("BRIDGE= is deprecated: use PLANT=emulator"), note
 
 
 def pid_of(out, log_name):

@@ -14,11 +14,11 @@ def test_raw_tables_through_the_lean_loop_all_arrive_in_order(domain_id):
     the node cleanly."""
     import threading
 
-    import graph
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
     from snn_mh_contract.node_support import LeanLoop
+    from snn_mh_launch import graph
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain_id)

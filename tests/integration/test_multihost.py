@@ -15,9 +15,10 @@ import subprocess
 import time
 import uuid
 
-import graph
 import pytest
 from conftest import assert_true_chain, new_domain_id
+
+from snn_mh_launch import graph
 
 SUBNET = "10.231.7"
 HOSTS = {"h0": 10, "h1": 11, "h2": 12}

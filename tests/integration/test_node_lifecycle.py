@@ -3,13 +3,12 @@
 import os
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import launcher
 
 NODES = [
     ("gym_bridge", "gym_bridge_node", 0),
@@ -111,8 +110,7 @@ def start_launcher(tmp_path, domain_id, marker):
     env = dict(os.environ, MH_TEST_MARKER=marker)
     return subprocess.Popen(
         [
-            sys.executable,
-            str(REPO / "tools" / "train_graph.py"),
+            *launcher("train"),
             "--episodes",
             "2000",
             "--out",

@@ -8,9 +8,10 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-import graph
 import pytest
 from conftest import REPO
+
+from snn_mh_launch import graph
 
 PACKAGES = (
     "snn_mh_core",

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import time
 
-import graph
 import numpy as np
 import pytest
 from conftest import REPO, assert_true_chain
@@ -23,6 +22,7 @@ from std_msgs.msg import String
 from snn_mh_contract import contract as c
 from snn_mh_core.deploy import evaluation_seed, load_best_params
 from snn_mh_core.evaluator import BatchEvaluator
+from snn_mh_launch import graph
 
 BROKEN_PLANTS = REPO / "tests" / "contract" / "broken_plants.py"
 

@@ -4,11 +4,9 @@ import csv
 import json
 import re
 import subprocess
-import sys
 
-import graph
 import pytest
-from conftest import REPO, assert_true_chain
+from conftest import assert_true_chain, launcher
 
 from snn_mh_bag.report import reeval
 from snn_mh_core.config import TrainConfig
@@ -16,6 +14,7 @@ from snn_mh_core.inprocess import train_inprocess
 from snn_mh_core.run_folder import EPISODE_COLUMNS, RUN_FILES, budget_line
 from snn_mh_core.seeds import seeds_for_test
 from snn_mh_core.task_defaults import input_scale_for
+from snn_mh_launch import graph
 
 SUMMARY_KEYS = (
     "env_id",
@@ -48,8 +47,7 @@ def train(
 ):
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--env",
         env_id,
         "--seed",
@@ -272,8 +270,7 @@ def test_emulated_device_warm_started_runs_the_same_over_ros_in_process_and_bag(
     )
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--seed",
         "3",
         "--episodes",

@@ -5,10 +5,9 @@ the in-process chain of the same seed and config."""
 
 import json
 import subprocess
-import sys
 import time
 
-from conftest import REPO, assert_true_chain
+from conftest import assert_true_chain, launcher
 from std_msgs.msg import String
 
 from snn_mh_bag import bag_run
@@ -19,8 +18,7 @@ from snn_mh_contract import contract as c
 def test_two_worker_pairs_run_the_single_worker_chain_and_bag(tmp_path, domain_id):
     out = tmp_path / "run"
     cmd = [
-        sys.executable,
-        str(REPO / "tools" / "train_graph.py"),
+        *launcher("train"),
         "--seed",
         "1",
         "--episodes",
@@ -158,7 +156,7 @@ def test_sampler_waits_for_min_workers_then_uses_them_all(nodes, probe, tmp_path
 
 
 def test_installed_parameter_files_apply_in_a_worker_namespace(nodes, probe, tmp_path):
-    import graph
+    from snn_mh_launch import graph
 
     text = graph.default_params_file("gym_bridge", nodes.env).read_text()
     assert "    batch_size: 1 " in text

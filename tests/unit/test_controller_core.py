@@ -267,11 +267,11 @@ def test_the_settings_table_checks_lengths_and_values():
 
 
 def test_the_controller_and_the_robot_mode_rig_meet_on_the_same_topics_and_joints():
-    import deploy_graph
+    from snn_mh_launch import tables
 
     c, r = ControllerSettings(), RobotSettings()
-    assert c.state_topic == r.joint_state_topic == deploy_graph.STATE_TOPIC
-    assert c.command_topic == r.command_topic == deploy_graph.COMMAND_TOPIC
+    assert c.state_topic == r.joint_state_topic == tables.STATE_TOPIC
+    assert c.command_topic == r.command_topic == tables.COMMAND_TOPIC
     assert c.joints == (r.cart_joint, r.cart_joint, r.pole_joint, r.pole_joint)
     force = RigConfig().force_mag_n  # action 1 pushes with +force_mag_n, as in training
     assert list(c.commands) == [-force, force] and c.safe_command == (0.0,)
@@ -352,9 +352,9 @@ def test_holding_until_the_first_command_then_falls_rehoming_and_uptime():
 
 
 def test_the_deploy_report_reads_the_nodes_last_diagnostics():
-    """tools/deploy_graph.py's figures from /diagnostics values (strings), with and without
+    """snn_mh_launch.deploy's figures from /diagnostics values (strings), with and without
     a rig (ROBOT=none: the controller's only)."""
-    import deploy_graph
+    from snn_mh_launch import deploy as deploy_graph
 
     rig_status = {
         "uptime_s": "7.5", "plant_time_s": "9.0", "falls": "2", "track_estops": "0",

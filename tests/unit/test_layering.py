@@ -64,12 +64,30 @@ def depends(package: str) -> set[str]:
     return set(re.findall(r"<(?:exec_|build_)?depend>([^<]+)</", xml))
 
 
+FRONT_DOOR = "snn_mh_launch"  # the graphs: it starts every node package, none depends on it
+
+
 def test_ros_packages_depend_on_core_and_contract_only():
     ours = {p.name for p in SRC.iterdir() if (p / "package.xml").is_file()}
     assert "gym_bridge" not in depends("mh_sampler") and "snn_policy" not in depends("mh_sampler")
     assert depends("snn_mh_core") & ours == set()
-    for package in ours - {"snn_mh_core", "snn_mh_contract"}:
+    for package in ours - {"snn_mh_core", "snn_mh_contract", FRONT_DOOR}:
         assert depends(package) & ours <= {"snn_mh_core", "snn_mh_contract"}, package
+    assert depends(FRONT_DOOR) & ours == ours - {FRONT_DOOR}  # it starts them all
+
+
+def test_no_package_imports_the_tools_or_the_tests():
+    """tools/ holds the study, the benchmarks and the doc generators; no installed package (the
+    launcher included) imports them, nor the tests' helpers."""
+    outside = {p.stem for d in ("tools", "tests", "examples") for p in (REPO / d).rglob("*.py")}
+    outside -= {"__init__", "conftest"}
+    hits = []
+    for path in SRC.rglob("*.py"):
+        for line in path.read_text().splitlines():
+            match = re.match(r"\s*(?:from|import)\s+([A-Za-z_][A-Za-z0-9_]*)", line)
+            if match and match.group(1) in outside:
+                hits.append(f"{path.relative_to(REPO)}: {line.strip()}")
+    assert hits == []
 
 
 def test_no_pickle_in_the_workspace_sources():

@@ -5,7 +5,6 @@ policy does on real Gymnasium episodes; `export_nir` works on a real run folder.
 import json
 import subprocess
 
-import graph
 import gymnasium as gym
 import nir
 import nir_agreement
@@ -32,6 +31,7 @@ from snn_mh_core.nir_export import (
 from snn_mh_core.nir_export import main as export_main
 from snn_mh_core.nir_sim import NirPolicy
 from snn_mh_core.task_defaults import input_scale_for
+from snn_mh_launch import graph
 
 
 def best_params_of(shape: LifShape, theta, sim_steps=8, input_scale=1.0) -> dict:

@@ -27,7 +27,18 @@ from snn_mh_contract.contract import (
 
 EXIT_OK = 0
 EXIT_CONFIG_ERROR = 2
+EXIT_NO_PROGRESS = 3  # the run cannot go on (an episode that always aborts, no graph)
 EXIT_WRITE_FAILED = 4  # the node could not write its files (full disk, read-only folder)
+EXIT_INTERRUPTED = 130
+# what each exit code of a node or a front door means (docs/faults.md)
+EXIT_CODES = {
+    EXIT_OK: "done",
+    1: "failed (see the lines above)",
+    EXIT_CONFIG_ERROR: "configuration error (a bad argument or parameter)",
+    EXIT_NO_PROGRESS: "no progress (the run cannot go on; its checkpoint is kept)",
+    EXIT_WRITE_FAILED: "cannot write its files (a full disk or a read-only folder)",
+    EXIT_INTERRUPTED: "interrupted",
+}
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
 
 _TYPES = {

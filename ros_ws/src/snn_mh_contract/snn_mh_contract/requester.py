@@ -43,11 +43,11 @@ from std_msgs.msg import String
 
 from snn_mh_contract import contract as c
 from snn_mh_contract.dispatch import EpisodeLedger, Verdict, timeout_line
-from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, DropCounters
+from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_NO_PROGRESS, DropCounters
 from snn_mh_contract.workers import GraphView, PeerWatch, WorkerEvent, WorkerPool, same_plant
 from snn_mh_core.params import in_range, param, positive_finite, validate
 
-EXIT_FAILED = 3  # the run cannot go on (an episode that always aborts, a graph that never came up)
+EXIT_FAILED = EXIT_NO_PROGRESS  # an episode that always aborts, a graph that never came up
 ENDPOINT_REFRESH_S = 1.0  # how often the worker nodes' names are looked up (for /diagnostics)
 TICK_S = 0.25  # the requester's timer: discovery, start-up, conflicts, time-outs
 

@@ -1,8 +1,10 @@
-"""Start and stop the training graph's node processes, the way `ros2 run` would.
+"""Start, watch and stop a graph's node processes, the way `ros2 run` and `ros2 launch` would.
 
-ros2cli is not installable on pip-only machines, so this module does what `ros2 run PKG EXE`
-does: find PKG's prefix through the ament index on AMENT_PREFIX_PATH and execute
-`<prefix>/lib/PKG/EXE`.  Used by tools/train_graph.py and by the tests.
+ros2cli and launch are not installable on pip-only machines, so this module does what
+`ros2 run PKG EXE` does: find PKG's prefix through the ament index on AMENT_PREFIX_PATH (the
+sourced workspace) and execute `<prefix>/lib/PKG/EXE`; and what launch's `respawn` does: the
+Supervisor restarts a node that dies mid-run.  Used by the front doors (train, evaluate,
+deploy), the benchmarks and the tests.
 
 Every process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and an explicit ROS_DOMAIN_ID.
 """
@@ -11,38 +13,22 @@ from __future__ import annotations
 
 import ctypes
 import os
-import random
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-INSTALL = REPO / "ros_ws" / "install"
+from snn_mh_contract.node_support import EXIT_CODES, EXIT_CONFIG_ERROR, EXIT_WRITE_FAILED
+from snn_mh_launch.tables import param_args, pick_domain_id  # noqa: F401  (this module's API)
+
 PR_SET_PDEATHSIG = 1
 
 
 def workspace_env(domain_id: int, base: dict | None = None) -> dict:
-    """Environment of a sourced workspace (like `source install/setup.bash`) confined to
-    loopback."""
+    """The environment of the sourced workspace (`. ros_ws/install/setup.sh`, as this process
+    runs in) for a node, confined to loopback on `domain_id`."""
     env = dict(os.environ if base is None else base)
-    prefixes = (
-        sorted(p for p in INSTALL.iterdir() if (p / "share" / "ament_index").is_dir())
-        if INSTALL.is_dir()
-        else []
-    )
-    if not prefixes:
-        raise RuntimeError(f"no colcon install under {INSTALL}; run `make setup` first")
-    pyver = f"python{sys.version_info.major}.{sys.version_info.minor}"
-    site = [str(p / "lib" / pyver / "site-packages") for p in prefixes]
-    env["AMENT_PREFIX_PATH"] = os.pathsep.join(
-        [str(p) for p in prefixes]
-        + [x for x in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if x]
-    )
-    env["PYTHONPATH"] = os.pathsep.join(
-        site + [x for x in env.get("PYTHONPATH", "").split(os.pathsep) if x]
-    )
+    package_share("snn_mh_core", env)  # FileNotFoundError: not a sourced workspace
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(int(domain_id))
     env["PYTHONUNBUFFERED"] = "1"
@@ -59,7 +45,10 @@ def package_share(package: str, env: dict) -> Path:
             ).is_file()
         ):
             return Path(prefix) / "share" / package
-    raise FileNotFoundError(f"package {package!r} not found on AMENT_PREFIX_PATH")
+    raise FileNotFoundError(
+        f"package {package!r} not found on AMENT_PREFIX_PATH: run `make setup`, then "
+        f"`. ros_ws/install/setup.sh`"
+    )
 
 
 def default_params_file(package: str, env: dict) -> Path:
@@ -111,15 +100,6 @@ def start_node(
     )
 
 
-def param_args(params: dict) -> list[str]:
-    out = []
-    for key, value in params.items():
-        if isinstance(value, bool):
-            value = "true" if value else "false"
-        out += ["-p", f"{key}:={value}"]
-    return out
-
-
 def stop(procs, sig=signal.SIGINT, timeout: float = 10.0) -> None:
     """Signal every live process, wait, and SIGKILL whatever is left after timeout."""
     for p in procs:
@@ -135,13 +115,6 @@ def stop(procs, sig=signal.SIGINT, timeout: float = 10.0) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
-
-
-def pick_domain_id() -> int:
-    """A domain id for one run: ROS_DOMAIN_ID if the user set one, else a random one in [1, 200]."""
-    if os.environ.get("ROS_DOMAIN_ID", "").strip():
-        return int(os.environ["ROS_DOMAIN_ID"])
-    return random.SystemRandom().randint(1, 200)
 
 
 def wait_for_line(path: Path, text: str, proc, timeout: float = 30.0) -> None:
@@ -227,13 +200,8 @@ def error_line(log: Path, start: int = 0) -> str:
     return lines[-1] if lines else ""
 
 
-EXIT_WRITE_FAILED = 4  # snn_mh_contract.node_support's: a node could not write its files
-# exit codes that no restart can mend, and what they mean: a configuration error (2), files
-# that cannot be written (4: a full disk or a read-only folder)
-FINAL_EXIT_CODES = {
-    2: "configuration error",
-    EXIT_WRITE_FAILED: "cannot write its files (a full disk or a read-only folder)",
-}
+# exit codes that no restart can mend: a configuration error, files that cannot be written
+FINAL_EXIT_CODES = {code: EXIT_CODES[code] for code in (EXIT_CONFIG_ERROR, EXIT_WRITE_FAILED)}
 
 
 class NodeFailed(RuntimeError):
@@ -272,6 +240,22 @@ class SupervisedNode:
         # where the current process's output begins in the log: logs are appended to (a resumed
         # run, a restarted node), and only what this process printed may answer a wait
         self.log_start = 0
+
+    @classmethod
+    def of(cls, start, env: dict, log: Path | None, ros_args=None) -> "SupervisedNode":
+        """The node of a plan's tables.NodeStart; `ros_args` (a callable, called at every start)
+        defaults to its arguments as they are now."""
+        fixed = start.ros_args(lambda package: package_share(package, env))
+        spec = start.node
+        return cls(
+            start.name,
+            spec.package if spec else None,
+            spec.executable if spec else None,
+            ros_args or (lambda: fixed),
+            log,
+            respawn=start.respawn,
+            command=start.command,
+        )
 
     def output(self) -> str:
         """What the node's current process has printed so far ("" without a log)."""

@@ -1,13 +1,14 @@
-#!/usr/bin/env python3
 """Drive a robot with a trained controller: the robot-mode rig emulator (or a real robot's
 topics), snn_controller_node and a bag recorder, for a while; writes <run>/deploy.json.
 
-    deploy_graph.py --run runs/<run> [--duration 60] [--robot rig|none] [--rig-param ...]
-        [--controller-param ...] [--domain-id N]
+    ros2 run snn_mh_launch deploy --run runs/<run> [--duration 60] [--robot rig|none]
+        [--rig-param ...] [--controller-param ...] [--domain-id N]
 
-This is what `make deploy` calls (docs/deploy.md).  Nodes, as separate processes on loopback
-and one ROS_DOMAIN_ID, started and watched as tools/evaluate_graph.py does (tools/graph.py;
-one that fails to start, or exits, ends the run with its own error line):
+This is what `make deploy` calls (docs/deploy.md); `ros2 launch snn_mh_launch
+controller.launch.py` starts the same nodes (both take them from tables.deploy_plan).  Nodes,
+as separate processes on loopback and one ROS_DOMAIN_ID, started and watched as `evaluate`
+does (graph.Supervisor; one that fails to start, or exits, ends the run with its own error
+line):
 
     recorder     snn_mh_bag recorder_node: the state and command topics and /diagnostics,
                  into <run>/deploy_bag (deploy_bag.1, ... if it exists)
@@ -27,7 +28,6 @@ into <run>/deploy.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -36,116 +36,20 @@ import sys
 import time
 from pathlib import Path
 
-import graph
-
-from rig_emulator.cartpole_rig import RigConfig
+from snn_mh_contract.node_support import EXIT_CONFIG_ERROR
+from snn_mh_launch import cli, graph, tables
 from snn_policy.controller_core import NetworkError, load_network
 
+TOOL = "deploy"
 DEPLOY_JSON = "deploy.json"
-ROBOTS = ("rig", "none")
-STATE_TOPIC = "/joint_states"  # the defaults of the controller and the rig
-# SCHED_FIFO priority the rig (the robot's driver) and the controller ask for, as ros2_control's
-# controller_manager does (thread_priority 50); realtime_priority:=0 in RIG_PARAMS /
-# CONTROLLER_PARAMS turns it off.  The nodes' own default is 0 (docs/deploy.md says why).
-REALTIME_PRIORITY = 50
-COMMAND_TOPIC = "/effort_controller/commands"
-RIG = ("rig_emulator", "cartpole_rig_node", "cartpole_rig")
-CONTROLLER = ("snn_policy", "snn_controller_node", "snn_controller")
-RECORDER = ("snn_mh_bag", "recorder_node", "recorder")
-# the installed parameter file of each node, relative to share/<package>/
-PARAM_FILES = {
-    "cartpole_rig": "config/rig_emulator.yaml",
-    "snn_controller": "config/snn_controller.yaml",
-    "recorder": "config/snn_mh_bag.yaml",
-}
-# the launch file's arguments (controller.launch.py) -> this tool's options
-LAUNCH_ARGUMENTS = {
-    "run": "--run",
-    "duration": "--duration",
-    "robot": "--robot",
-    "domain_id": "--domain-id",
-    "rig_params": "--rig-param",
-    "controller_params": "--controller-param",
-}
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument(
-        "--run",
-        required=True,
-        help="run folder (its best_params.json), a best_params.json, or a policy.nir",
-    )
-    ap.add_argument(
-        "--duration",
-        type=float,
-        default=60.0,
-        help="seconds of wall time to run (0 = until Ctrl-C)",
-    )
-    ap.add_argument(
-        "--robot",
-        default="rig",
-        choices=ROBOTS,
-        help="rig: the robot-mode rig emulator; none: a real robot's topics (no rig started)",
-    )
-    ap.add_argument(
-        "--rig-param",
-        action="append",
-        default=[],
-        metavar="NAME:=VALUE",
-        help="extra parameter of the rig (repeatable)",
-    )
-    ap.add_argument(
-        "--controller-param",
-        action="append",
-        default=[],
-        metavar="NAME:=VALUE",
-        help="extra parameter of snn_controller_node (repeatable; e.g. state_topic:=...)",
-    )
-    ap.add_argument(
-        "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1..200)"
-    )
-    return ap
 
 
 def say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def overrides(items: list[str]) -> dict:
-    """{name: value text} of NAME:=VALUE items (the last one of a name wins, as in ROS)."""
-    return dict(item.split(":=", 1) for item in items if ":=" in item)
-
-
-def cartpole_limits(rig_params: dict) -> tuple[list, list]:
-    """The controller's observation limits: the rig's fall rule, |x| <= track_limit_m and
-    |θ| <= angle_limit_rad (its parameters, else RigConfig's defaults); no velocity limit."""
-    defaults = RigConfig()
-    x = float(rig_params.get("track_limit_m", defaults.track_limit_m))
-    theta = float(rig_params.get("angle_limit_rad", defaults.angle_limit_rad))
-    return [-x, -math.inf, -theta, -math.inf], [x, math.inf, theta, math.inf]
-
-
-def ros_array(values) -> str:
-    """A ROS parameter array literal ([-2.4, -.inf, ...])."""
-    return (
-        "["
-        + ", ".join(
-            ".inf" if v == math.inf else "-.inf" if v == -math.inf else repr(v) for v in values
-        )
-        + "]"
-    )
-
-
-def next_bag(run: Path) -> Path:
-    """deploy_bag, then deploy_bag.1, .2, ...: every deployment keeps its bag."""
-    bag, n = run / "deploy_bag", 0
-    while bag.exists():
-        n += 1
-        bag = run / f"deploy_bag.{n}"
-    return bag
+def parse_args(argv=None):
+    return cli.parser(TOOL, tables.DEPLOY_ARGUMENTS, __doc__).parse_args(argv)
 
 
 # -- the figures, from the bag -----------------------------------------------------------------
@@ -171,7 +75,7 @@ def realtime_report(nodes: dict, params: dict) -> dict:
     says: node_support.set_realtime_priority)."""
     out = {}
     for name, node in nodes.items():
-        priority = int(params[name].get("realtime_priority", REALTIME_PRIORITY))
+        priority = int(params[name].get("realtime_priority", tables.REALTIME_PRIORITY))
         log = node.log.read_text() if node.log.exists() else ""
         out[name] = {
             "priority": priority,
@@ -254,7 +158,7 @@ def summary_lines(report: dict) -> list[str]:
             f"{ms(comp['p99'])})"
         )
         if not ctl["commands"]:
-            topic = report.get("topics", {}).get("state", STATE_TOPIC)
+            topic = report.get("topics", {}).get("state", tables.STATE_TOPIC)
             lines.append(
                 f"the controller got no usable state on {topic}: is the robot publishing it, "
                 f"on ROS_DOMAIN_ID={report.get('domain_id')}? (its log: {report.get('logs')})"
@@ -264,14 +168,14 @@ def summary_lines(report: dict) -> list[str]:
     return lines
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+def deploy(argv=None) -> int:
+    args = parse_args(argv)
     target = Path(args.run).resolve()
     try:
         network = load_network(str(target))  # the controller checks it again
     except NetworkError as exc:
         say(f"[deploy] {exc}")
-        return 2
+        return EXIT_CONFIG_ERROR
     run = Path(network.path).parent
     if args.duration < 0 or not math.isfinite(args.duration):
         say(f"[deploy] --duration must be >= 0 seconds, got {args.duration}")
@@ -285,54 +189,22 @@ def main(argv=None) -> int:
     except OSError as exc:
         say(f"[deploy] cannot create {logs}: {exc.strerror or exc}")
         return 2
-    domain = args.domain_id if args.domain_id is not None else graph.pick_domain_id()
+    domain = tables.pick_domain_id(args.domain_id)
     env = graph.workspace_env(domain)
     env["ROS_LOG_DIR"] = str(logs / "ros")
-    rig_params, controller_params = overrides(args.rig_param), overrides(args.controller_param)
-    state_topic = controller_params.get("state_topic", STATE_TOPIC)
-    command_topic = controller_params.get("command_topic", COMMAND_TOPIC)
-    if args.robot == "rig":  # the rig's topics are the controller's
-        rig_params.setdefault("joint_state_topic", state_topic)
-        rig_params.setdefault("command_topic", command_topic)
-    low, high = cartpole_limits(rig_params)
-    bag = next_bag(run)
+    bag = tables.next_bag(run, "deploy_bag")
+    plan = tables.deploy_plan(network.path, args.robot, bag, args.rig_param, args.controller_param)
+    state_topic, command_topic = plan.state_topic, plan.command_topic
+    rig_params, controller_params = plan.rig_params, plan.controller_params
+    low, high = plan.limits
 
-    def node(spec, params: dict, extra: list[str], log: str) -> graph.SupervisedNode:
-        package, executable, name = spec
-        (logs / log).write_text("")  # this deployment's log (the launcher waits for its lines)
-        ros_args = (
-            ["--params-file", str(graph.package_share(package, env) / PARAM_FILES[name])]
-            + graph.param_args(params)
-            + [a for item in extra for a in ("-p", item)]  # later wins
-        )
-        return graph.SupervisedNode(
-            name, package, executable, lambda: ros_args, logs / log, respawn=False
-        )
+    def node(start: tables.NodeStart) -> graph.SupervisedNode:
+        log = logs / f"{start.name}.log"
+        log.write_text("")  # this deployment's log (the launcher waits for its lines)
+        return graph.SupervisedNode.of(start, env, log)
 
-    recorder = node(
-        RECORDER,
-        {"output_dir": str(bag), "topics": f"[{state_topic}, {command_topic}, /diagnostics]"},
-        [],
-        "recorder.log",
-    )
-    rig = node(
-        RIG,
-        # min_subscribers: the controller and the recorder
-        {"mode": "robot", "min_subscribers": 2, "realtime_priority": REALTIME_PRIORITY},
-        [f"{k}:={v}" for k, v in rig_params.items()],
-        "cartpole_rig.log",
-    )
-    controller = node(
-        CONTROLLER,
-        {
-            "params_file": network.path,
-            "obs_low": ros_array(low),
-            "obs_high": ros_array(high),
-            "realtime_priority": REALTIME_PRIORITY,
-        },
-        args.controller_param,
-        "snn_controller.log",
-    )
+    recorder, controller = node(plan.recorder), node(plan.controller)
+    rig = node(plan.rig) if plan.rig else None
     nodes = graph.Supervisor(env, restart=False, say=say)
     stop_requested: list[int] = []
     signal.signal(signal.SIGINT, lambda signum, _f: stop_requested.append(signum))
@@ -351,7 +223,7 @@ def main(argv=None) -> int:
         nodes.wait_for_line(recorder, "ready")
         nodes.start(controller)
         nodes.wait_for_line(controller, "controlling with")
-        if args.robot == "rig":
+        if rig is not None:
             nodes.wait_for_line(recorder, f"matched {command_topic}")
             nodes.wait_for_line(recorder, f"recording {state_topic}")
             nodes.start(rig)  # it publishes once the controller and the recorder subscribe
@@ -375,7 +247,7 @@ def main(argv=None) -> int:
         wall_s = time.monotonic() - started if started is not None else 0.0
         # the robot and its controller stop together (neither outlives the other by more than
         # a control period), then the recorder, after their final /diagnostics
-        nodes.stop([n for n in (rig, controller) if n.proc is not None])
+        nodes.stop([n for n in (rig, controller) if n is not None and n.proc is not None])
         time.sleep(0.5)
         nodes.stop([recorder] if recorder.proc is not None else [])
     if recorder.proc.returncode not in (0, 130):
@@ -432,6 +304,10 @@ def main(argv=None) -> int:
         )
     print(f"[deploy] wrote {path}; bag {bag}", flush=True)
     return 0
+
+
+def main(argv=None) -> int:
+    return cli.finish(TOOL, deploy(argv))
 
 
 if __name__ == "__main__":
