@@ -36,8 +36,8 @@ import gymnasium as gym
 import nir
 import numpy as np
 
-from snn_mh_core.lif import DeviceModel, LifNetwork, LifPool, LifShape, pack, unpack
-from snn_mh_core.nir_export import NIR_FILE, export_run, graph_from_params, load_best_params
+from snn_mh_core.lif import DeviceModel, LifNetwork, LifPool, pack, unpack
+from snn_mh_core.nir_export import NIR_FILE, export_run, graph_from_params, load_network
 from snn_mh_core.nir_sim import NirPolicy
 from snn_mh_core.seeds import seeds_for_test
 
@@ -252,17 +252,15 @@ def sources(args, tmp: Path):
     """(label, nir path, env_id, shape, theta, settings, seeds) of every graph to check."""
     out, envs = [], []
     for run in args.run:
-        best = load_best_params(run)
+        net = load_network(run)
         path = Path(run) / NIR_FILE
         if not path.is_file() or args.reexport:
             export_run(run)
-        layout = best["layout"]
-        shape = LifShape(layout["obs_dim"], layout["n_actions"])
         seeds = seeds_for_test(args.episodes)
         out.append(
-            (f"run {run}", path, best["env_id"], shape, best["theta"], best["settings"], seeds)
+            (f"run {run}", path, net.env_id, net.shape, list(net.theta), net.settings(), seeds)
         )
-        envs.append((best["env_id"], shape))
+        envs.append((net.env_id, net.shape))
     rng = np.random.default_rng(args.seed)
     for env_id, shape in dict(envs).items():  # each env once
         # --random K: K random controllers, and one with a single alpha and mu (what snnTorch's

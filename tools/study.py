@@ -32,7 +32,7 @@ REPO = HERE.parent
 
 import study_methods as sm  # noqa: E402
 
-from snn_mh_core.episode_runner import make_batch  # noqa: E402
+from snn_mh_core.batches import make_batch  # noqa: E402
 from snn_mh_core.mh import MHConfig  # noqa: E402
 from snn_mh_core.seeds import SEED_RULES  # noqa: E402
 from snn_mh_core.task_defaults import GENERIC_INPUT_SCALE, input_scale_for  # noqa: E402

@@ -41,9 +41,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from snn_mh_core.batches import make_batch
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.episode_runner import env_info, make_batch
+from snn_mh_core.episode_runner import env_info
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.mh import MHConfig
 from snn_mh_core.seeds import seeds_for_test, train_seed, validation_seed

@@ -38,7 +38,7 @@ from conformance import (
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
-from snn_mh_core.run_folder import TRANSFORMS
+from snn_mh_core.best_params import TRANSFORMS
 
 # The longest a policy may hold a state whose request has not arrived (its orphan_timeout_s);
 # the suite waits that long and Client.DROPS_TIMEOUT_S more for the drop.

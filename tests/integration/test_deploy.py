@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import launcher
 
-from snn_mh_core import deploy
+from snn_mh_core import best_params
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.inprocess import main as train_inprocess
 from snn_mh_core.seeds import TEST_SEED_BASE, seeds_for_test
@@ -50,7 +50,7 @@ def launch(run, domain_id, *args, timeout=120):
 
 def in_process_returns(params_file, env_id, seeds):
     """The same network on the same seeds with no ROS at all (snn_mh_core's evaluator)."""
-    net = deploy.load_best_params(params_file)
+    net = best_params.load_best_params(params_file)
     evaluator = BatchEvaluator(env_id, 1, net.sim_steps, net.input_scale, net.device)
     jobs = [type("Job", (), {"theta": net.theta_array, "seed": s})() for s in seeds]
     returns = {}
@@ -208,16 +208,16 @@ def test_a_file_that_cannot_be_deployed_is_one_line(trained, tmp_path, domain_id
 
 def test_the_checks_name_what_differs(trained):
     """The core's checks, without a graph: sizes, task, and a policy run with other settings."""
-    net = deploy.load_best_params(trained / "CartPole-v1" / "best_params.json")
+    net = best_params.load_best_params(trained / "CartPole-v1" / "best_params.json")
     plant = {"plant": "p", "env_id": "CartPole-v1", "obs_dim": 4, "n_actions": 2}
-    assert deploy.check_against(net, plant) is None
-    assert "trained on CartPole-v1, but plant p runs CartPole-v2" in deploy.check_against(
+    assert best_params.check_against(net, plant) is None
+    assert "trained on CartPole-v1, but plant p runs CartPole-v2" in best_params.check_against(
         net, {**plant, "env_id": "CartPole-v2"}
     )
     layout = {**net.shape.layout(), "settings": {**net.settings(), "max_episodes": 16}}
-    assert deploy.check_layout(net, layout) is None
+    assert best_params.check_layout(net, layout) is None
     other = {**layout, "settings": {**layout["settings"], "sim_steps": 16}}
-    assert "start snn_policy with params_file" in deploy.check_layout(net, other)
+    assert "start snn_policy with params_file" in best_params.check_layout(net, other)
     wrong = {**layout, "deployed": {"theta": [0.0] * net.shape.n_params}}
-    assert "deploys another network" in deploy.check_layout(net, wrong)
-    assert deploy.from_layout({**layout, "deployed": net.announcement()}).theta == net.theta
+    assert "deploys another network" in best_params.check_layout(net, wrong)
+    assert best_params.from_layout({**layout, "deployed": net.announcement()}).theta == net.theta

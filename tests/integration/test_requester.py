@@ -20,7 +20,8 @@ from conftest import REPO, assert_true_chain
 from std_msgs.msg import String
 
 from snn_mh_contract import contract as c
-from snn_mh_core.deploy import evaluation_seed, load_best_params
+from snn_mh_core.best_params import load_best_params
+from snn_mh_core.evaluation import evaluation_seed
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_launch import graph
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from snn_mh_core.batches import make_batch
 from snn_mh_core.episode_runner import (
     AcrobotBatch,
     EnvSpecError,
     EpisodeRunner,
-    make_batch,
     run_episode,
 )
 

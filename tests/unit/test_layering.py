@@ -1,5 +1,7 @@
-"""The layering: a ROS-free core, nodes that depend on core + contract only, no pickle."""
+"""The layering: a ROS-free core, nodes that depend on core + contract only, no import circle
+within a package, no pickle."""
 
+import ast
 import os
 import pkgutil
 import re
@@ -31,6 +33,12 @@ def test_every_core_module_imports_without_rclpy():
     } <= set(modules)
     code = NO_RCLPY + "; ".join(f"import {m}" for m in modules)
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_package_index_names_every_core_module():
+    """snn_mh_core's docstring lists its modules, one a line: all of them, and no other."""
+    listed = set(re.findall(r"^    (\w+)  ", snn_mh_core.__doc__, re.MULTILINE))
+    assert listed == {m.removeprefix("snn_mh_core.") for m in core_modules()}
 
 
 def test_the_core_installs_and_trains_alone(tmp_path):
@@ -93,3 +101,53 @@ def test_no_package_imports_the_tools_or_the_tests():
 def test_no_pickle_in_the_workspace_sources():
     hits = [str(p) for p in SRC.rglob("*") if p.is_file() and b"pickle" in p.read_bytes()]
     assert hits == []
+
+
+def imported_modules(package: Path) -> dict[str, set[str]]:
+    """Module -> the modules of its own package it imports (any import statement, at any depth:
+    function-level and TYPE_CHECKING imports count too)."""
+    modules = {f.stem: f for f in package.glob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module is not None and node.level == 0:
+                parts = node.module.split(".")
+                if parts[0] == package.name:
+                    found |= set(parts[1:2]) or {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+                found.add(node.module.split(".")[0])  # from .module import ...
+            elif isinstance(node, ast.ImportFrom) and node.level == 1:
+                found |= {a.name for a in node.names}  # from . import module
+            elif isinstance(node, ast.Import):
+                prefix = package.name + "."
+                found |= {a.name.split(".")[1] for a in node.names if a.name.startswith(prefix)}
+        graph[name] = {m for m in found if m in modules and m != name}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles of a module graph: its strongly connected components of two or more
+    modules (each sorted)."""
+    reach = {m: set() for m in graph}
+    for start in graph:
+        todo = list(graph[start])
+        while todo:
+            m = todo.pop()
+            if m not in reach[start]:
+                reach[start].add(m)
+                todo.extend(graph[m])
+    found = {tuple(sorted({m} | {n for n in reach[m] if m in reach[n]})) for m in graph}
+    return sorted(list(c) for c in found if len(c) > 1)
+
+
+def test_the_circle_finder_finds_a_circle():
+    assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_circle_within_any_package():
+    packages = [p for p in SRC.glob("*/*") if (p / "__init__.py").is_file()]
+    assert {p.name for p in packages} >= {"snn_mh_core", "snn_mh_contract", "mh_sampler"}
+    found = {p.name: circles(imported_modules(p)) for p in packages}
+    assert {name: c for name, c in found.items() if c} == {}

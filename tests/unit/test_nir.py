@@ -160,7 +160,7 @@ def replay(policy: NirPolicy, observations):
 )
 def test_the_interpreter_acts_as_the_policy_on_recorded_episodes(tmp_path, env_id, input_scale):
     env = gym.make(env_id)
-    shape = LifShape(env.observation_space.shape[0], env.action_space.n)
+    shape = LifShape(env.observation_space.shape[0], int(env.action_space.n))
     env.close()
     total, ties, spiking = 0, 0, 0
     for i, theta in enumerate(trained_looking_thetas(env_id, shape, 2, 11, input_scale)):
@@ -226,10 +226,10 @@ def test_export_nir_on_a_run_folder_written_by_train_inprocess(tmp_path, domain_
     wrong.mkdir()
     (wrong / "best_params.json").write_text(json.dumps({**best, "theta": best["theta"][:-1]}))
     cases = [
-        (tmp_path / "missing", "does not exist"),
-        (wrong, f"theta must be {shape.n_params} finite numbers"),
-        (tmp_path / "empty", "best_params.json not found"),
-        (broken, "not valid JSON"),
+        (tmp_path / "missing", "no such run folder"),
+        (wrong, f"theta has {shape.n_params - 1} values, the layout needs {shape.n_params}"),
+        (tmp_path / "empty", "has no best_params.json"),
+        (broken, "is not JSON"),
     ]
     for i, (bad, says) in enumerate(cases):
         if i < 2:

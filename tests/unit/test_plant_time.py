@@ -8,11 +8,11 @@ import json
 import gymnasium as gym
 import pytest
 
+from snn_mh_core.batches import make_batch
 from snn_mh_core.episode_runner import (
     GymBatch,
     control_period_of,
     env_info,
-    make_batch,
     make_env,
 )
 from snn_mh_core.randomization import PROFILES

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from rig_emulator.cartpole_rig import CartPoleRig, RigConfig
-from snn_mh_core.episode_runner import EnvSpecError, make_batch
+from snn_mh_core.batches import make_batch
+from snn_mh_core.episode_runner import EnvSpecError
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.randomization import (
     PROFILES,

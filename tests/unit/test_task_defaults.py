@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from snn_mh_core.deploy import BestParamsError, load_best_params
+from snn_mh_core.best_params import BestParamsError, load_best_params
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.inprocess import main as train_inprocess_main
 from snn_mh_core.lif import input_scale_setting

@@ -6,7 +6,7 @@ episode in one message, waits for the actions that answer exactly those (episode
 step), applies them, and publishes each episode's result when it ends.  Everything the
 contract asks of a plant -- topics, request queue, action rule, re-sends, aborts, results,
 counters -- is snn_mh_contract.plant.LockstepPlant; this node only makes the envs
-(snn_mh_core.episode_runner.make_batch: CartPole-v1 and Acrobot-v1 as numpy batches, any other
+(snn_mh_core.batches.make_batch: CartPole-v1 and Acrobot-v1 as numpy batches, any other
 id as Gymnasium envs, the same numbers either way; with `randomize`, CartPole-v1 on a rig drawn
 per episode: snn_mh_core.randomization) and reads its parameters.
 
@@ -23,7 +23,8 @@ from gym_bridge.settings import PARAMETERS, BridgeSettings
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import ConfigError, declare_table, run_node
 from snn_mh_contract.plant import LockstepPlant
-from snn_mh_core.episode_runner import EnvSpecError, make_batch
+from snn_mh_core.batches import make_batch
+from snn_mh_core.episode_runner import EnvSpecError
 from snn_mh_core.params import from_flat
 from snn_mh_core.randomization import parse_randomize
 

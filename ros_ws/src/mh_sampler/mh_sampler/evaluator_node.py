@@ -20,7 +20,7 @@ re-run at once, conflicts, time-outs; episodes go out up to each worker's batch_
 time.
 
 `episodes` N > 0: once N results are in, evaluation.json and evaluation.png are written
-(snn_mh_core.deploy) and the node exits 0.  `episodes` 0: episodes run one after the other until
+(snn_mh_core.evaluation) and the node exits 0.  `episodes` 0: episodes run one after the other until
 SIGINT or SIGTERM; the report (uptime, falls, mean steps) is written then and the node exits 0.
 """
 
@@ -41,15 +41,17 @@ from snn_mh_contract.node_support import (
     run_node,
 )
 from snn_mh_contract.requester import RequesterNode
-from snn_mh_core.deploy import (
+from snn_mh_core.best_params import (
     BestParamsError,
-    EvaluatedEpisode,
     check_against,
     check_layout,
-    evaluation_report,
-    evaluation_seed,
     from_layout,
     load_best_params,
+)
+from snn_mh_core.evaluation import (
+    EvaluatedEpisode,
+    evaluation_report,
+    evaluation_seed,
     summary_line,
     write_evaluation,
 )
@@ -97,7 +99,7 @@ class Evaluator(RequesterNode):
     # -- the episode client's job source (snn_mh_contract.requester.JobSource) ------------------
     def problem(self, plant: c.PlantInfo, layout: dict) -> str | None:
         """The plant must fit the network and the policy must run it as the file says (both
-        checks in snn_mh_core.deploy)."""
+        checks in snn_mh_core.best_params)."""
         if self.net is None:  # no params_file: evaluate the network the policy deploys
             try:
                 self.net = from_layout(layout)

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from snn_mh_bag import bag_run
+from snn_mh_core.best_params import constrained_values
 from snn_mh_core.run_folder import (
     MOVING_AVERAGE_WIDTH,
     budget_line,
-    constrained_values,
     moving_average,
     plot_reward_curve,
     write_episodes_csv,

@@ -67,3 +67,12 @@ def describe(level: float = LEVEL) -> str:
         f"{level:.0%} betting confidence interval of the mean from the announced return bounds "
         "(Waudby-Smith & Ramdas 2023, hedged capital, predictable plug-in bets)"
     )
+
+
+def test_interval(returns, return_bounds) -> dict | None:
+    """The test mean's confidence interval as summary.json and evaluation.json record it, from
+    the announced return bounds; None without bounds or test episodes."""
+    interval = mean_interval(returns, return_bounds)
+    if interval is None:
+        return None
+    return {"level": LEVEL, "low": interval[0], "high": interval[1], "rule": describe()}

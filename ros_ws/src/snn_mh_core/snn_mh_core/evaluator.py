@@ -10,7 +10,7 @@ from collections import deque
 
 import numpy as np
 
-from snn_mh_core.episode_runner import make_batch
+from snn_mh_core.batches import make_batch
 from snn_mh_core.lif import DeviceModel, LifPool, LifShape
 from snn_mh_core.task_defaults import resolve_input_scale
 

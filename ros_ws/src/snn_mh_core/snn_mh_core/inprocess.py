@@ -19,9 +19,10 @@ import math
 import sys
 import time
 
+from snn_mh_core.batches import require_randomizable
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
-from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env, require_randomizable
+from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
 from snn_mh_core.randomization import Randomization, parse_randomize

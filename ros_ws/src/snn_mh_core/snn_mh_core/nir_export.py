@@ -44,7 +44,6 @@ The graph's metadata states all of this (METADATA_KEYS).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -52,7 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, LifShape, unpack
+from snn_mh_core import best_params
+from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, unpack
 
 NIR_FILE = "policy.nir"
 DEFAULT_DT = 1e-4  # s per simulation step; only dt / tau = 1 - alpha matters
@@ -83,7 +83,7 @@ METADATA_KEYS = (
 
 
 class ExportError(ValueError):
-    """A run folder or best_params.json the exporter cannot use (exit code 2)."""
+    """A run folder, best_params.json or network the exporter cannot use (exit code 2)."""
 
 
 def lif_constants(alpha, mu, dt: float = DEFAULT_DT) -> dict:
@@ -207,59 +207,30 @@ def graph_from_params(
     return nir.NIRGraph(nodes=nodes, edges=edges, metadata=metadata)
 
 
-def load_best_params(run_folder) -> dict:
-    """best_params.json of a run folder, checked; raises ExportError with one line."""
-    run = Path(run_folder)
-    if not run.is_dir():
-        raise ExportError(f"run folder {str(run)!r} does not exist")
-    path = run / "best_params.json"
-    if not path.is_file():
-        raise ExportError(f"{path} not found (not a finished run folder?)")
+def load_network(run_folder) -> best_params.DeployedNetwork:
+    """The network of a run folder's best_params.json, checked by its reader
+    (snn_mh_core.best_params); ExportError with one line if it cannot be exported."""
     try:
-        best = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ExportError(f"{path} is not valid JSON: {exc}") from None
-    if not isinstance(best, dict):
-        raise ExportError(f"{path} must hold a JSON object")
-    layout = best.get("layout")
-    if not isinstance(layout, dict) or layout.get("kind") != LAYOUT_KIND:
-        kind = layout.get("kind") if isinstance(layout, dict) else None
-        raise ExportError(f"{path}: layout kind {kind!r} is not {LAYOUT_KIND!r}")
-    try:
-        shape = LifShape(int(layout["obs_dim"]), int(layout["n_actions"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ExportError(f"{path}: bad layout sizes ({exc})") from None
-    theta = best.get("theta")
-    if (
-        not isinstance(theta, list)
-        or len(theta) != shape.n_params
-        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in theta)
-        or not all(math.isfinite(x) for x in theta)
-    ):
-        raise ExportError(f"{path}: theta must be {shape.n_params} finite numbers")
-    settings = best.get("settings")
-    if not isinstance(settings, dict):
-        raise ExportError(f"{path}: settings (sim_steps, input_scale, device) missing")
-    return best
+        return best_params.load_best_params(best_params.in_run(run_folder))
+    except best_params.BestParamsError as exc:
+        raise ExportError(str(exc)) from None
 
 
 def graph_from_best_params(best: dict, dt: float = DEFAULT_DT):
     """The NIR graph of a best_params.json payload (what the policy node would run)."""
-    layout, settings = best["layout"], best["settings"]
-    shape = LifShape(int(layout["obs_dim"]), int(layout["n_actions"]))
     try:
-        device = DeviceModel(**settings.get("device", {}))
-    except (TypeError, ValueError) as exc:
-        raise ExportError(f"settings.device: {exc}") from None
-    p = unpack(shape, best["theta"])  # the same map LifNetwork / LifPool apply
+        net = best_params.from_payload(best)
+    except best_params.BestParamsError as exc:
+        raise ExportError(str(exc)) from None
+    return graph_from_network(net, dt)
+
+
+def graph_from_network(net: best_params.DeployedNetwork, dt: float = DEFAULT_DT):
+    """The NIR graph of a checked network from best_params.json."""
+    device = net.device
+    p = unpack(net.shape, net.theta_array)  # the same map LifNetwork / LifPool apply
     if not device.ideal:  # the programmed chip: quantised / mismatched weights (noise: not)
-        p = device.apply(shape, p)
-    sim_steps = settings.get("sim_steps")
-    input_scale = settings.get("input_scale", 1.0)
-    try:
-        np.broadcast_to(np.asarray(input_scale, np.float64), (shape.obs_dim,))
-    except (TypeError, ValueError):
-        raise ExportError(f"settings.input_scale {input_scale!r} does not fit obs_dim") from None
+        p = device.apply(net.shape, p)
     device_meta = device.as_dict()
     missing = []
     if device.membrane_noise_std:
@@ -269,18 +240,18 @@ def graph_from_best_params(best: dict, dt: float = DEFAULT_DT):
     if missing:
         device_meta["not_represented"] = "; ".join(missing)
     source = {
-        "env_id": best.get("env_id"),
-        "proposal_id": best.get("proposal_id"),
-        "score": best.get("score"),
-        "layout_kind": layout["kind"],
+        "env_id": net.env_id,
+        "proposal_id": net.proposal_id,
+        "score": net.score,
+        "layout_kind": LAYOUT_KIND,
     }
     return graph_from_params(
         p.W_in[0],
         p.W_lateral[0],
         p.alpha[0],
         p.mu[0],
-        sim_steps=sim_steps,
-        input_scale=input_scale,
+        sim_steps=net.sim_steps,
+        input_scale=net.input_scale,
         dt=dt,
         device=device_meta,
         source=source,
@@ -291,8 +262,7 @@ def export_run(run_folder, dt: float = DEFAULT_DT, out=None) -> Path:
     """Write <run_folder>/policy.nir (or `out`) from its best_params.json; return the path."""
     import nir
 
-    best = load_best_params(run_folder)
-    graph = graph_from_best_params(best, dt)
+    graph = graph_from_network(load_network(run_folder), dt)
     path = Path(out) if out is not None else Path(run_folder) / NIR_FILE
     tmp = path.with_name(path.name + ".tmp")
     nir.write(str(tmp), graph)

@@ -13,8 +13,9 @@ import os
 
 import numpy as np
 
-from snn_mh_core import confidence
+from snn_mh_core import best_params as params_file
 from snn_mh_core.chains import ChainSet
+from snn_mh_core.confidence import test_interval
 from snn_mh_core.seeds import SEED_RULES, TEST_SEED_BASE
 
 # the files every front end writes into a run folder
@@ -22,7 +23,7 @@ RUN_FILES = (
     "summary.json",
     "episodes.csv",
     "validation.csv",
-    "best_params.json",
+    params_file.FILE_NAME,
     "reward_curve.png",
 )
 EPISODE_COLUMNS = (
@@ -36,19 +37,6 @@ EPISODE_COLUMNS = (
     "accepted",
 )
 MOVING_AVERAGE_WIDTH = 50
-TRANSFORMS = {"identity": lambda x: x, "sigmoid": lambda x: 1.0 / (1.0 + np.exp(-x)), "exp": np.exp}
-
-
-def constrained_values(layout: dict, theta) -> dict:
-    """Map theta through the policy's announced layout: block name -> constrained values."""
-    theta = np.asarray(theta, dtype=np.float64)
-    out = {}
-    for block in layout["blocks"]:
-        raw = theta[block["offset"] : block["offset"] + block["size"]].reshape(block["shape"])
-        out[block["name"]] = TRANSFORMS[block["transform"]](raw).tolist()
-    return out
-
-
 NO_PLANT_TIME = "the plant announced no control_period_s (plant/info)"
 
 
@@ -57,20 +45,6 @@ def plant_time(steps: dict, control_period_s: float | None) -> dict | None:
     if not control_period_s:
         return None
     return {role: round(n * control_period_s, 9) for role, n in steps.items()}
-
-
-def test_interval(returns, return_bounds) -> dict | None:
-    """The test mean's confidence interval (snn_mh_core.confidence) from the announced
-    return bounds; None without bounds or test episodes."""
-    interval = confidence.mean_interval(returns, return_bounds)
-    if interval is None:
-        return None
-    return {
-        "level": confidence.LEVEL,
-        "low": interval[0],
-        "high": interval[1],
-        "rule": confidence.describe(),
-    }
 
 
 def summarize(
@@ -233,25 +207,23 @@ def budget_line(summary: dict) -> str:
 
 
 def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
+    """best_params.json of the run (snn_mh_core.best_params owns the format)."""
     proposal_id, theta = trainer.chosen_best()
     best = trainer.best_chain.best_return
-    return {
-        "env_id": plant["env_id"],
-        "proposal_id": proposal_id,
-        "score": best if math.isfinite(best) else None,
-        "layout": layout,
-        "theta": [float(x) for x in theta],
-        "values": constrained_values(layout, theta),
-        "settings": layout.get("settings", {}),
-        # the leading chain's final proposal, for a warm start from this run
-        "proposal": trainer.best_chain.proposal_state(),
-    }
+    return params_file.to_payload(
+        plant["env_id"],
+        proposal_id,
+        best if math.isfinite(best) else None,
+        layout,
+        theta,
+        trainer.best_chain.proposal_state(),
+    )
 
 
 def write_run_folder(out_dir: str, summary: dict, trainer: ChainSet, params: dict) -> None:
     os.makedirs(out_dir, exist_ok=True)
     _write_json(os.path.join(out_dir, "summary.json"), summary)
-    _write_json(os.path.join(out_dir, "best_params.json"), params)
+    _write_json(os.path.join(out_dir, params_file.FILE_NAME), params)
     write_episodes_csv(os.path.join(out_dir, "episodes.csv"), trainer.rows)
     write_validation_csv(os.path.join(out_dir, "validation.csv"), trainer.validation_rows)
     plot_reward_curve(

@@ -3,7 +3,7 @@
 A finished run folder (the source) gives the new run
 
     theta     best_params.json's theta, the parameters the source's final test ran, checked as
-              snn_policy's params_file is (snn_mh_core.deploy) and, before the first episode,
+              snn_policy's params_file is (snn_mh_core.best_params) and, before the first episode,
               against the new plant (observation and action sizes, task) and the new policy's
               layout (kind, sizes, blocks; its settings, e.g. the emulated chip, may differ);
     proposal  best_params.json's `proposal` if the source adapted it (adaptation "scale" or
@@ -30,10 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from snn_mh_core import deploy
+from snn_mh_core import best_params
 from snn_mh_core.mh import ADAPTATIONS, MHChain, MHConfig
 
-PARAMS_FILE = "best_params.json"
 SUMMARY_FILE = "summary.json"
 ADAPTED = ("scale", "ram")  # a source with one of these hands on its final proposal
 # what summary.json's `init` copies from the source's summary.json (absent keys are left out)
@@ -66,7 +65,7 @@ class WarmStart:
     proposal_scale: float | None  # s_0; None: the new run's proposal_std
     proposal_chol: tuple | None  # S_0 rows ("ram" sources); None: s_0 I
     source: dict  # the source's figures (SOURCE_KEYS of its summary.json)
-    net: deploy.DeployedNetwork | None = field(default=None, compare=False, repr=False)
+    net: best_params.DeployedNetwork | None = field(default=None, compare=False, repr=False)
 
     @property
     def n_params(self) -> int:
@@ -87,7 +86,9 @@ class WarmStart:
         the policy that announced `layout`, or None (the checks of a deployed network)."""
         if self.net is None:
             return None
-        why = deploy.check_against(self.net, plant) or deploy.check_shape(self.net, layout)
+        why = best_params.check_against(self.net, plant) or best_params.check_shape(
+            self.net, layout
+        )
         return None if why is None else f"cannot warm-start from {self.run}: {why}"
 
     def as_dict(self) -> dict:
@@ -135,20 +136,15 @@ def load(run_folder: str) -> WarmStart:
     """The start that the finished run in `run_folder` gives; WarmStartError (one line) if it
     gives none."""
     run = os.path.abspath(run_folder)
-    if not os.path.isdir(run):
-        raise WarmStartError(f"init_from {run_folder}: no such run folder")
-    params_path = os.path.join(run, PARAMS_FILE)
-    if not os.path.isfile(params_path):
-        raise WarmStartError(
-            f"init_from {run_folder}: the folder has no {PARAMS_FILE} (not a finished run)"
-        )
     try:
-        net = deploy.load_best_params(params_path)
-        with open(params_path) as fh:
-            proposal = json.load(fh).get("proposal")
-    except deploy.BestParamsError as exc:
+        best_params.in_run(run_folder)
+    except best_params.BestParamsError as exc:
+        raise WarmStartError(f"init_from {exc}") from exc
+    try:
+        net = best_params.load_best_params(os.path.join(run, best_params.FILE_NAME))
+    except best_params.BestParamsError as exc:
         raise WarmStartError(f"init_from: {exc}") from exc
-    scale, chol = _inherited_proposal(proposal, net.shape.n_params, params_path)
+    scale, chol = _inherited_proposal(net.proposal, net.shape.n_params, net.path)
     return WarmStart(
         run=run,
         theta=net.theta,

@@ -32,11 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from snn_mh_core.deploy import BestParamsError, load_best_params
+from snn_mh_core.best_params import BestParamsError, load_best_params, resolve
 from snn_mh_core.lif import LifNetwork, LifSingle
 
 FIELDS = ("position", "velocity")
-BEST_PARAMS = "best_params.json"
 
 
 class StateRejected(ValueError):
@@ -92,9 +91,7 @@ class Network:
 def load_network(path: str) -> Network:
     """The network of a run folder (its best_params.json), a best_params.json or a policy.nir
     (by suffix); NetworkError with one line if it cannot be run."""
-    target = Path(path)
-    if target.is_dir():
-        target = target / BEST_PARAMS
+    target = Path(resolve(path))
     if target.suffix == ".nir":
         return _load_nir(str(target))
     try:

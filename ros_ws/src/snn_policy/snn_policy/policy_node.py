@@ -12,7 +12,7 @@ the truth), refuses a plant whose plant/info does not fit the file's layout or t
 error line, exit code 2), announces the deployed network with its layout, and runs it for
 every episode requested with the file's theta (an evaluator sends exactly that; a request
 with any other theta is dropped as `theta_mismatch`, so a sampler can never score something
-this policy does not run).  Parsing and checks live in snn_mh_core.deploy.
+this policy does not run).  Parsing and checks live in snn_mh_core.best_params.
 
 Every episode gets its own network (membrane state persists across the steps of that
 episode only), a slot of one LifPool: a state message with R rows (a batched plant runs R
@@ -48,7 +48,12 @@ from snn_mh_contract.node_support import (
     declare_table,
     run_node,
 )
-from snn_mh_core.deploy import BestParamsError, DeployedNetwork, check_against, load_best_params
+from snn_mh_core.best_params import (
+    BestParamsError,
+    DeployedNetwork,
+    check_against,
+    load_best_params,
+)
 from snn_mh_core.lif import LifPool, LifShape, policy_settings, scale_text
 from snn_mh_core.task_defaults import AUTO, resolve_input_scale
 from snn_policy.settings import PARAMETERS, split
