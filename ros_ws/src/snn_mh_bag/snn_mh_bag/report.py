@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from snn_mh_bag import bag_run
+from snn_mh_core import best_params
 from snn_mh_core.best_params import constrained_values
 from snn_mh_core.run_folder import (
     MOVING_AVERAGE_WIDTH,
@@ -188,36 +189,36 @@ def reeval(
 ) -> dict:
     """Run the best parameters (from a bag or best_params.json) in-process on the given seeds."""
     from snn_mh_core.episode_runner import EpisodeRunner, run_episode
-    from snn_mh_core.lif import DeviceModel, LifNetwork, LifShape
+    from snn_mh_core.lif import DeviceModel, LifNetwork
 
     sources = bag_run.bag_list(source)
     if len(sources) == 1 and sources[0].suffix == ".json":
-        params = json.loads(sources[0].read_text())
+        net = best_params.load_best_params(sources[0])
     else:
-        params = bag_run.best_params(bag_run.load(sources))
-    layout, settings = params["layout"], params["settings"]
-    shape = LifShape(layout["obs_dim"], layout["n_actions"])
-    runner = EpisodeRunner(env_id or params["env_id"])
-    chip = DeviceModel(**(device if device is not None else settings.get("device", {})))
+        net = best_params.from_payload(bag_run.best_params(bag_run.load(sources)), str(source))
+    runner = EpisodeRunner(env_id or net.env_id)
+    chip = DeviceModel(**device) if device is not None else net.device
     returns = []
     for seed in seeds:
-        net = LifNetwork(
-            shape,
-            params["theta"],
-            sim_steps=settings.get("sim_steps", 8),
-            input_scale=settings.get("input_scale", 1.0),
+        net_of_seed = LifNetwork(
+            net.shape,
+            net.theta_array,
+            sim_steps=net.sim_steps,
+            input_scale=net.input_scale,
             device=chip,
             noise_seed=seed,
         )
         returns.append(
-            run_episode(runner, lambda o: int(net.step(o[None, :])[0][0]), seed).episode_return
+            run_episode(
+                runner, lambda o: int(net_of_seed.step(o[None, :])[0][0]), seed
+            ).episode_return
         )
     runner.close()
     r = np.asarray(returns)
     threshold = runner.info["reward_threshold"]
     return {
         "env_id": runner.env_id,
-        "proposal_id": params.get("proposal_id"),
+        "proposal_id": net.proposal_id,
         "episodes": int(r.size),
         "seeds": {"first": seeds[0], "last": seeds[-1]},
         "mean": float(r.mean()),
@@ -236,7 +237,7 @@ def _bag_errors_exit_2(main):
     def wrapped(argv=None):
         try:
             return main(argv)
-        except bag_run.BagError as exc:
+        except (bag_run.BagError, best_params.BestParamsError) as exc:
             print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
             return 2
         except OSError as exc:  # a bag that cannot be read, an --out that cannot be written
