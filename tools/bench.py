@@ -346,12 +346,12 @@ def solve_ros(seed: int, batch: int, log_dir: Path, chains: int = 1) -> dict:
 
 def solve_inprocess(seed: int, batch: int, chains: int = 1) -> dict:
     t0 = time.perf_counter()
-    trainer = train_inprocess("CartPole-v1", seed, TrainConfig(chains=chains), batch_size=batch)
+    run = train_inprocess("CartPole-v1", seed, TrainConfig(chains=chains), batch_size=batch)
     return {
         "seed": seed,
-        "solved": trainer.final_eval["solved"],
+        "solved": run.final_eval["solved"],
         "wall_time_s": time.perf_counter() - t0,
-        "episodes_to_solve": trainer.episodes_to_solve,
+        "episodes_to_solve": run.episodes_to_solve,
     }
 
 

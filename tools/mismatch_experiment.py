@@ -46,7 +46,7 @@ class _Job:
     seed: int
 
 
-def heldout(env_id: str, theta, device: DeviceModel | None, n: int = 100) -> float:
+def test_mean(env_id: str, theta, device: DeviceModel | None, n: int = 100) -> float:
     """Mean return of theta over the n test seeds on `device` (None: the ideal network)."""
     seeds = seeds_for_test(n)
     evaluator = BatchEvaluator(env_id, n, device=device)
@@ -68,14 +68,14 @@ def seed_row(env_id: str, seed: int, episodes: int, chip: DeviceModel, test_chip
     unseen = [replace(chip, device_seed=d) for d in test_chips]
     row: dict = {"seed": seed}
     for name, device in (("ideal", None), ("one_chip", chip), ("per_episode_chips", per_episode)):
-        trainer = train_inprocess(env_id, seed, cfg, device=device, batch_size=100)
-        theta = trainer.chosen_best()[1]
-        on_unseen = [heldout(env_id, theta, d) for d in unseen]
+        chains = train_inprocess(env_id, seed, cfg, device=device, batch_size=100)
+        theta = chains.chosen_best()[1]
+        on_unseen = [test_mean(env_id, theta, d) for d in unseen]
         row[name] = {
-            "plant_episodes": trainer.episodes_run + trainer.validation_run,
-            "validated": trainer.plant_episodes_to_solve is not None,
-            "test_ideal": heldout(env_id, theta, None),
-            "test_training_chip": heldout(env_id, theta, chip),
+            "plant_episodes": chains.episodes_run + chains.validation_run,
+            "validated": chains.plant_episodes_to_solve is not None,
+            "test_ideal": test_mean(env_id, theta, None),
+            "test_training_chip": test_mean(env_id, theta, chip),
             "test_unseen_chips": on_unseen,
             "test_unseen_mean": float(np.mean(on_unseen)),
         }
@@ -88,7 +88,7 @@ def main(argv=None):
     )
     ap.add_argument("--env", default="CartPole-v1")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--episodes", type=int, default=400)
+    ap.add_argument("--episodes", type=int, default=TrainConfig().episodes)
     ap.add_argument("--device", default=json.dumps(DEFAULT_DEVICE))
     ap.add_argument(
         "--test-chips",

@@ -157,15 +157,15 @@ def train(
     if init_theta is not None:  # as make train INIT= starts it (no proposal adapted by default)
         theta = tuple(float(v) for v in init_theta)
         init = WarmStart(f"{recipe.init_from} seed {seed}", theta, None, None, None, {})
-    trainer = ChainSet(
+    chains = ChainSet(
         config, evaluator.shape.n_params, seed, threshold, info["return_bounds"], init=init
     )
-    while not trainer.done:
+    while not chains.done:
         evaluator.run(
-            trainer.next_jobs(),
-            lambda job, ret, steps: trainer.record_result(job.episode_id, ret, steps),
+            chains.next_jobs(),
+            lambda job, ret, steps: chains.record_result(job.episode_id, ret, steps),
         )
-    return trainer
+    return chains
 
 
 def evaluate(
@@ -198,17 +198,17 @@ def evaluate(
 
 def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
     started = time.monotonic()
-    trainer = train(recipe, seed, args["episodes"], args["test_episodes"], init_theta)
-    theta = trainer.chosen_best()[1]
-    steps = trainer.plant_steps()
+    chains = train(recipe, seed, args["episodes"], args["test_episodes"], init_theta)
+    theta = chains.chosen_best()[1]
+    steps = chains.plant_steps()
     row = {
         "recipe": recipe.name,
         "seed": seed,
-        "validated": trainer.plant_episodes_to_solve is not None,
+        "validated": chains.plant_episodes_to_solve is not None,
         "plant_episodes": {
-            "training": trainer.episodes_run,
-            "validation": trainer.validation_run,
-            "total": trainer.episodes_run + trainer.validation_run,
+            "training": chains.episodes_run,
+            "validation": chains.validation_run,
+            "total": chains.episodes_run + chains.validation_run,
         },
         "plant_steps": steps,
         "plant_time_s": {
@@ -216,7 +216,7 @@ def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
             "test": steps["test"] * PERIOD_S,
         },
         "plant": recipe.plant,
-        "own_test_mean": trainer.final_eval["mean"],  # on the plant it trained on
+        "own_test_mean": chains.final_eval["mean"],  # on the plant it trained on
         "theta": [float(v) for v in theta],
         **evaluate(
             theta,

@@ -322,7 +322,7 @@ class TrainerRun:
         info = engine.info
         self.threshold = info["reward_threshold"]
         self.control_period_s = info.get("control_period_s")
-        self.trainer = ChainSet(
+        self.chains = ChainSet(
             train_config(cfg, budget, test_episodes),
             engine.n_params,
             seed,
@@ -332,7 +332,7 @@ class TrainerRun:
         self._issue()
 
     def _issue(self):
-        jobs = self.trainer.next_jobs()
+        jobs = self.chains.next_jobs()
         if jobs:
             self.engine.submit(
                 [(j.theta, j.seed) for j in jobs], lambda r, s: self._back(jobs, r, s)
@@ -340,11 +340,11 @@ class TrainerRun:
 
     def _back(self, jobs, returns, steps):
         for job, r, n in zip(jobs, returns, steps):
-            self.trainer.record_result(job.episode_id, r, n)
+            self.chains.record_result(job.episode_id, r, n)
         self._issue()
 
     def result(self) -> dict:
-        t = self.trainer
+        t = self.chains
         assert t.done, "run not finished"
         checks: dict[int, dict] = {}
         for _, row in t.validation_rows:

@@ -179,7 +179,7 @@ def test_mh_runs_are_train_inprocess():
     finally:
         engine.close()
     for run in runs:
-        res, mine = run.result(), run.trainer
+        res, mine = run.result(), run.chains
         ref = train_inprocess(
             "CartPole-v1", run.seed, sm.train_config(cfg, budget, test_n), batch_size=8
         )

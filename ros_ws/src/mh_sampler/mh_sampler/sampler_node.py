@@ -80,7 +80,7 @@ class MhSampler(RequesterNode):
         self.run_info_pub = self.create_publisher(String, c.TOPIC_RUN_INFO, c.LATCHED_QOS)
         self.progress_pub = self.create_publisher(String, c.TOPIC_PROGRESS, c.CONTROL_QOS)
         self.progress: ProgressTracker | None = None  # from the start of training
-        self.trainer: ChainSet | None = None
+        self.chains: ChainSet | None = None
         self.train_started_at = None
         self.decisions_sent = 0
         self.open_requester(settings.requester, hardware_id="mh_sampler")
@@ -103,13 +103,13 @@ class MhSampler(RequesterNode):
         if why:
             self.client.fail(EXIT_CONFIG_ERROR, why)
             return False
-        self.trainer = self.new_or_resumed_trainer(plant, layout)
-        if self.trainer is None:
+        self.chains = self.new_or_resumed_chains(plant, layout)
+        if self.chains is None:
             return False
         self.run_info_pub.publish(
             c.encode_json(
                 {
-                    "run_id": self.trainer.run_id,
+                    "run_id": self.chains.run_id,
                     "seed": self.seed,
                     "config": self.run_config(),
                     "transport": "ros2",
@@ -117,7 +117,7 @@ class MhSampler(RequesterNode):
             )
         )
         self.train_started_at = time.monotonic()
-        self.progress = ProgressTracker(self.trainer, self.train_started_at, plant.control_period_s)
+        self.progress = ProgressTracker(self.chains, self.train_started_at, plant.control_period_s)
         self.get_logger().info(
             f"training {plant.env_id} on plant {plant.plant}: {layout['n_params']} parameters, "
             f"{layout['n_neurons']} neurons"
@@ -129,14 +129,14 @@ class MhSampler(RequesterNode):
         """The chain set's next generation, once the last one is all back."""
         if not idle:
             return []
-        jobs = self.trainer.next_jobs()
-        self.progress.observe(self.trainer, time.monotonic())
-        if self.trainer.done:
+        jobs = self.chains.next_jobs()
+        self.progress.observe(self.chains, time.monotonic())
+        if self.chains.done:
             self.complete()
         return jobs
 
     def take(self, job, res: c.EpisodeResult, worker: str) -> None:
-        if self.trainer.record_result(res.episode_id, res.episode_return, res.steps):
+        if self.chains.record_result(res.episode_id, res.episode_return, res.steps):
             self.progress.record(job.role, time.monotonic(), res.steps)
         # decisions go out before the checkpoint: killed in between, the resumed run publishes
         # the same decision again (harmless for a bag), instead of never (a hole in the bag)
@@ -144,7 +144,7 @@ class MhSampler(RequesterNode):
         self.checkpoint()
 
     # -- the chain set and its checkpoint --------------------------------------------------------
-    def new_or_resumed_trainer(self, plant: c.PlantInfo, layout: dict):
+    def new_or_resumed_chains(self, plant: c.PlantInfo, layout: dict):
         legacy = checkpoint.legacy_checkpoint(self.output_dir)
         if legacy is not None:
             self.client.fail(
@@ -160,7 +160,7 @@ class MhSampler(RequesterNode):
                 self.get_logger().warning(
                     f"{self.output_dir} holds a finished run; training afresh replaces its files"
                 )
-            trainer = ChainSet(
+            chains = ChainSet(
                 self.train_config,
                 layout["n_params"],
                 self.seed,
@@ -168,32 +168,32 @@ class MhSampler(RequesterNode):
                 plant.return_bounds,
                 self.init,
             )
-            trainer.run_id = uuid.uuid4().hex  # names this run in mh/run_info and its bags
-            return trainer
+            chains.run_id = uuid.uuid4().hex  # names this run in mh/run_info and its bags
+            return chains
         try:
-            trainer = checkpoint.load(
+            chains = checkpoint.load(
                 path, self.train_config, layout["n_params"], self.seed, self.init
             )
         except checkpoint.CheckpointError as exc:
             self.client.fail(EXIT_FAILED, f"cannot resume: {exc}")
             return None
-        self.decisions_sent = len(trainer.decisions)
-        self.counters.restore(trainer.node_counters)  # what the run counted before the resume
+        self.decisions_sent = len(chains.decisions)
+        self.counters.restore(chains.node_counters)  # what the run counted before the resume
         self.counters.count("resumed")
         self.get_logger().warning(
-            f"resuming from {path}: {trainer.episodes_run} training episodes, "
-            f"{trainer.iterations} iterations, acceptance {trainer.acceptance_rate:.2f}"
+            f"resuming from {path}: {chains.episodes_run} training episodes, "
+            f"{chains.iterations} iterations, acceptance {chains.acceptance_rate:.2f}"
         )
-        return trainer
+        return chains
 
     def checkpoint(self):
-        if self.trainer.between_batches and not self.trainer.done:
+        if self.chains.between_batches and not self.chains.done:
             # the node's counters go into the checkpoint too: summary.json covers the whole
             # run across resumes
-            self.trainer.node_counters = self.counters.state()
+            self.chains.node_counters = self.counters.state()
             try:
                 os.makedirs(self.output_dir, exist_ok=True)
-                checkpoint.save(checkpoint.path_in(self.output_dir), self.trainer)
+                checkpoint.save(checkpoint.path_in(self.output_dir), self.chains)
             except OSError as exc:
                 self.cannot_write("the checkpoint", exc)
 
@@ -206,7 +206,7 @@ class MhSampler(RequesterNode):
         )
 
     def publish_decisions(self):
-        decisions = self.trainer.decisions
+        decisions = self.chains.decisions
         while self.decisions_sent < len(decisions):
             d = decisions[self.decisions_sent]
             rec = d.record
@@ -234,7 +234,7 @@ class MhSampler(RequesterNode):
                 self.get_logger().info(
                     f"iteration {d.iteration}: episodes {d.episodes}, "
                     f"R'={rec.r_proposal:.1f} R={rec.r_current:.1f}, acceptance "
-                    f"{self.trainer.acceptance_rate:.2f}, best {d.best_score:.1f}"
+                    f"{self.chains.acceptance_rate:.2f}, best {d.best_score:.1f}"
                 )
 
     # -- the timer --------------------------------------------------------------------------------
@@ -247,7 +247,7 @@ class MhSampler(RequesterNode):
         if self.progress is None:
             return
         p = self.progress.snapshot(
-            self.trainer, now, self.client.in_flight, run_id=self.trainer.run_id
+            self.chains, now, self.client.in_flight, run_id=self.chains.run_id
         )
         if not (final or self.progress.due(p, now)):
             return
@@ -271,7 +271,7 @@ class MhSampler(RequesterNode):
     def complete(self):
         plant, layout = self.client.plant, self.client.layout
         summary = summarize(
-            self.trainer,
+            self.chains,
             plant.__dict__,
             layout,
             self.run_config(),
@@ -285,8 +285,8 @@ class MhSampler(RequesterNode):
             write_run_folder(
                 self.output_dir,
                 summary,
-                self.trainer,
-                best_params(self.trainer, plant.__dict__, layout),
+                self.chains,
+                best_params(self.chains, plant.__dict__, layout),
             )
         except OSError as exc:
             self.cannot_write("the run folder", exc)

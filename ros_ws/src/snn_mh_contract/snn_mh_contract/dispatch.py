@@ -56,7 +56,7 @@ class InFlight:
 
 class EpisodeLedger:
     def __init__(self):
-        self.queued: deque[EpisodeJob] = deque()  # issued by the trainer, not sent yet
+        self.queued: deque[EpisodeJob] = deque()  # issued by the chains (ChainSet), not sent yet
         self.in_flight: dict[int, InFlight] = {}  # episode_id -> its outstanding attempt
         self.completed: set[int] = set()
         self.silent: set[str] = set()  # workers that let an episode time out
@@ -64,7 +64,7 @@ class EpisodeLedger:
 
     @property
     def idle(self) -> bool:
-        """Nothing queued or outstanding: time for the trainer's next batch."""
+        """Nothing queued or outstanding: time for the chains' next batch."""
         return not self.queued and not self.in_flight
 
     def queue(self, jobs) -> None:

@@ -50,7 +50,7 @@ def train_inprocess(
     )
     try:
         info = evaluator.info
-        trainer = ChainSet(
+        chains = ChainSet(
             config,
             evaluator.shape.n_params,
             seed,
@@ -58,13 +58,13 @@ def train_inprocess(
             info.get("return_bounds"),
             init,
         )
-        while not trainer.done:
+        while not chains.done:
             evaluator.run(
-                trainer.next_jobs(),
-                lambda job, ret, steps: trainer.record_result(job.episode_id, ret, steps),
+                chains.next_jobs(),
+                lambda job, ret, steps: chains.record_result(job.episode_id, ret, steps),
             )
-        trainer.env_steps = evaluator.steps
-        return trainer
+        chains.env_steps = evaluator.steps
+        return chains
     finally:
         evaluator.close()
 
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
         print(f"configuration error: {exc}", file=sys.stderr)
         return 2
     started = time.monotonic()
-    trainer = train_inprocess(
+    chains = train_inprocess(
         args.env,
         args.seed,
         config,
@@ -189,19 +189,19 @@ def main(argv=None) -> int:
         "init": None if init is None else init.as_dict(),
     }
     summary = summarize(
-        trainer,
+        chains,
         info,
         layout,
         run_config,
         wall_time_s=wall,
         transport="inprocess",
-        counters={"env_steps": trainer.env_steps},
+        counters={"env_steps": chains.env_steps},
     )
-    write_run_folder(args.out, summary, trainer, best_params(trainer, info, layout))
+    write_run_folder(args.out, summary, chains, best_params(chains, info, layout))
     print(
         f"[train] {summary['env_id']} in-process (batch {args.batch_size}), seed {args.seed}: "
         f"acceptance {summary['acceptance_rate']:.2f}, solved on test={summary['solved']}, "
-        f"{wall:.1f} s, {trainer.env_steps / wall:,.0f} env steps/s"
+        f"{wall:.1f} s, {chains.env_steps / wall:,.0f} env steps/s"
     )
     print(f"[train] run folder: {args.out}")
     if summary_line(summary):

@@ -48,7 +48,7 @@ def plant_time(steps: dict, control_period_s: float | None) -> dict | None:
 
 
 def summarize(
-    trainer: ChainSet,
+    chains: ChainSet,
     plant: dict,
     layout: dict,
     config: dict,
@@ -64,50 +64,50 @@ def summarize(
     `training_episodes_to_solve` the training episodes run when that candidate became best.
     `test_*` and `solved` come from the test episodes, which no decision reads.  `init`
     names a warm start's source with its own figures, which are never added to these."""
-    final = trainer.final_eval
-    rows = trainer.rows
+    final = chains.final_eval
+    rows = chains.rows
     test_n = len(final["returns"])
     seeds = [r.seed for r in rows]
-    steps = trainer.plant_steps()
+    steps = chains.plant_steps()
     episodes = {
-        "training": trainer.episodes_run,
-        "validation": trainer.validation_run,
+        "training": chains.episodes_run,
+        "validation": chains.validation_run,
         "test": test_n,
     }
     episodes["total"] = sum(episodes.values())
-    best = trainer.best_chain.best_return
+    best = chains.best_chain.best_return
     return {
         "env_id": plant["env_id"],
-        "run_id": trainer.run_id,
-        "seed": trainer.seed,
-        "episodes": trainer.episodes_run,  # training episodes (as before)
-        "iterations": trainer.iterations,
-        "acceptance_rate": trainer.acceptance_rate,
+        "run_id": chains.run_id,
+        "seed": chains.seed,
+        "episodes": chains.episodes_run,  # training episodes (as before)
+        "iterations": chains.iterations,
+        "acceptance_rate": chains.acceptance_rate,
         "plant_episodes": episodes,
         "plant_steps": steps,
         "plant_time_s": plant_time(steps, plant.get("control_period_s")),
         "plant_time_note": None if plant.get("control_period_s") else NO_PLANT_TIME,
-        "plant_episodes_to_solve": trainer.plant_episodes_to_solve,
-        "training_episodes_to_solve": trainer.episodes_to_solve,
+        "plant_episodes_to_solve": chains.plant_episodes_to_solve,
+        "training_episodes_to_solve": chains.episodes_to_solve,
         "episodes_at_solve": (
             None
-            if trainer.solved_after is None
-            else dict(zip(("training", "validation"), trainer.solved_after))
+            if chains.solved_after is None
+            else dict(zip(("training", "validation"), chains.solved_after))
         ),
-        "validated": trainer.plant_episodes_to_solve is not None,
+        "validated": chains.plant_episodes_to_solve is not None,
         "validation": {
-            "checks": trainer.checks_run,
-            "passed": trainer.checks_passed,
-            "episodes": trainer.validation_run,
-            "rule": check_rule(trainer),
+            "checks": chains.checks_run,
+            "passed": chains.checks_passed,
+            "episodes": chains.validation_run,
+            "rule": check_rule(chains),
             # the training score a best needed to be checked (TrainConfig.candidate_margin)
-            "candidate_bar": trainer.trainers[0].candidate_bar,
+            "candidate_bar": chains.trainers[0].candidate_bar,
             "seeds": SEED_RULES["validation"],
         },
         "best_episode_return": max((r.episode_return for r in rows), default=None),
         "best_score": best if math.isfinite(best) else None,
         "best_proposal_id": final["proposal_id"],
-        "best_found_at_episode": trainer.best_found_at,
+        "best_found_at_episode": chains.best_found_at,
         "initial_return": next((r.episode_return for r in rows if r.role == "current"), None),
         "test_episodes": test_n,
         "test_mean_return": final["mean"],
@@ -132,19 +132,19 @@ def summarize(
         "wall_time_s": wall_time_s,
         "transport": transport,
         "plant": plant.get("plant"),
-        "clamped_likelihoods": trainer.clamped_likelihoods,
+        "clamped_likelihoods": chains.clamped_likelihoods,
         # a warm start's source and what it cost (snn_mh_core.warm_start); None: from the prior
-        "init": None if trainer.init is None else trainer.init.describe(),
-        "chains": trainer.chain_summaries(),
+        "init": None if chains.init is None else chains.init.describe(),
+        "chains": chains.chain_summaries(),
         "counters": counters or {},
         "config": config,
     }
 
 
-def check_rule(trainer: ChainSet) -> str:
+def check_rule(chains: ChainSet) -> str:
     """The validation rule in one line, as summary.json records it."""
-    cfg = trainer.config.check
-    bounds = trainer.trainers[0].return_bounds
+    cfg = chains.config.check
+    bounds = chains.trainers[0].return_bounds
     if bounds is None:
         return (
             f"fixed: {cfg.validation_max_episodes} episodes, pass iff their mean >= the threshold"
@@ -161,9 +161,9 @@ def check_rule(trainer: ChainSet) -> str:
             else ""
         )
         + (
-            f"; candidate gate {trainer.config.candidate_min_episodes} training episodes "
-            f"(z {trainer.config.candidate_z:g})"
-            if trainer.config.candidate_min_episodes > 1 or trainer.config.candidate_z > 0
+            f"; candidate gate {chains.config.candidate_min_episodes} training episodes "
+            f"(z {chains.config.candidate_z:g})"
+            if chains.config.candidate_min_episodes > 1 or chains.config.candidate_z > 0
             else ""
         )
     )
@@ -206,29 +206,29 @@ def budget_line(summary: dict) -> str:
     return f"{head}; {test} (never used for a decision)"
 
 
-def best_params(trainer: ChainSet, plant: dict, layout: dict) -> dict:
+def best_params(chains: ChainSet, plant: dict, layout: dict) -> dict:
     """best_params.json of the run (snn_mh_core.best_params owns the format)."""
-    proposal_id, theta = trainer.chosen_best()
-    best = trainer.best_chain.best_return
+    proposal_id, theta = chains.chosen_best()
+    best = chains.best_chain.best_return
     return params_file.to_payload(
         plant["env_id"],
         proposal_id,
         best if math.isfinite(best) else None,
         layout,
         theta,
-        trainer.best_chain.proposal_state(),
+        chains.best_chain.proposal_state(),
     )
 
 
-def write_run_folder(out_dir: str, summary: dict, trainer: ChainSet, params: dict) -> None:
+def write_run_folder(out_dir: str, summary: dict, chains: ChainSet, params: dict) -> None:
     os.makedirs(out_dir, exist_ok=True)
     _write_json(os.path.join(out_dir, "summary.json"), summary)
     _write_json(os.path.join(out_dir, params_file.FILE_NAME), params)
-    write_episodes_csv(os.path.join(out_dir, "episodes.csv"), trainer.rows)
-    write_validation_csv(os.path.join(out_dir, "validation.csv"), trainer.validation_rows)
+    write_episodes_csv(os.path.join(out_dir, "episodes.csv"), chains.rows)
+    write_validation_csv(os.path.join(out_dir, "validation.csv"), chains.validation_rows)
     plot_reward_curve(
         os.path.join(out_dir, "reward_curve.png"),
-        [r.episode_return for r in trainer.rows],
+        [r.episode_return for r in chains.rows],
         f"{summary['env_id']} seed {summary['seed']} ({summary['transport']})",
     )
 

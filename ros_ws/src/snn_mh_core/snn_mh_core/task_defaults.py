@@ -4,7 +4,7 @@ rl-baselines3-zoo keeps one tuned hyperparameter table per algorithm and env; th
 what the sample-efficiency study found to depend on the task.  A task not in the table gets the
 generic value.  Every place that builds the policy network for a task without being given a
 value reads it here: the snn_policy node (`input_scale` 0, from the env its plant/info names),
-the in-process trainer, BatchEvaluator (make evaluate, the bag tools, the studies).  What a run
+the in-process training, BatchEvaluator (make evaluate, the bag tools, the studies).  What a run
 used is written to its run folder (best_params.json `settings`), and a deployed network takes
 it from there, never from this table.
 
