@@ -32,7 +32,7 @@ import uuid
 from std_msgs.msg import String
 
 from mh_sampler.progress import ProgressTracker
-from mh_sampler.settings import PARAMETERS, resolve_test_episodes, split
+from mh_sampler.settings import PARAMETERS, configs
 from snn_mh_contract import contract as c
 from snn_mh_contract.node_support import (
     EXIT_CONFIG_ERROR,
@@ -45,36 +45,23 @@ from snn_mh_contract.node_support import (
 from snn_mh_contract.requester import EXIT_FAILED, RequesterNode
 from snn_mh_core import checkpoint, warm_start
 from snn_mh_core.chains import ChainSet
-from snn_mh_core.config import TrainConfig, resolve_reward_shift
 from snn_mh_core.run_folder import best_params, budget_line, summarize, write_run_folder
-from snn_mh_core.seeds import MAX_CHAIN_SEED
 
 
 class MhSampler(RequesterNode):
     def __init__(self):
         super().__init__("mh_sampler")
-        values = declare_table(self, PARAMETERS)
-        try:
-            settings, self.train_params = split(values)
-            # reward_shift and test_episodes stay auto until the plant has announced itself
-            self.train_config = TrainConfig.from_flat(
-                resolve_test_episodes(resolve_reward_shift(self.train_params, None), "lockstep")
-            )
+        self.values = declare_table(self, PARAMETERS)
+        try:  # checked now; the plant's autos are filled in when it announces itself (start)
+            settings, self.train_config, self.params = configs(self.values)
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        if settings.seed >= MAX_CHAIN_SEED // self.train_config.chains:
-            raise ConfigError(
-                f"seed must be < {MAX_CHAIN_SEED // self.train_config.chains} "
-                f"with {self.train_config.chains} chains (chain c uses "
-                f"seed * chains + c)"
-            )
         self.settings = settings
         self.seed, self.output_dir = settings.seed, settings.output_dir
         try:  # a source that cannot start the run is refused before any graph is up
             self.init = warm_start.load(settings.init_from) if settings.init_from else None
         except warm_start.WarmStartError as exc:
             raise ConfigError(str(exc)) from exc
-        self.params = dict(sorted(values.items()))  # what the run was started with
 
         self.decision_pub = self.create_publisher(String, c.TOPIC_DECISION, c.CONTROL_QOS)
         self.run_info_pub = self.create_publisher(String, c.TOPIC_RUN_INFO, c.LATCHED_QOS)
@@ -95,10 +82,10 @@ class MhSampler(RequesterNode):
         return None  # the first ready worker defines the run; the client refuses unlike ones
 
     def start(self, plant: c.PlantInfo, layout: dict) -> bool:
-        self.params = resolve_test_episodes(
-            resolve_reward_shift(self.params, plant.max_episode_steps), plant.timing
+        # what the run was started with, its autos now the plant's
+        _, self.train_config, self.params = configs(
+            self.values, plant.timing, plant.max_episode_steps
         )
-        self.train_config = TrainConfig.from_flat(self.params)
         why = self.init and self.init.mismatch(plant.__dict__, layout)
         if why:
             self.client.fail(EXIT_CONFIG_ERROR, why)

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from snn_mh_contract.requester import RequesterSettings
-from snn_mh_core.config import TrainConfig
+from snn_mh_core.config import TrainConfig, resolve_reward_shift
 from snn_mh_core.params import ParamSpec, from_flat, in_range, param, param_table, validate
 from snn_mh_core.seeds import MAX_CHAIN_SEED, STREAM_SIZE
 
@@ -85,10 +85,22 @@ def resolve_test_episodes(params: dict, timing: str) -> dict:
     return {**params, "test_episodes": AUTO_TEST_EPISODES.get(timing, 100)}
 
 
-def split(values: dict) -> tuple[SamplerSettings, dict]:
-    """(node settings, training parameters) from the declared values."""
-    own = {spec.name for spec in param_table(SamplerSettings)}
-    return (
-        from_flat(SamplerSettings, values),
-        {k: v for k, v in values.items() if k not in own},
+def configs(
+    values: dict, timing: str = "lockstep", max_episode_steps: int | None = None
+) -> tuple[SamplerSettings, TrainConfig, dict]:
+    """(node settings, training config, the parameters as the run records them) from the
+    declared values, the one place the sampler builds its config; ValueError (one line) if
+    they do not fit together.  The autos (test_episodes -1, reward_shift nan) take the values
+    for the plant's `timing` and `max_episode_steps`; before the plant has announced itself
+    the node calls this with the defaults, to refuse bad values at start-up."""
+    settings = from_flat(SamplerSettings, values)
+    params = resolve_test_episodes(
+        resolve_reward_shift(dict(sorted(values.items())), max_episode_steps), timing
     )
+    config = TrainConfig.from_flat(params)
+    if settings.seed >= MAX_CHAIN_SEED // config.chains:
+        raise ValueError(
+            f"seed must be < {MAX_CHAIN_SEED // config.chains} with {config.chains} chains "
+            f"(chain c uses seed * chains + c)"
+        )
+    return settings, config, params
