@@ -9,7 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import study
+import study_catalogue as catalogue
 import study_methods as sm
+import study_report as report
+import study_run
 
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.mh import MHConfig
@@ -71,7 +74,7 @@ def toy_factory(**kw):
 
 
 TOY_METHODS = {
-    "mh_default": study.project_default_config("CartPole-v1"),
+    "mh_default": catalogue.project_default_config("CartPole-v1"),
     "mh_paper": sm.paper_config("CartPole-v1"),
     "random_search": {"kind": "random_search"},
     "hill_climber": {"kind": "hill_climber", "proposal_std": 0.3},
@@ -154,7 +157,7 @@ def test_seed_streams_are_the_cores():
 
 # -- MH: make train's ChainSet itself ----------------------------------------------------------
 def test_the_studys_mh_config_is_make_trains_train_config():
-    cfg = study.project_default_config("CartPole-v1")
+    cfg = catalogue.project_default_config("CartPole-v1")
     assert sm.train_config(cfg, 400, 1000) == replace(
         TrainConfig(), episodes=400, test_episodes=1000
     )
@@ -170,7 +173,7 @@ def test_mh_runs_are_train_inprocess():
     a check, seed 0 fails checks and runs out of budget."""
     from snn_mh_core.inprocess import train_inprocess
 
-    cfg = study.project_default_config("CartPole-v1")
+    cfg = catalogue.project_default_config("CartPole-v1")
     budget, test_n = 60, 4
     engine = sm.Engine("CartPole-v1", 16)
     try:
@@ -264,9 +267,9 @@ def test_cmaes_method_runs_the_protocol():
 
 # -- aggregation and the outputs --------------------------------------------------------------
 def test_order_stats_count_unsolved_seeds_beyond_the_budget():
-    assert study.order_stats([10, 20, 30, None], 400) == (25.0, [17.5, None])
-    assert study.order_stats([10, 20, None], 400) == (20.0, [15.0, None])
-    assert study.order_stats([10, None, None], 400) == (None, [None, None])
+    assert report.order_stats([10, 20, 30, None], 400) == (25.0, [17.5, None])
+    assert report.order_stats([10, 20, None], 400) == (20.0, [15.0, None])
+    assert report.order_stats([10, None, None], 400) == (None, [None, None])
 
 
 def _row(md, env_id, name):
@@ -289,10 +292,10 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
             "hill_climber",
             "cmaes",
         )
-        if study.available(m)
+        if catalogue.available(m)
     ]  # cmaes needs cma
     budget, test_n = 40, 6
-    doc = study.run_study(
+    doc = study_run.run_study(
         tmp_path,
         ["CartPole-v1", "Acrobot-v1"],
         methods,
@@ -305,6 +308,10 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
     data = json.loads((tmp_path / "results.json").read_text())
     md = (tmp_path / "results.md").read_text()
     assert data == json.loads(json.dumps(doc))
+    # the command's --render-only rebuilds the same results.md from results.json alone
+    (tmp_path / "results.md").unlink()
+    assert study.main(["--out", str(tmp_path), "--render-only"]) == 0
+    assert (tmp_path / "results.md").read_text() == md
     meta = data["meta"]
     assert meta["seeds"] == 2 and meta["test_episodes"] == test_n
     assert meta["budget"] == {"CartPole-v1": budget, "Acrobot-v1": budget}
@@ -377,8 +384,8 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
             row = _row(md, env_id, name)
             assert f"| {agg['solved']}/{agg['seeds']} (" in row
             assert f"{agg['test_mean']:.1f} ({agg['test_min']:.1f} … {agg['test_max']:.1f})" in row
-            assert f"| {study._precision(agg)} |" in row
-            mi = study._median_iqr(
+            assert f"| {report.precision_text(agg)} |" in row
+            mi = report._median_iqr(
                 agg["median_plant_episodes_to_solve"], *agg["iqr_plant_episodes_to_solve"], budget
             )
             assert f"| {mi} |" in row
@@ -391,7 +398,7 @@ def test_study_end_to_end_on_a_tiny_budget(tmp_path):
             )
             assert agg["median_plant_steps"] == median_steps
             assert f"| {median_steps:,.0f} | {median_time / 60:.1f} min |" in row
-            assert f"| {study._num(agg['median_training_episodes_to_solve'])} |" in row
+            assert f"| {report._num(agg['median_training_episodes_to_solve'])} |" in row
     assert data["results"]["CartPole-v1"]["ablation_no_independence"]["validated"] >= 1  # seed 0
     if "mh_paper" in methods:
         assert "**Paper vs measured (MH, paper-faithful).**" in md
@@ -415,20 +422,20 @@ def test_precision_and_markdown_of_a_known_aggregate():
         }
 
     runs = [run(0, True, 50, 490.0), run(1, True, 80, 400.0), run(2, False, None, 480.0)]
-    agg = study.aggregate(runs, 400)
+    agg = report.aggregate(runs, 400)
     assert agg["solved"] == 2 and agg["validated"] == 2
     assert agg["precision"] == {"test_solved": 1, "passed": 2, "value": 0.5}
-    assert study._precision(agg) == "1/2 (50%)"
-    assert study._median_iqr(80.0, 65.0, None, 400) == "80 (65–>400)"
-    assert study._median_iqr(None, None, None, 400) == "—"
+    assert report.precision_text(agg) == "1/2 (50%)"
+    assert report._median_iqr(80.0, 65.0, None, 400) == "80 (65–>400)"
+    assert report._median_iqr(None, None, None, 400) == "—"
     assert agg["median_plant_episodes_to_solve"] == 80.0
     assert agg["iqr_plant_episodes_to_solve"] == [65.0, None]
     assert agg["median_training_episodes_to_solve"] == 40.0
     assert "train_returns" not in agg["per_seed"][0]
     assert agg["median_plant_time_s"] is None  # runs that did not count their steps
-    assert agg["median_plant_steps"] is None and study._steps_text(None) == "—"
-    assert study._steps_text(12345.0) == "12,345"
-    assert study._plant_time_text(None) == "—" and study._plant_time_text(750.0) == "12.5 min"
+    assert agg["median_plant_steps"] is None and report._steps_text(None) == "—"
+    assert report._steps_text(12345.0) == "12,345"
+    assert report._plant_time_text(None) == "—" and report._plant_time_text(750.0) == "12.5 min"
 
 
 def test_dqn_study_path(tmp_path):
@@ -437,7 +444,7 @@ def test_dqn_study_path(tmp_path):
         reason="stable-baselines3 + torch are installed by `make study` "
         "in .venv-study only, never by make train / make test",
     )
-    doc = study.run_study(
+    doc = study_run.run_study(
         tmp_path,
         ["CartPole-v1"],
         ["dqn_small"],
@@ -468,14 +475,12 @@ def test_the_studys_project_default_is_what_make_train_runs():
 
     nodes = yaml.safe_load((REPO / "ros_ws/src/mh_sampler/config/mh_sampler.yaml").read_text())
     params = next(v for k, v in nodes.items() if k.endswith("mh_sampler"))["ros__parameters"]
-    from mh_sampler.settings import resolve_test_episodes
+    from mh_sampler.settings import configs
 
     # reward_shift nan = automatic (tempered ignores it); test_episodes -1 = what a lockstep
     # plant such as gym_bridge gets
-    train = TrainConfig.from_flat(
-        resolve_test_episodes({**params, "reward_shift": 0.0}, "lockstep")
-    )
-    chosen = study.project_default_config("CartPole-v1")
+    _, train, _ = configs({**params, "reward_shift": 0.0}, "lockstep")
+    chosen = catalogue.project_default_config("CartPole-v1")
     assert train.mh == chosen["mh"]
     assert (train.evals_per_iteration, train.common_random_numbers) == (
         chosen["evals_per_iteration"],
@@ -508,8 +513,8 @@ def test_every_method_describes_its_config():
     """results.md lists each method's config; building it must work for every method (the
     2-chain one included), and the MH ones name their futility rule and candidate gate."""
     for env_id in sm.ENVS:
-        for name, m in study.METHODS.items():
-            text = study.method_config_text(name, env_id)
+        for name, m in catalogue.METHODS.items():
+            text = catalogue.method_config_text(name, env_id)
             assert text
             if m["kind"] == "snn" and "mh" in str(m["make"](env_id).get("kind")):
                 assert "futility" in text and "candidate gate" in text, name
