@@ -20,6 +20,7 @@ from mh_sampler.evaluator_settings import PARAMETERS as EVALUATOR
 from mh_sampler.settings import PARAMETERS as SAMPLER
 from rig_emulator.settings import PARAMETERS as RIG
 from snn_mh_bag.settings import PARAMETERS as RECORDER
+from snn_mh_core.params import AUTO_RULE
 from snn_policy.controller_settings import PARAMETERS as CONTROLLER
 from snn_policy.settings import PARAMETERS as POLICY
 
@@ -70,6 +71,8 @@ def render() -> str:
         "name not in the table, stops the node with exit code 2. Each package installs "
         "its defaults as `share/<package>/config/<package>.yaml` (a second node of a package: "
         "`config/<node>.yaml`).",
+        "",
+        AUTO_RULE,
         "",
     ]
     for package, executable, _node, table in NODES:

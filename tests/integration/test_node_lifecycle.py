@@ -69,7 +69,7 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
         ),
         ("rig_emulator", "cartpole_rig_node", {"angle_noise_std_rad": -0.1}, "angle_noise_std_rad"),
         ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
-        ("snn_policy", "snn_policy_node", {"input_scale": "nan"}, "input_scale"),
+        ("snn_policy", "snn_policy_node", {"input_scale": -1.0}, "input_scale"),
         ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),
         ("mh_sampler", "mh_sampler_node", {"acceptance": "raw"}, "acceptance"),
         ("mh_sampler", "mh_sampler_node", {"proposal_std": 0.0}, "proposal_std"),
@@ -85,13 +85,28 @@ def test_bad_parameter_gives_clear_error_and_exit_2(nodes, pkg, exe, params, mes
 
 
 def test_sampler_without_a_graph_fails_clearly(nodes, tmp_path):
+    # max_in_flight:=0 is the old spelling of its auto (-1): taken, with one deprecation line
     proc = nodes.start(
         "mh_sampler",
         "mh_sampler_node",
-        {"startup_timeout_s": 1.5, "output_dir": str(tmp_path / "run")},
+        {"startup_timeout_s": 1.5, "output_dir": str(tmp_path / "run"), "max_in_flight": 0},
     )
     assert proc.wait(30) == 3
-    assert "no plant/info and policy/layout" in nodes.log("mh_sampler")
+    log = nodes.log("mh_sampler")
+    assert "no plant/info and policy/layout" in log
+    assert log.count("max_in_flight:=0 is deprecated: write max_in_flight:=-1") == 1, log
+
+
+def test_the_policy_takes_the_old_auto_input_scale_with_one_deprecation_line(nodes):
+    proc = nodes.start("snn_policy", "snn_policy_node", {"input_scale": 0.0})
+    deadline = time.monotonic() + 20
+    while "deprecated" not in nodes.log("snn_policy") and time.monotonic() < deadline:
+        assert proc.poll() is None, nodes.log("snn_policy")
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(10) == 0, nodes.log("snn_policy")
+    log = nodes.log("snn_policy")
+    assert log.count("input_scale:=0.0 is deprecated: write input_scale:=.nan") == 1, log
 
 
 def processes_with_marker(marker: str) -> list[int]:

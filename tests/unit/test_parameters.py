@@ -72,3 +72,29 @@ def test_the_readme_quotes_the_generated_results():
     rows = [line for line in section.splitlines() if line.startswith("| ") and "---" not in line]
     generated = (REPO / "docs" / "results.md").read_text().splitlines()
     assert len(rows) >= 3 and all(row in generated for row in rows), rows
+
+
+def test_an_auto_is_spelled_one_way_per_kind_and_old_spellings_map_to_it():
+    """Every default that asks for an auto uses its kind's spelling (params.AUTO_*); a
+    parameter's earlier spelling is taken by the node as that auto, with one deprecation line,
+    and refused by the rule itself (so no code path sees two spellings)."""
+    from snn_mh_core.params import AUTO_COUNT, AUTO_REAL, AUTO_RULE, AUTO_TEXT, is_auto
+
+    assert is_auto(AUTO_TEXT) and is_auto(AUTO_COUNT) and is_auto(AUTO_REAL)
+    assert not any(is_auto(v) for v in ("auto", 0, 0.0, False, -1.0))
+    renamed = {}
+    for _package, _exe, node, table in param_table.NODES:
+        for spec in table:
+            for old in spec.old_auto:
+                value, note = spec.canonical(old)
+                assert is_auto(value) and spec.problem(value) is None, spec.name
+                assert spec.problem(old) is not None, spec.name  # the rule knows one spelling
+                assert len(note.splitlines()) == 1 and "deprecated" in note, note
+                renamed[(node, spec.name)] = old
+            assert spec.canonical(spec.default) == (spec.default, None)
+    assert renamed == {
+        ("mh_sampler", "max_in_flight"): 0,
+        ("evaluator", "max_in_flight"): 0,
+        ("snn_policy", "input_scale"): 0.0,
+    }
+    assert AUTO_RULE in param_table.render()

@@ -5,6 +5,7 @@ what it was trained with."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from snn_mh_core.task_defaults import (
     input_scale_for,
     resolve_input_scale,
 )
-from snn_policy.settings import PolicySettings
+from snn_policy.settings import PARAMETERS, PolicySettings
 
 
 def test_a_task_not_in_the_table_gets_the_generic_scale():
@@ -28,18 +29,21 @@ def test_a_task_not_in_the_table_gets_the_generic_scale():
     for env_id, scale in INPUT_SCALE.items():
         assert input_scale_for(env_id) == scale
         assert np.all(np.asarray(scale) > 0)
-    # None and 0 ask for the table; anything else is taken as given
+    # None and nan (a real number's auto) ask for the table; anything else is taken as given
     assert resolve_input_scale(None, "CartPole-v1") == input_scale_for("CartPole-v1")
-    assert resolve_input_scale(0.0, "CartPole-v1") == input_scale_for("CartPole-v1")
+    assert resolve_input_scale(math.nan, "CartPole-v1") == input_scale_for("CartPole-v1")
     assert resolve_input_scale(2.0, "CartPole-v1") == 2.0
 
 
-def test_the_policy_parameter_takes_0_for_the_tasks_scale_and_refuses_the_rest():
-    assert PolicySettings().input_scale == 0.0
+def test_the_policy_parameter_takes_nan_for_the_tasks_scale_and_refuses_the_rest():
+    assert math.isnan(PolicySettings().input_scale)
     assert PolicySettings(input_scale=0.3).input_scale == 0.3
-    for bad in (-1.0, float("nan"), float("inf")):
+    for bad in (-1.0, 0.0, float("inf")):  # 0, the old auto, only through the node (canonical)
         with pytest.raises(ValueError, match="input_scale"):
             PolicySettings(input_scale=bad)
+    spec = next(s for s in PARAMETERS if s.name == "input_scale")
+    value, note = spec.canonical(0)
+    assert math.isnan(value) and "input_scale:=.nan" in note and "deprecated" in note
 
 
 def per_input(scale, obs_dim: int) -> np.ndarray:
@@ -75,6 +79,15 @@ def test_a_run_folder_records_the_scale_it_trained_with_and_deploys_with_it(tmp_
     other = tmp_path / "other"
     assert train_inprocess_main([*args, "--out", str(other), "--input-scale", "2"]) == 0
     assert json.loads((other / "best_params.json").read_text())["settings"]["input_scale"] == 2.0
+
+
+def test_the_old_auto_input_scale_still_trains_with_one_deprecation_line(tmp_path, capsys):
+    args = ["--seed", "1", "--episodes", "4", "test_episodes:=1", "--input-scale", "0"]
+    assert train_inprocess_main([*args, "--out", str(tmp_path / "r")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--input-scale 0 is deprecated" in err[0], err
+    best = json.loads((tmp_path / "r" / "best_params.json").read_text())
+    assert best["settings"]["input_scale"] == input_scale_setting(input_scale_for("CartPole-v1"))
 
 
 def test_a_bad_input_scale_is_one_line_and_exit_2(tmp_path, capsys):

@@ -14,7 +14,16 @@ from dataclasses import dataclass, field
 
 from snn_mh_contract.requester import RequesterSettings
 from snn_mh_core.config import TrainConfig, resolve_reward_shift
-from snn_mh_core.params import ParamSpec, from_flat, in_range, param, param_table, validate
+from snn_mh_core.params import (
+    AUTO_COUNT,
+    AUTO_REAL,
+    ParamSpec,
+    from_flat,
+    in_range,
+    param,
+    param_table,
+    validate,
+)
 from snn_mh_core.seeds import MAX_CHAIN_SEED, STREAM_SIZE
 
 CHECKPOINT_HINT = "output_dir/checkpoint.json"
@@ -49,26 +58,28 @@ class SamplerSettings:
         validate(self)
 
 
-# The node's reward_shift defaults to nan: c = max_episode_steps + 1 with the shifted rule.
+# The node's reward_shift defaults to the auto nan: c = max_episode_steps + 1 with the shifted
+# rule (the core's TrainConfig has no plant to ask, its default is 0).
 _REWARD_SHIFT = ParamSpec(
     "reward_shift",
     float,
-    math.nan,
+    AUTO_REAL,
     "c of the shifted rule; nan = max_episode_steps + 1",
     "finite, or nan",
     lambda v: math.isnan(v) or math.isfinite(v),
 )
 
-# The node's test_episodes defaults to -1: what fits the plant, once it has announced itself.
+# The node's test_episodes defaults to the auto -1: what fits the plant, once it has announced
+# itself.
 AUTO_TEST_EPISODES = {"lockstep": 100, "realtime": 20}  # a rig's test costs real plant time
 _TEST_EPISODES = ParamSpec(
     "test_episodes",
     int,
-    -1,
+    AUTO_COUNT,
     "test episodes run once at the end on the chosen best, for the report only (no decision "
     "reads them); 0 = none; -1 = 100 on a lockstep plant, 20 on a realtime one",
     f"-1, or in [0, {STREAM_SIZE}]",
-    lambda v: v == -1 or 0 <= v <= STREAM_SIZE,
+    lambda v: v == AUTO_COUNT or 0 <= v <= STREAM_SIZE,
 )
 _NODE_RULES = {"reward_shift": _REWARD_SHIFT, "test_episodes": _TEST_EPISODES}
 
@@ -80,7 +91,7 @@ PARAMETERS: list[ParamSpec] = [
 def resolve_test_episodes(params: dict, timing: str) -> dict:
     """The parameters with a concrete test_episodes: -1 (the node's default) means what fits
     the plant's timing (AUTO_TEST_EPISODES)."""
-    if params.get("test_episodes", -1) != -1:
+    if params.get("test_episodes", AUTO_COUNT) != AUTO_COUNT:
         return params
     return {**params, "test_episodes": AUTO_TEST_EPISODES.get(timing, 100)}
 

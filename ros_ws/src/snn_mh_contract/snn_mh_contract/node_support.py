@@ -80,6 +80,9 @@ def declare_table(node, specs, check_unknown: bool = True) -> dict:
             value = node.declare_parameter(spec.name, spec.default, descriptor).value
         except Exception as exc:  # rclpy raises InvalidParameterTypeException etc. on a wrong type
             raise ConfigError(f"parameter {spec.name!r}: {exc}") from exc
+        value, deprecated = spec.canonical(value)
+        if deprecated:
+            node.get_logger().warning(deprecated)
         problem = spec.problem(value)
         if problem:
             raise ConfigError(f"parameter {problem}")

@@ -45,7 +45,7 @@ from snn_mh_contract import contract as c
 from snn_mh_contract.dispatch import EpisodeLedger, Verdict, timeout_line
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_NO_PROGRESS, DropCounters
 from snn_mh_contract.workers import GraphView, PeerWatch, WorkerEvent, WorkerPool, same_plant
-from snn_mh_core.params import in_range, param, positive_finite, validate
+from snn_mh_core.params import AUTO_COUNT, in_range, param, positive_finite, validate
 
 EXIT_FAILED = EXIT_NO_PROGRESS  # an episode that always aborts, a graph that never came up
 ENDPOINT_REFRESH_S = 1.0  # how often the worker nodes' names are looked up (for /diagnostics)
@@ -80,10 +80,11 @@ class RequesterSettings:
         5, "aborted runs of one episode before the run fails (exit 3)", in_range(1, 1000)
     )
     max_in_flight: int = param(
-        0,
-        "episode requests outstanding at once per worker (0: the plant's batch_size + 1, so "
-        "it always has one queued)",
-        in_range(0, 100000),
+        AUTO_COUNT,
+        "episode requests outstanding at once per worker (-1: the plant's batch_size + 1, so "
+        "it always has one queued; 0, its earlier spelling, is taken too)",
+        (lambda v: v == AUTO_COUNT or 1 <= v <= 100000, "-1 (auto) or in [1, 100000]"),
+        old_auto=(0,),
     )
     min_request_subscribers: int = param(
         2,

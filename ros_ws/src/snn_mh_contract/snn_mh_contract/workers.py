@@ -116,7 +116,7 @@ def same_layout(a: dict, b: dict) -> bool:
 class WorkerPool:
     multi: bool  # workers:=auto or a list (else the one pair of the sampler's namespace)
     min_request_subscribers: int = 2
-    max_in_flight: int = 0
+    max_in_flight: int = -1  # -1: the plant's batch_size + 1 (RequesterSettings.max_in_flight)
     workers: dict[str, WorkerState] = field(default_factory=dict)
 
     def add(self, ns: str) -> WorkerState:
@@ -196,7 +196,7 @@ class WorkerPool:
     def capacity(self, worker: WorkerState) -> int:
         """Episodes it may hold at once: max_in_flight, else its plant's batch_size + 1 (one
         queued), never more than its policy keeps networks for."""
-        limit = self.max_in_flight or worker.plant.batch_size + 1
+        limit = self.max_in_flight if self.max_in_flight > 0 else worker.plant.batch_size + 1
         policy_capacity = worker.layout.get("settings", {}).get("max_episodes")
         if isinstance(policy_capacity, int) and policy_capacity > 0:
             limit = min(

@@ -31,7 +31,7 @@ class BatchEvaluator:
     ):
         """`randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
         any batch of `batch_size` slots with the numpy batches' interface (e.g. the rig model,
-        rig_emulator.lockstep) to run instead of make_batch's; `input_scale` None (or 0): the
+        rig_emulator.lockstep) to run instead of make_batch's; `input_scale` None (or nan): the
         task's default (snn_mh_core.task_defaults)."""
         self.envs = (
             envs if envs is not None else make_batch(env_id, batch_size, vectorised, randomization)

@@ -97,8 +97,8 @@ def main(argv=None) -> int:
         "--input-scale",
         type=float,
         default=AUTO,
-        help="observation gain into the LIF inputs (0, the default: the task's, "
-        "snn_mh_core.task_defaults)",
+        help="observation gain into the LIF inputs (nan, the default: the task's, "
+        "snn_mh_core.task_defaults; 0, its earlier spelling, is taken too)",
     )
     ap.add_argument(
         "--randomize",
@@ -159,8 +159,17 @@ def main(argv=None) -> int:
         config = TrainConfig.from_flat(params)
         shape = LifShape(info["obs_dim"], info["n_actions"])
         layout = shape.layout()
+        if args.input_scale == 0.0:
+            print(
+                "--input-scale 0 is deprecated: write nan (or leave it out), the same (the "
+                "task's)",
+                file=sys.stderr,
+            )
+            args.input_scale = AUTO
         if not check_input_scale(args.input_scale):
-            raise ValueError(f"--input-scale must be 0 (the task's) or > 0, got {args.input_scale}")
+            raise ValueError(
+                f"--input-scale must be nan (the task's) or > 0, got {args.input_scale}"
+            )
         input_scale = resolve_input_scale(args.input_scale, args.env)
         layout["settings"] = policy_settings(args.sim_steps, input_scale, DeviceModel())
         init = load_warm_start(args.init) if args.init else None

@@ -12,6 +12,12 @@ That single declaration is used three times:
 
 Nested dataclasses (``TrainConfig.mh``) are flattened: their fields become parameters of the
 same node, named as they are.
+
+"auto": a parameter whose value may follow from the plant, the task or another parameter says
+so with one spelling per kind of value, `AUTO_TEXT`, `AUTO_COUNT` and `AUTO_REAL` (AUTO_RULE
+states them for docs/parameters.md).  A parameter that spelled its auto otherwise before keeps
+accepting the old spelling (`param(..., old_auto=...)`): the node takes it as the auto and logs
+one deprecation line.
 """
 
 from __future__ import annotations
@@ -24,6 +30,28 @@ from typing import Any
 
 _META_KEY = "snn_mh_param"
 
+# -- "auto": one spelling per kind of value ----------------------------------------------------
+AUTO_TEXT = ""  # a string: '' (a word such as workers' 'auto' is a mode of its own, not a default)
+AUTO_COUNT = -1  # an integer: -1 (0 is a count: test_episodes 0 runs no test)
+AUTO_REAL = math.nan  # a real number: nan, `.nan` in YAML (0 and -1 are values: reward_shift 0)
+AUTO_RULE = (
+    "A value that can follow from the plant, the task or another parameter is asked for with one "
+    "spelling per kind of value: `''` for a string, `-1` for an integer, `.nan` for a real "
+    "number; the description says what it becomes. An earlier spelling of a parameter's auto "
+    "(listed in its description) is still taken, with one deprecation line in the node's log."
+)
+
+
+def is_auto(value) -> bool:
+    """`value` is the auto spelling of its kind (AUTO_TEXT, AUTO_COUNT, AUTO_REAL)."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, float):
+        return math.isnan(value)
+    if isinstance(value, int):
+        return value == AUTO_COUNT
+    return value == AUTO_TEXT
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -35,6 +63,18 @@ class ParamSpec:
     description: str
     constraint: str = ""  # human-readable rule, e.g. "0 < proposal_std < inf"
     check: Callable[[Any], bool] | None = None
+    old_auto: tuple = ()  # earlier spellings of this parameter's auto (deprecated, still taken)
+
+    def canonical(self, value) -> tuple[Any, str | None]:
+        """(value, None), or (the auto, a one-line deprecation note) for an old auto spelling."""
+        if isinstance(value, bool) or value not in self.old_auto:
+            return value, None
+        auto = {str: AUTO_TEXT, int: AUTO_COUNT, float: AUTO_REAL}[self.type]
+        literal = ".nan" if self.type is float else repr(auto)
+        return auto, (
+            f"parameter {self.name}:={value!r} is deprecated: write {self.name}:={literal}, "
+            "the same (auto)"
+        )
 
     def problem(self, value) -> str | None:
         """Why `value` breaks this rule (None if it is fine)."""
@@ -53,12 +93,19 @@ class ParamSpec:
 Rule = tuple  # (check(value) -> bool, constraint text), as made by the helpers below
 
 
-def param(default, description: str, rule: Rule | None = None, kind: type | None = None):
-    """A dataclass field that is also a documented, validated node parameter."""
+def param(
+    default,
+    description: str,
+    rule: Rule | None = None,
+    kind: type | None = None,
+    old_auto: tuple = (),
+):
+    """A dataclass field that is also a documented, validated node parameter; `old_auto`:
+    earlier spellings of its auto, still taken by the node with a deprecation line."""
     check, constraint = rule if rule is not None else (None, "")
     kind = kind or type(default)
     return dataclasses.field(
-        default=default, metadata={_META_KEY: (kind, description, constraint, check)}
+        default=default, metadata={_META_KEY: (kind, description, constraint, check, old_auto)}
     )
 
 
@@ -67,8 +114,7 @@ def _specs(cls, nested: bool = True) -> list[ParamSpec]:
     for f in dataclasses.fields(cls):
         meta = f.metadata.get(_META_KEY)
         if meta is not None:
-            kind, description, constraint, check = meta
-            out.append(ParamSpec(f.name, kind, f.default, description, constraint, check))
+            out.append(ParamSpec(f.name, meta[0], f.default, *meta[1:]))
         elif (
             nested
             and f.default_factory is not dataclasses.MISSING

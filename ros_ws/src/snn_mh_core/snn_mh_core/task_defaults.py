@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import math
 
+from snn_mh_core.params import AUTO_REAL, is_auto
+
 GENERIC_INPUT_SCALE = 1.0
 
 INPUT_SCALE: dict[str, float | tuple[float, ...]] = {
@@ -30,7 +32,7 @@ INPUT_SCALE: dict[str, float | tuple[float, ...]] = {
     "Acrobot-v1": (0.5, 0.5, 0.5, 0.5, 2.0, 2.0),
 }
 
-AUTO = 0.0  # an input_scale of 0 asks for the task's value from this table
+AUTO = AUTO_REAL  # an input_scale of nan asks for the task's value from this table
 
 
 def input_scale_for(env_id: str) -> float | tuple[float, ...]:
@@ -40,12 +42,12 @@ def input_scale_for(env_id: str) -> float | tuple[float, ...]:
 
 def resolve_input_scale(value, env_id: str):
     """`value` as given (a number > 0, or a per-input sequence), or the task's default when it
-    is None or AUTO (0)."""
-    if value is None or (isinstance(value, (int, float)) and value == AUTO):
+    is None or AUTO (nan)."""
+    if value is None or (isinstance(value, float) and is_auto(value)):
         return input_scale_for(env_id)
     return value
 
 
 def check_input_scale(value: float) -> bool:
-    """The constraint of an input_scale parameter: AUTO (0) or a finite number > 0."""
-    return value == AUTO or 0.0 < value < math.inf
+    """The constraint of an input_scale parameter: AUTO (nan) or a finite number > 0."""
+    return is_auto(value) or 0.0 < value < math.inf

@@ -55,7 +55,8 @@ from snn_mh_core.best_params import (
     load_best_params,
 )
 from snn_mh_core.lif import LifPool, LifShape, policy_settings, scale_text
-from snn_mh_core.task_defaults import AUTO, resolve_input_scale
+from snn_mh_core.params import is_auto
+from snn_mh_core.task_defaults import resolve_input_scale
 from snn_policy.settings import PARAMETERS, split
 
 MAX_ORPHANS = 256
@@ -123,7 +124,7 @@ class SnnPolicy(Node):
                 ("input_scale", self.input_scale, net.input_scale),
                 ("device", self.device.as_dict(), net.device.as_dict()),
             )
-            if mine != theirs and not (name == "input_scale" and mine == AUTO)
+            if mine != theirs and not (name == "input_scale" and is_auto(mine))
         ]
         self.deployed = net
         self.sim_steps, self.input_scale, self.device = net.sim_steps, net.input_scale, net.device

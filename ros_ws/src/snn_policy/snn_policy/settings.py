@@ -15,9 +15,11 @@ class PolicySettings:
     sim_steps: int = param(8, "LIF simulation steps M per environment step", in_range(1, 1000))
     input_scale: float = param(
         AUTO,
-        "factor applied to every observation before W_in (0 = the task's default, from "
-        "snn_mh_core.task_defaults for the env plant/info names)",
-        (check_input_scale, "0 or > 0 and finite"),
+        "factor applied to every observation before W_in (nan = the task's default, from "
+        "snn_mh_core.task_defaults for the env plant/info names; 0, its earlier spelling, is "
+        "taken too)",
+        (check_input_scale, "nan (auto) or > 0 and finite"),
+        old_auto=(0.0,),
     )
     max_episodes: int = param(
         1024,
