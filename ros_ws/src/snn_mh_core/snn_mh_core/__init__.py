@@ -25,7 +25,6 @@ numerical that the ROS nodes wire to topics lives here and runs alone too.
     inprocess       the whole training in one process (`train_inprocess`)
     nir_export      best_params.json -> policy.nir (`export_nir`)
     nir_sim         the project's own NIR interpreter
-    deploy          deprecated re-exports of best_params and evaluation
 
 Reference: A. Safa, F. Mohsen, A. Al-Zawqari, "Learning to Control Dynamical Agents via
 Spiking Neural Networks and Metropolis-Hastings Sampling".

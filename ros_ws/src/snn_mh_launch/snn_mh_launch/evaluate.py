@@ -26,13 +26,9 @@ import time
 from pathlib import Path
 
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_INTERRUPTED
-from snn_mh_core.deploy import (
-    EVALUATION_JSON,
-    EVALUATION_PNG,
-    BestParamsError,
-    load_best_params,
-    summary_line,
-)
+from snn_mh_core import best_params
+from snn_mh_core.best_params import BestParamsError, load_best_params
+from snn_mh_core.evaluation import EVALUATION_JSON, EVALUATION_PNG, summary_line
 from snn_mh_launch import cli, graph, tables
 
 TOOL = "evaluate"
@@ -64,7 +60,7 @@ def say(line: str) -> None:
 def evaluate(argv=None) -> int:
     args = parse_args(argv)
     target = Path(args.run).resolve()
-    params_file = target if target.is_file() else target / "best_params.json"
+    params_file = Path(best_params.resolve(target))
     run = params_file.parent
     try:
         net = load_best_params(
