@@ -153,9 +153,10 @@ class TemplatePolicy(Node):
         self.layout_pub.publish(c.encode_layout(layout))
 
     def on_request(self, msg: String):
-        if self.network is None:
+        n_params = None if self.network is None else self.network.n_params
+        req = self.intake.take(msg, n_params=n_params)  # None: dropped, counted
+        if req is not None and self.network is None:
             return self.intake.refuse("no_layout", "episode request before plant/info")
-        req = self.intake.take(msg, n_params=self.network.n_params)  # None: dropped, counted
         known = req and self.episodes.get(req.episode_id)
         if req is None or (known and known.attempt == req.attempt):
             return  # a bad request (counted), or a re-sent one: its network runs on
@@ -168,9 +169,10 @@ class TemplatePolicy(Node):
             self.answer([held[0]])
 
     def on_state(self, msg: Float64MultiArray):
-        if self.network is None:
+        obs_dim = None if self.network is None else self.network.obs_dim
+        rows = self.counters.decode(c.decode_states, msg, "state", obs_dim)  # None: dropped
+        if rows is not None and self.network is None:
             return self.counters.drop("no_layout", "state before plant/info")
-        rows = self.counters.decode(c.decode_states, msg, "state", self.network.obs_dim)
         if rows is not None:
             self.answer(rows)
 

@@ -204,6 +204,7 @@ MALFORMED_STATES = {  # name -> (dims, data, data_offset)
     "no values": ([("rows", 1, 7), ("f", 7, 7)], [], 0),
     "NaN observation": ([("rows", 1, 7), ("f", 7, 7)], GOOD_STATE[:6] + [float("nan")], 0),
     "inf id": ([("rows", 1, 7), ("f", 7, 7)], [float("inf")] + GOOD_STATE[1:], 0),
+    "episode_id 0": ([("rows", 1, 7), ("f", 7, 7)], [0.0] + GOOD_STATE[1:], 0),
     "-inf observation": ([("rows", 1, 7), ("f", 7, 7)], GOOD_STATE[:4] + [-np.inf] * 3, 0),
     "negative id": ([("rows", 1, 7), ("f", 7, 7)], [-1.0] + GOOD_STATE[1:], 0),
     "fractional step": ([("rows", 1, 7), ("f", 7, 7)], [1.0, 0.0, 2.5] + GOOD_STATE[3:], 0),
@@ -223,6 +224,7 @@ MALFORMED_ACTIONS = {
     "0 rows": ([("rows", 0, 0), ("f", 4, 4)], [], 0),
     "2x4 with 4 values": ([("rows", 2, 8), ("f", 4, 4)], GOOD_ACTION, 0),
     "negative episode_id": ([("rows", 1, 4), ("f", 4, 4)], [-5, 0, 2, 1], 0),
+    "episode_id 0": ([("rows", 1, 4), ("f", 4, 4)], [0, 0, 2, 1], 0),
     "step 2^53": ([("rows", 1, 4), ("f", 4, 4)], [1, 0, 2**53, 1], 0),
     "id -2^63": ([("rows", 1, 4), ("f", 4, 4)], [1, -(2**63), 0, 1], 0),
 }
@@ -265,7 +267,8 @@ def test_the_expected_reasons_of_the_contract():
         "8 fields": "wrong_size",
         "too many values": "wrong_size",
         "NaN observation": "non_finite",
-        "inf id": "non_finite",
+        "inf id": "bad_field",  # an id that is no integer: bad_field comes before non_finite
+        "episode_id 0": "bad_field",
         "fractional step": "bad_field",
         "id 2^53": "bad_field",
     }
@@ -282,7 +285,8 @@ def test_a_bad_value_in_any_row_of_a_small_or_large_table(rows):
     good[:, 0] = np.arange(1, rows + 1)
     cases = {
         (rows - 1, 5, np.nan): "non_finite",
-        (rows - 1, 1, np.inf): "non_finite",
+        (rows - 1, 1, np.inf): "bad_field",  # an id that is no integer (before non_finite)
+        (rows - 1, 0, 0.0): "bad_field",  # episode_id 0
         (0, 6, -np.inf): "non_finite",
         (rows - 1, 2, 0.5): "bad_field",
         (rows // 2, 0, -1.0): "bad_field",
@@ -305,6 +309,7 @@ def test_a_bad_value_in_any_row_of_a_small_or_large_table(rows):
     actions = np.tile(np.array(GOOD_ACTION), (rows, 1))
     for (row, col, value), reason in {
         (rows - 1, 0, -1): "bad_field",
+        (rows - 1, 0, 0): "bad_field",  # episode_id 0
         (rows // 2, 2, 2**53): "bad_field",
         (rows - 1, 1, 2**53 - 1): None,
         (rows - 1, 3, -7): None,  # the action itself is the plant's to check (bad_action)

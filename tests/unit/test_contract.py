@@ -152,9 +152,16 @@ def test_contract_2_versions_seeds_and_strides():
     for version, back in ((2, "2.0"), ("2.0", "2.0"), ("2.1", "2.1"), ("2.7", "2.7")):
         msg = json_msg(json.dumps({**info, "contract_version": version}))
         assert c.decode_plant_info(msg).contract_version == back
-    for version in (1, "1.0", "1.1", 3, "3.0", "2", "2.x", None, 2.0, True):
+    for version in (1, "1.0", "1.1", 3, "3.0", "10.2"):  # another major version
         msg = json_msg(json.dumps({**info, "contract_version": version}))
         assert reason(c.decode_plant_info, msg) == "bad_version", version
+    # a missing or malformed version is a mistyped field: dropped, it ends no run (issue #34)
+    for version in ("2", "2.x", None, 2.0, True, "", [2, 0], -1):
+        msg = json_msg(json.dumps({**info, "contract_version": version}))
+        assert reason(c.decode_plant_info, msg) == "bad_field", version
+    assert reason(c.decode_plant_info, json_msg("{}")) == "bad_field"
+    missing = {k: v for k, v in info.items() if k != "contract_version"}
+    assert reason(c.decode_plant_info, json_msg(json.dumps(missing))) == "bad_field"
     # a 1.x plant is told in one line what changed (the same list as docs/topics.md)
     try:
         c.decode_plant_info(json_msg(json.dumps({**info, "contract_version": "1.0"})))

@@ -22,7 +22,7 @@ its buffer; the value of a padding byte means nothing to any reader).
 The checks are the contract's (docs/topics.md "plant/state and policy/action"), in the same
 order and with the same reasons as contract.decode_states / decode_actions, which call the
 same functions below on a message's fields: `check_layout` (bad_layout, wrong_size),
-`check_state_values` (non_finite, bad_field), `check_action_ids` (bad_field).  Bytes that are
+`check_state_values` (bad_field, non_finite), `check_action_ids` (bad_field).  Bytes that are
 not such a table at all (cut short, an unknown encapsulation) raise `CdrError`: a message
 object can never be like that, the middleware would not have delivered it.
 
@@ -68,10 +68,19 @@ class CdrError(ValueError):
 
 
 # --- the contract's checks (shared with contract.decode_states / decode_actions) -----------------
-def check_layout(dims, data_offset: int, n_values: int, expected_cols: int | None, what: str):
+def check_layout(
+    dims,
+    data_offset: int,
+    n_values: int,
+    expected_cols: int | None,
+    what: str,
+    max_rows: int | None = None,
+    min_cols: int = 1,
+):
     """(rows, cols) of a table whose layout is `dims` [(size, stride), ...]; TableError
-    otherwise: 2 dims, data_offset 0, strides (rows x cols, cols) -- else bad_layout; rows >= 1,
-    cols == expected_cols, n_values == rows x cols -- else wrong_size (checked in this order)."""
+    otherwise: 2 dims, data_offset 0, strides (rows x cols, cols) -- else bad_layout; rows >= 1
+    (and <= max_rows, if given), cols == expected_cols (if given, else >= min_cols), n_values
+    == rows x cols -- else wrong_size (checked in this order)."""
     if len(dims) != 2 or data_offset != 0:
         raise TableError("bad_layout", f"{what} needs 2 dims (rows, fields) and data_offset 0")
     (rows, row_stride), (cols, col_stride) = dims
@@ -82,10 +91,15 @@ def check_layout(dims, data_offset: int, n_values: int, expected_cols: int | Non
             f"{what} strides ({row_stride}, {col_stride}) are not "
             f"(rows x fields, fields) = ({rows * cols}, {cols})",
         )
-    if rows < 1 or (expected_cols is not None and cols != expected_cols):
+    if rows < 1 or (cols != expected_cols if expected_cols is not None else cols < min_cols):
         raise TableError("wrong_size", f"{what} is {rows}x{cols}, expected Nx{expected_cols}")
     if n_values != rows * cols:
         raise TableError("wrong_size", f"{what} has {n_values} values for {rows}x{cols}")
+    if max_rows is not None and rows > max_rows:
+        raise TableError(
+            "wrong_size",
+            f"{what} has {rows} rows, this plant runs {max_rows} episode(s) at once",
+        )
     return rows, cols
 
 
@@ -93,35 +107,44 @@ SMALL = 8  # tables of up to this many rows are checked in Python (cheaper than 
 
 
 def check_state_values(table: np.ndarray) -> np.ndarray:
-    """The id columns of a state table (R, 3 + O) as int64 (R, 3); TableError if any value is
-    NaN/inf (non_finite) or an id is not an integer in [0, 2^53) (bad_field)."""
+    """The id columns of a state table (R, 3 + O) as int64 (R, 3); TableError if an id is not
+    an integer in [0, 2^53) or an episode_id is 0 (bad_field), then if any value is NaN/inf
+    (non_finite): the contract's order."""
     if len(table) <= SMALL:  # the same rules, value by value
         rows = table.tolist()
-        if not all(math.isfinite(v) for row in rows for v in row):
-            raise TableError("non_finite", "state contains NaN/inf")
         if not all(
             v.is_integer() and 0 <= v < MAX_EXACT_INT for row in rows for v in row[:STATE_ID_COLS]
-        ):
-            raise TableError("bad_field", "episode_id/attempt/step must be non-negative integers")
+        ) or not all(row[0] >= 1 for row in rows):
+            raise TableError("bad_field", ID_RULE)
+        if not all(math.isfinite(v) for row in rows for v in row):
+            raise TableError("non_finite", "state contains NaN/inf")
         return np.array([row[:STATE_ID_COLS] for row in rows], dtype=np.int64)
+    ids = table[:, 0:STATE_ID_COLS]
+    in_range = ids.min() >= 0 and ids.max() < MAX_EXACT_INT and ids[:, 0].min() >= 1
+    as_int = ids.astype(np.int64) if in_range else None  # (NaN fails every comparison)
+    if as_int is None or not (as_int == ids).all():  # in range, then integral (|id| < 2^53)
+        raise TableError("bad_field", ID_RULE)
     if not np.isfinite(table).all():
         raise TableError("non_finite", "state contains NaN/inf")
-    ids = table[:, 0:STATE_ID_COLS]
-    as_int = ids.astype(np.int64) if ids.min() >= 0 and ids.max() < MAX_EXACT_INT else None
-    if as_int is None or not (as_int == ids).all():  # in range, then integral (|id| < 2^53)
-        raise TableError("bad_field", "episode_id/attempt/step must be non-negative integers")
     return as_int
 
 
+ID_RULE = "episode_id/attempt/step must be integers in [0, 2^53), episode_id >= 1"
+
+
 def check_action_ids(table: np.ndarray) -> None:
-    """TableError (bad_field) unless every id of an action table (R, 4) is in [0, 2^53)."""
+    """TableError (bad_field) unless every id of an action table (R, 4) is in [0, 2^53) and
+    every episode_id >= 1."""
     if len(table) <= SMALL:
-        ok = all(0 <= v < MAX_EXACT_INT for row in table.tolist() for v in row[:STATE_ID_COLS])
+        rows = table.tolist()
+        ok = all(0 <= v < MAX_EXACT_INT for row in rows for v in row[:STATE_ID_COLS]) and all(
+            row[0] >= 1 for row in rows
+        )
     else:
         ids = table[:, 0:STATE_ID_COLS]
-        ok = ids.min() >= 0 and ids.max() < MAX_EXACT_INT
+        ok = ids.min() >= 0 and ids.max() < MAX_EXACT_INT and ids[:, 0].min() >= 1
     if not ok:
-        raise TableError("bad_field", "episode_id/attempt/step must be in [0, 2^53)")
+        raise TableError("bad_field", ID_RULE)
 
 
 # --- bytes -> table -------------------------------------------------------------------------
@@ -182,25 +205,52 @@ def _parse_header(buf):
     return endian, dims, data_offset, n_values, pos
 
 
-def decode_state_table(buf, obs_dim: int):
+def decode_state_table(buf, obs_dim: int | None):
     """(ids int64 (R, 3), obs float64 (R, O)) of a plant/state message's bytes, with every
-    check of contract.decode_states (TableError) -- CdrError for bytes that are no table."""
+    check of contract.decode_states (TableError) -- CdrError for bytes that are no table.
+    obs_dim None: any O >= 1 (a policy that does not know its plant yet)."""
     dims, data_offset, data = parse_table(buf, "f8")
-    rows, cols = check_layout(dims, data_offset, data.size, STATE_ID_COLS + obs_dim, "state")
+    rows, cols = check_layout(dims, data_offset, data.size, _state_cols(obs_dim), "state", None, 4)
     table = data.reshape(rows, cols)
     ids = check_state_values(table)
     return ids, table[:, STATE_ID_COLS:].astype(np.float64)  # a native-order copy
 
 
-def decode_action_table(buf) -> np.ndarray:
+def _state_cols(obs_dim: int | None) -> int | None:
+    return None if obs_dim is None else STATE_ID_COLS + obs_dim
+
+
+def decode_action_table(buf, max_rows: int | None = None) -> np.ndarray:
     """int64 (R, 4) [episode_id, attempt, step, action] of a policy/action message's bytes,
     with every check of contract.decode_actions (TableError) -- CdrError for bytes that are
-    no table."""
+    no table.  max_rows: the plant's batch_size (more rows are wrong_size)."""
     dims, data_offset, data = parse_table(buf, "i8")
-    rows, cols = check_layout(dims, data_offset, data.size, ACTION_COLS, "action")
+    rows, cols = check_layout(dims, data_offset, data.size, ACTION_COLS, "action", max_rows)
     table = data.reshape(rows, cols).astype(np.int64)  # a native-order, writable copy
     check_action_ids(table)
     return table
+
+
+# --- std_msgs/String ----------------------------------------------------------------------
+def decode_string(buf) -> str:
+    """The text of a std_msgs/String's plain-CDR bytes (uint32 length counting the closing
+    NUL, then the bytes).  Bytes that are not UTF-8 are replaced (U+FFFD), as rclpy's
+    deserializer does, so a tool reading a bag sees what the live nodes saw; CdrError for
+    bytes that are no String."""
+    buf = bytes(buf)
+    n = len(buf)
+    endian = _ENCAPSULATIONS.get(buf[0:2]) if n >= 4 else None
+    if endian is None:
+        if n < 4:
+            raise CdrError(f"{n} bytes: no CDR encapsulation header")
+        raise CdrError(f"encapsulation {buf[0:4].hex()} is not plain CDR", unsupported=True)
+    if n < 8:
+        raise CdrError(f"String cut short ({n} bytes)")
+    (length,) = struct.unpack_from(endian + "I", buf, 4)
+    if length > n - 8:
+        raise CdrError(f"a string of {length} bytes in {n} bytes")
+    raw = buf[8 : 8 + length]
+    return (raw[:-1] if raw.endswith(b"\0") else raw).decode(errors="replace")
 
 
 # --- sensor_msgs/JointState -------------------------------------------------------------------

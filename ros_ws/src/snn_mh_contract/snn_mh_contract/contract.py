@@ -12,8 +12,11 @@ namespace with `--ros-args -r __ns:=/worker1`.
 from __future__ import annotations
 
 import array
+import itertools
 import json
 import math
+import re
+import sys
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -100,17 +103,38 @@ SEED_LIMIT = 2**32  # every seed fits a 32-bit firmware seed and numpy's legacy 
 
 # Every reason a node of this repository counts a dropped input under (dropped.<reason> on
 # /diagnostics), with the node(s) that count it and its exact trigger.  docs/topics.md holds the
-# same table (a unit test compares them, and every reason the code passes to drop()).
+# same table (a unit test compares them, and every reason the code passes to drop()).  The
+# order is the order of the checks: a message is counted once, under the first reason of this
+# table that applies to it (the decoders below check in this order; tests/unit checks it).
 DROP_REASONS = {
+    # who may publish: checked when a message arrives, before it is read
+    "request_conflict": (
+        "plant, policy",
+        "an episode request that arrived while more than one node publishes on "
+        "mh/episode_request (whatever it holds)",
+    ),
+    "announcement_conflict": (
+        "sampler, evaluator, policy",
+        "a plant/info or policy/layout that arrived while more than one node publishes on its "
+        "topic, or one that would end the run or change the network (another major version, "
+        "another plant, other sizes) and is not what the topic's one publisher announces when "
+        "read again (a forger that has left)",
+    ),
     # the codec: any node, any message
-    "malformed_json": ("any", "a JSON topic's text is not JSON, or its top level is not an object"),
-    "non_finite": ("any", "NaN or ±inf in any number of any message (JSON or table)"),
-    "bad_field": (
+    "too_large": ("any", "a JSON topic's text of more than 2^22 characters"),
+    "too_deep": ("any", "a JSON topic's text nested more than 32 arrays or objects deep"),
+    "malformed_json": (
         "any",
-        "a required field is missing or of the wrong type, an id or seed is out of range "
-        "(ids: integers in [0, 2^53), episode_id >= 1; seed in [0, 2^32)), role/status/timing "
-        "is not one of its values, or a table's id column is negative or not an integer; a "
-        "JointState without one of the controller's joints, or naming a joint twice",
+        "a JSON topic's text is not JSON (invalid UTF-8, which arrives as U+FFFD, and lone "
+        "surrogates included), or its top level is not an object",
+    ),
+    "bad_layout": (
+        "any",
+        "a table whose layout is not 2 dims, whose data_offset is not 0 or whose strides "
+        "are not (rows x columns, columns); a policy/layout whose block sizes do not add "
+        "up to n_params; for a node that reads a table's serialized bytes, bytes that are not "
+        "a serialized table at all (cut short, unreadable header), or (controller, rig) not a "
+        "serialized message of the topic's type",
     ),
     "wrong_size": (
         "any",
@@ -120,13 +144,17 @@ DROP_REASONS = {
         "array is not one per name, a state array of another size than the network's input, "
         "a command of the robot-mode rig of other than 1 value (controller, rig)",
     ),
-    "bad_layout": (
+    "bad_field": (
         "any",
-        "a table whose layout is not 2 dims, whose data_offset is not 0 or whose strides "
-        "are not (rows x columns, columns); a policy/layout whose block sizes do not add "
-        "up to n_params; for a node that reads a table's serialized bytes, bytes that are not "
-        "a serialized table at all (cut short, unreadable header), or (controller, rig) not a "
-        "serialized message of the topic's type",
+        "a required field is missing or of the wrong type, an id or seed is out of range "
+        "(ids: integers in [0, 2^53), episode_id >= 1, in JSON and tables alike; seed in "
+        "[0, 2^32)), role/status/timing is not one of its values; a JointState without one "
+        "of the controller's joints, or naming a joint twice",
+    ),
+    "non_finite": (
+        "any",
+        "NaN or ±inf in any number of any message (JSON or table), or a JSON number beyond "
+        "float64's range (which reads as ±inf)",
     ),
     "bad_version": ("any", "a plant/info whose contract_version is not of major version 2"),
     # plants: actions
@@ -142,11 +170,6 @@ DROP_REASONS = {
         "state), or, on a realtime plant, one that arrived after its deadline",
     ),
     "bad_action": ("plant", "the action answering the awaited state is not in [0, n_actions)"),
-    # plants and the policy: requests
-    "request_conflict": (
-        "plant, policy",
-        "an episode request that arrived while more than one node publishes on mh/episode_request",
-    ),
     # the policy
     "theta_mismatch": (
         "policy",
@@ -167,6 +190,10 @@ DROP_REASONS = {
     "duplicate_state": ("policy", "two rows of the same episode in one state message"),
     # the sampler: results
     "duplicate_result": ("sampler", "a second result for an episode already scored"),
+    "graph_conflict": (
+        "sampler",
+        "a result that arrived while a worker topic had more than one publisher",
+    ),
     "mismatched_result": (
         "sampler",
         "a result whose proposal_id, role or seed differs from the outstanding request's",
@@ -176,19 +203,20 @@ DROP_REASONS = {
         "a result of another attempt than the outstanding one, or from a worker the "
         "episode is not assigned to",
     ),
-    "graph_conflict": (
-        "sampler",
-        "a result that arrived while a worker topic had more than one publisher",
-    ),
     # the recorder
     "ambiguous_type": ("recorder", "a topic announced with more than one message type"),
     "unknown_type": ("recorder", "a topic whose message type cannot be imported"),
     "message_lost": ("recorder", "DDS reported messages of a recorded topic as lost"),
 }
+MAX_JSON_CHARS = 2**22  # too_large beyond this (a theta of 10^5 values takes ~2.5 MB)
+MAX_JSON_DEPTH = 32  # too_deep beyond this (the contract's messages nest 6 deep at most)
+MAX_DETAIL_CHARS = 300  # of a ContractError's detail: a hostile field is not logged whole
 
 
 class ContractError(ValueError):
     def __init__(self, reason: str, detail: str = ""):
+        if len(detail) > MAX_DETAIL_CHARS:
+            detail = detail[: MAX_DETAIL_CHARS - 3] + "..."
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.detail = detail
@@ -280,25 +308,103 @@ def _to_json_msg(payload: dict) -> String:
     return msg
 
 
-def _from_json_msg(msg: String) -> dict:
+class _Parsed(dict):
+    """A JSON message's top-level object, and the first number in it that is not finite (the
+    decoders raise non_finite for it after their bad_field checks: the table's order)."""
+
+    non_finite: str | None = None
+
+    def check_finite(self) -> None:
+        if self.non_finite is not None:
+            raise ContractError("non_finite", self.non_finite)
+
+
+_BRACKETS = re.compile(r"[\[\]{}]")
+_STRINGS = re.compile(r'"(?:[^"\\]|\\.)*"?')  # a string, or an unterminated one: one pass
+_NESTING = {"[": 1, "{": 1, "]": -1, "}": -1}
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]")
+_FLOAT_MAX = sys.float_info.max
+
+
+def _depth(text: str) -> int:
+    """How deep arrays and objects nest in a JSON text (brackets in strings do not count)."""
+    brackets = _BRACKETS.findall(_STRINGS.sub("", text))
+    return max(itertools.accumulate(map(_NESTING.__getitem__, brackets)), default=0)
+
+
+def _parse(msg) -> _Parsed:
+    """The JSON object of a String message, checked in the table's order up to non_finite:
+    too_large, too_deep, malformed_json (not JSON, not valid Unicode, not an object); a
+    number that is not finite is noted (`non_finite`), not raised.  Any text gives a
+    _Parsed or a ContractError, nothing else."""
+    text = msg.data
+    if not isinstance(text, str):
+        raise ContractError("malformed_json", f"the message holds {type(text).__name__}, not text")
+    if len(text) > MAX_JSON_CHARS:
+        raise ContractError("too_large", f"{len(text)} characters, at most {MAX_JSON_CHARS}")
+    if text.count("[") + text.count("{") > MAX_JSON_DEPTH and _depth(text) > MAX_JSON_DEPTH:
+        raise ContractError("too_deep", f"nested more than {MAX_JSON_DEPTH} deep")
+    if "\ufffd" in text:  # rclpy (and the bag tools) read bytes that are not UTF-8 as U+FFFD
+        raise ContractError("malformed_json", "the text is not valid UTF-8")
+    found: list[str] = []
+
+    def number(literal: str, value: float):
+        if not found:
+            found.append(f"number {literal[:40]} is not finite (or beyond float64)")
+        return value
+
+    def parse_float(literal: str) -> float:
+        value = float(literal)
+        return value if math.isfinite(value) else number(literal, value)
+
+    def parse_int(literal: str):
+        sign = -1.0 if literal.startswith("-") else 1.0
+        if len(literal) > 310:  # beyond float64 for sure (and int() refuses > 4300 digits)
+            return number(literal, sign * math.inf)
+        value = int(literal)
+        return value if abs(value) <= _FLOAT_MAX else number(literal, sign * math.inf)
+
+    def parse_constant(name: str) -> float:
+        return number(name, float(name.replace("Infinity", "inf")))
+
     try:
-        payload = json.loads(msg.data, parse_constant=_reject_constant)
-    except ContractError:
-        raise
+        payload = json.loads(
+            text, parse_float=parse_float, parse_int=parse_int, parse_constant=parse_constant
+        )
+    except RecursionError:  # (the depth check above makes this unreachable; kept as a guard)
+        raise ContractError("too_deep", "nested too deep to parse") from None
     except (ValueError, TypeError) as exc:
-        raise ContractError("malformed_json", str(exc)) from exc
+        raise ContractError("malformed_json", str(exc)) from None
     if not isinstance(payload, dict):
         raise ContractError("malformed_json", "top level is not an object")
-    return payload
+    if _SURROGATE_ESCAPE.search(text):  # \ud800-\udfff: a lone one is no Unicode text
+        try:
+            json.dumps(payload, ensure_ascii=False).encode("utf-8")
+        except UnicodeEncodeError:
+            raise ContractError("malformed_json", "a string holds a lone surrogate") from None
+    parsed = _Parsed(payload)
+    parsed.non_finite = found[0] if found else None
+    return parsed
 
 
-def _reject_constant(name):
-    raise ContractError("non_finite", f"JSON constant {name}")
+def _from_json_msg(msg) -> dict:
+    """A free-form JSON message's object (every check of _parse, non_finite included)."""
+    payload = _parse(msg)
+    payload.check_finite()
+    return dict(payload)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _int_field(payload, name, minimum=0):
     value = payload.get(name)
-    if isinstance(value, bool) or not isinstance(value, int):
+    if not _is_int(value):
         raise ContractError("bad_field", f"{name} must be an integer, got {value!r}")
     if value < minimum or value >= MAX_EXACT_INT:
         raise ContractError("bad_field", f"{name}={value} out of range")
@@ -306,22 +412,18 @@ def _int_field(payload, name, minimum=0):
 
 
 def _float_field(payload, name):
+    """A number (NaN/inf pass here: _Parsed.check_finite drops them after the bad_field
+    checks, in the table's order)."""
     value = payload.get(name)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if not _is_number(value):
         raise ContractError("bad_field", f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ContractError("non_finite", f"{name}={value}")
     return float(value)
 
 
 def _float_list_field(payload, name):
     values = payload.get(name)
-    if not isinstance(values, list) or not all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in values
-    ):
+    if not isinstance(values, list) or not all(map(_is_number, values)):
         raise ContractError("bad_field", f"{name} must be a list of numbers")
-    if not all(math.isfinite(x) for x in values):
-        raise ContractError("non_finite", f"{name} contains NaN/inf")
     return [float(x) for x in values]
 
 
@@ -332,18 +434,30 @@ def _seed_field(payload):
     return seed
 
 
-def _version_field(payload) -> str:
-    """contract_version as "MAJOR.MINOR"; bad_version unless the major version is ours."""
+_VERSION = re.compile(r"(\d{1,9})\.(\d{1,9})")
+
+
+def _version_field(payload) -> tuple[str, bool]:
+    """(contract_version as "MAJOR.MINOR", whether its major version is ours).  A missing or
+    malformed one (not "N.M" nor an integer N, read as "N.0") is a bad_field."""
     value = payload.get("contract_version")
-    if isinstance(value, int) and not isinstance(value, bool):
+    if _is_int(value) and 0 <= value < 10**9:
         value = f"{value}.0"
-    major, _, minor = str(value).partition(".")
-    if not (isinstance(value, str) and major == str(CONTRACT_MAJOR) and minor.isdigit()):
+    match = _VERSION.fullmatch(value) if isinstance(value, str) else None
+    if match is None:
         raise ContractError(
-            "bad_version",
-            f"contract_version {payload.get('contract_version')!r} is not {CONTRACT_MAJOR}.x",
+            "bad_field",
+            f'contract_version must be a string "MAJOR.MINOR", got '
+            f"{payload.get('contract_version')!r}",
         )
-    return value
+    return value, int(match.group(1)) == CONTRACT_MAJOR
+
+
+def _refuse_version(payload) -> None:
+    raise ContractError(
+        "bad_version",
+        f"contract_version {payload.get('contract_version')!r} is not {CONTRACT_MAJOR}.x",
+    )
 
 
 def version_refusal(exc: ContractError) -> str:
@@ -363,11 +477,15 @@ def _optional(payload, name, kind):
     return _int_field(payload, name, 1) if kind is int else _float_field(payload, name)
 
 
+def _one_of(payload, name, values, default=None):
+    value = payload.get(name, default)
+    if not isinstance(value, str) or value not in values:
+        raise ContractError("bad_field", f"{name} must be one of {values}, got {value!r}")
+    return value
+
+
 def _role_field(payload):
-    role = payload.get("role")
-    if role not in ROLES:
-        raise ContractError("bad_field", f"role must be one of {ROLES}, got {role!r}")
-    return role
+    return _one_of(payload, "role", ROLES)
 
 
 # --- plant info / layout -------------------------------------------------------------------
@@ -376,14 +494,19 @@ def encode_plant_info(info: PlantInfo) -> String:
 
 
 def decode_plant_info(msg: String) -> PlantInfo:
-    p = _from_json_msg(msg)
-    version = _version_field(p)
+    """The codec's checks in the table's order: ... bad_field, non_finite, then bad_version
+    (a well-formed announcement of another major version)."""
+    p = _parse(msg)
     if not isinstance(p.get("env_id"), str) or not p["env_id"]:
         raise ContractError(
             "bad_field", f"env_id must be a non-empty string, got {p.get('env_id')!r}"
         )
     if not isinstance(p.get("seedable", True), bool):
         raise ContractError("bad_field", "seedable must be true or false")
+    details = p.get("details") or {}
+    if not isinstance(details, dict):
+        raise ContractError("bad_field", "details must be an object")
+    version, ours = _version_field(p)
     info = PlantInfo(
         env_id=p["env_id"],
         obs_dim=_int_field(p, "obs_dim", 1),
@@ -393,36 +516,28 @@ def decode_plant_info(msg: String) -> PlantInfo:
         plant=str(p.get("plant", "unknown")),
         seedable=p.get("seedable", True),
         contract_version=version,
-        timing=p.get("timing", "lockstep"),
-        control_period_s=p.get("control_period_s"),
+        timing=_one_of(p, "timing", TIMINGS, "lockstep"),
+        control_period_s=_optional(p, "control_period_s", float),
         batch_size=_int_field(p, "batch_size", 1) if "batch_size" in p else 1,
-        details=p.get("details") or {},
+        details=details,
     )
-    if info.timing not in TIMINGS:
-        raise ContractError("bad_field", f"timing must be one of {TIMINGS}, got {info.timing!r}")
-    if info.control_period_s is not None:
-        info.control_period_s = _float_field(p, "control_period_s")
-        if info.control_period_s <= 0:
+    if info.control_period_s is not None and not info.control_period_s > 0:
+        if math.isfinite(info.control_period_s):  # (NaN: non_finite below)
             raise ContractError(
                 "bad_field", f"control_period_s={info.control_period_s} must be > 0"
             )
-    if not isinstance(info.details, dict):
-        raise ContractError("bad_field", "details must be an object")
     bounds = p.get("return_bounds")
     if bounds is not None:
-        if not (
-            isinstance(bounds, list)
-            and len(bounds) == 2
-            and all(
-                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b)
-                for b in bounds
-            )
-            and bounds[0] < bounds[1]
-        ):
+        if not (isinstance(bounds, list) and len(bounds) == 2 and all(map(_is_number, bounds))):
             raise ContractError(
                 "bad_field", f"return_bounds must be [low, high] with low < high, got {bounds!r}"
             )
+        if all(map(math.isfinite, bounds)) and not bounds[0] < bounds[1]:
+            raise ContractError("bad_field", f"return_bounds need low < high, got {bounds!r}")
         info.return_bounds = [float(bounds[0]), float(bounds[1])]
+    p.check_finite()
+    if not ours:
+        _refuse_version(p)
     return info
 
 
@@ -430,22 +545,54 @@ def encode_layout(layout: dict) -> String:
     return _to_json_msg(layout)
 
 
+LAYOUT_TRANSFORMS = ("identity", "sigmoid", "exp")  # snn_mh_core.best_params.TRANSFORMS
+
+
 def decode_layout(msg: String) -> dict:
-    p = _from_json_msg(msg)
-    n_params = _int_field(p, "n_params", 1)
-    blocks = p.get("blocks")
+    """The codec's checks in the table's order: ... bad_layout (block sizes that do not add up
+    to n_params), bad_field (every field of docs/topics.md's layout table), non_finite."""
+    p = _parse(msg)
+    n_params, blocks = p.get("n_params"), p.get("blocks")
+    if (
+        _is_int(n_params)
+        and isinstance(blocks, list)
+        and all(isinstance(b, dict) and _is_int(b.get("size")) for b in blocks)
+        and blocks
+        and sum(b["size"] for b in blocks) != n_params
+    ):
+        raise ContractError("bad_layout", "block sizes do not add up to n_params")
+    _int_field(p, "n_params", 1)
     if not isinstance(blocks, list) or not blocks:
         raise ContractError("bad_field", "layout needs a non-empty blocks list")
+    offset = 0
     for block in blocks:  # (a block that is no object, or no integer size, is no layout)
         if not isinstance(block, dict):
             raise ContractError("bad_field", f"a layout block must be an object, got {block!r}")
-        _int_field(block, "size", 1)
-    if sum(block["size"] for block in blocks) != n_params:
-        raise ContractError("bad_layout", "block sizes do not add up to n_params")
-    for key in ("kind", "obs_dim", "n_actions"):
-        if key not in p:
-            raise ContractError("bad_field", f"layout missing {key}")
-    return p
+        size, shape = _int_field(block, "size", 1), block.get("shape")
+        if not isinstance(block.get("name"), str):
+            raise ContractError("bad_field", f"a layout block needs a name, got {block!r}")
+        if not (isinstance(shape, list) and all(_is_int(n) and n >= 1 for n in shape)):
+            raise ContractError("bad_field", f"block {block['name']}: shape {shape!r}")
+        if math.prod(shape) != size or block.get("offset") != offset:
+            raise ContractError(
+                "bad_field",
+                f"block {block['name']}: size {size} at offset {block.get('offset')!r}, shape "
+                f"{shape} at offset {offset} expected",
+            )
+        _one_of(block, "transform", LAYOUT_TRANSFORMS)
+        offset += size
+    if not isinstance(p.get("kind"), str) or not p["kind"]:
+        raise ContractError(
+            "bad_field", f"layout kind must be a non-empty string, got {p.get('kind')!r}"
+        )
+    _int_field(p, "obs_dim", 1)
+    _int_field(p, "n_actions", 1)
+    _int_field(p, "n_neurons", 1)
+    for key in ("settings", "deployed"):
+        if not isinstance(p.get(key, {}), dict):
+            raise ContractError("bad_field", f"layout {key} must be an object")
+    p.check_finite()
+    return dict(p)
 
 
 # --- episode requests / results -----------------------------------------------------------------
@@ -456,17 +603,15 @@ def encode_request(req: EpisodeRequest) -> String:
 
 
 def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
-    p = _from_json_msg(msg)
+    """The codec's checks in the table's order: ... wrong_size (theta's length, if n_params is
+    given), bad_field, non_finite."""
+    p = _parse(msg)
     theta = p.get("theta")
-    if not isinstance(theta, list) or not all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in theta
-    ):
-        raise ContractError("bad_field", "theta must be a list of numbers")
-    if n_params is not None and len(theta) != n_params:
+    if n_params is not None and isinstance(theta, list) and len(theta) != n_params:
         raise ContractError("wrong_size", f"theta has {len(theta)} values, layout has {n_params}")
-    if not all(math.isfinite(x) for x in theta):
-        raise ContractError("non_finite", "theta contains NaN/inf")
-    return EpisodeRequest(
+    if not isinstance(theta, list) or not all(map(_is_number, theta)):
+        raise ContractError("bad_field", "theta must be a list of numbers")
+    req = EpisodeRequest(
         episode_id=_int_field(p, "episode_id", 1),
         attempt=_int_field(p, "attempt", 0),
         proposal_id=_int_field(p, "proposal_id", 0),
@@ -476,6 +621,8 @@ def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
         layout_kind=str(p.get("layout_kind", "")),
         iteration=_int_field(p, "iteration", 0) if "iteration" in p else 0,
     )
+    p.check_finite()
+    return req
 
 
 def encode_result(res: EpisodeResult) -> String:
@@ -483,11 +630,9 @@ def encode_result(res: EpisodeResult) -> String:
 
 
 def decode_result(msg: String) -> EpisodeResult:
-    p = _from_json_msg(msg)
-    status = p.get("status")
-    if status not in RESULT_STATUSES:
-        raise ContractError("bad_field", f"status must be one of {RESULT_STATUSES}, got {status!r}")
-    return EpisodeResult(
+    """The codec's checks in the table's order: ... bad_field, non_finite."""
+    p = _parse(msg)
+    res = EpisodeResult(
         episode_id=_int_field(p, "episode_id", 1),
         attempt=_int_field(p, "attempt", 0),
         proposal_id=_int_field(p, "proposal_id", 0),
@@ -495,7 +640,7 @@ def decode_result(msg: String) -> EpisodeResult:
         seed=_seed_field(p),
         episode_return=_float_field(p, "episode_return"),
         steps=_int_field(p, "steps", 0),
-        status=status,
+        status=_one_of(p, "status", RESULT_STATUSES),
         terminated=bool(p.get("terminated", False)),
         truncated=bool(p.get("truncated", False)),
         seeded=bool(p.get("seeded", True)),
@@ -506,6 +651,8 @@ def decode_result(msg: String) -> EpisodeResult:
         if p.get("initial_obs") is not None
         else None,
     )
+    p.check_finite()
+    return res
 
 
 def encode_json(payload: dict) -> String:
@@ -514,8 +661,39 @@ def encode_json(payload: dict) -> String:
 
 
 def decode_json(msg: String) -> dict:
-    """Decode any JSON String topic of the contract (decisions, run info, for tools and tests)."""
+    """Decode any JSON String topic of the contract (for tools and tests): an object, with
+    the codec's checks up to non_finite."""
     return _from_json_msg(msg)
+
+
+def decode_decision(msg: String) -> dict:
+    """An mh/decision: what the bag tools read of it checked (bad_field), the rest free."""
+    p = _parse(msg)
+    _int_field(p, "iteration", 1)
+    _int_field(p, "proposal_id", 0)
+    if "chain" in p:
+        _int_field(p, "chain", 0)
+    if not isinstance(p.get("accepted"), bool):
+        raise ContractError(
+            "bad_field", f"accepted must be true or false, got {p.get('accepted')!r}"
+        )
+    p.check_finite()
+    return dict(p)
+
+
+def decode_run_info(msg: String) -> dict:
+    """An mh/run_info: run_id (a non-empty string), seed (an integer >= 0), config (an
+    object) checked (bad_field), the rest free."""
+    p = _parse(msg)
+    if not isinstance(p.get("run_id"), str) or not p["run_id"]:
+        raise ContractError(
+            "bad_field", f"run_id must be a non-empty string, got {p.get('run_id')!r}"
+        )
+    _int_field(p, "seed", 0)
+    if not isinstance(p.get("config"), dict):
+        raise ContractError("bad_field", "config must be an object")
+    p.check_finite()
+    return dict(p)
 
 
 # --- state / action rows --------------------------------------------------------------------------
@@ -529,7 +707,7 @@ def _set_layout(msg, rows: int, cols: int, col_label: str):
     msg.layout.data_offset = 0
 
 
-def _rows_of(msg, expected_cols: int | None, what: str) -> np.ndarray:
+def _rows_of(msg, expected_cols: int | None, what: str, max_rows=None, min_cols=1):
     data = np.asarray(msg.data)
     try:
         rows, cols = cdr.check_layout(
@@ -538,6 +716,8 @@ def _rows_of(msg, expected_cols: int | None, what: str) -> np.ndarray:
             data.size,
             expected_cols,
             what,
+            max_rows,
+            min_cols,
         )
     except cdr.TableError as exc:
         raise ContractError(exc.reason, exc.detail) from None
@@ -555,8 +735,11 @@ def encode_states(rows: list[StateRow]) -> Float64MultiArray:
     return msg
 
 
-def decode_states(msg: Float64MultiArray, obs_dim: int) -> list[StateRow]:
-    table = _rows_of(msg, len(STATE_ID_FIELDS) + obs_dim, "state")
+def decode_states(msg: Float64MultiArray, obs_dim: int | None) -> list[StateRow]:
+    """The rows of a state message; obs_dim None: any observation size (a policy that does
+    not know its plant yet checks the rest)."""
+    cols = None if obs_dim is None else len(STATE_ID_FIELDS) + obs_dim
+    table = _rows_of(msg, cols, "state", None, len(STATE_ID_FIELDS) + 1)
     try:
         ids = cdr.check_state_values(table)
     except cdr.TableError as exc:
@@ -574,8 +757,9 @@ def encode_actions(rows: list[ActionRow]) -> Int64MultiArray:
     return msg
 
 
-def decode_actions(msg: Int64MultiArray) -> list[ActionRow]:
-    table = _rows_of(msg, len(ACTION_FIELDS), "action")
+def decode_actions(msg: Int64MultiArray, max_rows: int | None = None) -> list[ActionRow]:
+    """The rows of an action message; max_rows: the plant's batch_size (more: wrong_size)."""
+    table = _rows_of(msg, len(ACTION_FIELDS), "action", max_rows)
     try:
         cdr.check_action_ids(table)
     except cdr.TableError as exc:
@@ -595,7 +779,7 @@ def encode_action_table(table) -> bytes:
     return cdr.encode_action_table(table)
 
 
-def decode_state_table(buf, obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
+def decode_state_table(buf, obs_dim: int | None) -> tuple[np.ndarray, np.ndarray]:
     """(ids int64 (R, 3), obs float64 (R, O)) of plant/state bytes, checked as decode_states."""
     try:
         return cdr.decode_state_table(buf, obs_dim)
@@ -607,14 +791,14 @@ def decode_state_table(buf, obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
     return ids, np.stack([r.obs for r in rows])
 
 
-def decode_action_table(buf) -> np.ndarray:
+def decode_action_table(buf, max_rows: int | None = None) -> np.ndarray:
     """int64 (R, 4) of policy/action bytes, checked as decode_actions."""
     try:
-        return cdr.decode_action_table(buf)
+        return cdr.decode_action_table(buf, max_rows)
     except cdr.TableError as exc:
         raise ContractError(exc.reason, exc.detail) from None
     except cdr.CdrError as exc:
-        rows = decode_actions(_deserialized(buf, Int64MultiArray, exc))
+        rows = decode_actions(_deserialized(buf, Int64MultiArray, exc), max_rows)
     return np.array([(r.episode_id, r.attempt, r.step, r.action) for r in rows], dtype=np.int64)
 
 

@@ -149,17 +149,10 @@ class PlantNode(Node):
             self.requests_waiting()
 
     def on_action(self, data: bytes) -> None:
-        table = self.counters.decode(c.decode_action_table, data, "action")
-        if table is None:
-            return
-        if len(table) > self.info.batch_size:
-            self.counters.drop(
-                "wrong_size",
-                f"action has {len(table)} rows, this plant runs {self.info.batch_size} "
-                f"episode(s) at once",
-            )
-            return
-        self.take_actions(table)
+        # more rows than batch_size are wrong_size, checked before the ids (the table's order)
+        table = self.counters.decode(c.decode_action_table, data, "action", self.info.batch_size)
+        if table is not None:
+            self.take_actions(table)
 
     def publish_states(self, ids: np.ndarray, obs: np.ndarray) -> None:
         """One state message: ids (R, 3) [episode_id, attempt, step], obs (R, obs_dim)."""
