@@ -2,8 +2,9 @@
 episodes -- the sampler (training) and the evaluator (a trained network's test).
 
     per worker (a policy + plant pair in namespace <ns>; "" = the node's own namespace):
-    sub  <ns>/plant/info          (LATCHED_QOS)      the plant; one of another major contract
-                                                     version ends the run at once (exit 2)
+    sub  <ns>/plant/info          (LATCHED_QOS)      the plant (its topic's one publisher: a
+                                                     forger's is dropped); one of another major
+                                                     contract version ends the run (exit 2)
     sub  <ns>/policy/layout       (LATCHED_QOS)      the parameter layout of its policy
     pub  <ns>/mh/episode_request  (CONTROL_QOS)      one per episode attempt
     sub  <ns>/mh/episode_result   (CONTROL_QOS)      the return of one requested episode
@@ -42,6 +43,7 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from snn_mh_contract import contract as c
+from snn_mh_contract.announcements import CONFIRM, DROPPED, TAKEN, Announcements
 from snn_mh_contract.dispatch import EpisodeLedger, Verdict, timeout_line
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_NO_PROGRESS, DropCounters
 from snn_mh_contract.workers import GraphView, PeerWatch, WorkerEvent, WorkerPool, same_plant
@@ -150,17 +152,20 @@ class Worker:
         self.request_pub = node.create_publisher(
             String, self.topic(c.TOPIC_EPISODE_REQUEST), c.CONTROL_QOS
         )
-        node.create_subscription(
-            String,
+        # the worker's announcements, from their topic's one publisher only
+        self.plant_info = Announcements(
+            node,
             self.topic(c.TOPIC_PLANT_INFO),
-            lambda m: client.on_plant_info(self, m),
-            c.LATCHED_QOS,
+            client.counters,
+            "plant info",
+            lambda m, confirmed: client.on_plant_info(self, m, confirmed),
         )
-        node.create_subscription(
-            String,
+        self.layout = Announcements(
+            node,
             self.topic(c.TOPIC_POLICY_LAYOUT),
-            lambda m: client.on_layout(self, m),
-            c.LATCHED_QOS,
+            client.counters,
+            "policy layout",
+            lambda m, confirmed: client.on_layout(self, m, confirmed),
         )
         node.create_subscription(
             String,
@@ -253,32 +258,40 @@ class EpisodeClient:
         plant = worker.state.plant.plant if worker.state.plant is not None else "plant"
         return f"{worker.label} ({plant} + policy in namespace {worker.ns or '/'})"
 
-    def on_plant_info(self, worker: Worker, msg: String) -> None:
+    def on_plant_info(self, worker: Worker, msg: String, confirmed: bool) -> str:
+        """A plant/info of the worker's one publisher (snn_mh_contract.announcements): one
+        that would end the run or refuse the worker -- another major version, another plant --
+        counts only once that publisher is confirmed to announce it (CONFIRM until then)."""
         try:
             plant = c.decode_plant_info(msg)
         except c.ContractError as exc:
-            if exc.reason == "bad_version":  # another major version: it cannot serve this run
-                self.fail(EXIT_CONFIG_ERROR, f"{worker.label}: {c.version_refusal(exc)}")
-            else:
+            if exc.reason != "bad_version":
                 self.counters.drop(exc.reason, f"plant info: {exc.detail}")
-            return
+                return DROPPED
+            if not confirmed:
+                return CONFIRM
+            # another major version: its plant cannot serve this run
+            self.fail(EXIT_CONFIG_ERROR, f"{worker.label}: {c.version_refusal(exc)}")
+            return DROPPED
         state = worker.state
+        if state.plant is not None and not same_plant(plant, state.plant) and not confirmed:
+            return CONFIRM
         if state.plant is None or not self.started:
             state.plant = plant
             self.try_start()
-            return
+            return TAKEN
         # a plant (re)started: it has lost its queue, so every episode in flight runs again
         self.counters.count("plant_announcements")
         if not same_plant(plant, state.plant):
             self.another_plant(worker, plant)
-            return
+            return TAKEN
         self.ledger.heard_from(worker.ns)
         if state.conflict:  # e.g. a killed plant's ghost is still in the graph
             self.log.warning(
                 f"{worker.label}: plant announced itself again during a graph conflict; its "
                 f"episodes in flight are re-run once the conflict is over"
             )
-            return
+            return TAKEN
         self.log.warning(
             f"{worker.label}: plant announced itself again; re-running the episodes in flight "
             f"under the next attempt"
@@ -286,6 +299,7 @@ class EpisodeClient:
         # the next attempt: the policy still holds the old attempt's network mid-episode and
         # would drop a restarted plant's step 0 of it as stale
         self.rerun(self.ledger.on_worker(worker.ns))
+        return TAKEN
 
     def another_plant(self, worker: Worker, plant: c.PlantInfo) -> None:
         """A worker's plant was replaced by a different one mid-run: its results would not be
@@ -302,14 +316,19 @@ class EpisodeClient:
         self.log.error(line + "; not using it")
         self.update_workers()
 
-    def on_layout(self, worker: Worker, msg: String) -> None:
+    def on_layout(self, worker: Worker, msg: String, confirmed: bool) -> str:
+        """A policy/layout of the worker's one publisher; another layout than the one it had
+        counts only once that publisher is confirmed to announce it."""
         layout = self.counters.decode(c.decode_layout, msg, "policy layout")
         if layout is None:
-            return
+            return DROPPED
+        if worker.state.layout not in (None, layout) and not confirmed:
+            return CONFIRM
         worker.state.layout = layout
         if not self.multi and self.started:
             self.layout = layout  # one pair: its policy's latest announcement is the run's
         self.try_start()
+        return TAKEN
 
     def view(self, worker: Worker) -> GraphView:
         node = self.node

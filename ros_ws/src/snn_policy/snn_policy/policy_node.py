@@ -40,6 +40,7 @@ from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, String
 
 from snn_mh_contract import contract as c
+from snn_mh_contract.announcements import CONFIRM, DROPPED, TAKEN, Announcements
 from snn_mh_contract.node_support import (
     EXIT_CONFIG_ERROR,
     ConfigError,
@@ -79,7 +80,10 @@ class SnnPolicy(Node):
         self.layout_pub = self.create_publisher(String, c.TOPIC_POLICY_LAYOUT, c.LATCHED_QOS)
         # the step topics travel as serialized bytes (snn_mh_contract.cdr): no message objects
         self.action_pub = self.create_publisher(Int64MultiArray, c.TOPIC_ACTION, c.STEP_QOS)
-        self.create_subscription(String, c.TOPIC_PLANT_INFO, self.on_plant_info, c.LATCHED_QOS)
+        # its plant's announcements, from the topic's one publisher only
+        self.plant_info = Announcements(
+            self, c.TOPIC_PLANT_INFO, self.counters, "plant info", self.on_plant_info
+        )
         self.create_subscription(String, c.TOPIC_EPISODE_REQUEST, self.on_request, c.CONTROL_QOS)
         self.intake = RequestIntake(self, self.counters)  # P18, decoding, requests_dropped
         self.create_subscription(
@@ -138,20 +142,26 @@ class SnnPolicy(Node):
         )
 
     # -- network shape from the plant -------------------------------------------------------
-    def on_plant_info(self, msg: String):
+    def on_plant_info(self, msg: String, confirmed: bool) -> str:
+        """A plant/info of the topic's one publisher (snn_mh_contract.announcements); one that
+        would stop this node or resize a running network counts only once confirmed."""
         info = self.counters.decode(c.decode_plant_info, msg, "plant info")
         if info is None:
-            return
+            return DROPPED
         if self.deployed is not None:
             problem = check_against(self.deployed, info.__dict__)
             if problem:
+                if not confirmed:
+                    return CONFIRM
                 self.get_logger().error(f"configuration error: {problem}")
                 if not self.finished.done():
                     self.finished.set_result(EXIT_CONFIG_ERROR)
-                return
+                return DROPPED
         shape = LifShape(info.obs_dim, info.n_actions)
         if shape == self.shape:
-            return
+            return TAKEN
+        if self.shape is not None and not confirmed:
+            return CONFIRM
         self.shape = shape
         self.reset_slots()
         # input_scale 0: the task's default (a deployed file always brings its own)
@@ -175,14 +185,12 @@ class SnnPolicy(Node):
             f"plant {info.env_id} ({info.plant}): {shape.n_neurons} neurons, "
             f"{shape.n_params} parameters, input_scale {scale_text(input_scale)}; layout announced"
         )
+        return TAKEN
 
     # -- episode parameters -------------------------------------------------------------------
     def on_request(self, msg: String):
-        if self.shape is None:
-            if self.intake.take(msg) is not None:  # (a conflict or a bad request: its reason)
-                self.intake.refuse("no_layout", "episode request before plant/info")
-            return
-        req = self.intake.take(msg, n_params=self.shape.n_params)
+        # the table's order: request_conflict and the codec (intake), theta_mismatch, no_layout
+        req = self.intake.take(msg, n_params=None if self.shape is None else self.shape.n_params)
         if req is None:
             return
         if self.deployed is not None and not self.deployed.same_theta(req.theta):
@@ -191,6 +199,9 @@ class SnnPolicy(Node):
                 f"episode {req.episode_id}: its theta is not the deployed network's "
                 f"({self.deployed.path}); this policy runs only that one",
             )
+            return
+        if self.shape is None:
+            self.intake.refuse("no_layout", "episode request before plant/info")
             return
         index = self.episodes.get(req.episode_id)
         if index is not None and self.slot_attempt[index] == req.attempt:
@@ -213,11 +224,12 @@ class SnnPolicy(Node):
 
     # -- states -> actions ------------------------------------------------------------------------
     def on_state(self, data: bytes):
+        obs_dim = None if self.shape is None else self.shape.obs_dim  # (the codec first)
+        table = self.counters.decode(c.decode_state_table, data, "state", obs_dim)
+        if table is None:
+            return
         if self.shape is None:
             self.counters.drop("no_layout", "state before plant/info")
-            return
-        table = self.counters.decode(c.decode_state_table, data, "state", self.shape.obs_dim)
-        if table is None:
             return
         self.answer(*table)
 
