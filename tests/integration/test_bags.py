@@ -242,7 +242,7 @@ while pub.get_subscription_count() < 1:                     # the recorder hears
     time.sleep(0.05)
 i = 0
 while True:
-    pub.publish(c.encode_json({"iteration": i}))
+    pub.publish(c.encode_json({"iteration": i + 1, "proposal_id": i, "accepted": True}))
     late.publish(Int32(data=i))
     if i % 100 == 0:
         junk.publish(String(data="][ not a result"))           # junk on a contract topic
@@ -306,7 +306,7 @@ def test_sigkilled_recorder_bag_is_recovered(tmp_path, domain_id, nodes, storage
             )
         ]
     assert "/late_topic" in topics
-    assert got == list(range(len(got)))  # a gap-free prefix of what was sent
+    assert got == list(range(1, len(got) + 1))  # a gap-free prefix of what was sent
     sent_before_last_second = sum(1 for _, t in lines if float(t) < killed_at - 1.0)
     assert len(got) >= sent_before_last_second > 300  # at most the last second is lost
     # the bag tools skip and count the junk, and refuse to present this bag as a run

@@ -45,3 +45,16 @@ def test_bags_from_the_middle_of_a_run_count_from_the_first_report_they_hold():
     reports = [report(50, 25, resumed=1), report(70, 35, resumed=1)]
     assert published_by(reports, False) == {"mh/episode_request": 20, "mh/decision": 10}
     assert published_by([], False) == {}
+
+
+def test_a_resumed_runs_later_bag_alone_does_not_count_what_was_carried_over():
+    # bag.1 alone (issue #34: "missing 81"): the resumed sampler's first report says nothing
+    # yet, then (at once, before any request) the 81 requests its checkpoint carried over
+    reports = [report(), report(81, 40, resumed=1), report(90, 44, resumed=1)]
+    reports += [report(130, 64, resumed=1)]
+    assert published_by(reports, False) == {"mh/episode_request": 49, "mh/decision": 24}
+    # all bags together: the last report stands for the whole run, as before
+    assert published_by([report(12, 5), *reports], True) == {
+        "mh/episode_request": 130,
+        "mh/decision": 64,
+    }

@@ -167,6 +167,9 @@ class MhSampler(RequesterNode):
         self.decisions_sent = len(chains.decisions)
         self.counters.restore(chains.node_counters)  # what the run counted before the resume
         self.counters.count("resumed")
+        # at once, before any request: bag_check takes what the run carried over from this
+        # report when it checks the resumed run's later bag alone (docs/bags.md)
+        self.counters.publish()
         self.get_logger().warning(
             f"resuming from {path}: {chains.episodes_run} training episodes, "
             f"{chains.iterations} iterations, acceptance {chains.acceptance_rate:.2f}"
@@ -242,7 +245,8 @@ class MhSampler(RequesterNode):
         if not final:
             self.get_logger().info(p.line())
         self.progress_pub.publish(c.encode_json(p.to_json()))
-        self.counters.count(f"published.{c.TOPIC_PROGRESS}")
+        if not final:  # (the last one is counted in complete(), before the counters are fixed)
+            self.counters.count(f"published.{c.TOPIC_PROGRESS}")
 
     def run_config(self) -> dict:
         # what the run was started with (mh/run_info carries it too); the workers that served it
@@ -257,14 +261,18 @@ class MhSampler(RequesterNode):
     # -- end ---------------------------------------------------------------------------------------
     def complete(self):
         plant, layout = self.client.plant, self.client.layout
+        # the last mh/progress (below) is counted before the counters are fixed: summary.json's
+        # counters are this node's last /diagnostics report, which bag_report reads back
+        self.counters.count(f"published.{c.TOPIC_PROGRESS}")
+        now = time.monotonic()  # (the last mh/progress's elapsed_s is this wall time too)
         summary = summarize(
             self.chains,
             plant.__dict__,
             layout,
             self.run_config(),
-            wall_time_s=time.monotonic() - self.train_started_at,
+            wall_time_s=now - self.train_started_at,
             transport="ros2",
-            counters=self.counters.snapshot(),
+            counters=self.counters.freeze(),
         )
         if self.client.multi:
             summary["worker_namespaces"] = sorted(self.client.workers)
@@ -278,7 +286,7 @@ class MhSampler(RequesterNode):
         except OSError as exc:
             self.cannot_write("the run folder", exc)
             return
-        self.report_progress(time.monotonic(), final=True)
+        self.report_progress(now, final=True)
         try:  # the run is complete: nothing to resume (a new start trains afresh)
             os.remove(checkpoint.path_in(self.output_dir))
         except FileNotFoundError:

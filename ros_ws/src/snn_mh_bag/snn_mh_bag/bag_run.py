@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
+from std_msgs.msg import String
 
+from snn_mh_contract import cdr
 from snn_mh_contract import contract as c
 from snn_mh_core import warm_start
 from snn_mh_core.chains import ChainSet
@@ -35,8 +37,11 @@ TOPICS = {
     c.TOPIC_EPISODE_REQUEST,
     c.TOPIC_EPISODE_RESULT,
     c.TOPIC_DECISION,
+    c.TOPIC_PROGRESS,
 }
-# summary.json keys that the bag determines (everything but wall time, transport, counters)
+# summary.json's keys (snn_mh_core.run_folder.summarize); the bag determines every one of them as
+# the live run wrote it but wall_time_s (from the sampler's last mh/progress, a moment later);
+# a run with several workers adds worker_namespaces
 SUMMARY_KEYS = (
     "env_id",
     "run_id",
@@ -46,6 +51,8 @@ SUMMARY_KEYS = (
     "acceptance_rate",
     "plant_episodes",
     "plant_steps",
+    "plant_time_s",
+    "plant_time_note",
     "plant_episodes_to_solve",
     "training_episodes_to_solve",
     "episodes_at_solve",
@@ -60,14 +67,19 @@ SUMMARY_KEYS = (
     "test_mean_return",
     "test_std_return",
     "test_min_return",
+    "test_mean_interval",
     "test_seeds",
     "train_seeds",
     "reward_threshold",
     "solved",
     "n_neurons",
     "n_params",
+    "transport",
     "plant",
+    "clamped_likelihoods",
     "init",
+    "chains",
+    "counters",
     "config",
 )
 
@@ -84,6 +96,9 @@ class BagRun:
     request_log: dict = field(default_factory=dict)  # episode_id -> every request of that id
     # (episode_id, attempt, proposal_id, role, seed) -> the completed results of that key
     completed: dict = field(default_factory=dict)
+    sampler_report: dict = field(default_factory=dict)  # its last /diagnostics values
+    progress: dict = field(default_factory=dict)  # its last mh/progress
+    plant_namespaces: set = field(default_factory=set)  # where plant/info was announced
     _chains: ChainSet | None = None
 
     @property
@@ -140,21 +155,65 @@ def open_bags(bags: list[Path]):
         raise BagError(f"cannot read {' '.join(map(str, bags))}: {exc}") from None
 
 
-def _messages(bags: list[Path]):
-    with open_bags(bags) as reader:  # messages of all bags, in time order
-        conns = [x for x in reader.connections if contract_topic(x.topic) is not None]
+def _messages(bags: list[Path], wanted):
+    """(recorded topic, recorded type, raw bytes) of every message of the topics for which
+    wanted(topic) holds, of all bags, in time order."""
+    with open_bags(bags) as reader:
+        conns = [x for x in reader.connections if wanted(x.topic)]
         for conn, _stamp, raw in reader.messages(connections=conns):
-            yield contract_topic(conn.topic), reader.deserialize(raw, conn.msgtype)
+            yield conn.topic, conn.msgtype, raw
 
 
+def _contract_or_diagnostics(topic: str) -> bool:
+    return topic == c.TOPIC_DIAGNOSTICS or contract_topic(topic) is not None
+
+
+STRING = "std_msgs/msg/String"
+DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 DECODERS = {
     c.TOPIC_PLANT_INFO: c.decode_plant_info,
     c.TOPIC_POLICY_LAYOUT: c.decode_layout,
-    c.TOPIC_RUN_INFO: c.decode_json,
+    c.TOPIC_RUN_INFO: c.decode_run_info,
     c.TOPIC_EPISODE_REQUEST: c.decode_request,
-    c.TOPIC_DECISION: c.decode_json,
+    c.TOPIC_DECISION: c.decode_decision,
     c.TOPIC_EPISODE_RESULT: c.decode_result,
+    c.TOPIC_PROGRESS: c.decode_json,
 }
+
+
+def decode_recorded(topic: str, msgtype: str, raw) -> object:
+    """A recorded message of a contract JSON topic, decoded as the live nodes decode it (the
+    bytes' text with bytes that are not UTF-8 replaced, as rclpy does, then the contract's
+    decoder); ContractError with the reason for anything else: bytes that are not a
+    serialized std_msgs/String (bad_layout), and every reason of the decoder."""
+    if msgtype != STRING:
+        raise c.ContractError("bad_layout", f"recorded as {msgtype}, not {STRING}")
+    try:
+        text = cdr.decode_string(raw)
+    except cdr.CdrError as exc:
+        raise c.ContractError("bad_layout", f"not a serialized {STRING}: {exc}") from None
+    return DECODERS[topic](String(data=text))
+
+
+def diagnostic_statuses(msgtype: str, raw) -> list[tuple[str, str, dict]]:
+    """(node name, hardware_id, {key: value}) of each status of a recorded /diagnostics
+    message; [] for bytes that are not a serialized DiagnosticArray (junk is skipped)."""
+    if msgtype != DIAGNOSTICS:
+        return []
+    try:
+        msg = TYPESTORE.deserialize_cdr(bytes(raw), DIAGNOSTICS)
+        return [
+            (str(st.name), str(st.hardware_id), {str(kv.key): str(kv.value) for kv in st.values})
+            for st in msg.status
+        ]
+    except Exception:  # rosbags raises SerdeError and others on bytes that are no message
+        return []
+
+
+def count_skipped(run, topic: str, reason: str, n: int = 1) -> None:
+    key = f"{topic}: {reason}"
+    run.skipped[key] = run.skipped.get(key, 0) + n
 
 
 def load(bags) -> BagRun:
@@ -164,20 +223,27 @@ def load(bags) -> BagRun:
     run = BagRun()
     results = []
     run_ids = []
-    for topic, msg in _messages(bag_list(bags)):
+    for recorded, msgtype, raw in _messages(bag_list(bags), _contract_or_diagnostics):
+        if recorded == c.TOPIC_DIAGNOSTICS:
+            for _name, hardware_id, values in diagnostic_statuses(msgtype, raw):
+                if hardware_id == SAMPLER_HARDWARE_ID:
+                    run.sampler_report = values  # the last one: its final counters
+            continue
+        topic = contract_topic(recorded)
         try:
-            value = DECODERS[topic](msg)
+            value = decode_recorded(topic, msgtype, raw)
         except c.ContractError as exc:
-            run.skipped[f"{topic}: {exc.reason}"] = run.skipped.get(f"{topic}: {exc.reason}", 0) + 1
+            count_skipped(run, topic, exc.reason)
             continue
         if topic == c.TOPIC_PLANT_INFO:
             run.plant = value.__dict__
+            run.plant_namespaces.add(recorded[: -len("/" + topic)])
         elif topic == c.TOPIC_POLICY_LAYOUT:
             run.layout = value
         elif topic == c.TOPIC_RUN_INFO:
             run.run_info = value
-            if value.get("run_id") not in run_ids:
-                run_ids.append(value.get("run_id"))
+            if value["run_id"] not in run_ids:
+                run_ids.append(value["run_id"])
         elif topic == c.TOPIC_EPISODE_REQUEST:
             run.request_log.setdefault(value.episode_id, []).append(value)
             prev = run.requests.get(value.episode_id)
@@ -185,13 +251,16 @@ def load(bags) -> BagRun:
                 run.requests[value.episode_id] = value
         elif topic == c.TOPIC_DECISION:
             run.decisions[value["iteration"]] = value
+        elif topic == c.TOPIC_PROGRESS:
+            run.progress = value  # the last one: the finished run's ("done")
         else:
             results.append(value)
-    if len(run_ids) > 1:
-        raise BagError(
-            f"the bags hold {len(run_ids)} different runs (run ids "
-            f"{', '.join(map(str, run_ids))}); pass the bags of one run only"
-        )
+    check_one_run(run_ids)
+    try:  # the run's plant as the sampler took it (mh/run_info), if it is a valid one
+        plant = c.decode_plant_info(c.encode_json(run.run_info["config"]["plant"]))
+        run.plant = plant.__dict__
+    except (KeyError, TypeError, ValueError):  # (ContractError is a ValueError)
+        pass
     for res in results:
         if res.status == "completed":
             key = (res.episode_id, res.attempt, res.proposal_id, res.role, res.seed)
@@ -201,6 +270,18 @@ def load(bags) -> BagRun:
         if res is not None:
             run.scored[eid] = res
     return run
+
+
+SAMPLER_HARDWARE_ID = "mh_sampler"  # its /diagnostics status (mh_sampler.sampler_node)
+
+
+def check_one_run(run_ids: list) -> None:
+    """BagError if the bags' mh/run_info messages name more than one run."""
+    if len(run_ids) > 1:
+        raise BagError(
+            f"the bags hold {len(run_ids)} different runs (run ids "
+            f"{', '.join(map(str, run_ids))}); pass the bags of one run only"
+        )
 
 
 def result_of(run: BagRun, req):
@@ -275,14 +356,20 @@ def replay(run: BagRun) -> ChainSet:
             "the bag has no mh/run_info, policy/layout or plant/info message; it does not "
             "start with its run"
         )
-    chains = ChainSet(
-        TrainConfig.from_flat(config),
-        run.layout["n_params"],
-        run.run_info["seed"],
-        run.plant.get("reward_threshold"),
-        run.plant.get("return_bounds"),
-        warm_start.from_run_config(config),  # a warm start's theta_init, as the run began
-    )
+    try:
+        chains = ChainSet(
+            TrainConfig.from_flat(config),
+            run.layout["n_params"],
+            run.run_info["seed"],
+            run.plant.get("reward_threshold"),
+            run.plant.get("return_bounds"),
+            warm_start.from_run_config(config),  # a warm start's theta_init, as the run began
+        )
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise BagError(
+            f"the bag's mh/run_info does not hold a run's configuration ({exc}); it cannot be "
+            f"replayed"
+        ) from None
     issued = set()
     while not chains.done:
         jobs = chains.next_jobs()
@@ -332,16 +419,28 @@ def check_starts_with_its_run(run: BagRun) -> None:
 
 
 def summary(run: BagRun) -> dict:
-    """The bag-determined part of summary.json (keys SUMMARY_KEYS)."""
-    full = summarize(
+    """summary.json as the live run wrote it, from the bag: the replayed chain set, the plant,
+    layout and config the run announced, and the counters of the sampler's last /diagnostics
+    report (its final one, sent when it stops: summary.json's counters, fixed when the run
+    folder was written).  wall_time_s is the elapsed_s of the sampler's last mh/progress (the
+    run's own is taken a moment before it)."""
+    config = run.run_info.get("config", {})
+    elapsed = run.progress.get("elapsed_s")
+    out = summarize(
         run.chains,
         run.plant,
         run.layout,
-        run.run_info.get("config", {}),
-        wall_time_s=0.0,
-        transport="ros2",
+        config,
+        wall_time_s=elapsed if isinstance(elapsed, (int, float)) else None,
+        transport=str(run.run_info.get("transport", "ros2")),
+        counters={k: int(v) for k, v in run.sampler_report.items() if _decimal(v)},
     )
-    return {k: full[k] for k in SUMMARY_KEYS}
+    workers = config.get("workers", "")
+    if workers == "auto":  # every namespace that announced a plant (docs/distributed.md)
+        out["worker_namespaces"] = sorted(run.plant_namespaces)
+    elif isinstance(workers, str) and workers:
+        out["worker_namespaces"] = sorted(ns.strip().rstrip("/") for ns in workers.split(","))
+    return out
 
 
 def completeness(bags) -> dict:
@@ -359,33 +458,52 @@ def completeness(bags) -> dict:
       sent between its last checkpoint and its end is not in it);
     * bags that start in the middle of their run (a resumed run's later bag alone, a
       restarted recorder's bag: `starts_with_its_run` False) count each node's first process
-      from the first report they hold.
+      from the first report they hold, and a resumed sampler from its first report after it
+      resumed (it sends one at once): what it carried over from its checkpoint was published
+      before these bags began.
+
+    Junk is skipped and counted (`skipped`, "topic: reason"): requests and run infos that do
+    not decode, /diagnostics messages that are no DiagnosticArray.  Bags of two different
+    runs are refused (BagError), as bag_report refuses them.
     """
     bags = bag_list(bags)
     reports: dict[str, list[dict]] = {}  # node -> its /diagnostics values, in time order
     recorded: dict[str, int] = {}
+    skipped: dict[str, int] = {}
     first_request = None
+    run_ids = []
     with open_bags(bags) as reader:
         for conn in reader.connections:
             recorded[conn.topic] = recorded.get(conn.topic, 0) + conn.msgcount
-        wanted = [
-            x
-            for x in reader.connections
-            if x.topic == c.TOPIC_DIAGNOSTICS or contract_topic(x.topic) == c.TOPIC_EPISODE_REQUEST
-        ]
-        for conn, _, raw in reader.messages(connections=wanted):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic != c.TOPIC_DIAGNOSTICS:
-                try:
-                    eid = c.decode_request(msg).episode_id
-                except c.ContractError:
-                    continue
-                first_request = eid if first_request is None else min(first_request, eid)
-                continue
-            for status in msg.status:
-                reports.setdefault(status.name, []).append(
-                    {kv.key: kv.value for kv in status.values}
-                )
+
+    def wanted(topic):
+        return topic == c.TOPIC_DIAGNOSTICS or contract_topic(topic) in (
+            c.TOPIC_EPISODE_REQUEST,
+            c.TOPIC_RUN_INFO,
+        )
+
+    for topic, msgtype, raw in _messages(bags, wanted):
+        if topic == c.TOPIC_DIAGNOSTICS:
+            statuses = diagnostic_statuses(msgtype, raw)
+            if not statuses:
+                skipped[f"{topic}: bad_layout"] = skipped.get(f"{topic}: bad_layout", 0) + 1
+            for name, _hardware_id, values in statuses:
+                reports.setdefault(name, []).append(values)
+            continue
+        which = contract_topic(topic)
+        try:
+            value = decode_recorded(which, msgtype, raw)
+        except c.ContractError as exc:
+            key = f"{which}: {exc.reason}"
+            skipped[key] = skipped.get(key, 0) + 1
+            continue
+        if which == c.TOPIC_RUN_INFO:
+            if value["run_id"] not in run_ids:
+                run_ids.append(value["run_id"])
+        else:
+            eid = value.episode_id
+            first_request = eid if first_request is None else min(first_request, eid)
+    check_one_run(run_ids)
     starts_with_its_run = first_request in (None, 1)
     published: dict[str, int] = {}
     for node, values in reports.items():
@@ -396,7 +514,12 @@ def completeness(bags) -> dict:
         t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in sorted(published.items())
     }
     missing = sum(max(0, v["published"] - v["recorded"]) for v in topics.values())
-    return {"topics": topics, "missing": missing, "starts_with_its_run": starts_with_its_run}
+    return {
+        "topics": topics,
+        "missing": missing,
+        "starts_with_its_run": starts_with_its_run,
+        "skipped": skipped,
+    }
 
 
 def published_by(reports: list[dict], from_its_start: bool) -> dict[str, int]:
@@ -406,12 +529,13 @@ def published_by(reports: list[dict], from_its_start: bool) -> dict[str, int]:
     def counts(report):
         out = {}
         for key, value in report.items():
-            if key.startswith("published.") and str(value).isdigit():
+            if key.startswith("published.") and _decimal(value):
                 out[key[len("published.") :]] = int(value)
         return out
 
     def resumed(report):
-        return int(report["resumed"]) if str(report.get("resumed", "")).isdigit() else 0
+        value = report.get("resumed", "")
+        return int(value) if _decimal(value) else 0
 
     before: dict[str, int] = {}  # what it had published before the bags began
     if not from_its_start and reports:
@@ -420,7 +544,11 @@ def published_by(reports: list[dict], from_its_start: bool) -> dict[str, int]:
     for report in reports:
         now, now_resumed = counts(report), resumed(report)
         if now_resumed > last_resumed:  # a resumed sampler: its counts are the run's again
-            total = dict(before)  # (its own first report, before it resumed, may say 0)
+            if from_its_start:  # (its own first report, before it resumed, may say 0)
+                total = dict(before)
+            else:  # what it carried over from its checkpoint was published before the bags:
+                # its first report after resuming (sent at once) is the baseline
+                total = {k: -n for k, n in now.items()}
         elif any(now.get(k, 0) < n for k, n in last.items()):  # a new process of the node
             for k, n in last.items():
                 total[k] = total.get(k, 0) + n
@@ -428,6 +556,11 @@ def published_by(reports: list[dict], from_its_start: bool) -> dict[str, int]:
     for k, n in last.items():
         total[k] = total.get(k, 0) + n
     return {k: max(0, n) for k, n in total.items()}
+
+
+def _decimal(value) -> bool:
+    """A /diagnostics value that is a decimal count (str.isdigit() also takes '²')."""
+    return isinstance(value, str) and value.isascii() and value.isdigit() and len(value) < 20
 
 
 def best_params(run: BagRun) -> dict:

@@ -6,7 +6,8 @@ bag_report BAG [--out DIR]        episodes.csv, summary.json, reward_curve.png (
 bag_compare BAG [BAG ...] --out compare.png
 bag_reeval (BAG | best_params.json) [--seeds FIRST:STOP] [--env ENV_ID]
 bag_check BAG [BAG ...]           recorded vs published message counts per topic (exit 1: missing
-                                  messages; 2: a bag it cannot read, e.g. never closed)
+                                  messages; 2: a bag it cannot read, e.g. never closed, or
+                                  bags of different runs)
 """
 
 from __future__ import annotations
@@ -76,10 +77,14 @@ def write_report(bag, out: str | Path) -> dict:
 def say_skipped(run) -> None:
     """One line on stderr for what the bag holds that is not the run's: junk on a contract
     topic, requests another node sent."""
-    if run.skipped:
-        details = ", ".join(f"{n} on {key}" for key, n in sorted(run.skipped.items()))
+    say_skipped_of(run.skipped, "bag_report")
+
+
+def say_skipped_of(skipped: dict, tool: str) -> None:
+    if skipped:
+        details = ", ".join(f"{n} on {key}" for key, n in sorted(skipped.items()))
         print(
-            f"bag_report: skipped {sum(run.skipped.values())} message(s) that are not the "
+            f"{tool}: skipped {sum(skipped.values())} message(s) that are not the "
             f"run's ({details})",
             file=sys.stderr,
         )
@@ -232,17 +237,29 @@ def reeval(
 
 
 def _bag_errors_exit_2(main):
-    """A bag that does not determine its run: a clear error and exit status 2, not a traceback."""
+    """A bag that does not determine its run: a clear error and exit status 2, not a traceback.
+    Whatever a bag holds, the tools exit with their documented codes (docs/bags.md): a bag's
+    content that none of their checks foresaw is one line and exit 2 as well, never the
+    interpreter's traceback and exit 1 (which bag_check uses for "messages missing")."""
 
     def wrapped(argv=None):
+        tool = Path(sys.argv[0]).name
         try:
             return main(argv)
         except (bag_run.BagError, best_params.BestParamsError) as exc:
-            print(f"{Path(sys.argv[0]).name}: {exc}", file=sys.stderr)
+            print(f"{tool}: {exc}", file=sys.stderr)
             return 2
         except OSError as exc:  # a bag that cannot be read, an --out that cannot be written
             where = f"{exc.filename}: " if exc.filename else ""
-            print(f"{Path(sys.argv[0]).name}: {where}{exc.strerror or exc}", file=sys.stderr)
+            print(f"{tool}: {where}{exc.strerror or exc}", file=sys.stderr)
+            return 2
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:  # (see above)
+            print(
+                f"{tool}: cannot read the bag(s) as a run: {type(exc).__name__}: {exc}",
+                file=sys.stderr,
+            )
             return 2
 
     return wrapped
@@ -268,7 +285,7 @@ def main_check(argv=None):
     ap = argparse.ArgumentParser(
         description="compare a bag's message counts with what the nodes published; exit 1 if "
         "messages are missing, 2 if a bag cannot be read (one never closed: repair it with "
-        "bag_recover)"
+        "bag_recover) or the bags are of different runs"
     )
     ap.add_argument(
         "bag", nargs="+", help="bag folder; a resumed run's bags (bag bag.1 ...) in order"
@@ -281,6 +298,7 @@ def main_check(argv=None):
     )
     args = ap.parse_args(argv)
     check = bag_run.completeness(args.bag)
+    say_skipped_of(check["skipped"], "bag_check")  # junk: skipped, counted, no exit code
     excluded = lambda t: any(t == x or t.endswith("/" + x.lstrip("/")) for x in args.exclude)  # noqa: E731
     topics = {
         t: v for t, v in check["topics"].items() if not excluded(t)

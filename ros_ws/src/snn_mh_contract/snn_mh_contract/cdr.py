@@ -232,18 +232,23 @@ def decode_action_table(buf, max_rows: int | None = None) -> np.ndarray:
 
 
 # --- std_msgs/String ----------------------------------------------------------------------
+def _endian(buf: bytes) -> str:
+    """The struct byte order of plain-CDR bytes; CdrError if they have no such header."""
+    endian = _ENCAPSULATIONS.get(buf[0:2]) if len(buf) >= 4 else None
+    if endian is None:
+        if len(buf) < 4:
+            raise CdrError(f"{len(buf)} bytes: no CDR encapsulation header")
+        raise CdrError(f"encapsulation {buf[0:4].hex()} is not plain CDR", unsupported=True)
+    return endian
+
+
 def decode_string(buf) -> str:
     """The text of a std_msgs/String's plain-CDR bytes (uint32 length counting the closing
     NUL, then the bytes).  Bytes that are not UTF-8 are replaced (U+FFFD), as rclpy's
     deserializer does, so a tool reading a bag sees what the live nodes saw; CdrError for
     bytes that are no String."""
     buf = bytes(buf)
-    n = len(buf)
-    endian = _ENCAPSULATIONS.get(buf[0:2]) if n >= 4 else None
-    if endian is None:
-        if n < 4:
-            raise CdrError(f"{n} bytes: no CDR encapsulation header")
-        raise CdrError(f"encapsulation {buf[0:4].hex()} is not plain CDR", unsupported=True)
+    n, endian = len(buf), _endian(buf)
     if n < 8:
         raise CdrError(f"String cut short ({n} bytes)")
     (length,) = struct.unpack_from(endian + "I", buf, 4)
@@ -290,12 +295,7 @@ def decode_joint_state(buf):
     """
     if not isinstance(buf, bytes):
         buf = bytes(buf)
-    n = len(buf)
-    endian = _ENCAPSULATIONS.get(buf[0:2]) if n >= 4 else None
-    if endian is None:
-        if n < 4:
-            raise CdrError(f"{n} bytes: no CDR encapsulation header")
-        raise CdrError(f"encapsulation {buf[0:4].hex()} is not plain CDR", unsupported=True)
+    n, endian = len(buf), _endian(buf)
     try:
         sec, nanosec = struct.unpack_from(endian + "iI", buf, 4)
         cached = _JS_CACHE.get(endian)

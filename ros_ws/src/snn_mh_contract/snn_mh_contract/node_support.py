@@ -170,6 +170,7 @@ class DropCounters:
         self.drops = Counter()
         self.stats = Counter()
         self.last_request_drop = ""
+        self.frozen: dict | None = None  # what snapshot() and publish() give from freeze() on
         self._last_log = {}
         self._pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         self._timer = node.create_timer(period_s, self.publish)
@@ -210,22 +211,28 @@ class DropCounters:
             for name, n in (state or {}).get(key, {}).items():
                 counter[name] += int(n)
 
+    def freeze(self) -> dict:
+        """Fix the counts reported from now on (a finished sampler: its last /diagnostics report
+        is its summary.json's counters, whatever still arrives); returns them."""
+        self.frozen = self.snapshot()
+        return self.frozen
+
     def snapshot(self) -> dict:
+        if self.frozen is not None:
+            return dict(self.frozen)
         out = {f"dropped.{k}": v for k, v in sorted(self.drops.items())}
         out.update({k: v for k, v in sorted(self.stats.items())})
         out["dropped.total"] = sum(self.drops.values())
         return out
 
     def publish(self):
+        values = self.snapshot()
         status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
+            level=DiagnosticStatus.WARN if values["dropped.total"] else DiagnosticStatus.OK,
             name=self.node.get_fully_qualified_name(),
             hardware_id=self.hardware_id,
-            message=f"{sum(self.drops.values())} inputs dropped",
+            message=f"{values['dropped.total']} inputs dropped",
         )
-        if self.drops:
-            status.level = DiagnosticStatus.WARN
-        values = self.snapshot()
         if self.last_request_drop:
             values["last_request_drop"] = self.last_request_drop
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
