@@ -607,6 +607,15 @@ def test_a_resumed_run_is_rebuilt_from_all_of_its_bags(tmp_path, domain_id):
     assert "missing 0" in stdout and "warning" not in stderr, stdout[-3000:] + stderr[-3000:]
     # the later bag alone is not the run: refused with the reason
     env = graph.workspace_env(domain_id)
+    # ... but bag_check on it alone counts what the resumed sampler carried over from its
+    # checkpoint as published before the bag began, not as missing (issue #34: "missing 81")
+    bag_check = str(graph.resolve_executable("snn_mh_bag", "bag_check", env))
+    steps = ["--exclude", "/plant/state", "--exclude", "/policy/action"]  # not recorded
+    later = subprocess.run(
+        [bag_check, str(out / "bag.1"), *steps], env=env, capture_output=True, text=True
+    )
+    assert later.returncode == 0 and "missing 0" in later.stdout, later.stdout + later.stderr
+    assert "middle of their run" in later.stdout and "/mh/decision" in later.stdout
     bag_report = str(graph.resolve_executable("snn_mh_bag", "bag_report", env))
     alone = subprocess.run(
         [bag_report, str(out / "bag.1"), "--out", str(tmp_path / "alone")],
