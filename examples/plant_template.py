@@ -92,6 +92,7 @@ class TemplatePlant(LockstepPlant):
             reward_threshold=hw.REWARD_THRESHOLD,
             plant="plant_template",
             seedable=hw.SEEDABLE,
+            control_period_s=hw.DT,  # plant time per step: summary.json's plant_time_s
             return_bounds=[0.0, float(hw.MAX_EPISODE_STEPS)],  # +1 per step: within [0, steps]
             details={"action_timeout_s": settings.action_timeout_s},
         )

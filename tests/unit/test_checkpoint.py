@@ -2,6 +2,8 @@
 
 import json
 import pickle
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,6 +78,9 @@ def test_the_file_is_plain_json_with_a_version(tmp_path):
     doc = json.loads(path.read_text())
     assert doc["format"] == "snn_mh_checkpoint" and doc["version"] == checkpoint.VERSION
     assert doc["state"]["chain_set"]["trainers"][0]["chain"]["rng"]["bit_generator"] == "PCG64"
+    # docs/faults.md names the version the files have (it said 5 when they were 6: issue #34)
+    faults = (Path(__file__).resolve().parents[2] / "docs" / "faults.md").read_text()
+    assert re.findall(r"format version (\d+)", faults) == [str(checkpoint.VERSION)]
 
 
 def refused(path, cfg=CONFIGS["one chain"], seed=11, n_params=3) -> str:

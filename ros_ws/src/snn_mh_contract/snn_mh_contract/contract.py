@@ -34,14 +34,16 @@ from snn_mh_core.seeds import Role
 CONTRACT_VERSION = "2.0"
 CONTRACT_MAJOR = 2
 CHANGES_FROM_1 = (
-    'contract_version is "2.0" and another major version is refused at once (P1)',
-    "roles are proposal, current, validation and test, 1.0's heldout is gone (P17)",
-    "seeds are below 2^32 (P17)",
-    "requests are dropped while more than one node publishes them, as request_conflict (P18)",
-    "/diagnostics is WARN once anything was dropped and carries requests_dropped, "
-    "last_request_drop and a plant's steps (P19)",
-    "a second answer to a state is a dropped stale_action (P10)",
-    "table strides are checked and more rows than batch_size is wrong_size (P4, P11)",
+    'new in 2.0: contract_version is "2.0" and another major version is refused at once (P1)',
+    "new in 2.0: /diagnostics carries requests_dropped, last_request_drop and a plant's steps "
+    "(P19)",
+    "since 1.1: roles are proposal, current, validation and test, 1.0's heldout is gone (P17)",
+    "since 1.1: seeds are below 2^32 (P17)",
+    "since 1.1: requests are dropped while more than one node publishes them, as "
+    "request_conflict (P18)",
+    "since 1.1: /diagnostics is WARN once anything was dropped (P19)",
+    "since 1.1: a second answer to a state is a dropped stale_action (P10)",
+    "since 1.1: table strides are checked and more rows than batch_size is wrong_size (P4, P11)",
 )
 
 # --- topics --------------------------------------------------------------------------------
@@ -147,16 +149,21 @@ DROP_REASONS = {
     "bad_field": (
         "any",
         "a required field is missing or of the wrong type, an id or seed is out of range "
-        "(ids: integers in [0, 2^53), episode_id >= 1, in JSON and tables alike; seed in "
-        "[0, 2^32)), role/status/timing is not one of its values; a JointState without one "
-        "of the controller's joints, or naming a joint twice",
+        "(ids: integers in [0, 2^53), episode_id >= 1, in JSON and tables alike: a table's "
+        "id that is negative, not an integer or not finite; seed in [0, 2^32)), "
+        "role/status/timing is not one of its values, a contract_version is missing or not "
+        '"MAJOR.MINOR"; a JointState without one of the controller\'s joints, or naming a '
+        "joint twice",
     ),
     "non_finite": (
         "any",
         "NaN or ±inf in any number of any message (JSON or table), or a JSON number beyond "
         "float64's range (which reads as ±inf)",
     ),
-    "bad_version": ("any", "a plant/info whose contract_version is not of major version 2"),
+    "bad_version": (
+        "any",
+        "a well-formed plant/info whose contract_version is of another major version than 2",
+    ),
     # plants: actions
     "mismatched_action": (
         "plant",
