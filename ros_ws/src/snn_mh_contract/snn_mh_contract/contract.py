@@ -316,14 +316,29 @@ def _to_json_msg(payload: dict) -> String:
 
 
 class _Parsed(dict):
-    """A JSON message's top-level object, and the first number in it that is not finite (the
-    decoders raise non_finite for it after their bad_field checks: the table's order)."""
+    """A JSON message's top-level object, and the first NaN/±inf constant or integer beyond
+    float64 in its text (the decoders raise non_finite after their bad_field checks: the
+    table's order)."""
 
     non_finite: str | None = None
 
-    def check_finite(self) -> None:
+    def check_finite(self, numbers=(), walk=()) -> None:
+        """non_finite for what the text held, for a float of `numbers` (the message's fields
+        a decoder keeps) that is not finite (a literal beyond float64 such as 1e999 reads as
+        inf), and for any in the objects of `walk` (the free-form parts it keeps)."""
         if self.non_finite is not None:
             raise ContractError("non_finite", self.non_finite)
+        if not all(map(math.isfinite, numbers)):
+            raise ContractError("non_finite", "a number is not finite (or beyond float64)")
+        stack = list(walk)
+        while stack:
+            item = stack.pop()
+            if isinstance(item, float) and not math.isfinite(item):
+                raise ContractError("non_finite", f"a value {item} in a free-form field")
+            if isinstance(item, dict):
+                stack.extend(item.values())
+            elif isinstance(item, list):
+                stack.extend(item)
 
 
 _BRACKETS = re.compile(r"[\[\]{}]")
@@ -353,16 +368,12 @@ def _parse(msg) -> _Parsed:
         raise ContractError("too_deep", f"nested more than {MAX_JSON_DEPTH} deep")
     if "\ufffd" in text:  # rclpy (and the bag tools) read bytes that are not UTF-8 as U+FFFD
         raise ContractError("malformed_json", "the text is not valid UTF-8")
-    found: list[str] = []
+    found: list[str] = []  # (floats are C's: a decoder checks those it keeps, check_finite)
 
     def number(literal: str, value: float):
         if not found:
             found.append(f"number {literal[:40]} is not finite (or beyond float64)")
         return value
-
-    def parse_float(literal: str) -> float:
-        value = float(literal)
-        return value if math.isfinite(value) else number(literal, value)
 
     def parse_int(literal: str):
         sign = -1.0 if literal.startswith("-") else 1.0
@@ -375,9 +386,7 @@ def _parse(msg) -> _Parsed:
         return number(name, float(name.replace("Infinity", "inf")))
 
     try:
-        payload = json.loads(
-            text, parse_float=parse_float, parse_int=parse_int, parse_constant=parse_constant
-        )
+        payload = json.loads(text, parse_int=parse_int, parse_constant=parse_constant)
     except RecursionError:  # (the depth check above makes this unreachable; kept as a guard)
         raise ContractError("too_deep", "nested too deep to parse") from None
     except (ValueError, TypeError) as exc:
@@ -397,7 +406,7 @@ def _parse(msg) -> _Parsed:
 def _from_json_msg(msg) -> dict:
     """A free-form JSON message's object (every check of _parse, non_finite included)."""
     payload = _parse(msg)
-    payload.check_finite()
+    payload.check_finite(walk=[payload])
     return dict(payload)
 
 
@@ -407,6 +416,19 @@ def _is_int(value) -> bool:
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+_NUMBER_TYPES = {int, float}
+
+
+def _all_numbers(values: list) -> bool:
+    """Every value an int or a float (not a bool): the fast check of long lists (theta)."""
+    return set(map(type, values)) <= _NUMBER_TYPES
+
+
+def _numbers(*values) -> list:
+    """The values that are not None (optional fields), for check_finite."""
+    return [v for v in values if v is not None]
 
 
 def _int_field(payload, name, minimum=0):
@@ -429,7 +451,7 @@ def _float_field(payload, name):
 
 def _float_list_field(payload, name):
     values = payload.get(name)
-    if not isinstance(values, list) or not all(map(_is_number, values)):
+    if not isinstance(values, list) or not _all_numbers(values):
         raise ContractError("bad_field", f"{name} must be a list of numbers")
     return [float(x) for x in values]
 
@@ -542,7 +564,10 @@ def decode_plant_info(msg: String) -> PlantInfo:
         if all(map(math.isfinite, bounds)) and not bounds[0] < bounds[1]:
             raise ContractError("bad_field", f"return_bounds need low < high, got {bounds!r}")
         info.return_bounds = [float(bounds[0]), float(bounds[1])]
-    p.check_finite()
+    p.check_finite(
+        _numbers(info.reward_threshold, info.control_period_s, *(info.return_bounds or ())),
+        [details],
+    )
     if not ours:
         _refuse_version(p)
     return info
@@ -598,7 +623,7 @@ def decode_layout(msg: String) -> dict:
     for key in ("settings", "deployed"):
         if not isinstance(p.get(key, {}), dict):
             raise ContractError("bad_field", f"layout {key} must be an object")
-    p.check_finite()
+    p.check_finite(walk=[p])
     return dict(p)
 
 
@@ -616,7 +641,7 @@ def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
     theta = p.get("theta")
     if n_params is not None and isinstance(theta, list) and len(theta) != n_params:
         raise ContractError("wrong_size", f"theta has {len(theta)} values, layout has {n_params}")
-    if not isinstance(theta, list) or not all(map(_is_number, theta)):
+    if not isinstance(theta, list) or not _all_numbers(theta):
         raise ContractError("bad_field", "theta must be a list of numbers")
     req = EpisodeRequest(
         episode_id=_int_field(p, "episode_id", 1),
@@ -628,7 +653,7 @@ def decode_request(msg: String, n_params: int | None = None) -> EpisodeRequest:
         layout_kind=str(p.get("layout_kind", "")),
         iteration=_int_field(p, "iteration", 0) if "iteration" in p else 0,
     )
-    p.check_finite()
+    p.check_finite(req.theta)
     return req
 
 
@@ -658,7 +683,7 @@ def decode_result(msg: String) -> EpisodeResult:
         if p.get("initial_obs") is not None
         else None,
     )
-    p.check_finite()
+    p.check_finite([res.episode_return, *(res.initial_obs or ())])
     return res
 
 
@@ -684,7 +709,7 @@ def decode_decision(msg: String) -> dict:
         raise ContractError(
             "bad_field", f"accepted must be true or false, got {p.get('accepted')!r}"
         )
-    p.check_finite()
+    p.check_finite(walk=[p])
     return dict(p)
 
 
@@ -699,7 +724,7 @@ def decode_run_info(msg: String) -> dict:
     _int_field(p, "seed", 0)
     if not isinstance(p.get("config"), dict):
         raise ContractError("bad_field", "config must be an object")
-    p.check_finite()
+    p.check_finite(walk=[p])
     return dict(p)
 
 
