@@ -157,8 +157,9 @@ DROP_REASONS = {
     ),
     "non_finite": (
         "any",
-        "NaN or ±inf in any number of any message (JSON or table), or a JSON number beyond "
-        "float64's range (which reads as ±inf)",
+        "NaN or ±inf in any number of any message (JSON: a NaN or Infinity constant or an "
+        "integer beyond float64's range anywhere, or a number that reads as ±inf, such as "
+        "1e999, in a field the node uses)",
     ),
     "bad_version": (
         "any",
