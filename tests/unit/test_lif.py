@@ -253,3 +253,152 @@ def test_the_single_network_step_takes_over_a_running_network_and_knows_its_limi
         assert not LifSingle.supports(general)
         with pytest.raises(ValueError, match="LifSingle runs one noise-free network"):
             LifSingle(general)
+
+
+# -- a hidden layer (hidden_neurons > 0) ------------------------------------------------------
+def test_hidden_layer_by_hand():
+    """One input, two hidden neurons, two outputs, M = 2.  s = 1.
+    hidden: W_in = [2, 0.5], alpha_h 0.5, mu_h 0.9:
+        h0: Vh1 = 0.5*2 = 1.0 >= 0.9 -> spike, reset; Vh2 = 1.0 -> spike again
+        h1: Vh1 = 0.25; Vh2 = 0.375 (silent)
+    outputs: W_out = [[1, 0], [0, 5]], alpha 0.5, mu 0.4, no lateral weights:
+        o0: J = W_out·h = 1 at m = 1 and 2: V1 = 0.5 >= 0.4 -> spike, reset; V2 = 0.5 -> spike
+        o1: J = 0 (h1 never fires): V stays 0
+    The hidden spikes of step m drive the outputs in the same step m."""
+    shape = LifShape(1, 2, hidden_neurons=2)
+    theta = pack(
+        shape,
+        [[2.0], [0.5]],
+        np.zeros((2, 2)),
+        [0.5, 0.5],
+        [0.4, 0.4],
+        W_out=[[1.0, 0.0], [0.0, 5.0]],
+        alpha_hidden=[0.5, 0.5],
+        mu_hidden=[0.9, 0.9],
+    )
+    net = LifNetwork(shape, theta, sim_steps=2)
+    action, counts = net.step([[1.0]])
+    np.testing.assert_allclose(counts, [[2.0, 0.0]])
+    np.testing.assert_allclose(net.Vh, [[0.0, 0.375]])
+    np.testing.assert_allclose(net.V, [[0.0, 0.0]])
+    assert action.tolist() == [0]
+    net.reset()
+    assert not net.Vh.any() and not net.V.any()
+
+
+def test_hidden_layout_blocks_and_sizes():
+    shape = LifShape(6, 3, 8)
+    layout = shape.layout()
+    assert layout["kind"] == "snn_policy/lif-2layer/v1" and layout["hidden_neurons"] == 8
+    assert layout["n_neurons"] == 6 + 8 + 3
+    assert [b["name"] for b in layout["blocks"]] == [
+        "W_in", "W_out", "W_lateral", "alpha_hidden", "mu_hidden", "alpha", "mu"
+    ]  # fmt: skip
+    assert layout["n_params"] == 8 * 6 + 3 * 8 + 9 + 8 + 8 + 3 + 3 == shape.n_params
+    assert LifShape.of_layout(layout) == shape
+    one = LifShape(6, 3).layout()
+    assert "hidden_neurons" not in one and LifShape.of_layout(one) == LifShape(6, 3)
+    for bad in (
+        {**layout, "hidden_neurons": 0},
+        {**one, "hidden_neurons": 4},
+        {**layout, "kind": "other"},
+    ):
+        with pytest.raises(ValueError):
+            LifShape.of_layout(bad)
+    with pytest.raises(ValueError, match="hidden_neurons"):
+        LifShape(6, 3, -1)
+    from snn_mh_core.lif import Architecture
+
+    with pytest.raises(ValueError, match="hidden_neurons must be in"):
+        Architecture(hidden_neurons=100000)
+    theta = np.random.default_rng(0).normal(0, 3, size=(3, shape.n_params))
+    p = unpack(shape, theta)
+    assert p.W_in.shape == (3, 8, 6) and p.W_out.shape == (3, 3, 8)
+    assert np.all((p.alpha_hidden > 0) & (p.alpha_hidden < 1)) and np.all(p.mu_hidden > 0)
+    round_trip = pack(shape, **{k: np.asarray(v) for k, v in p.as_dict(1).items()})
+    np.testing.assert_allclose(round_trip, theta[1], rtol=1e-9, atol=1e-9)
+
+
+HIDDEN_DEVICES = [
+    DeviceModel(),
+    DeviceModel(weight_bits=5, mismatch_std=0.2, membrane_noise_std=0.05, device_seed=3),
+    DeviceModel(mismatch_std=0.2, device_seed=3, mismatch_per_episode=True),
+]
+
+
+@pytest.mark.parametrize("device", HIDDEN_DEVICES)
+def test_hidden_pool_steps_each_slot_like_its_own_network(device):
+    from snn_mh_core.lif import LifPool
+
+    shape = LifShape(4, 3, 6)
+    rng = np.random.default_rng(4)
+    thetas = rng.normal(0.0, 1.5, (4, shape.n_params))
+    singles = [
+        LifNetwork(shape, thetas[i], sim_steps=6, device=device, noise_seed=50 + i)
+        for i in range(4)
+    ]
+    pool = LifPool(shape, capacity=5, sim_steps=6, device=device)
+    for i in range(4):
+        pool.load(4 - i, thetas[i], noise_seed=50 + i)
+    spikes = 0
+    for step in range(25):
+        active = [i for i in range(4) if not (i == 1 and step % 4 == 0)]
+        obs = rng.standard_normal((len(active), 4)) * 2.0
+        got = pool.step([4 - i for i in active], obs)
+        want = []
+        for k, i in enumerate(active):
+            a, c = singles[i].step(obs[k][None, :])
+            want.append(int(a[0]))
+            spikes += int(c.sum())
+        assert got.tolist() == want
+        for i in active:
+            assert pool.Vh[4 - i].tobytes() == singles[i].Vh[0].tobytes()
+    assert spikes > 100
+
+
+def test_the_device_programs_every_layer():
+    shape = LifShape(4, 2, 5)
+    theta = np.random.default_rng(6).normal(0, 1, shape.n_params)
+    ideal = LifNetwork(shape, theta).params
+    q = LifNetwork(shape, theta, device=DeviceModel(weight_bits=3)).params
+    for name in ("W_in", "W_out", "W_lateral"):  # 3 bits: at most 7 levels per matrix
+        assert np.unique(getattr(q, name)).size <= 7
+        assert not np.array_equal(getattr(q, name), getattr(ideal, name))
+    m = LifNetwork(shape, theta, device=DeviceModel(mismatch_std=0.2, device_seed=1)).params
+    for name in m.names():
+        assert not np.array_equal(getattr(m, name), getattr(ideal, name)), name
+    noisy = LifNetwork(shape, theta, 4, device=DeviceModel(membrane_noise_std=0.3), noise_seed=2)
+    clean = LifNetwork(shape, theta, 4)
+    obs = np.ones((1, 4))
+    noisy.step(obs)
+    clean.step(obs)
+    assert not np.array_equal(noisy.Vh, clean.Vh)  # noise on the hidden membranes too
+
+
+@pytest.mark.parametrize("device", [None, DeviceModel(weight_bits=4)])
+def test_the_single_network_step_is_simulate_bit_for_bit_with_a_hidden_layer(device):
+    rng = np.random.default_rng(12)
+    spikes = hidden_spikes = 0
+    for _ in range(60):
+        shape = LifShape(
+            int(rng.integers(1, 7)),
+            int(rng.integers(2, LifSingle.MAX_ACTIONS + 1)),
+            int(rng.integers(1, 17)),
+        )
+        theta = rng.normal(0.0, float(rng.choice([0.3, 1.0, 3.0])), shape.n_params)
+        scale, sim_steps = rng.uniform(0.5, 2.0, shape.obs_dim), int(rng.integers(1, 12))
+        ref = LifNetwork(shape, theta, sim_steps, scale, device)
+        single = LifSingle(LifNetwork(shape, theta, sim_steps, scale, device))
+        for k in range(30):
+            if k == 20:
+                ref.reset()
+                single.reset()
+            obs = rng.normal(0.0, 1.0, shape.obs_dim) * 10.0 ** rng.integers(-1, 2)
+            before = ref.Vh.copy()
+            want, counts = ref.step(obs[None])
+            assert single.act(obs) == int(want[0])
+            assert np.array(single.V).tobytes() == ref.V[0].tobytes()
+            assert np.array(single.Vh).tobytes() == ref.Vh[0].tobytes()
+            spikes += int(counts.sum())
+            hidden_spikes += int(np.sum(ref.Vh == 0.0) - np.sum(before == 0.0) > 0)
+    assert spikes > 500 and hidden_spikes > 50

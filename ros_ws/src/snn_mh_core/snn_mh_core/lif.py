@@ -1,14 +1,25 @@
-"""One-layer leaky integrate-and-fire (LIF) network, batched over parameter sets.
+"""Leaky integrate-and-fire (LIF) networks, batched over parameter sets: the paper's one layer
+of LIF outputs, or (hidden_neurons H > 0) a hidden LIF layer between the inputs and them.
 
-Plain numpy, no ROS.  Equations from the paper (Methods, "Spiking Neural Networks"):
+Plain numpy, no ROS.  Equations from the paper (Methods, "Spiking Neural Networks"), H = 0:
 
     J[m] = W_in · s + W_lateral · u[m-1]          input current of every output neuron
     V[m] = alpha · V[m-1] + (1 - alpha) · J[m]     leaky integration
     u[m] = 1 where V[m] >= mu, then V[m] <- 0      spike and reset to zero
 
+With a hidden layer (H > 0; feed-forward, no lateral weights of its own), at step m:
+
+    Vh[m] = alpha_hidden · Vh[m-1] + (1 - alpha_hidden) · W_in · s        hidden LIF layer
+    h[m]  = 1 where Vh[m] >= mu_hidden, then Vh[m] <- 0
+    J[m]  = W_out · h[m] + W_lateral · u[m-1]                             output neurons
+    V[m], u[m] as above
+
+The hidden spikes of step m drive the outputs in the same step m (a feed-forward edge has
+no delay); the output's lateral weights carry the previous step's spikes, as for H = 0.
+
 The observation s is held constant for the M simulation steps of one environment step.
 The network has obs_dim input neurons (the observation itself, as in the paper's
-"6 neurons (4 input, 2 output)") and one LIF output neuron per discrete action.
+"6 neurons (4 input, 2 output)"), H hidden LIF neurons and one LIF output neuron per action.
 
 Readout (one action per environment step): the output neuron with the most spikes over
 the M steps wins; ties are broken by the larger membrane potential V[M] after the last
@@ -16,9 +27,11 @@ step (so a silent network still acts on sub-threshold evidence), then by the low
 
 The learnable parameters live in an unconstrained vector theta (what MH samples):
 
-    theta = [ W_in (A*O) | W_lateral (A*A) | alpha_raw (A) | mu_raw (A) ]
-    alpha = sigmoid(alpha_raw)  in (0, 1)        per neuron
-    mu    = exp(mu_raw)         in (0, inf)      per neuron
+    H = 0:  theta = [ W_in (A*O) | W_lateral (A*A) | alpha_raw (A) | mu_raw (A) ]
+    H > 0:  theta = [ W_in (H*O) | W_out (A*H) | W_lateral (A*A) | alpha_hidden_raw (H) |
+                      mu_hidden_raw (H) | alpha_raw (A) | mu_raw (A) ]
+    alpha = sigmoid(alpha_raw)  in (0, 1)        per neuron (alpha_hidden alike)
+    mu    = exp(mu_raw)         in (0, inf)      per neuron (mu_hidden alike)
 
 Every array carries a leading batch dimension B (one row per parameter set).
 """
@@ -32,10 +45,16 @@ import numpy as np
 
 from snn_mh_core.params import in_range, param, validate
 
-LAYOUT_KIND = "snn_policy/lif-1layer/v1"
+LAYOUT_KIND = "snn_policy/lif-1layer/v1"  # hidden_neurons 0: the paper's network
+HIDDEN_LAYOUT_KIND = "snn_policy/lif-2layer/v1"  # hidden_neurons > 0
+LAYOUT_KINDS = (LAYOUT_KIND, HIDDEN_LAYOUT_KIND)
+MAX_HIDDEN = 256  # the largest hidden layer a layout may announce
 READOUT = (
     "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
 )
+# the contractions of simulate(), named once (LifSingle calls the very same ones)
+DRIVE = "bao,bo->ba"  # W_in · s (of the first LIF layer)
+RECURRENT = "bak,bk->ba"  # W · spikes (W_lateral · u, W_out · h)
 
 
 def sigmoid(x):
@@ -48,28 +67,63 @@ def logit(p):
 
 
 @dataclass(frozen=True)
+class Architecture:
+    """The network's size beyond what the plant fixes (its inputs and actions): one setting,
+    a parameter of snn_policy and of the in-process trainer."""
+
+    hidden_neurons: int = param(
+        0,
+        "LIF neurons of a hidden layer between the inputs and the output neurons "
+        "(feed-forward; 0 = the paper's one-layer network)",
+        in_range(0, MAX_HIDDEN),
+    )
+
+    def __post_init__(self):
+        validate(self)
+
+
+@dataclass(frozen=True)
 class LifShape:
-    """Sizes of the network; everything else follows from these two numbers."""
+    """Sizes of the network; everything else follows from these three numbers."""
 
     obs_dim: int
     n_actions: int
+    hidden_neurons: int = 0
 
     def __post_init__(self):
         if self.obs_dim < 1 or self.n_actions < 2:
             raise ValueError(
                 f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}"
             )
+        if not 0 <= self.hidden_neurons <= MAX_HIDDEN:
+            raise ValueError(
+                f"hidden_neurons must be in [0, {MAX_HIDDEN}], got {self.hidden_neurons}"
+            )
 
     @property
     def n_neurons(self) -> int:
-        return self.obs_dim + self.n_actions
+        return self.obs_dim + self.hidden_neurons + self.n_actions
+
+    @property
+    def kind(self) -> str:
+        return HIDDEN_LAYOUT_KIND if self.hidden_neurons else LAYOUT_KIND
 
     def blocks(self):
         """(name, shape, transform, constraint) of every block of theta, in order."""
-        A, Ob = self.n_actions, self.obs_dim
+        A, Ob, H = self.n_actions, self.obs_dim, self.hidden_neurons
+        if not H:
+            return (
+                ("W_in", (A, Ob), "identity", "real"),
+                ("W_lateral", (A, A), "identity", "real"),
+                ("alpha", (A,), "sigmoid", "0 < alpha < 1"),
+                ("mu", (A,), "exp", "mu > 0"),
+            )
         return (
-            ("W_in", (A, Ob), "identity", "real"),
+            ("W_in", (H, Ob), "identity", "real"),
+            ("W_out", (A, H), "identity", "real"),
             ("W_lateral", (A, A), "identity", "real"),
+            ("alpha_hidden", (H,), "sigmoid", "0 < alpha_hidden < 1"),
+            ("mu_hidden", (H,), "exp", "mu_hidden > 0"),
             ("alpha", (A,), "sigmoid", "0 < alpha < 1"),
             ("mu", (A,), "exp", "mu > 0"),
         )
@@ -94,32 +148,59 @@ class LifShape:
                 }
             )
             offset += size
-        return {
-            "kind": LAYOUT_KIND,
-            "obs_dim": self.obs_dim,
-            "n_actions": self.n_actions,
-            "n_neurons": self.n_neurons,
-            "n_params": offset,
-            "blocks": blocks,
-        }
+        layout = {"kind": self.kind, "obs_dim": self.obs_dim, "n_actions": self.n_actions}
+        if self.hidden_neurons:  # (a one-layer layout stays what it always was)
+            layout["hidden_neurons"] = self.hidden_neurons
+        return {**layout, "n_neurons": self.n_neurons, "n_params": offset, "blocks": blocks}
+
+    @classmethod
+    def of_layout(cls, layout) -> "LifShape":
+        """The shape a layout announces (its kind and sizes; the blocks are not looked at);
+        ValueError with one line if it is not a LIF layout."""
+        if not isinstance(layout, dict):
+            raise ValueError("the layout is not an object")
+        kind = layout.get("kind")
+        if kind not in LAYOUT_KINDS:
+            raise ValueError(f"layout kind {kind!r} is not one of {', '.join(LAYOUT_KINDS)}")
+        sizes = [layout.get("obs_dim"), layout.get("n_actions")]
+        if kind == HIDDEN_LAYOUT_KIND:
+            sizes.append(layout.get("hidden_neurons"))
+            if not isinstance(sizes[2], int) or isinstance(sizes[2], bool) or sizes[2] < 1:
+                raise ValueError(f"a {kind} layout needs hidden_neurons >= 1, got {sizes[2]!r}")
+        elif "hidden_neurons" in layout:
+            raise ValueError(f"a {kind} layout has no hidden_neurons")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in sizes):
+            raise ValueError(f"layout obs_dim/n_actions must be integers, got {sizes[:2]!r}")
+        return cls(*sizes)
 
 
 @dataclass
 class LifParams:
-    """Constrained parameters of B networks."""
+    """Constrained parameters of B networks (the hidden layer's: None when there is none)."""
 
-    W_in: np.ndarray  # (B, A, O)
+    W_in: np.ndarray  # (B, A, O), or (B, H, O) into the hidden layer
     W_lateral: np.ndarray  # (B, A, A)
     alpha: np.ndarray  # (B, A)
     mu: np.ndarray  # (B, A)
+    W_out: np.ndarray | None = None  # (B, A, H)
+    alpha_hidden: np.ndarray | None = None  # (B, H)
+    mu_hidden: np.ndarray | None = None  # (B, H)
+
+    def names(self) -> tuple[str, ...]:
+        """The fields this network has."""
+        base = ("W_in", "W_lateral", "alpha", "mu")
+        return base if self.W_out is None else base + ("W_out", "alpha_hidden", "mu_hidden")
+
+    def rows(self, rows) -> "LifParams":
+        """The networks of `rows` (a slice or index array)."""
+        return LifParams(**{name: getattr(self, name)[rows] for name in self.names()})
 
     def as_dict(self, index: int = 0) -> dict:
-        return {
-            "W_in": self.W_in[index].tolist(),
-            "W_lateral": self.W_lateral[index].tolist(),
-            "alpha": self.alpha[index].tolist(),
-            "mu": self.mu[index].tolist(),
-        }
+        return {name: getattr(self, name)[index].tolist() for name in self.names()}
+
+
+TRANSFORMS = {"identity": lambda x: x, "sigmoid": sigmoid, "exp": np.exp}
+INVERSES = {"identity": lambda x: x, "sigmoid": logit, "exp": np.log}
 
 
 def unpack(shape: LifShape, theta) -> LifParams:
@@ -127,40 +208,41 @@ def unpack(shape: LifShape, theta) -> LifParams:
     theta = np.atleast_2d(np.asarray(theta, dtype=np.float64))
     if theta.shape[1] != shape.n_params:
         raise ValueError(f"theta has {theta.shape[1]} values, layout needs {shape.n_params}")
-    B, A, Ob = theta.shape[0], shape.n_actions, shape.obs_dim
-    i = 0
-    W_in = theta[:, i : i + A * Ob].reshape(B, A, Ob)
-    i += A * Ob
-    W_lateral = theta[:, i : i + A * A].reshape(B, A, A)
-    i += A * A
-    alpha = sigmoid(theta[:, i : i + A])
-    i += A
-    mu = np.exp(theta[:, i : i + A])
-    return LifParams(W_in, W_lateral, alpha, mu)
+    B, i, values = theta.shape[0], 0, {}
+    for name, block, transform, _ in shape.blocks():
+        size = int(np.prod(block))
+        values[name] = TRANSFORMS[transform](theta[:, i : i + size].reshape((B, *block)))
+        i += size
+    return LifParams(**values)
 
 
-def pack(shape: LifShape, W_in, W_lateral, alpha, mu) -> np.ndarray:
-    """Inverse of unpack for one network: constrained values -> theta (n_params,)."""
-    alpha, mu = np.asarray(alpha, float), np.asarray(mu, float)
-    if np.any(alpha <= 0) or np.any(alpha >= 1) or np.any(mu <= 0):
-        raise ValueError("constraints violated: need 0 < alpha < 1 and mu > 0")
-    A = shape.n_actions
-    return np.concatenate(
-        [
-            np.asarray(W_in, float).reshape(-1),
-            np.asarray(W_lateral, float).reshape(-1),
-            logit(np.broadcast_to(alpha, (A,))),
-            np.log(np.broadcast_to(mu, (A,))),
-        ]
-    )
+def pack(shape: LifShape, W_in, W_lateral, alpha, mu, **hidden) -> np.ndarray:
+    """Inverse of unpack for one network: constrained values -> theta (n_params,).  A network
+    with a hidden layer also takes W_out, alpha_hidden and mu_hidden (keywords)."""
+    values = {"W_in": W_in, "W_lateral": W_lateral, "alpha": alpha, "mu": mu, **hidden}
+    names = [name for name, *_ in shape.blocks()]
+    if set(values) != set(names):
+        raise ValueError(f"this network's blocks are {names}, got {sorted(values)}")
+    parts = []
+    for name, block, transform, constraint in shape.blocks():
+        v = np.broadcast_to(np.asarray(values[name], float), block)
+        if (transform == "sigmoid" and np.any((v <= 0) | (v >= 1))) or (
+            transform == "exp" and np.any(v <= 0)
+        ):
+            raise ValueError(f"constraints violated: need {constraint}")
+        parts.append(INVERSES[transform](v).reshape(-1))
+    return np.concatenate(parts)
 
 
 @dataclass(frozen=True)
 class DeviceModel:
     """Non-idealities of an analog neuromorphic chip running the network (all off by default).
 
-    weight_bits         W_in and W_lateral are programmed as signed N-bit levels (per matrix,
-                        scale = max|w| / (2^(N-1) - 1)); 0 = exact weights.
+    Every layer is on the chip: the hidden layer's weights and neurons (hidden_neurons > 0)
+    get the same non-idealities as the output layer's.
+
+    weight_bits         every weight matrix (W_in, W_out, W_lateral) is programmed as signed
+                        N-bit levels (per matrix, scale = max|w| / (2^(N-1) - 1)); 0 = exact.
     mismatch_std        fixed-pattern mismatch, drawn once per device (device_seed): every
                         weight, threshold mu and decay alpha is multiplied by
                         (1 + mismatch_std * n), n ~ N(0, 1) per synapse/neuron; alpha is kept
@@ -204,24 +286,27 @@ class DeviceModel:
 
     def apply(self, shape: LifShape, p: LifParams, episode_seed: int | None = None) -> LifParams:
         """The network as this device runs it (in the episode with `episode_seed`)."""
-        W_in, W_lateral, alpha, mu = p.W_in, p.W_lateral, p.alpha, p.mu
+        values = {name: getattr(p, name) for name in p.names()}
+        weights = [w for w in ("W_in", "W_lateral", "W_out") if w in values]
         if self.weight_bits:
-            W_in, W_lateral = (
-                quantize(W_in, self.weight_bits),
-                quantize(W_lateral, self.weight_bits),
-            )
+            for w in weights:
+                values[w] = quantize(values[w], self.weight_bits)
         if self.mismatch_per_episode:  # a new chip per episode: two-word vs three-word seeds
             chip = None if episode_seed is None else [self.device_seed, int(episode_seed), 0xC41F]
         else:
             chip = [self.device_seed, 0xC41F]  # the same chip every time
         if self.mismatch_std and chip is not None:
             rng = np.random.default_rng(chip)
-            A, Ob = shape.n_actions, shape.obs_dim
-            gain = lambda *dims: 1.0 + self.mismatch_std * rng.standard_normal(dims)  # noqa: E731
-            W_in, W_lateral = W_in * gain(A, Ob), W_lateral * gain(A, A)
-            alpha = np.clip(alpha * gain(A), 1e-6, 1.0 - 1e-6)
-            mu = np.maximum(mu * gain(A), 1e-9)
-        return LifParams(W_in, W_lateral, alpha, mu)
+            gain = lambda x: 1.0 + self.mismatch_std * rng.standard_normal(x.shape[1:])  # noqa: E731
+            # drawn in this order (the one-layer network's first, as it always was)
+            for w, alpha, mu in (("W_in", None, None), ("W_lateral", "alpha", "mu")) + (
+                (("W_out", "alpha_hidden", "mu_hidden"),) if "W_out" in values else ()
+            ):
+                values[w] = values[w] * gain(values[w])
+                if alpha is not None:
+                    values[alpha] = np.clip(values[alpha] * gain(values[alpha]), 1e-6, 1 - 1e-6)
+                    values[mu] = np.maximum(values[mu] * gain(values[mu]), 1e-9)
+        return LifParams(**values)
 
     def as_dict(self) -> dict:
         """The settings (mismatch_per_episode only when on, so one-chip records are unchanged)."""
@@ -297,15 +382,14 @@ class LifNetwork:
         self.batch = self.params.W_in.shape[0]
         self.V = np.zeros((self.batch, shape.n_actions))
         self.u = np.zeros((self.batch, shape.n_actions))
+        self.Vh = np.zeros((self.batch, shape.hidden_neurons))  # the hidden layer's (H > 0)
 
     def reset(self, rows=None):
         """Zero the membrane and spike state (all rows, or a boolean/index selection)."""
-        if rows is None:
-            self.V[:] = 0.0
-            self.u[:] = 0.0
-        else:
-            self.V[rows] = 0.0
-            self.u[rows] = 0.0
+        rows = slice(None) if rows is None else rows
+        self.V[rows] = 0.0
+        self.u[rows] = 0.0
+        self.Vh[rows] = 0.0
 
     def step(self, obs) -> tuple[np.ndarray, np.ndarray]:
         """Run M LIF steps on obs (B, O); return (actions (B,), spike counts (B, A))."""
@@ -318,24 +402,37 @@ class LifNetwork:
             if self.noise_std
             else None
         )
-        actions, counts, self.V, self.u = simulate(
-            self.params, self.V, self.u, s, self.sim_steps, noise
+        actions, counts, self.V, self.u, self.Vh = simulate(
+            self.params, self.V, self.u, s, self.sim_steps, noise, self.Vh
         )
         return actions, counts
 
 
-def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
+def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None, Vh=None):
     """M = sim_steps LIF steps of B networks on the (scaled) observations s (B, O).
 
-    Returns (actions (B,), spike counts (B, A), V, u).  Every row is computed independently
-    of the others, bit for bit, whatever B is: a batch gives exactly the B = 1 results.
-    noise(shape) -> membrane noise added at every step (None: no noise).
+    Returns (actions (B,), spike counts (B, A), V, u, Vh).  Every row is computed
+    independently of the others, bit for bit, whatever B is: a batch gives exactly the B = 1
+    results.  noise(shape) -> membrane noise added at every step (None: no noise), to the
+    hidden layer's membranes first, then the outputs'.  Vh: the hidden layer's membranes
+    (B, H) of a network with one (p.W_out set), else ignored.
     """
-    drive = np.einsum("bao,bo->ba", p.W_in, s)  # W_in · s, constant over the M steps
     counts = np.zeros_like(V)
     leak = 1.0 - p.alpha
+    hidden = p.W_out is not None
+    if hidden:  # Vh[m] = αh Vh[m-1] + (1-αh) W_in·s;  h[m] = [Vh[m] >= μh];  drive = W_out·h[m]
+        drive_h, leak_h = np.einsum(DRIVE, p.W_in, s), 1.0 - p.alpha_hidden
+    else:
+        drive = np.einsum(DRIVE, p.W_in, s)  # W_in · s, constant over the M steps
     for _ in range(sim_steps):
-        J = drive + np.einsum("bak,bk->ba", p.W_lateral, u)  # J[m] = W_in·s + W_lateral·u[m-1]
+        if hidden:
+            Vh = p.alpha_hidden * Vh + leak_h * drive_h
+            if noise is not None:
+                Vh = Vh + noise(Vh.shape)
+            fired_h = Vh >= p.mu_hidden
+            Vh = np.where(fired_h, 0.0, Vh)  # reset to 0 after a spike
+            drive = np.einsum(RECURRENT, p.W_out, fired_h.astype(np.float64))  # W_out · h[m]
+        J = drive + np.einsum(RECURRENT, p.W_lateral, u)  # J[m] = drive + W_lateral·u[m-1]
         V = p.alpha * V + leak * J  # V[m] = αV[m-1] + (1-α)J[m]
         if noise is not None:
             V = V + noise(V.shape)
@@ -343,7 +440,7 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None):
         u = fired.astype(np.float64)
         counts += u
         V = np.where(fired, 0.0, V)  # reset to 0 after a spike
-    return readout(counts, V), counts, V, u
+    return readout(counts, V), counts, V, u, Vh
 
 
 class LifSingle:
@@ -355,19 +452,24 @@ class LifSingle:
     Bit for bit because every operation is the one simulate does, in its order, on the same
     doubles: the input current W_in · s is simulate's own einsum; the lateral current
     W_lateral · u[m-1] takes only 2^A values, one per spike pattern u in {0, 1}^A, each computed
-    once by simulate's own einsum; the rest is elementwise (one rounding per operation, in
-    numpy as in Python):
+    once by simulate's own einsum; so does the hidden layer's current into the outputs
+    W_out · h[m], per hidden spike pattern h, computed (by simulate's einsum) the first time a
+    pattern occurs and kept; the rest is elementwise (one rounding per operation, in numpy as
+    in Python):
 
+        Vh = alpha_h · Vh + (1 - alpha_h) · drive_h      (hidden layer, H > 0)
+        h = Vh >= mu_h;  Vh = 0 where h;  drive = out[h]
         J = drive + lateral[u]        V = alpha · V + (1 - alpha) · J
         fired = V >= mu               V = 0 where fired;  counts += fired
 
     and the readout is readout()'s (ties: larger V; NaN wins, as argmax has it).  Membrane
     noise draws from a generator, so a device with membrane_noise_std runs through the general
     path (supports() says which networks qualify); so does a network of more than MAX_ACTIONS
-    actions (2^A patterns).  V and u start from the LifNetwork's current state.
+    actions (2^A patterns).  V, u (and Vh) start from the LifNetwork's current state.
     """
 
     MAX_ACTIONS = 8
+    MAX_PATTERNS = 4096  # hidden spike patterns kept (the table starts again when full)
 
     @classmethod
     def supports(cls, net: "LifNetwork") -> bool:
@@ -391,32 +493,64 @@ class LifSingle:
         self.lateral = []
         for k in range(2**A):
             u = np.array([[float(k >> a & 1) for a in range(A)]])
-            self.lateral.append(np.einsum("bak,bk->ba", p.W_lateral, u)[0].tolist())
+            self.lateral.append(np.einsum(RECURRENT, p.W_lateral, u)[0].tolist())
         self.neurons = range(A)
         self.V = net.V[0].tolist()
         self.pattern = sum(1 << a for a in range(A) if net.u[0, a] != 0.0)
+        self.hidden = p.W_out is not None
+        if self.hidden:
+            self.W_out, H = p.W_out, net.shape.hidden_neurons
+            self.alpha_h, self.mu_h = p.alpha_hidden[0].tolist(), p.mu_hidden[0].tolist()
+            self.leak_h = (1.0 - p.alpha_hidden)[0].tolist()
+            self.hidden_neurons = range(H)
+            self.Vh = net.Vh[0].tolist()
+            self.out: dict[tuple, list] = {}  # hidden spike pattern -> W_out · h, simulate's
 
     def reset(self) -> None:
         """Membrane potentials and spikes back to zero (the start of an episode)."""
         self.V = [0.0] * len(self.V)
         self.pattern = 0
+        if self.hidden:
+            self.Vh = [0.0] * len(self.Vh)
 
     @property
     def u(self) -> list[float]:
         """The spikes of the last simulation step (0.0 / 1.0 per neuron)."""
         return [float(self.pattern >> a & 1) for a in self.neurons]
 
+    def _out(self, fired: tuple) -> list:
+        """W_out · h of the hidden spike pattern `fired` (0/1 per hidden neuron)."""
+        current = self.out.get(fired)
+        if current is None:
+            if len(self.out) >= self.MAX_PATTERNS:
+                self.out.clear()
+            h = np.array([fired], dtype=np.float64)
+            current = self.out[fired] = np.einsum(RECURRENT, self.W_out, h)[0].tolist()
+        return current
+
     def act(self, obs) -> int:
         """One environment step on obs (O,): M LIF steps, the readout's action."""
         s = self.s
         s[0] = obs
         np.multiply(s, self.input_scale, out=s)  # s = obs · input_scale
-        drive = np.einsum("bao,bo->ba", self.W_in, s)[0].tolist()  # W_in · s, simulate's
+        drive = np.einsum(DRIVE, self.W_in, s)[0].tolist()  # W_in · s, simulate's
         alpha, leak, mu, lateral = self.alpha, self.leak, self.mu, self.lateral
         neurons = self.neurons
         V, pattern = self.V, self.pattern
         counts = [0] * len(V)
+        hidden = self.hidden
+        if hidden:
+            drive_h, Vh, hidden_neurons = drive, self.Vh, self.hidden_neurons
+            alpha_h, leak_h, mu_h = self.alpha_h, self.leak_h, self.mu_h
         for _ in range(self.sim_steps):
+            if hidden:
+                fired = [0] * len(Vh)
+                for h in hidden_neurons:
+                    v = alpha_h[h] * Vh[h] + leak_h[h] * drive_h[h]  # Vh[m]
+                    if v >= mu_h[h]:
+                        fired[h], v = 1, 0.0
+                    Vh[h] = v
+                drive = self._out(tuple(fired))  # W_out · h[m]
             lat, pattern = lateral[pattern], 0
             for a in neurons:
                 v = alpha[a] * V[a] + leak[a] * (drive[a] + lat[a])  # V[m] = αV[m-1] + (1-α)J[m]
@@ -456,18 +590,15 @@ class LifPool:
     ):
         if sim_steps < 1 or capacity < 1:
             raise ValueError(f"need sim_steps >= 1 and capacity >= 1, got {sim_steps}, {capacity}")
-        A, Ob = shape.n_actions, shape.obs_dim
+        Ob = shape.obs_dim
         self.shape, self.capacity, self.sim_steps = shape, int(capacity), int(sim_steps)
         self.input_scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float64), (Ob,)).copy()
         self.device = device or DeviceModel()
-        self.params = LifParams(
-            np.zeros((capacity, A, Ob)),
-            np.zeros((capacity, A, A)),
-            np.full((capacity, A), 0.5),
-            np.ones((capacity, A)),
-        )
-        self.V = np.zeros((capacity, A))
-        self.u = np.zeros((capacity, A))
+        # every slot starts as the network of theta = 0 (alpha 0.5, mu 1, no weights)
+        self.params = unpack(shape, np.zeros((capacity, shape.n_params)))
+        self.V = np.zeros((capacity, shape.n_actions))
+        self.u = np.zeros((capacity, shape.n_actions))
+        self.Vh = np.zeros((capacity, shape.hidden_neurons))
         self.noise_rngs: list[np.random.Generator | None] = [None] * capacity
 
     def load(self, slot: int, theta, noise_seed: int = 0):
@@ -475,10 +606,11 @@ class LifPool:
         p = unpack(self.shape, theta)
         if not self.device.ideal:
             p = self.device.apply(self.shape, p, episode_seed=noise_seed)
-        for name in ("W_in", "W_lateral", "alpha", "mu"):
+        for name in p.names():
             getattr(self.params, name)[slot] = getattr(p, name)[0]
         self.V[slot] = 0.0
         self.u[slot] = 0.0
+        self.Vh[slot] = 0.0
         self.noise_rngs[slot] = (
             np.random.default_rng([self.device.device_seed, int(noise_seed)])
             if self.device.membrane_noise_std
@@ -492,17 +624,18 @@ class LifPool:
             np.asarray(obs, dtype=np.float64).reshape(slots.size, self.shape.obs_dim)
             * self.input_scale
         )
-        p = self.params
         rows = (
             slice(int(slots[0]), int(slots[0]) + 1) if slots.size == 1 else slots
         )  # one slot: views, no gather
-        sub = LifParams(p.W_in[rows], p.W_lateral[rows], p.alpha[rows], p.mu[rows])
+        sub = self.params.rows(rows)
         noise = None
         if self.device.membrane_noise_std:
             std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in slots.tolist()]
             noise = lambda shape: std * np.stack([g.standard_normal(shape[1]) for g in rngs])  # noqa: E731
-        actions, _, V, u = simulate(sub, self.V[rows], self.u[rows], s, self.sim_steps, noise)
-        self.V[rows], self.u[rows] = V, u
+        actions, _, V, u, Vh = simulate(
+            sub, self.V[rows], self.u[rows], s, self.sim_steps, noise, self.Vh[rows]
+        )
+        self.V[rows], self.u[rows], self.Vh[rows] = V, u, Vh
         return actions
 
 
