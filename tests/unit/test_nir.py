@@ -23,6 +23,7 @@ from snn_mh_core.lif import (
 )
 from snn_mh_core.nir_export import (
     DEFAULT_DT,
+    HIDDEN_METADATA_KEYS,
     METADATA_KEYS,
     NIR_FILE,
     graph_from_best_params,
@@ -97,6 +98,45 @@ def test_the_graph_reads_back_with_nir_read(tmp_path):
     assert "scale" not in plain.nodes and ("input", "w_in") in plain.edges
 
 
+def test_a_hidden_layer_is_a_second_lif_node(tmp_path):
+    """hidden_neurons > 0: input -> w_in -> lif_hidden -> w_out -> lif -> output, the lateral
+    cycle on lif; both LIF nodes carry the mapping of their own alpha and mu."""
+    shape = LifShape(4, 2, 5)
+    theta = np.random.default_rng(9).normal(0, 1, shape.n_params)
+    p = unpack(shape, theta)
+    g = write_and_read(
+        graph_from_best_params(best_params_of(shape, theta, 6, 1.0)), tmp_path / "h.nir"
+    )
+    kinds = {name: type(node).__name__ for name, node in g.nodes.items()}
+    assert kinds == {
+        "input": "Input",
+        "w_in": "Linear",
+        "lif_hidden": "LIF",
+        "w_out": "Linear",
+        "lif": "LIF",
+        "w_lateral": "Linear",
+        "output": "Output",
+    }
+    assert set(g.edges) == {
+        ("input", "w_in"),
+        ("w_in", "lif_hidden"),
+        ("lif_hidden", "w_out"),
+        ("w_out", "lif"),
+        ("lif", "w_lateral"),
+        ("w_lateral", "lif"),
+        ("lif", "output"),
+    }
+    assert np.array_equal(g.nodes["w_in"].weight, p.W_in[0])  # (5, 4)
+    assert np.array_equal(g.nodes["w_out"].weight, p.W_out[0])  # (2, 5)
+    hidden = g.nodes["lif_hidden"]
+    assert np.allclose(DEFAULT_DT / hidden.tau, 1 - p.alpha_hidden[0], rtol=1e-15, atol=0)
+    assert np.array_equal(np.nextafter(hidden.v_threshold, 1e9), p.mu_hidden[0])
+    assert set(g.metadata) == set(METADATA_KEYS) | set(HIDDEN_METADATA_KEYS)
+    assert g.metadata["format"] == "snn_policy/lif-2layer/v1"
+    assert int(g.metadata["hidden_neurons"]) == 5
+    assert np.array_equal(g.metadata["mu_hidden"], p.mu_hidden[0])
+
+
 def test_a_membrane_exactly_at_threshold_fires_in_both():
     """V[1] = (1 - 0.5) * 2 = 1.0 = mu exactly: the network fires (V >= mu); NIR's v > v_thr
     must too.  Neuron 1 ends one ulp below its threshold and stays silent in both."""
@@ -155,15 +195,23 @@ def replay(policy: NirPolicy, observations):
 
 
 @pytest.mark.parametrize(
-    "env_id, input_scale",
-    [("CartPole-v1", [1.0, 0.5, 2.0, 1.0]), ("Acrobot-v1", 1.0)],
+    "env_id, input_scale, hidden",
+    [
+        ("CartPole-v1", [1.0, 0.5, 2.0, 1.0], 0),
+        ("Acrobot-v1", 1.0, 0),
+        ("CartPole-v1", 0.5, 8),  # a hidden layer: two LIF layers in the graph
+        ("Acrobot-v1", [0.5, 0.5, 0.5, 0.5, 2.0, 2.0], 4),
+    ],
 )
-def test_the_interpreter_acts_as_the_policy_on_recorded_episodes(tmp_path, env_id, input_scale):
+def test_the_interpreter_acts_as_the_policy_on_recorded_episodes(
+    tmp_path, env_id, input_scale, hidden
+):
     env = gym.make(env_id)
-    shape = LifShape(env.observation_space.shape[0], int(env.action_space.n))
+    shape = LifShape(env.observation_space.shape[0], int(env.action_space.n), hidden)
     env.close()
     total, ties, spiking = 0, 0, 0
-    for i, theta in enumerate(trained_looking_thetas(env_id, shape, 2, 11, input_scale)):
+    thetas = trained_looking_thetas(env_id, shape, 1 if hidden else 2, 11, input_scale)
+    for i, theta in enumerate(thetas):
         episodes = record_episodes(env_id, shape, theta, [100 + i, 200 + i], 8, input_scale)
         g = write_and_read(
             graph_from_best_params(best_params_of(shape, theta, 8, input_scale)),
@@ -254,3 +302,37 @@ def test_a_chip_per_episode_exports_the_network_without_mismatch():
     plain = graph_from_best_params(best_params_of(shape, theta))
     np.testing.assert_array_equal(g.nodes["lif"].v_threshold, plain.nodes["lif"].v_threshold)
     assert "mismatch_per_episode" in g.metadata["device"]["not_represented"]
+
+
+def test_export_of_a_run_with_a_hidden_layer_on_a_quantised_chip(tmp_path, capsys):
+    """make export of a network trained in-process with hidden_neurons:=6 on a 6-bit chip:
+    two LIF layers, the programmed (quantised) weights of both, and the same action as the
+    training network on every step of real CartPole episodes."""
+    run = tmp_path / "run"
+    argv = ["--env", "CartPole-v1", "--seed", "1", "--episodes", "6", "--out", str(run)]
+    assert train_inprocess_main([*argv, "test_episodes:=1", "hidden_neurons:=6"]) == 0
+    best = json.loads((run / "best_params.json").read_text())
+    assert best["layout"]["hidden_neurons"] == 6 and "W_out" in best["values"]
+    chip = DeviceModel(weight_bits=6)
+    best["settings"]["device"] = chip.as_dict()
+    (run / "best_params.json").write_text(json.dumps(best))
+    assert export_main([str(run)]) == 0
+    assert "6 hidden + 2 LIF neurons" in capsys.readouterr().out
+    g = nir.read(str(run / NIR_FILE))
+    shape = LifShape.of_layout(best["layout"])
+    programmed = chip.apply(shape, unpack(shape, best["theta"]))
+    assert np.array_equal(g.nodes["w_out"].weight, programmed.W_out[0])
+    assert np.unique(g.nodes["w_in"].weight).size <= 2**5 - 1 + 2**5  # 6-bit levels
+    scale = best["settings"]["input_scale"]
+    # any controller-looking theta of this shape, on the same chip
+    for theta in [best["theta"], *trained_looking_thetas("CartPole-v1", shape, 1, 5, scale)]:
+        payload = best_params_of(shape, theta, 8, scale)
+        payload["settings"]["device"] = chip.as_dict()
+        policy = NirPolicy(graph_from_best_params(payload))
+        net = LifNetwork(shape, theta, 8, scale, chip)
+        for observations, actions in nir_agreement.record(
+            "CartPole-v1", shape, theta, [31, 32], 8, scale, chip
+        ):
+            assert replay(policy, observations)[0].tolist() == actions.tolist()
+            net.reset()
+            assert [int(net.step(o[None])[0][0]) for o in observations] == actions.tolist()

@@ -9,7 +9,8 @@ best_params.json (written by snn_mh_core.run_folder) holds everything the networ
 
     env_id     the task it was trained on
     proposal_id, score   which sample it is and its training score
-    layout     the LIF layout the policy announced (kind, obs_dim, n_actions, blocks)
+    layout     the LIF layout the policy announced (kind, obs_dim, n_actions, hidden_neurons
+               of a network with a hidden layer, blocks)
     theta      the unconstrained parameter vector, n_params values
     values     the constrained values by block name (optional: a check of theta)
     settings   sim_steps M, input_scale, readout, membrane_state, device (the emulated chip)
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, LifShape, policy_settings, scale_text
+from snn_mh_core.lif import READOUT, DeviceModel, LifShape, policy_settings, scale_text
 
 FILE_NAME = "best_params.json"
 SIM_STEPS_RANGE = (1, 1000)  # as snn_policy's sim_steps parameter
@@ -110,7 +111,9 @@ class DeployedNetwork:
     def describe(self) -> str:
         return (
             f"{self.path}: proposal {self.proposal_id} of {self.env_id or 'an unnamed task'}, "
-            f"{self.shape.obs_dim} inputs, {self.shape.n_actions} actions, "
+            f"{self.shape.obs_dim} inputs, "
+            + (f"{self.shape.hidden_neurons} hidden, " if self.shape.hidden_neurons else "")
+            + f"{self.shape.n_actions} actions, "
             f"{self.shape.n_params} parameters, sim_steps={self.sim_steps}, "
             f"input_scale={scale_text(self.input_scale)}"
             + ("" if self.device.ideal else f", device {self.device.as_dict()}")
@@ -161,21 +164,17 @@ def from_payload(payload, path: str = FILE_NAME) -> DeployedNetwork:
     layout = payload.get("layout")
     if not isinstance(layout, dict):
         raise bad("no 'layout' object")
-    if layout.get("kind") != LAYOUT_KIND:
-        raise bad(f"layout kind {layout.get('kind')!r} is not {LAYOUT_KIND!r}")
-    obs_dim, n_actions = layout.get("obs_dim"), layout.get("n_actions")
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (obs_dim, n_actions)):
-        raise bad(f"layout obs_dim/n_actions must be integers, got {obs_dim!r}, {n_actions!r}")
     try:
-        shape = LifShape(obs_dim, n_actions)
+        shape = LifShape.of_layout(layout)
     except ValueError as exc:
         raise bad(str(exc)) from exc
     expected = shape.layout()
     for key in ("n_neurons", "n_params", "blocks"):
         if layout.get(key) != expected[key]:
             raise bad(
-                f"layout {key} is not that of the LIF network with {obs_dim} inputs and "
-                f"{n_actions} actions (got {layout.get(key)!r}, expected {expected[key]!r})"
+                f"layout {key} is not that of the LIF network with {shape.obs_dim} inputs, "
+                f"{shape.hidden_neurons} hidden neurons and {shape.n_actions} actions (got "
+                f"{layout.get(key)!r}, expected {expected[key]!r})"
             )
     theta = payload.get("theta")
     if not isinstance(theta, list) or not all(
@@ -271,11 +270,11 @@ def check_shape(net: DeployedNetwork, layout: dict) -> str | None:
     (kind, sizes, blocks), or None; the settings may differ (a warm start may train on another
     chip than its source's)."""
     expected = net.shape.layout()
-    for key in ("kind", "obs_dim", "n_actions", "n_params", "blocks"):
-        if layout.get(key) != expected[key]:
+    for key in ("kind", "obs_dim", "n_actions", "hidden_neurons", "n_params", "blocks"):
+        if layout.get(key) != expected.get(key):
             return (
                 f"the policy announces a layout with {key}={layout.get(key)!r}; "
-                f"{net.path} needs {expected[key]!r}"
+                f"{net.path} needs {expected.get(key)!r}"
             )
     return None
 

@@ -28,8 +28,10 @@ class BatchEvaluator:
         vectorised: bool | None = None,
         randomization=None,
         envs=None,
+        hidden_neurons: int = 0,
     ):
-        """`randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
+        """`hidden_neurons`: the network's hidden layer (snn_mh_core.lif.Architecture; 0: none);
+        `randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
         any batch of `batch_size` slots with the numpy batches' interface (e.g. the rig model,
         rig_emulator.lockstep) to run instead of make_batch's; `input_scale` None (or nan): the
         task's default (snn_mh_core.task_defaults)."""
@@ -38,7 +40,7 @@ class BatchEvaluator:
         )  # same numbers whether vectorised or not
         self.batch_size = batch_size
         self.info = self.envs.info
-        self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"])
+        self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"], hidden_neurons)
         self.pool = LifPool(
             self.shape,
             batch_size,

@@ -9,6 +9,9 @@ measured against, and a fast path for users who only want the algorithm.
 
     train_inprocess --env CartPole-v1 --seed 0 --out runs/x [--batch-size 64] [--randomize rig]
         [--init RUN] [name:=value ...]
+
+name:=value sets an mh_sampler parameter, or the network's architecture (snn_policy's
+hidden_neurons, snn_mh_core.lif.Architecture).
     python -m snn_mh_core.inprocess ...          (the same, with only this package installed)
 """
 
@@ -24,7 +27,8 @@ from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
 from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
 from snn_mh_core.evaluator import BatchEvaluator
-from snn_mh_core.lif import DeviceModel, LifShape, policy_settings
+from snn_mh_core.lif import Architecture, DeviceModel, LifShape, policy_settings
+from snn_mh_core.params import from_flat, param_table
 from snn_mh_core.randomization import Randomization, parse_randomize
 from snn_mh_core.task_defaults import AUTO, check_input_scale, resolve_input_scale
 from snn_mh_core.warm_start import WarmStart, WarmStartError, summary_line
@@ -41,12 +45,20 @@ def train_inprocess(
     batch_size: int = 1,
     randomization: Randomization | None = None,
     init: WarmStart | None = None,
+    hidden_neurons: int = 0,
 ) -> ChainSet:
     """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only;
     with `init`: every chain starts at that warm start's theta, snn_mh_core.warm_start;
-    `input_scale` None: the task's, snn_mh_core.task_defaults)."""
+    `input_scale` None: the task's, snn_mh_core.task_defaults; `hidden_neurons`: the
+    network's hidden layer, 0 = none)."""
     evaluator = BatchEvaluator(
-        env_id, batch_size, sim_steps, input_scale, device, randomization=randomization
+        env_id,
+        batch_size,
+        sim_steps,
+        input_scale,
+        device,
+        randomization=randomization,
+        hidden_neurons=hidden_neurons,
     )
     try:
         info = evaluator.info
@@ -112,13 +124,20 @@ def main(argv=None) -> int:
         metavar="RUN",
         help="warm start: every chain starts at that run folder's best theta (docs/model.md)",
     )
-    ap.add_argument("params", nargs="*", metavar="NAME:=VALUE", help="mh_sampler parameters")
+    ap.add_argument(
+        "params",
+        nargs="*",
+        metavar="NAME:=VALUE",
+        help="mh_sampler parameters, and snn_policy's hidden_neurons",
+    )
     args = ap.parse_args(argv)
+    network = {spec.name: spec.default for spec in param_table(Architecture)}
     params = {
         **flat_defaults(),
         "reward_shift": math.nan,
         "seed": args.seed,
         "output_dir": args.out,
+        **network,
     }
     if args.episodes is not None:
         params["episodes"] = args.episodes
@@ -134,7 +153,9 @@ def main(argv=None) -> int:
             )
             return 2
         params[name] = _value(value)
+    architecture_values = {name: params.pop(name) for name in network}
     try:
+        architecture = from_flat(Architecture, architecture_values)
         if args.batch_size < 1:
             raise ValueError("--batch-size must be >= 1")
         randomization = parse_randomize(args.randomize)
@@ -157,7 +178,7 @@ def main(argv=None) -> int:
         env.close()
         params = resolve_reward_shift(params, info["max_episode_steps"])
         config = TrainConfig.from_flat(params)
-        shape = LifShape(info["obs_dim"], info["n_actions"])
+        shape = LifShape(info["obs_dim"], info["n_actions"], architecture.hidden_neurons)
         layout = shape.layout()
         if args.input_scale == 0.0:
             print(
@@ -188,6 +209,7 @@ def main(argv=None) -> int:
         batch_size=args.batch_size,
         randomization=randomization,
         init=init,
+        hidden_neurons=architecture.hidden_neurons,
     )
     wall = time.monotonic() - started
     run_config = {

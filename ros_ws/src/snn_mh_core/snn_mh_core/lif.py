@@ -39,6 +39,7 @@ Every array carries a leading batch dimension B (one row per parameter set).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,8 @@ class LifShape:
     hidden_neurons: int = 0
 
     def __post_init__(self):
+        for name in ("obs_dim", "n_actions", "hidden_neurons"):  # (numpy integers too)
+            object.__setattr__(self, name, int(getattr(self, name)))
         if self.obs_dim < 1 or self.n_actions < 2:
             raise ValueError(
                 f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}"
@@ -165,11 +168,15 @@ class LifShape:
         sizes = [layout.get("obs_dim"), layout.get("n_actions")]
         if kind == HIDDEN_LAYOUT_KIND:
             sizes.append(layout.get("hidden_neurons"))
-            if not isinstance(sizes[2], int) or isinstance(sizes[2], bool) or sizes[2] < 1:
+            if (
+                not isinstance(sizes[2], numbers.Integral)
+                or isinstance(sizes[2], bool)
+                or sizes[2] < 1
+            ):
                 raise ValueError(f"a {kind} layout needs hidden_neurons >= 1, got {sizes[2]!r}")
         elif "hidden_neurons" in layout:
             raise ValueError(f"a {kind} layout has no hidden_neurons")
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in sizes):
+        if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in sizes):
             raise ValueError(f"layout obs_dim/n_actions must be integers, got {sizes[:2]!r}")
         return cls(*sizes)
 

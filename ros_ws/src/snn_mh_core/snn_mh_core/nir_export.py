@@ -16,6 +16,17 @@ The graph (node names are the keys of `graph.nodes`):
     w_lateral  nir.Linear(W_lateral)   (A, A)     the recurrent lateral weights
     output     nir.Output(A)                      the spikes u[m]
 
+With a hidden layer (hidden_neurons H > 0) w_in feeds H hidden LIF neurons instead, which feed
+the output neurons through W_out (feed-forward edges, no delay: the same step m):
+
+    input ──▶ [scale] ──▶ w_in ──▶ lif_hidden ──▶ w_out ──▶ lif ──▶ output
+                                                            ▲   │
+                                                            └── w_lateral ◀┘
+
+    w_in        nir.Linear(W_in)       (H, O)     into the hidden layer
+    lif_hidden  nir.LIF(...)                      H neurons, from alpha_hidden and mu_hidden
+    w_out       nir.Linear(W_out)      (A, H)     J[m] = W_out · h[m] + W_lateral · u[m-1]
+
 Our discrete update (snn_mh_core.lif) at simulation step m of one environment step:
 
     J[m] = W_in · s + W_lateral · u[m-1]
@@ -52,7 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from snn_mh_core import best_params
-from snn_mh_core.lif import LAYOUT_KIND, READOUT, DeviceModel, unpack
+from snn_mh_core.lif import READOUT, DeviceModel, LifShape, unpack
 
 NIR_FILE = "policy.nir"
 DEFAULT_DT = 1e-4  # s per simulation step; only dt / tau = 1 - alpha matters
@@ -80,6 +91,7 @@ METADATA_KEYS = (
     "device",
     "source",
 )
+HIDDEN_METADATA_KEYS = ("hidden_neurons", "alpha_hidden", "mu_hidden")  # H > 0 only
 
 
 class ExportError(ValueError):
@@ -118,6 +130,15 @@ def _metadata_value(value):
     return value
 
 
+def _checked(name, value, shape) -> np.ndarray:
+    value = np.asarray(value, np.float64)
+    if value.shape != shape:
+        raise ExportError(f"{name} must have shape {shape}, got {value.shape}")
+    if not np.all(np.isfinite(value)):
+        raise ExportError(f"{name} contains NaN/inf")
+    return value
+
+
 def graph_from_params(
     W_in,
     W_lateral,
@@ -129,23 +150,32 @@ def graph_from_params(
     dt: float = DEFAULT_DT,
     device: dict | None = None,
     source: dict | None = None,
+    W_out=None,
+    alpha_hidden=None,
+    mu_hidden=None,
 ):
-    """The NIR graph of one network (constrained values, no batch dimension)."""
+    """The NIR graph of one network (constrained values, no batch dimension); W_out,
+    alpha_hidden and mu_hidden (all or none) give it the hidden layer."""
     import nir
 
     W_in = np.asarray(W_in, np.float64)
-    W_lateral = np.asarray(W_lateral, np.float64)
-    alpha, mu = np.asarray(alpha, np.float64), np.asarray(mu, np.float64)
     if W_in.ndim != 2:
-        raise ExportError(f"W_in must be (n_actions, obs_dim), got shape {W_in.shape}")
-    A, n_obs = W_in.shape
-    if W_lateral.shape != (A, A) or alpha.shape != (A,) or mu.shape != (A,):
-        raise ExportError(
-            f"shapes do not fit: W_in {W_in.shape}, W_lateral {W_lateral.shape}, "
-            f"alpha {alpha.shape}, mu {mu.shape}"
-        )
-    if not all(np.all(np.isfinite(x)) for x in (W_in, W_lateral, alpha, mu)):
-        raise ExportError("parameters contain NaN/inf")
+        raise ExportError(f"W_in must be (first layer's neurons, obs_dim), got {W_in.shape}")
+    hidden = W_out is not None or alpha_hidden is not None or mu_hidden is not None
+    n_first, n_obs = W_in.shape
+    if hidden:
+        W_out = np.asarray(W_out if W_out is not None else [], np.float64)
+        if W_out.ndim != 2:
+            raise ExportError(f"W_out must be (n_actions, hidden_neurons), got {W_out.shape}")
+        A = W_out.shape[0]
+        W_out = _checked("W_out", W_out, (A, n_first))
+        alpha_hidden = _checked("alpha_hidden", alpha_hidden, (n_first,))
+        mu_hidden = _checked("mu_hidden", mu_hidden, (n_first,))
+    else:
+        A = n_first
+    W_in = _checked("W_in", W_in, (n_first, n_obs))
+    W_lateral = _checked("W_lateral", W_lateral, (A, A))
+    alpha, mu = _checked("alpha", alpha, (A,)), _checked("mu", mu, (A,))
     if isinstance(sim_steps, bool) or not isinstance(sim_steps, (int, np.integer)) or sim_steps < 1:
         raise ExportError(f"sim_steps must be an integer >= 1, got {sim_steps!r}")
     scale = np.broadcast_to(np.asarray(input_scale, np.float64), (n_obs,)).copy()
@@ -161,18 +191,25 @@ def graph_from_params(
         edges.append(("input", "scale"))
         upstream = "scale"
     nodes["w_in"] = nir.Linear(weight=W_in.copy())
+    edges.append((upstream, "w_in"))
+    if hidden:  # w_in -> lif_hidden -> w_out -> lif, all in the same step
+        nodes["lif_hidden"] = nir.LIF(**lif_constants(alpha_hidden, mu_hidden, dt))
+        nodes["w_out"] = nir.Linear(weight=W_out.copy())
+        edges += [("w_in", "lif_hidden"), ("lif_hidden", "w_out"), ("w_out", "lif")]
+    else:
+        edges.append(("w_in", "lif"))
     nodes["lif"] = nir.LIF(**lif)
     nodes["w_lateral"] = nir.Linear(weight=W_lateral.copy())
     nodes["output"] = nir.Output(output_type={"output": np.array([A])})
-    edges += [
-        (upstream, "w_in"),
-        ("w_in", "lif"),
-        ("lif", "w_lateral"),
-        ("w_lateral", "lif"),
-        ("lif", "output"),
-    ]
+    edges += [("lif", "w_lateral"), ("w_lateral", "lif"), ("lif", "output")]
+    update = (
+        "J[m] = W_in s + W_lateral u[m-1]"
+        if not hidden
+        else "Vh[m] = alpha_hidden Vh[m-1] + (1 - alpha_hidden) W_in s; h[m] = (Vh[m] >= "
+        "mu_hidden); Vh[m] <- 0 where h[m] = 1; J[m] = W_out h[m] + W_lateral u[m-1]"
+    )
     metadata = {
-        "format": LAYOUT_KIND,
+        "format": LifShape(n_obs, A, n_first if hidden else 0).kind,
         "nir_version": str(nir.version),
         "dt": float(dt),
         "integration": "forward Euler, one step of dt per simulation step: "
@@ -182,28 +219,37 @@ def graph_from_params(
         "input": "the observation obs (input node) is held constant for sim_steps steps of dt "
         "per environment step; s = input_scale * obs (the scale node, present only when "
         "input_scale is not all ones)",
-        "discrete_update": "J[m] = W_in s + W_lateral u[m-1]; V[m] = alpha V[m-1] + "
+        "discrete_update": f"{update}; V[m] = alpha V[m-1] + "
         "(1 - alpha) J[m]; u[m] = (V[m] >= mu); V[m] <- 0 where u[m] = 1",
         "lif_mapping": "tau = dt / (1 - alpha), r = 1, v_leak = 0, v_reset = 0, "
         "v_threshold = nextafter(mu, -inf); then the Euler step is exactly "
-        "v[m] = alpha v[m-1] + (1 - alpha) I[m], I[m] = sum of the lif node's inputs",
+        "v[m] = alpha v[m-1] + (1 - alpha) I[m], I[m] = sum of the lif node's inputs"
+        + ("; lif_hidden alike from alpha_hidden and mu_hidden" if hidden else ""),
         "threshold": "NIR fires on v > v_threshold, the trained network on V >= mu; "
         "v_threshold is the largest float64 below mu, so the two agree on float64",
         "reset": "reset to zero in the same step as the spike (v_reset = 0): the next step "
         "integrates from 0; no refractory period",
         "recurrence": "the cycle lif -> w_lateral -> lif carries the previous step's spikes "
-        "u[m-1] (one-step delay, zero at episode start); w_in is instantaneous",
+        "u[m-1] (one-step delay, zero at episode start); w_in is instantaneous"
+        + (
+            ", and so are lif_hidden -> w_out -> lif (the hidden spikes of step m)"
+            if hidden
+            else ""
+        ),
         "readout": READOUT,
         "readout_rule": "per environment step: counts = output spikes summed over the "
         "sim_steps steps; action = argmax counts; ties: larger lif.v after the last step "
         "(after reset), then the lowest index",
         "membrane_state": "lif.v and the spikes are zero at episode start and carried over "
-        "between environment steps (never reset within an episode)",
+        "between environment steps (never reset within an episode)"
+        + ("; lif_hidden.v alike" if hidden else ""),
         "alpha": alpha,
         "mu": mu,
         "device": _metadata_value(device or DeviceModel().as_dict()),
         "source": _metadata_value(source or {}),
     }
+    if hidden:
+        metadata.update(hidden_neurons=int(n_first), alpha_hidden=alpha_hidden, mu_hidden=mu_hidden)
     return nir.NIRGraph(nodes=nodes, edges=edges, metadata=metadata)
 
 
@@ -243,13 +289,10 @@ def graph_from_network(net: best_params.DeployedNetwork, dt: float = DEFAULT_DT)
         "env_id": net.env_id,
         "proposal_id": net.proposal_id,
         "score": net.score,
-        "layout_kind": LAYOUT_KIND,
+        "layout_kind": net.shape.kind,
     }
     return graph_from_params(
-        p.W_in[0],
-        p.W_lateral[0],
-        p.alpha[0],
-        p.mu[0],
+        **p.as_dict(0),
         sim_steps=net.sim_steps,
         input_scale=net.input_scale,
         dt=dt,
@@ -287,13 +330,15 @@ def main(argv=None) -> int:
     import nir
 
     graph = nir.read(str(path))
-    lif = graph.nodes["lif"]
+    neurons = f"{graph.nodes['lif'].tau.size} LIF neurons"
+    if "lif_hidden" in graph.nodes:
+        neurons = f"{graph.nodes['lif_hidden'].tau.size} hidden + {neurons}"
     dropped = graph.metadata["device"].get("not_represented")
     if dropped:
         print(f"[export] note: not represented in the file: {dropped}", file=sys.stderr)
     print(
         f"[export] {path}: {len(graph.nodes)} nodes ({', '.join(graph.nodes)}), "
-        f"{lif.tau.size} LIF neurons, dt {graph.metadata['dt']:g} s, "
+        f"{neurons}, dt {graph.metadata['dt']:g} s, "
         f"{int(graph.metadata['sim_steps'])} steps per observation"
     )
     return 0

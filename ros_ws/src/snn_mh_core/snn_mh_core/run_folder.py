@@ -128,6 +128,7 @@ def summarize(
         "reward_threshold": plant.get("reward_threshold"),
         "solved": final["solved"],  # on the test episodes
         "n_neurons": layout["n_neurons"],
+        "hidden_neurons": layout.get("hidden_neurons", 0),
         "n_params": layout["n_params"],
         "wall_time_s": wall_time_s,
         "transport": transport,

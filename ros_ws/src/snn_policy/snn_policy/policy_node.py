@@ -1,6 +1,7 @@
 """snn_policy node: the LIF SNN answering plant states with actions.
 
-    sub  plant/info          (LATCHED_QOS)   sizes the network (obs_dim inputs, n_actions outputs)
+    sub  plant/info          (LATCHED_QOS)   sizes the network (obs_dim inputs, n_actions outputs;
+                                             hidden_neurons, a parameter, in between)
     pub  policy/layout       (LATCHED_QOS)   parameter layout + settings, for the sampler
     sub  mh/episode_request  (CONTROL_QOS)   the parameters theta of one episode
     sub  plant/state         (STEP_QOS)      [episode_id, attempt, step, obs...]
@@ -67,10 +68,11 @@ class SnnPolicy(Node):
     def __init__(self):
         super().__init__("snn_policy")
         try:
-            settings, self.device = split(declare_table(self, PARAMETERS))
+            settings, architecture, self.device = split(declare_table(self, PARAMETERS))
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         self.sim_steps, self.input_scale = settings.sim_steps, settings.input_scale
+        self.hidden_neurons = architecture.hidden_neurons
         self.max_episodes, self.orphan_timeout_s = settings.max_episodes, settings.orphan_timeout_s
         self.deployed: DeployedNetwork | None = None
         if settings.params_file:
@@ -127,11 +129,13 @@ class SnnPolicy(Node):
                 ("sim_steps", self.sim_steps, net.sim_steps),
                 ("input_scale", self.input_scale, net.input_scale),
                 ("device", self.device.as_dict(), net.device.as_dict()),
+                ("hidden_neurons", self.hidden_neurons, net.shape.hidden_neurons),
             )
             if mine != theirs and not (name == "input_scale" and is_auto(mine))
         ]
         self.deployed = net
         self.sim_steps, self.input_scale, self.device = net.sim_steps, net.input_scale, net.device
+        self.hidden_neurons = net.shape.hidden_neurons
         self.get_logger().info(
             f"deploying {net.describe()}"
             + (
@@ -157,7 +161,7 @@ class SnnPolicy(Node):
                 if not self.finished.done():
                     self.finished.set_result(EXIT_CONFIG_ERROR)
                 return DROPPED
-        shape = LifShape(info.obs_dim, info.n_actions)
+        shape = LifShape(info.obs_dim, info.n_actions, self.hidden_neurons)
         if shape == self.shape:
             return TAKEN
         if self.shape is not None and not confirmed:

@@ -1,11 +1,12 @@
-"""The snn_policy node's parameters: its own settings plus the emulated device's (one table)."""
+"""The snn_policy node's parameters: its own settings, the network's architecture (its hidden
+layer) and the emulated device's, in one table."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
-from snn_mh_core.lif import DeviceModel
+from snn_mh_core.lif import Architecture, DeviceModel
 from snn_mh_core.params import ParamSpec, in_range, param, param_table, validate
 from snn_mh_core.task_defaults import AUTO, check_input_scale
 
@@ -34,21 +35,21 @@ class PolicySettings:
     params_file: str = param(
         "",
         "best_params.json to deploy ('' = run the theta of each request): the network runs "
-        "with the file's sim_steps, input_scale and device settings, not this node's (the "
-        "file is the truth); plant/info must match its layout and env_id (else exit 2), and "
-        "a request whose theta is not the file's is dropped (theta_mismatch)",
+        "with the file's hidden layer, sim_steps, input_scale and device settings, not this "
+        "node's (the file is the truth); plant/info must match its layout and env_id (else "
+        "exit 2), and a request whose theta is not the file's is dropped (theta_mismatch)",
     )
 
     def __post_init__(self):
         validate(self)
 
 
-PARAMETERS: list[ParamSpec] = param_table(PolicySettings, DeviceModel)
+PARAMETERS: list[ParamSpec] = param_table(PolicySettings, Architecture, DeviceModel)
 
 
-def split(values: dict) -> tuple[PolicySettings, DeviceModel]:
-    own = {f.name for f in dataclasses.fields(PolicySettings)}
-    return (
-        PolicySettings(**{k: v for k, v in values.items() if k in own}),
-        DeviceModel(**{k: v for k, v in values.items() if k not in own}),
-    )
+def split(values: dict) -> tuple[PolicySettings, Architecture, DeviceModel]:
+    def of(cls):
+        own = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in own})
+
+    return of(PolicySettings), of(Architecture), of(DeviceModel)
