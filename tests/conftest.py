@@ -102,6 +102,7 @@ def assert_true_chain(run: Path) -> dict:
         TrainConfig.from_flat(summary["config"]),
         randomization=randomization,
         init=from_run_config(summary["config"]),
+        hidden_neurons=summary.get("hidden_neurons", 0),
     )
     with open(run / "episodes.csv") as fh:
         rows = [

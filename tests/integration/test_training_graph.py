@@ -228,6 +228,42 @@ def test_a_randomised_run_is_the_same_chain_over_ros_and_in_process(tmp_path, do
     assert [r.episode_return for r in plain.rows] != [float(r["return"]) for r in rows[:2]]
 
 
+def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_process(
+    tmp_path, domain_id
+):
+    """hidden_neurons:=4 (snn_policy's parameter) on a non-ideal chip, 16 episodes per state
+    message: the graph's chain, best_params.json and test are the in-process ones."""
+    from snn_mh_core.lif import DeviceModel
+
+    chip = ("weight_bits:=6", "mismatch_std:=0.1", "membrane_noise_std:=0.05", "device_seed:=2")
+    extra = ["--record", "0"]
+    for p in ("hidden_neurons:=4", *chip):
+        extra += ["--policy-param", p]
+    out, s, rows = train(
+        tmp_path, domain_id, "CartPole-v1", 4, 40, "test_episodes:=8", batch=16, extra=extra
+    )
+    assert (s["hidden_neurons"], s["n_neurons"], s["n_params"]) == (
+        4,
+        10,
+        4 * 4 + 2 * 4 + 4 + 8 + 4,
+    )
+    best = json.loads((out / "best_params.json").read_text())
+    assert best["layout"]["kind"] == "snn_policy/lif-2layer/v1" and "W_out" in best["values"]
+    device = s["config"]["policy_settings"]["device"]
+    ref = train_inprocess(
+        "CartPole-v1",
+        4,
+        TrainConfig.from_flat(s["config"]),
+        device=DeviceModel(**device),
+        hidden_neurons=4,
+    )
+    assert [(int(r["episode"]), r["role"], float(r["return"])) for r in rows] == [
+        (r.episode, r.role, r.episode_return) for r in ref.rows
+    ]
+    assert s["test_mean_return"] == ref.final_eval["mean"]
+    assert_every_plant_episode_counted(out, s, rows)
+
+
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):
     out, s, rows = train(
         tmp_path,
