@@ -19,8 +19,11 @@ Probes (PROBES):
 
     make ceiling        (tools/ceiling.py --out docs, niced; a few minutes on 2 cores)
     .venv/bin/python tools/ceiling.py --out DIR [--envs Acrobot-v1] [--seeds 6]
-        [--first-seed 100] [--probes budget ceiling] [--max-episodes N]
+        [--first-seed 100] [--probes budget ceiling] [--hidden-neurons 0 8] [--max-episodes N]
         [--test-episodes 300] [--jobs 2] [--render-only]
+
+--hidden-neurons H ...: the network with a hidden layer of H LIF neurons (0: the paper's
+one layer; snn_mh_core.lif.Architecture), each H a network of its own in the table.
 
 Seeds 100.. are the tuning seeds: disjoint from the study's 0..19.  Writes <out>/ceiling.json
 and <out>/ceiling.md (its rendering; --render-only renders the json again).  When
@@ -48,6 +51,7 @@ sys.path.insert(0, str(HERE))
 
 import study_methods as sm  # noqa: E402
 
+from snn_mh_core.lif import Architecture  # noqa: E402
 from snn_mh_core.seeds import seeds_for_test, train_seed  # noqa: E402
 
 REFERENCE_METHOD = "mh_default"  # the study's row copied beside the probe
@@ -90,14 +94,22 @@ def _evaluate(engine: sm.Engine, jobs) -> list[float]:
     return out["returns"]
 
 
-def run_probe(env_id: str, probe: Probe, seed: int, test_episodes: int, max_episodes=None):
-    """One CMA-ES run of `probe` on `env_id` from `seed`: a row per checkpoint (up to
-    max_episodes training episodes) with the tested distribution mean (theta) and its test."""
+def run_probe(
+    env_id: str,
+    probe: Probe,
+    seed: int,
+    test_episodes: int,
+    max_episodes=None,
+    hidden_neurons: int = 0,
+):
+    """One CMA-ES run of `probe` on `env_id` from `seed` (the network with `hidden_neurons`):
+    a row per checkpoint (up to max_episodes training episodes) with the tested distribution
+    mean (theta) and its test."""
     for c in probe.checkpoints:
         if c % probe.generation_episodes:
             raise ValueError(f"checkpoint {c} is not a whole number of generations")
     checkpoints = [c for c in probe.checkpoints if max_episodes is None or c <= max_episodes]
-    engine = sm.Engine(env_id, 64)
+    engine = sm.Engine(env_id, 64, hidden_neurons=hidden_neurons)
     # the study's CMA-ES start (x0 a prior draw, its seeds), this probe's popsize and sigma0
     cfg = {"prior_std": 1.0, "sigma0": probe.sigma0, "popsize": probe.popsize}
     es = sm.CMAES(cfg, engine.n_params, seed).es
@@ -124,7 +136,15 @@ def run_probe(env_id: str, probe: Probe, seed: int, test_episodes: int, max_epis
                 }
             )
     engine.close()
-    return {"env_id": env_id, "probe": probe.name, "seed": seed, "checkpoints": rows}
+    return {
+        "env_id": env_id,
+        "probe": probe.name,
+        "seed": seed,
+        "hidden_neurons": hidden_neurons,
+        "neurons": engine.shape.n_neurons,
+        "n_params": engine.n_params,
+        "checkpoints": rows,
+    }
 
 
 def _task(args):
@@ -154,15 +174,21 @@ def reference(study_json: Path) -> dict:
 
 
 def summarize(runs: list[dict]) -> list[dict]:
-    """Per (env, probe, checkpoint): the test means over seeds."""
+    """Per (env, network, probe, checkpoint): the test means over seeds."""
     groups: dict[tuple, list[float]] = {}
+    sizes: dict[tuple, tuple] = {}
     for run in runs:
+        hidden = run.get("hidden_neurons", 0)  # (a file from before hidden layers: 0)
+        sizes[(run["env_id"], hidden)] = (run.get("neurons"), run.get("n_params"))
         for row in run["checkpoints"]:
-            key = (run["env_id"], run["probe"], row["training_episodes"])
+            key = (run["env_id"], hidden, run["probe"], row["training_episodes"])
             groups.setdefault(key, []).append(row["test_mean"])
     return [
         {
             "env_id": env_id,
+            "hidden_neurons": hidden,
+            "neurons": sizes[(env_id, hidden)][0],
+            "n_params": sizes[(env_id, hidden)][1],
             "probe": probe,
             "training_episodes": episodes,
             "seeds": len(means),
@@ -170,7 +196,7 @@ def summarize(runs: list[dict]) -> list[dict]:
             "test_min": float(np.min(means)),
             "test_max": float(np.max(means)),
         }
-        for (env_id, probe, episodes), means in sorted(groups.items())
+        for (env_id, hidden, probe, episodes), means in sorted(groups.items())
     ]
 
 
@@ -189,14 +215,17 @@ def render(doc: dict) -> str:
         f"Training seeds {meta['first_seed']}..{meta['first_seed'] + meta['seeds'] - 1} "
         "(tuning seeds, not the study's). Every training episode is counted.",
         "",
-        "| env | probe | training episodes | seeds | test mean over seeds (min … max) |",
-        "|---|---|---|---|---|",
+        "| env | hidden neurons | neurons (parameters) | probe | training episodes | seeds | "
+        "test mean over seeds (min … max) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for s in doc["summary"]:
         label = PROBES[s["probe"]].label if s["probe"] in PROBES else s["probe"]
+        size = "—" if s.get("neurons") is None else f"{s['neurons']} ({s['n_params']})"
         L.append(
-            f"| {s['env_id']} | {s['probe']} ({label}) | {s['training_episodes']:,} | "
-            f"{s['seeds']} | {s['test_mean']:.1f} ({s['test_min']:.1f} … {s['test_max']:.1f}) |"
+            f"| {s['env_id']} | {s.get('hidden_neurons', 0)} | {size} | {s['probe']} ({label}) | "
+            f"{s['training_episodes']:,} | {s['seeds']} | "
+            f"{s['test_mean']:.1f} ({s['test_min']:.1f} … {s['test_max']:.1f}) |"
         )
     ref = doc.get("reference") or {}
     if ref:
@@ -226,6 +255,14 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=100, help="seeds first..first+N-1")
     ap.add_argument("--probes", nargs="+", default=list(PROBES), choices=list(PROBES))
     ap.add_argument(
+        "--hidden-neurons",
+        nargs="+",
+        type=int,
+        default=[0],
+        metavar="H",
+        help="hidden layer sizes to probe, each a network of its own (0: the paper's)",
+    )
+    ap.add_argument(
         "--max-episodes", type=int, default=None, help="skip checkpoints beyond this many"
     )
     ap.add_argument("--test-episodes", type=int, default=300)
@@ -243,9 +280,16 @@ def main(argv=None) -> int:
     if args.seeds < 1 or args.test_episodes < 1:
         print("ceiling: --seeds and --test-episodes must be at least 1", file=sys.stderr)
         return 2
+    try:
+        for h in args.hidden_neurons:
+            Architecture(hidden_neurons=h)  # the parameter's own rule
+    except ValueError as exc:
+        print(f"ceiling: --hidden-neurons: {exc}", file=sys.stderr)
+        return 2
     tasks = [
-        (env_id, PROBES[p], seed, args.test_episodes, args.max_episodes)
+        (env_id, PROBES[p], seed, args.test_episodes, args.max_episodes, h)
         for env_id in args.envs
+        for h in args.hidden_neurons
         for p in args.probes
         for seed in range(args.first_seed, args.first_seed + args.seeds)
     ]
@@ -261,6 +305,7 @@ def main(argv=None) -> int:
             "first_seed": args.first_seed,
             "test_episodes": args.test_episodes,
             "probes": {p: asdict(PROBES[p]) for p in args.probes},
+            "hidden_neurons": list(args.hidden_neurons),
         },
         "summary": summarize(runs),
         "reference": reference(out / "results.json"),
@@ -271,7 +316,8 @@ def main(argv=None) -> int:
     (out / "ceiling.md").write_text(render(doc))
     for s in doc["summary"]:
         print(
-            f"[ceiling] {s['env_id']} {s['probe']} {s['training_episodes']} episodes: "
+            f"[ceiling] {s['env_id']} H={s['hidden_neurons']} {s['probe']} "
+            f"{s['training_episodes']} episodes: "
             f"test mean {s['test_mean']:.1f} ({s['test_min']:.1f} … {s['test_max']:.1f})"
         )
     return 0

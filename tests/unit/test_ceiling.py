@@ -78,3 +78,20 @@ def test_docs_ceiling_md_is_the_rendering_of_docs_ceiling_json():
     assert (docs / "ceiling.md").read_text() == ceiling.render(
         json.loads((docs / "ceiling.json").read_text())
     ), "docs/ceiling.md is stale: run tools/ceiling.py --out docs --render-only"
+
+
+def test_a_hidden_layer_is_a_network_of_its_own_in_the_table(tmp_path, capsys):
+    run = ceiling.run_probe("Acrobot-v1", TINY, 100, test_episodes=3, hidden_neurons=4)
+    assert (run["hidden_neurons"], run["neurons"]) == (4, 6 + 4 + 3)
+    assert run["n_params"] == len(run["checkpoints"][0]["theta"]) == 4 * 6 + 3 * 4 + 9 + 8 + 6
+    plain = ceiling.run_probe("Acrobot-v1", TINY, 100, test_episodes=3)
+    rows = ceiling.summarize([run, plain])
+    assert [(r["hidden_neurons"], r["neurons"]) for r in rows] == [(0, 9)] * 2 + [(4, 13)] * 2
+    assert "| Acrobot-v1 | 4 | 13 (59) |" in ceiling.render(
+        {"meta": {**META, "seeds": 1}, "summary": rows}
+    )
+    assert ceiling.main(["--out", str(tmp_path), "--hidden-neurons", "-1"]) == 2
+    assert "hidden_neurons must be in" in capsys.readouterr().err
+
+
+META = {"when": "now", "machine": "here", "wall_s": 1.0, "test_episodes": 3, "first_seed": 100}
