@@ -5,7 +5,11 @@ written to docs/results.md, docs/results.json and docs/img/study_*.png.
 
     .venv-study/bin/python tools/study.py --out docs [--seeds 20] [--dqn-seeds 5]
         [--envs CartPole-v1 Acrobot-v1] [--methods mh_paper mh_default ...] [--budget N]
-        [--test-episodes 1000] [--jobs N]
+        [--test-episodes 1000] [--jobs N] [--add]
+
+--add runs only the given methods and adds their rows to <out>/results.json (and results.md)
+beside the rows already there, on the seeds, budgets and test of that file's run; the header
+says which rows came later, by which command.  The plots stay those of the full run.
 
 `make study` creates .venv-study (torch CPU, stable-baselines3, cma) and runs this.  Every
 number in the outputs comes from the run that wrote them.  The study is four modules:
@@ -30,7 +34,7 @@ REPO = HERE.parent
 import study_methods as sm  # noqa: E402
 from study_catalogue import DEFAULT_METHODS, METHODS  # noqa: E402
 from study_report import plot_path, render_markdown  # noqa: E402
-from study_run import run_study  # noqa: E402
+from study_run import AddError, add_rows, run_study  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -41,12 +45,14 @@ def main(argv=None) -> int:
         action="store_true",
         help="rewrite results.md from the folder's results.json (no runs)",
     )
-    ap.add_argument("--seeds", type=int, default=20, help="training seeds per SNN method (0..N-1)")
+    ap.add_argument(
+        "--seeds", type=int, default=None, help="training seeds per SNN method (default 20)"
+    )
     ap.add_argument(
         "--first-seed",
         type=int,
-        default=0,
-        help="first training seed (the study's are 0..; tuning seeds are 100..)",
+        default=None,
+        help="first training seed (default 0: the study's; tuning seeds are 100..)",
     )
     ap.add_argument(
         "--dqn-seeds", type=int, default=5, help="seeds per DQN variant (at most --seeds)"
@@ -62,8 +68,15 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--test-episodes",
         type=int,
-        default=sm.TEST_EPISODES,
-        help="test episodes of each run's returned parameters (read by no decision)",
+        default=None,
+        help=f"test episodes of each run's returned parameters (read by no decision; default "
+        f"{sm.TEST_EPISODES})",
+    )
+    ap.add_argument(
+        "--add",
+        action="store_true",
+        help="run only --methods and add their rows to <out>/results.json and results.md, on "
+        "that file's seeds, budgets and test",
     )
     ap.add_argument(
         "--jobs", type=int, default=1, help="worker processes (independent tasks in parallel)"
@@ -77,6 +90,26 @@ def main(argv=None) -> int:
         (out / "results.md").write_text(render_markdown(doc, images))
         print(f"[study] rewrote {out / 'results.md'} from {out / 'results.json'}")
         return 0
+    if args.add:
+        try:
+            add_rows(
+                Path(args.out),
+                args.envs,
+                args.methods,
+                jobs=args.jobs,
+                seeds=args.seeds,
+                first_seed=args.first_seed,
+                test_episodes=args.test_episodes,
+                budget=args.budget,
+            )
+        except AddError as exc:
+            print(f"study: --add: {exc}", file=sys.stderr)
+            return 2
+        print(f"[study] added {', '.join(args.methods)} to {Path(args.out) / 'results.md'}")
+        return 0
+    args.seeds = 20 if args.seeds is None else args.seeds
+    args.first_seed = args.first_seed or 0
+    args.test_episodes = sm.TEST_EPISODES if args.test_episodes is None else args.test_episodes
     if args.seeds < 1 or args.dqn_seeds < 0:
         ap.error("need --seeds >= 1 and --dqn-seeds >= 0")
     if args.test_episodes < 1:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import study_methods as sm
 
+from snn_mh_core.lif import LifShape
 from snn_mh_core.mh import MHConfig
 from snn_mh_core.task_defaults import GENERIC_INPUT_SCALE, input_scale_for
 from snn_mh_core.validation import CheckConfig
@@ -198,6 +199,15 @@ METHODS = {
         "arch": lambda env: [256, 256],
     },
 }
+# A hidden LIF layer of H neurons between the inputs and the outputs (issue #36), the project
+# default otherwise: the class beyond the paper's one layer.
+HIDDEN = (4, 8, 16)
+for _h in HIDDEN:
+    METHODS[f"hidden_{_h}"] = {
+        "label": f"MH, project default with a hidden layer of {_h} LIF neurons",
+        "kind": "snn",
+        "make": (lambda h: lambda env: {**project_default_config(env), "hidden_neurons": h})(_h),
+    }
 # Opt-in (--methods): not in the default run.  temperature 3 looked better on the tuning seeds
 # 100.. but was worse on the study seeds 0..19 (see the report of issue #6).
 METHODS["ablation_temperature_3"] = {
@@ -240,6 +250,21 @@ def available(method: str) -> bool:
         return False
 
 
+def network_size(method: str, env_id: str) -> tuple[int, int]:
+    """(neurons, parameters) of the network a method trains: the SNN's inputs + hidden LIF
+    neurons + outputs and its theta; DQN's inputs + hidden units + outputs and its weights and
+    biases (the paper's headline is the few neurons)."""
+    env = sm.ENVS[env_id]
+    obs, actions = env["obs_dim"], env["n_actions"]
+    m = METHODS[method]
+    if m["kind"] == "dqn":
+        sizes = [obs, *m["arch"](env_id), actions]
+        params = sum(a * b + b for a, b in zip(sizes, sizes[1:]))
+        return sum(sizes), params
+    shape = LifShape(obs, actions, int(m["make"](env_id).get("hidden_neurons", 0)))
+    return shape.n_neurons, shape.n_params
+
+
 def method_config_text(method: str, env_id: str) -> str:
     m = METHODS[method]
     if m["kind"] == "dqn":
@@ -252,8 +277,8 @@ def method_config_text(method: str, env_id: str) -> str:
     scale = f"input_scale={cfg.get('input_scale', input_scale_for(env_id))}"
     if cfg["kind"] == "mh":
         chains = f", chains={cfg['chains']}" if cfg.get("chains", 1) > 1 else ""
-        return f"{_describe_mh(cfg)}{chains}, {scale}"
+        hidden = f", hidden_neurons={cfg['hidden_neurons']}" if cfg.get("hidden_neurons") else ""
+        return f"{_describe_mh(cfg)}{chains}{hidden}, {scale}"
     return ", ".join(
         [f"{k}={v}" for k, v in cfg.items() if k not in ("kind", "input_scale")] + [scale]
     )
-

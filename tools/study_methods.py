@@ -54,8 +54,22 @@ from snn_mh_core.validation import CheckConfig, SequentialCheck, Verdict
 TEST_EPISODES = 1000
 
 ENVS = {
-    "CartPole-v1": {"budget": 400, "threshold": 475.0, "shift": 0.0, "neurons": 6},
-    "Acrobot-v1": {"budget": 500, "threshold": -100.0, "shift": 501.0, "neurons": 9},
+    "CartPole-v1": {
+        "budget": 400,
+        "threshold": 475.0,
+        "shift": 0.0,
+        "neurons": 6,
+        "obs_dim": 4,
+        "n_actions": 2,
+    },
+    "Acrobot-v1": {
+        "budget": 500,
+        "threshold": -100.0,
+        "shift": 501.0,
+        "neurons": 9,
+        "obs_dim": 6,
+        "n_actions": 3,
+    },
 }
 
 
@@ -95,9 +109,24 @@ class Engine:
     submit(jobs, callback): jobs = [(theta, seed), ...]; callback(returns, steps) once all are
     done, in job order (it may submit more).  run() steps until no job is left."""
 
-    def __init__(self, env_id: str, batch_size: int = 64, sim_steps: int = 8, input_scale=None):
+    def __init__(
+        self,
+        env_id: str,
+        batch_size: int = 64,
+        sim_steps: int = 8,
+        input_scale=None,
+        hidden_neurons: int = 0,
+    ):
         # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium)
-        self.evaluator = BatchEvaluator(env_id, batch_size, sim_steps, input_scale, vectorised=True)
+        self.evaluator = BatchEvaluator(
+            env_id,
+            batch_size,
+            sim_steps,
+            input_scale,
+            vectorised=True,
+            hidden_neurons=hidden_neurons,
+        )
+        self.shape = self.evaluator.shape
         self.info = self.evaluator.info
         self.n_params = self.evaluator.shape.n_params
         self._waiting: list[_Episode] = []  # submitted before run()
@@ -593,7 +622,10 @@ def run_snn_method(
     """All seeds of one SNN method on one env, together in one Engine."""
     budget = budget or ENVS[env_id]["budget"]
     scale = method.get("input_scale") if input_scale is None else input_scale  # None: the task's
-    engine = (engine_factory or Engine)(env_id, batch_size, input_scale=scale)
+    hidden = int(method.get("hidden_neurons", 0))  # the network's hidden layer (0: the paper's)
+    engine = (engine_factory or Engine)(
+        env_id, batch_size, input_scale=scale, hidden_neurons=hidden
+    )
     try:
         if method["kind"] == "mh":
             runs = [TrainerRun(engine, method, s, budget, test_episodes) for s in seeds]

@@ -89,7 +89,6 @@ def aggregate(runs: list[dict], budget: int) -> dict:
     }
 
 
-
 # -- verdicts --------------------------------------------------------------------------------------
 TARGETS = {
     "CartPole-v1": "20/20 seeds hold on the untouched test, median plant episodes to a validated "
@@ -123,6 +122,13 @@ def _plant_time_text(seconds) -> str:
 
 def _share_text(share) -> str:
     return "—" if share is None else f"{share:.0%}"
+
+
+def size_text(agg: dict) -> str:
+    """A row's 'neurons (parameters)' (study_catalogue.network_size), '—' if not recorded."""
+    if agg.get("neurons") is None:
+        return "—"
+    return f"{agg['neurons']} ({agg['n_params']:,})"
 
 
 def precision_text(agg) -> str:
@@ -160,7 +166,6 @@ def target_verdict(env_id: str, agg: dict) -> tuple[bool, str]:
             f">= -90 (target all), {share_text}"
         )
     return False, "no target"
-
 
 
 # -- markdown --------------------------------------------------------------------------------------
@@ -245,6 +250,16 @@ def render_markdown(doc: dict, images: list[str]) -> str:
         "Do not edit by hand: `make study` rewrites this file, "
         "[results.json](results.json) and the plots from one run.",
         "",
+    ]
+    for added in meta.get("added", []):
+        L += [
+            f"Rows added later on the same seeds, budgets and test by `{added['command']}` on "
+            f"{added['date_utc']} ({added['wall_time_s']:.0f} s): "
+            + ", ".join(f"`{m}`" for m in added["methods"])
+            + f" ({', '.join(added['envs'])}; not in the plots).",
+            "",
+        ]
+    L += [
         protocol_text(meta),
         "",
         f"Seeds: {meta['seeds']} per SNN method ({first}..{first + meta['seeds'] - 1}), "
@@ -269,17 +284,19 @@ def render_markdown(doc: dict, images: list[str]) -> str:
         L += [
             f"## {env_id}",
             "",
-            "| method | seeds | solved on test | median plant episodes to solve (IQR) | "
+            "| method | neurons (parameters) | seeds | solved on test | "
+            "median plant episodes to solve (IQR) | "
             "median plant steps per run | median plant time per run | "
             "median validation share | "
             "median training episodes to solve | test mean (min … max) | validation precision | "
             "wall time |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, a in methods.items():
             med, iqr = a["median_plant_episodes_to_solve"], a["iqr_plant_episodes_to_solve"]
             L.append(
-                f"| {a['label']} (`{name}`) | {a['seeds']} | {a['solved']}/{a['seeds']} "
+                f"| {a['label']} (`{name}`) | {size_text(a)} | {a['seeds']} | "
+                f"{a['solved']}/{a['seeds']} "
                 f"({a['success_rate']:.0%}) | {_median_iqr(med, *iqr, a['budget'])} | "
                 f"{_steps_text(a.get('median_plant_steps'))} | "
                 f"{_plant_time_text(a.get('median_plant_time_s'))} | "
@@ -395,19 +412,18 @@ def plot(img_dir: Path, doc: dict, curves: dict) -> list[str]:
     return made
 
 
-
 # -- results.json, results.md and the plots, from one run ------------------------------------------
 def write_outputs(out: Path, doc: dict, curves: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "img").mkdir(exist_ok=True)
     images = plot(out / "img", doc, curves)
     (out / "results.json").write_text(
-        json.dumps(doc, indent=1, allow_nan=False, default=_json_default) + "\n"
+        json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n"
     )
     (out / "results.md").write_text(render_markdown(doc, images))
 
 
-def _json_default(x):
+def json_default(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
     if isinstance(x, np.bool_):

@@ -7,6 +7,7 @@ self-contained, so the results do not depend on the number of worker processes.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import sys
@@ -16,8 +17,15 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import study_methods as sm
-from study_catalogue import METHODS, available, method_config_text
-from study_report import aggregate, precision_text, write_outputs
+from study_catalogue import METHODS, available, method_config_text, network_size
+from study_report import (
+    aggregate,
+    json_default,
+    plot_path,
+    precision_text,
+    render_markdown,
+    write_outputs,
+)
 
 from snn_mh_core.batches import make_batch
 from snn_mh_core.seeds import SEED_RULES
@@ -68,6 +76,7 @@ def run_study(
     jobs: int = 1,
     log=print,
     first_seed: int = 0,
+    write: bool = True,
 ) -> dict:
     """Run every (env, method) and write the outputs.  jobs > 1 runs independent tasks (an SNN
     method on all seeds, or one DQN seed) in that many worker processes; results do not depend
@@ -132,6 +141,7 @@ def run_study(
             m = METHODS[method]
             agg = aggregate(runs, budget or sm.ENVS[env_id]["budget"])
             agg["label"], agg["config"] = m["label"], method_config_text(method, env_id)
+            agg["neurons"], agg["n_params"] = network_size(method, env_id)
             agg["wall_time_s"] = round(time_of[(env_id, method)], 1)
             results[env_id][method] = agg
             curves[env_id][method] = [r["train_returns"] for r in runs]
@@ -164,6 +174,76 @@ def run_study(
         "wall_time_s": round(time.time() - started, 1),
     }
     doc = {"meta": meta, "results": results}
-    write_outputs(out, doc, curves)
+    if write:
+        write_outputs(out, doc, curves)
     return doc
 
+
+class AddError(ValueError):
+    """Rows that cannot join a results.json (missing file, another protocol)."""
+
+
+def add_rows(out: Path, envs, methods, jobs: int = 1, log=print, **given) -> dict:
+    """Run `methods` on the seeds, budgets and test of <out>/results.json's run and add their
+    rows to it (a row of the same method and env is replaced); rewrite results.md.  `given`:
+    seeds, first_seed, test_episodes, budget as the command line gave them (None: the file's);
+    one that differs from the file's is refused, so every row of the table ran one protocol.
+    Rows there without a network size get it from the catalogue."""
+    path = Path(out) / "results.json"
+    if not path.is_file():
+        raise AddError(f"{path} not found: --add adds rows to an existing study")
+    base = json.loads(path.read_text())
+    meta = base["meta"]
+    budgets = meta["budget"]
+    own = {
+        "seeds": meta["seeds"],
+        "first_seed": meta.get("first_seed", 0),
+        "test_episodes": meta["test_episodes"],
+    }
+    for key, value in given.items():
+        if key == "budget":
+            if value is not None and any(value != budgets.get(e) for e in envs):
+                raise AddError(f"--budget {value}: the file's runs had {budgets}")
+        elif value is not None and value != own[key]:
+            raise AddError(f"--{key.replace('_', '-')} {value}: the file's runs had {own[key]}")
+    missing = [e for e in envs if e not in budgets]
+    if missing:
+        raise AddError(f"{', '.join(missing)}: not in the file's study ({', '.join(budgets)})")
+    docs = [
+        run_study(
+            out,
+            [env_id],
+            methods,
+            own["seeds"],
+            meta["dqn_seeds"],
+            budgets[env_id],
+            test_episodes=own["test_episodes"],
+            jobs=jobs,
+            log=log,
+            first_seed=own["first_seed"],
+            write=False,
+        )
+        for env_id in envs
+    ]
+    for doc in docs:
+        for env_id, rows in doc["results"].items():
+            base["results"].setdefault(env_id, {}).update(rows)
+    for env_id, rows in base["results"].items():
+        for name, agg in rows.items():
+            if agg.get("neurons") is None and name in METHODS:
+                agg["neurons"], agg["n_params"] = network_size(name, env_id)
+    meta.setdefault("added", []).append(
+        {
+            "command": docs[0]["meta"]["command"],
+            "date_utc": docs[0]["meta"]["date_utc"],
+            "envs": list(envs),
+            "methods": list(methods),
+            "wall_time_s": round(sum(d["meta"]["wall_time_s"] for d in docs), 1),
+            "skipped": {k: v for d in docs for k, v in d["meta"]["skipped"].items()},
+        }
+    )
+    path.write_text(json.dumps(base, indent=1, allow_nan=False, default=json_default) + "\n")
+    paths = (plot_path(Path(out) / "img", env_id) for env_id in base["results"])
+    images = [str(p) for p in paths if p.exists()]
+    (Path(out) / "results.md").write_text(render_markdown(base, images))
+    return base

@@ -518,3 +518,51 @@ def test_every_method_describes_its_config():
             assert text
             if m["kind"] == "snn" and "mh" in str(m["make"](env_id).get("kind")):
                 assert "futility" in text and "candidate gate" in text, name
+
+
+def test_network_sizes_beside_every_row():
+    assert catalogue.network_size("mh_default", "CartPole-v1") == (6, 16)
+    assert catalogue.network_size("mh_default", "Acrobot-v1") == (9, 33)
+    # a hidden layer of 8: 6 inputs + 8 + 3 outputs; W_in 8x6, W_out 3x8, W_lateral 3x3, and
+    # alpha, mu of 8 + 3 neurons
+    assert catalogue.network_size("hidden_8", "Acrobot-v1") == (17, 48 + 24 + 9 + 16 + 6)
+    assert catalogue.network_size("dqn_zoo", "CartPole-v1") == (518, 1280 + 65792 + 514)
+    assert report.size_text({"neurons": 10, "n_params": 40}) == "10 (40)"
+    assert report.size_text({}) == "—"  # a row written before sizes were recorded
+
+
+def test_add_runs_only_the_new_methods_on_the_files_protocol(tmp_path, capsys):
+    """--add: new rows beside the old ones, on the file's seeds, budget and test; the header
+    names the command that added them; another protocol is refused with one line."""
+    study_run.run_study(
+        tmp_path, ["CartPole-v1"], ["mh_default"], 2, 0, 30, test_episodes=4, log=lambda *a: None
+    )
+    before = json.loads((tmp_path / "results.json").read_text())
+    argv = ["--out", str(tmp_path), "--add", "--envs", "CartPole-v1", "--methods", "hidden_4"]
+    assert study.main(argv) == 0
+    after = json.loads((tmp_path / "results.json").read_text())
+    rows = after["results"]["CartPole-v1"]
+    assert rows["mh_default"] == before["results"]["CartPole-v1"]["mh_default"]
+    new = rows["hidden_4"]
+    assert (
+        new["seeds"] == 2 and new["budget"] == 30 and (new["neurons"], new["n_params"]) == (10, 40)
+    )
+    assert [r["test_episodes"] for r in new["per_seed"]] == [4, 4]
+    assert [r["seed"] for r in new["per_seed"]] == [0, 1]
+    (added,) = after["meta"]["added"]
+    assert added["methods"] == ["hidden_4"] and added["envs"] == ["CartPole-v1"]
+    md = (tmp_path / "results.md").read_text()
+    assert "Rows added later on the same seeds, budgets and test" in md and "`hidden_4`" in md
+    assert "| 10 (40) | 2 |" in _row(md, "CartPole-v1", "hidden_4")
+    assert "| 6 (16) | 2 |" in _row(md, "CartPole-v1", "mh_default")
+    capsys.readouterr()
+    for extra, says in (
+        (["--seeds", "3"], "--seeds 3: the file's runs had 2"),
+        (["--budget", "40"], "--budget 40"),
+        (["--envs", "Acrobot-v1"], "Acrobot-v1: not in the file's study"),
+    ):
+        assert study.main([*argv, *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
+    assert study.main(["--out", str(tmp_path / "none"), "--add"]) == 2
+    assert "not found" in capsys.readouterr().err
