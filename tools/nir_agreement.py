@@ -69,10 +69,15 @@ def controller_like(env_id, shape, rng, shared=False, tries=2000):
     env = gym.make(env_id)
     for k in range(tries):
         theta = rng.normal(0.0, 1.0, shape.n_params)
-        if shared:
-            p = unpack(shape, theta)
-            A = shape.n_actions
-            theta = pack(shape, p.W_in[0], p.W_lateral[0], [p.alpha[0, 0]] * A, [p.mu[0, 0]] * A)
+        if shared:  # every layer's neurons share the first output neuron's alpha and mu
+            values = unpack(shape, theta).as_dict(0)
+            alpha, mu = values["alpha"][0], values["mu"][0]
+            for name, value in (("alpha", alpha), ("alpha_hidden", alpha), ("mu", mu)):
+                if name in values:
+                    values[name] = [value] * len(values[name])
+            if "mu_hidden" in values:
+                values["mu_hidden"] = [mu] * len(values["mu_hidden"])
+            theta = pack(shape, **values)
         net = LifNetwork(shape, theta, sim_steps=8)
         obs, _ = env.reset(seed=10_000 + k)
         actions, done = [], False
@@ -113,7 +118,27 @@ class Ours:
         return self.policy.neuron.integrated[0]
 
 
+def fold_scale(graph):
+    """The graph with every Scale node folded into the Linear it feeds (W diag(s)): what Norse
+    needs, whose importer (1.1.0) has no Scale mapping and drops the node without a word (the
+    observation then reaches w_in unscaled).  Exact for the power-of-two scales of the task
+    defaults (snn_mh_core.task_defaults), within rounding otherwise."""
+    nodes, edges = dict(graph.nodes), list(graph.edges)
+    for name in [n for n, node in nodes.items() if isinstance(node, nir.Scale)]:
+        into = [b for a, b in edges if a == name]
+        if len(into) != 1 or not isinstance(nodes[into[0]], nir.Linear):
+            raise ValueError(f"Scale node {name!r} does not feed exactly one Linear")
+        target = into[0]
+        nodes[target] = nir.Linear(weight=nodes[target].weight * nodes[name].scale[None, :])
+        sources = [a for a, b in edges if b == name]
+        edges = [(a, b) for a, b in edges if name not in (a, b)] + [(a, target) for a in sources]
+        del nodes[name]
+    return nir.NIRGraph(nodes=nodes, edges=edges, metadata=graph.metadata)
+
+
 class Norse:
+    """norse.torch.from_nir on the graph with its Scale node folded into w_in (fold_scale)."""
+
     def __init__(self, graph, double=False):
         import torch
         from norse.torch import from_nir
@@ -129,7 +154,7 @@ class Norse:
                 else original(t).to(torch.float64)
             )
         try:
-            self.module = from_nir(graph, dt=float(graph.metadata["dt"]))
+            self.module = from_nir(fold_scale(graph), dt=float(graph.metadata["dt"]))
         finally:
             import_nir._to_tensor = original
         self.neuron = feeding_node(graph)
@@ -269,7 +294,7 @@ def sources(args, tmp: Path):
             shared = k == args.random
             theta = controller_like(env_id, shape, rng, shared=shared)
             p = unpack(shape, theta)
-            g = graph_from_params(p.W_in[0], p.W_lateral[0], p.alpha[0], p.mu[0], sim_steps=8)
+            g = graph_from_params(**p.as_dict(0), sim_steps=8)
             path = tmp / f"{env_id}-{k}.nir"
             nir.write(str(path), g)
             label = f"{env_id} random {k}" + (" (shared alpha, mu)" if shared else "")

@@ -336,3 +336,34 @@ def test_export_of_a_run_with_a_hidden_layer_on_a_quantised_chip(tmp_path, capsy
             assert replay(policy, observations)[0].tolist() == actions.tolist()
             net.reset()
             assert [int(net.step(o[None])[0][0]) for o in observations] == actions.tolist()
+
+
+def test_folding_the_scale_node_keeps_the_network_for_power_of_two_scales():
+    """nir_agreement.fold_scale (for Norse, which drops Scale nodes): the folded graph acts as
+    the file does, bit for bit with the task's power-of-two input scales."""
+    shape = LifShape(6, 3, 5)
+    scale = input_scale_for("Acrobot-v1")
+    (theta,) = trained_looking_thetas("Acrobot-v1", shape, 1, 3, scale)
+    g = graph_from_best_params(best_params_of(shape, theta, 8, scale))
+    folded = nir_agreement.fold_scale(g)
+    assert "scale" not in folded.nodes and ("input", "w_in") in folded.edges
+    (observations, actions) = record_episodes("Acrobot-v1", shape, theta, [7], 8, scale)[0]
+    assert replay(NirPolicy(folded), observations)[0].tolist() == actions.tolist()
+
+
+def test_norse_reads_a_hidden_layer_network_back(tmp_path):
+    """Norse (only where it is installed: .venv-study) runs the exported two-layer graph, its
+    Scale node folded into w_in, to the same action on every step of real episodes."""
+    pytest.importorskip("norse")
+    shape = LifShape(4, 2, 8)
+    scale = input_scale_for("CartPole-v1")
+    (theta,) = trained_looking_thetas("CartPole-v1", shape, 1, 21, scale)
+    g = write_and_read(
+        graph_from_best_params(best_params_of(shape, theta, 8, scale)), tmp_path / "n.nir"
+    )
+    norse, ours = nir_agreement.Norse(g, double=True), nir_agreement.Ours(g)
+    episodes = record_episodes("CartPole-v1", shape, theta, [3, 4], 8, scale)
+    same, total, causes = nir_agreement.compare(
+        norse, ours, episodes, 8, g.nodes["lif"].v_threshold
+    )
+    assert same == total > 50 and not causes
