@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import study_methods as sm
 
-from snn_mh_core.lif import LifShape
+from snn_mh_core.lif import DeviceModel, LifShape
 from snn_mh_core.mh import MHConfig
 from snn_mh_core.task_defaults import GENERIC_INPUT_SCALE, input_scale_for
 from snn_mh_core.validation import CheckConfig
@@ -208,6 +208,35 @@ for _h in HIDDEN:
         "kind": "snn",
         "make": (lambda h: lambda env: {**project_default_config(env), "hidden_neurons": h})(_h),
     }
+# Opt-in levers of the hidden layer, tried on the tuning seeds (--first-seed 100): the smaller
+# step of before #6, the adaptive step per direction (ram: a proposal scale of its own for every
+# block, learnt), and ternary weights (a chip's 2-bit weights {-w, 0, +w} per matrix, trained on).
+HIDDEN_LEVERS = {
+    "hidden_8_sigma_0.3": ("proposal_std 0.3", {"proposal_std": 0.3}, None),
+    "hidden_8_ram": ("robust adaptive Metropolis (adaptation ram)", {"adaptation": "ram"}, None),
+    "hidden_8_ternary": (
+        "ternary weights (an emulated chip, weight_bits 2)",
+        {},
+        DeviceModel(weight_bits=2),
+    ),
+}
+
+
+def hidden_lever(h: int, mh: dict, device):
+    def make(env_id):
+        cfg = {**project_default_config(env_id), "hidden_neurons": h}
+        cfg["mh"] = MHConfig(**{**PROJECT_DEFAULT_MH, **mh})
+        return {**cfg, "device": device} if device is not None else cfg
+
+    return make
+
+
+for _name, (_what, _mh, _device) in HIDDEN_LEVERS.items():
+    METHODS[_name] = {
+        "label": f"hidden layer of 8 + {_what}",
+        "kind": "snn",
+        "make": hidden_lever(8, _mh, _device),
+    }
 # Opt-in (--methods): not in the default run.  temperature 3 looked better on the tuning seeds
 # 100.. but was worse on the study seeds 0..19 (see the report of issue #6).
 METHODS["ablation_temperature_3"] = {
@@ -236,7 +265,11 @@ for _name, (_f, _g, _z, _fz) in TUNING.items():
         "kind": "snn",
         "make": check_variant(_f, _g, _z, _fz),
     }
-DEFAULT_METHODS = [m for m in METHODS if m != "ablation_temperature_3" and m not in TUNING]
+DEFAULT_METHODS = [
+    m
+    for m in METHODS
+    if m != "ablation_temperature_3" and m not in TUNING and m not in HIDDEN_LEVERS
+]
 
 
 def available(method: str) -> bool:
@@ -278,7 +311,8 @@ def method_config_text(method: str, env_id: str) -> str:
     if cfg["kind"] == "mh":
         chains = f", chains={cfg['chains']}" if cfg.get("chains", 1) > 1 else ""
         hidden = f", hidden_neurons={cfg['hidden_neurons']}" if cfg.get("hidden_neurons") else ""
-        return f"{_describe_mh(cfg)}{chains}{hidden}, {scale}"
+        chip = f", device={cfg['device'].as_dict()}" if cfg.get("device") is not None else ""
+        return f"{_describe_mh(cfg)}{chains}{hidden}{chip}, {scale}"
     return ", ".join(
         [f"{k}={v}" for k, v in cfg.items() if k not in ("kind", "input_scale")] + [scale]
     )

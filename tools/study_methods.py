@@ -46,7 +46,7 @@ from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.episode_runner import env_info
 from snn_mh_core.evaluator import BatchEvaluator
-from snn_mh_core.mh import MHConfig
+from snn_mh_core.mh import BlockScales, MHConfig
 from snn_mh_core.seeds import seeds_for_test, train_seed, validation_seed
 from snn_mh_core.trainer import candidate_bar
 from snn_mh_core.validation import CheckConfig, SequentialCheck, Verdict
@@ -116,13 +116,16 @@ class Engine:
         sim_steps: int = 8,
         input_scale=None,
         hidden_neurons: int = 0,
+        device=None,
     ):
-        # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium)
+        # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium); device:
+        # the emulated chip every episode runs on (snn_mh_core.lif.DeviceModel; None: ideal)
         self.evaluator = BatchEvaluator(
             env_id,
             batch_size,
             sim_steps,
             input_scale,
+            device,
             vectorised=True,
             hidden_neurons=hidden_neurons,
         )
@@ -351,12 +354,16 @@ class TrainerRun:
         info = engine.info
         self.threshold = info["reward_threshold"]
         self.control_period_s = info.get("control_period_s")
+        config = train_config(cfg, budget, test_episodes)
         self.chains = ChainSet(
-            train_config(cfg, budget, test_episodes),
+            config,
             engine.n_params,
             seed,
             self.threshold,
             info.get("return_bounds"),
+            scales=BlockScales.of(
+                config.mh, getattr(engine, "shape", None) and engine.shape.layout()
+            ),
         )
         self._issue()
 
@@ -623,8 +630,9 @@ def run_snn_method(
     budget = budget or ENVS[env_id]["budget"]
     scale = method.get("input_scale") if input_scale is None else input_scale  # None: the task's
     hidden = int(method.get("hidden_neurons", 0))  # the network's hidden layer (0: the paper's)
+    extra = {"device": method["device"]} if method.get("device") is not None else {}
     engine = (engine_factory or Engine)(
-        env_id, batch_size, input_scale=scale, hidden_neurons=hidden
+        env_id, batch_size, input_scale=scale, hidden_neurons=hidden, **extra
     )
     try:
         if method["kind"] == "mh":

@@ -232,7 +232,8 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
     tmp_path, domain_id
 ):
     """hidden_neurons:=4 (snn_policy's parameter) on a non-ideal chip, 16 episodes per state
-    message: the graph's chain, best_params.json and test are the in-process ones."""
+    message, a per-block step and prior (the sampler's proposal_scales, prior_scales): the
+    graph's chain, best_params.json and test are the in-process ones."""
     from snn_mh_core.lif import DeviceModel
 
     chip = ("weight_bits:=6", "mismatch_std:=0.1", "membrane_noise_std:=0.05", "device_seed:=2")
@@ -240,8 +241,18 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
     for p in ("hidden_neurons:=4", *chip):
         extra += ["--policy-param", p]
     out, s, rows = train(
-        tmp_path, domain_id, "CartPole-v1", 4, 40, "test_episodes:=8", batch=16, extra=extra
+        tmp_path,
+        domain_id,
+        "CartPole-v1",
+        4,
+        40,
+        "test_episodes:=8",
+        "proposal_scales:=[W_in=0.5, W_out=0.5]",
+        "prior_scales:=[W_out=2.0]",
+        batch=16,
+        extra=extra,
     )
+    assert s["config"]["proposal_scales"] == ["W_in=0.5", "W_out=0.5"]
     assert (s["hidden_neurons"], s["n_neurons"], s["n_params"]) == (
         4,
         10,
@@ -262,6 +273,14 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
     ]
     assert s["test_mean_return"] == ref.final_eval["mean"]
     assert_every_plant_episode_counted(out, s, rows)
+    unscaled = train_inprocess(
+        "CartPole-v1",
+        4,
+        TrainConfig.from_flat({**s["config"], "proposal_scales": [], "prior_scales": []}),
+        device=DeviceModel(**device),
+        hidden_neurons=4,
+    )
+    assert [r.episode_return for r in unscaled.rows] != [r.episode_return for r in ref.rows]
 
 
 def test_acrobot_improves_on_initial_parameters(tmp_path, domain_id):

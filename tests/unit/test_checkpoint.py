@@ -12,12 +12,22 @@ from tests_support import drive, fake_return
 from snn_mh_core import checkpoint
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.mh import MHConfig
+from snn_mh_core.mh import BlockScales, MHConfig
+
+LAYOUT = {
+    "n_params": 3,
+    "blocks": [{"name": "a", "offset": 0, "size": 2}, {"name": "b", "offset": 2, "size": 1}],
+}
+
+
+def scales_of(cfg):
+    """The per-block factors of the config over LAYOUT (what a front end passes)."""
+    return BlockScales.of(cfg.mh, LAYOUT)
 
 
 def crash_after(cfg, generations, path):
     """Run `generations` generations with a checkpoint after each, then half a generation."""
-    run = ChainSet(cfg, 3, 11, 95.0)
+    run = ChainSet(cfg, 3, 11, 95.0, scales=scales_of(cfg))
     for _ in range(generations):
         for job in run.next_jobs():
             run.record_result(job.episode_id, fake_return(job), 10)
@@ -39,16 +49,21 @@ CONFIGS = {
         test_episodes=3,
         mh=MHConfig(adaptation="scale", acceptance="shifted", reward_shift=501.0),
     ),
+    "block scales": TrainConfig(
+        episodes=40,
+        test_episodes=3,
+        mh=MHConfig(prior_scales=("b=3",), proposal_scales=("a=0.2", "b=2")),
+    ),
 }
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_resume_gives_the_uninterrupted_chain(tmp_path, name):
     cfg = CONFIGS[name]
-    whole = drive(ChainSet(cfg, 3, 11, 95.0))
+    whole = drive(ChainSet(cfg, 3, 11, 95.0, scales=scales_of(cfg)))
     path = str(tmp_path / checkpoint.FILE_NAME)
     crash_after(cfg, 2, path)
-    resumed = drive(checkpoint.load(path, cfg, 3, 11))
+    resumed = drive(checkpoint.load(path, cfg, 3, 11, scales=scales_of(cfg)))
 
     def rows(run):
         return [

@@ -205,3 +205,61 @@ def test_ram_adapts_a_cholesky_factor_along_the_proposed_directions():
         0, quadratic, iterations=400, temperature=1.0, proposal_std=0.2, adaptation="ram"
     )
     assert quadratic(climbed.theta) > quadratic(climbed.theta0) + 10
+
+
+# -- per-block prior and step (prior_scales, proposal_scales) ----------------------------------
+LAYOUT = {  # three blocks of 2, 3 and 1 values
+    "n_params": 6,
+    "blocks": [
+        {"name": "W_in", "offset": 0, "size": 2},
+        {"name": "W_out", "offset": 2, "size": 3},
+        {"name": "mu", "offset": 5, "size": 1},
+    ],
+}
+
+
+def test_block_scales_resolve_over_the_layout_and_refuse_what_it_lacks():
+    from snn_mh_core.mh import BlockScales, parse_block_scales
+
+    cfg = MHConfig(prior_scales=["W_out=0.5"], proposal_scales=("W_in=2", "mu=0.1"))
+    assert cfg.prior_scales == ("W_out=0.5",)  # kept as a tuple
+    s = BlockScales.of(cfg, LAYOUT)
+    np.testing.assert_array_equal(s.prior, [1, 1, 0.5, 0.5, 0.5, 1])
+    np.testing.assert_array_equal(s.proposal, [2, 2, 1, 1, 1, 0.1])
+    none = BlockScales.of(MHConfig(), None)
+    assert none.prior is None and none.proposal is None
+    with pytest.raises(ValueError, match="names W_hidden; the policy's layout has the blocks"):
+        BlockScales.of(MHConfig(proposal_scales=["W_hidden=0.5"]), LAYOUT)
+    for bad in (["W_in"], ["W_in=0"], ["W_in=x"], ["W_in=1", "W_in=2"], ["=1"]):
+        with pytest.raises(ValueError, match="proposal_scales must be a list of BLOCK=FACTOR"):
+            MHConfig(proposal_scales=bad)
+    assert parse_block_scales(["a=1.5"]) == {"a": 1.5}
+
+
+def test_block_scales_scale_the_step_the_prior_and_w0_and_nothing_else():
+    from snn_mh_core.mh import BlockScales
+
+    base = MHConfig(independence_prob=0.0)
+    scaled = MHConfig(
+        independence_prob=0.0, prior_scales=["W_out=0.5"], proposal_scales=["W_in=2", "mu=0.1"]
+    )
+    plain = MHChain.from_prior(base, 6, seed=3)
+    chain = MHChain.from_prior(scaled, 6, seed=3, scales=BlockScales.of(scaled, LAYOUT))
+    np.testing.assert_array_equal(chain.theta, plain.theta * [1, 1, 0.5, 0.5, 0.5, 1])  # W_0
+    _, p_plain, cur_plain = plain.next_iteration()
+    _, p_chain, cur_chain = chain.next_iteration()
+    np.testing.assert_allclose(p_chain - cur_chain, (p_plain - cur_plain) * [2, 2, 1, 1, 1, 0.1])
+    # the prior of the scaled blocks: N(0, (prior_std * 0.5)^2)
+    theta = np.array([1.0, 1, 1, 1, 1, 1])
+    assert log_prior(theta, 1.0, chain.scales.prior) == pytest.approx(-0.5 * (3 + 3 * 4))
+    # no factors: the chain of before, bit for bit
+    same = MHChain.from_prior(base, 6, seed=3, scales=BlockScales.of(base, LAYOUT))
+    assert same.theta.tobytes() == MHChain.from_prior(base, 6, seed=3).theta.tobytes()
+    # ram starts at S_0 = proposal_std diag(factors); independence draws use the prior's
+    ram = MHConfig(adaptation="ram", proposal_scales=["W_out=0.5"])
+    r = MHChain.from_prior(ram, 6, seed=1, scales=BlockScales.of(ram, LAYOUT))
+    np.testing.assert_allclose(np.diag(r.proposal_chol), 0.6 * np.array([1, 1, 0.5, 0.5, 0.5, 1]))
+    ind = MHConfig(independence_prob=1.0, prior_scales=["mu=0.001"])
+    i = MHChain.from_prior(ind, 6, seed=2, scales=BlockScales.of(ind, LAYOUT))
+    _, proposal, _ = i.next_iteration()
+    assert abs(proposal[5]) < 0.01 and np.abs(proposal[:5]).max() > 0.05

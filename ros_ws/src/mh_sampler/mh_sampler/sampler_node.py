@@ -45,6 +45,7 @@ from snn_mh_contract.node_support import (
 from snn_mh_contract.requester import EXIT_FAILED, RequesterNode
 from snn_mh_core import checkpoint, warm_start
 from snn_mh_core.chains import ChainSet
+from snn_mh_core.mh import BlockScales
 from snn_mh_core.run_folder import best_params, budget_line, summarize, write_run_folder
 
 
@@ -87,6 +88,10 @@ class MhSampler(RequesterNode):
             self.values, plant.timing, plant.max_episode_steps
         )
         why = self.init and self.init.mismatch(plant.__dict__, layout)
+        try:  # prior_scales / proposal_scales name blocks of this policy's layout
+            self.scales = BlockScales.of(self.train_config.mh, layout)
+        except ValueError as exc:
+            why = why or str(exc)
         if why:
             self.client.fail(EXIT_CONFIG_ERROR, why)
             return False
@@ -154,12 +159,13 @@ class MhSampler(RequesterNode):
                 plant.reward_threshold,
                 plant.return_bounds,
                 self.init,
+                self.scales,
             )
             chains.run_id = uuid.uuid4().hex  # names this run in mh/run_info and its bags
             return chains
         try:
             chains = checkpoint.load(
-                path, self.train_config, layout["n_params"], self.seed, self.init
+                path, self.train_config, layout["n_params"], self.seed, self.init, self.scales
             )
         except checkpoint.CheckpointError as exc:
             self.client.fail(EXIT_FAILED, f"cannot resume: {exc}")

@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.mh import IterationRecord, MHChain
+from snn_mh_core.mh import BlockScales, IterationRecord, MHChain
 from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, chain_seed
 from snn_mh_core.trainer import EpisodeJob, EpisodeRow, Next, Trainer, ValidationRow
 
@@ -66,7 +66,10 @@ class ChainSet:
         reward_threshold: float | None,
         return_bounds=None,
         init: WarmStart | None = None,
+        scales: BlockScales | None = None,
     ):
+        """`scales`: every chain's per-block prior and step factors (BlockScales.of(config.mh,
+        the policy's layout); None: all 1)."""
         limit = MAX_CHAIN_SEED // config.chains
         if not 0 <= seed < limit:
             raise ValueError(
@@ -83,6 +86,7 @@ class ChainSet:
                 reward_threshold,
                 return_bounds,
                 init,
+                scales,
             )
             for c in range(config.chains)
         ]

@@ -223,10 +223,16 @@ def _chain_set_state(cs: ChainSet) -> dict:
 
 # -- reading -------------------------------------------------------------------------------------
 def load(
-    path: str, config: TrainConfig, n_params: int, seed: int, init: WarmStart | None = None
+    path: str,
+    config: TrainConfig,
+    n_params: int,
+    seed: int,
+    init: WarmStart | None = None,
+    scales=None,
 ) -> ChainSet:
     """The saved ChainSet, after checking the file is intact and belongs to this run (`init`:
-    the warm start it was started with, None: from the prior)."""
+    the warm start it was started with, None: from the prior; `scales`: the chains'
+    snn_mh_core.mh.BlockScales, from the config and the policy's layout)."""
     try:
         with open(path) as fh:
             doc = json.load(fh)
@@ -251,7 +257,7 @@ def load(
         )
     state = _decode_floats(state)
     if (state.get("config"), state.get("seed"), state.get("n_params")) != (
-        dataclasses.asdict(config),
+        json.loads(json.dumps(dataclasses.asdict(config))),  # (tuples as the file has them)
         seed,
         n_params,
     ):
@@ -268,13 +274,13 @@ def load(
             f"with the same init_from (INIT=), or use another run folder"
         )
     try:
-        return _restore_chain_set(state["chain_set"], config, n_params, seed, init)
+        return _restore_chain_set(state["chain_set"], config, n_params, seed, init, scales)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise CheckpointError(f"{path}: malformed state ({type(exc).__name__}: {exc})") from exc
 
 
-def _restore_chain(s: dict, config) -> MHChain:
-    chain = MHChain(config, np.asarray(s["theta0"], dtype=np.float64), s["seed"])
+def _restore_chain(s: dict, config, scales) -> MHChain:
+    chain = MHChain(config, np.asarray(s["theta0"], dtype=np.float64), s["seed"], scales=scales)
     for name in (
         "iteration",
         "proposals_made",
@@ -325,9 +331,11 @@ def _restore_candidate(s: dict | None, t: Trainer) -> Candidate | None:
     )
 
 
-def _restore_trainer(s: dict, config, n_params) -> Trainer:
-    t = Trainer(config, n_params, s["seed"], s["reward_threshold"], s["return_bounds"])
-    t.chain = _restore_chain(s["chain"], config.mh)
+def _restore_trainer(s: dict, config, n_params, scales=None) -> Trainer:
+    t = Trainer(
+        config, n_params, s["seed"], s["reward_threshold"], s["return_bounds"], None, scales
+    )
+    t.chain = _restore_chain(s["chain"], config.mh, t.scales)
     t.rows = [_row(r) for r in s["rows"]]
     t.validation_rows = [ValidationRow(**r) for r in s["validation_rows"]]
     for name in (
@@ -351,12 +359,14 @@ def _restore_trainer(s: dict, config, n_params) -> Trainer:
 
 
 def _restore_chain_set(
-    s: dict, config: TrainConfig, n_params: int, seed: int, init: WarmStart | None
+    s: dict, config: TrainConfig, n_params: int, seed: int, init: WarmStart | None, scales=None
 ) -> ChainSet:
-    cs = ChainSet(config, n_params, seed, None, None, init)
+    cs = ChainSet(config, n_params, seed, None, None, init, scales)
     if len(s["trainers"]) != len(cs.trainers):
         raise ValueError(f"{len(s['trainers'])} chains saved, the config has {len(cs.trainers)}")
-    cs.trainers = [_restore_trainer(t, cs.trainers[0].config, n_params) for t in s["trainers"]]
+    cs.trainers = [
+        _restore_trainer(t, cs.trainers[0].config, n_params, scales) for t in s["trainers"]
+    ]
     cs._proposal_ids = {(c, own): run for c, own, run in s["proposal_ids"]}
     cs._iterations = {(c, own): run for c, own, run in s["iterations"]}
     cs._episodes_at = [{k: v for k, v in at} for at in s["episodes_at"]]

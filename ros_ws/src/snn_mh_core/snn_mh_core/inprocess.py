@@ -28,6 +28,7 @@ from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
 from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
 from snn_mh_core.evaluator import BatchEvaluator
 from snn_mh_core.lif import Architecture, DeviceModel, LifShape, policy_settings
+from snn_mh_core.mh import BlockScales
 from snn_mh_core.params import from_flat, param_table
 from snn_mh_core.randomization import Randomization, parse_randomize
 from snn_mh_core.task_defaults import AUTO, check_input_scale, resolve_input_scale
@@ -69,6 +70,7 @@ def train_inprocess(
             info["reward_threshold"],
             info.get("return_bounds"),
             init,
+            BlockScales.of(config.mh, evaluator.shape.layout()),
         )
         while not chains.done:
             evaluator.run(
@@ -83,6 +85,8 @@ def train_inprocess(
 
 # -- command line: the same run folder as the ROS graph writes ------------------------------
 def _value(text: str):
+    if text.startswith("[") and text.endswith("]"):  # a list of strings, as ROS reads [a, b]
+        return [item.strip() for item in text[1:-1].split(",") if item.strip()]
     for cast in (int, float):
         try:
             return cast(text)
@@ -193,6 +197,7 @@ def main(argv=None) -> int:
             )
         input_scale = resolve_input_scale(args.input_scale, args.env)
         layout["settings"] = policy_settings(args.sim_steps, input_scale, DeviceModel())
+        BlockScales.of(config.mh, layout)  # a block the layout lacks: one line, exit 2
         init = load_warm_start(args.init) if args.init else None
         if init is not None and init.mismatch(info, layout):
             raise WarmStartError(init.mismatch(info, layout))

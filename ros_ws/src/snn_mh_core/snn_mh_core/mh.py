@@ -52,6 +52,13 @@ Proposal options (all off by default, which is the proposal above):
         used the independence kernel.  (Adaptation makes the chain inhomogeneous; eta_n -> 0
         is Vihola's diminishing-adaptation condition.)
 
+Per-block scales (`prior_scales`, `proposal_scales`, both empty by default): entries
+"BLOCK=FACTOR" naming blocks of the policy's layout (policy/layout `blocks`; e.g. a hidden
+layer's W_in and W_out).  Coordinate i of a named block has the prior std prior_std * f_i
+(the prior, its independence draws and W_0) and the random-walk step s_n * g_i (RAM: S_0 =
+proposal_std diag(g)); every other coordinate has f_i = g_i = 1, the chain above to the bit.
+BlockScales.of(config, layout) resolves them; the chain only sees the two vectors.
+
 Warm start (`MHChain.warm_start`, snn_mh_core.warm_start): W_0 is another run's best instead
 of a prior draw, and s_0 (S_0) the proposal that run ended with if it adapted one; the chain is
 otherwise the same (W_0 is scored as the current sample of iteration 1, n counts from 1 again).
@@ -70,6 +77,34 @@ import numpy as np
 from snn_mh_core.params import in_range, one_of, param, positive_finite, validate
 
 ACCEPTANCE_RULES = ("tempered", "shifted")
+
+
+def parse_block_scales(entries) -> dict[str, float]:
+    """["BLOCK=FACTOR", ...] -> {block: factor}; ValueError naming a bad entry."""
+    out: dict[str, float] = {}
+    for entry in entries:
+        name, sep, factor = str(entry).partition("=")
+        try:
+            value = float(factor)
+        except ValueError:
+            value = math.nan
+        if not sep or not name or not (0.0 < value < math.inf) or name in out:
+            raise ValueError(f"{entry!r} is not BLOCK=FACTOR with a new block and 0 < FACTOR < inf")
+        out[name] = value
+    return out
+
+
+def _block_scales_rule():
+    def check(entries):
+        try:
+            parse_block_scales(entries)
+        except ValueError:
+            return False
+        return True
+
+    return check, "a list of BLOCK=FACTOR (a layout block, 0 < FACTOR < inf, each block once)"
+
+
 BEST_RULES = ("sample_mean", "proposal_return")
 ADAPTATIONS = ("none", "scale", "ram")
 TINY_LIKELIHOOD = 1e-300
@@ -119,14 +154,64 @@ class MHConfig:
     adaptation_exponent: float = param(
         2.0 / 3.0, "g of the adaptation step size min(1, d n^-g)", in_range(0.5, 1.0, lo_open=True)
     )
+    prior_scales: tuple = param(
+        (),
+        "per-block prior: BLOCK=FACTOR multiplies prior_std for that block of the policy's "
+        "layout (its independence draws and W_0 too); other blocks 1",
+        _block_scales_rule(),
+    )
+    proposal_scales: tuple = param(
+        (),
+        "per-block random-walk step: BLOCK=FACTOR multiplies proposal_std (the adapted scale) "
+        "for that block of the policy's layout; other blocks 1",
+        _block_scales_rule(),
+    )
 
     def __post_init__(self):
+        for name in ("prior_scales", "proposal_scales"):  # a JSON list (summary.json) as well
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         validate(self)
 
 
-def log_prior(theta, prior_std: float) -> float:
-    """log N(theta; 0, prior_std^2 I) up to a constant (constants cancel in the ratio)."""
+@dataclass(frozen=True)
+class BlockScales:
+    """Per-coordinate factors of the prior std and of the random-walk step (None: all 1)."""
+
+    prior: np.ndarray | None = None
+    proposal: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, config: MHConfig, layout: dict | None) -> "BlockScales":
+        """The factors config.prior_scales / proposal_scales give over `layout`'s blocks
+        (name, offset, size); ValueError (one line) for a block the layout does not have."""
+        out = {}
+        for kind in ("prior_scales", "proposal_scales"):
+            named = parse_block_scales(getattr(config, kind))
+            if not named:
+                out[kind] = None
+                continue
+            blocks = {b["name"]: b for b in (layout or {}).get("blocks", [])}
+            unknown = sorted(set(named) - set(blocks))
+            if unknown:
+                raise ValueError(
+                    f"{kind} names {', '.join(unknown)}; the policy's layout has the blocks "
+                    f"{', '.join(blocks) or '(none)'}"
+                )
+            vector = np.ones(int(layout["n_params"]))
+            for name, factor in named.items():
+                b = blocks[name]
+                vector[b["offset"] : b["offset"] + b["size"]] = factor
+            out[kind] = vector
+        return cls(out["prior_scales"], out["proposal_scales"])
+
+
+def log_prior(theta, prior_std: float, scale=None) -> float:
+    """log N(theta; 0, prior_std^2 diag(scale^2)) up to a constant (constants cancel in the
+    ratio); scale None: I."""
     theta = np.asarray(theta, dtype=np.float64)
+    if scale is not None:
+        theta = theta / scale
     return float(-0.5 * np.dot(theta, theta) / prior_std**2)
 
 
@@ -183,6 +268,7 @@ class MHChain:
     best_proposal_id: int | None = None
     best_episodes: int = 0
     history: list = field(default_factory=list)
+    scales: BlockScales = field(default_factory=BlockScales)
 
     def __post_init__(self):
         self.theta = np.array(self.theta0, dtype=np.float64)
@@ -193,21 +279,37 @@ class MHChain:
         self.rng = np.random.default_rng(self.seed)
         self._pending = None
         self.proposal_scale = float(self.config.proposal_std)  # s_n ("scale" adaptation)
+        for v in (self.scales.prior, self.scales.proposal):
+            if v is not None and v.shape != self.theta.shape:
+                raise ValueError(f"block scales of {v.size} values for {self.theta.size}")
         self.proposal_chol = (
-            np.eye(self.theta.size) * self.config.proposal_std
-            if self.config.adaptation == "ram"
-            else None
+            self._diagonal(self.config.proposal_std) if self.config.adaptation == "ram" else None
         )  # S_n ("ram")
         self.independent_proposals = 0
         # per held sample: proposal_id -> [theta, sum of returns, number of episodes,
         # sum of squared returns]
         self.sample_stats: dict[int, list] = {0: [self.theta.copy(), 0.0, 0, 0.0]}
 
+    def _diagonal(self, std: float) -> np.ndarray:
+        """std I, or std diag(proposal factors)."""
+        if self.scales.proposal is None:
+            return np.eye(self.theta.size) * std
+        return np.diag(std * self.scales.proposal)
+
+    def _scaled(self, draw: np.ndarray, factors) -> np.ndarray:
+        return draw if factors is None else draw * factors
+
     @classmethod
-    def from_prior(cls, config: MHConfig, n_params: int, seed: int) -> "MHChain":
+    def from_prior(
+        cls, config: MHConfig, n_params: int, seed: int, scales: BlockScales | None = None
+    ) -> "MHChain":
         """W_0 drawn from the prior with its own stream, so the chain's stream is unaffected."""
+        scales = scales or BlockScales()
         init_rng = np.random.default_rng([seed, 0x5EED])
-        return cls(config, init_rng.normal(0.0, config.prior_std, n_params), seed)
+        theta0 = init_rng.normal(0.0, config.prior_std, n_params)
+        if scales.prior is not None:
+            theta0 = theta0 * scales.prior
+        return cls(config, theta0, seed, scales=scales)
 
     @classmethod
     def warm_start(
@@ -217,16 +319,17 @@ class MHChain:
         seed: int,
         proposal_scale: float | None = None,
         proposal_chol=None,
+        scales: BlockScales | None = None,
     ) -> "MHChain":
         """W_0 = theta0 (another run's best) and, if given, the proposal that run ended with:
         s_0 = proposal_scale (with adaptation "none" the fixed std), S_0 = proposal_chol, else
         s_0 I ("ram").  Without them it is the config's proposal_std, as from the prior."""
-        chain = cls(config, theta0, seed)
+        chain = cls(config, theta0, seed, scales=scales or BlockScales())
         if proposal_scale is not None:
             chain.proposal_scale = float(proposal_scale)
         if config.adaptation == "ram":
             chain.proposal_chol = (
-                np.eye(chain.theta.size) * chain.proposal_scale
+                chain._diagonal(chain.proposal_scale)
                 if proposal_chol is None
                 else np.array(proposal_chol, dtype=np.float64)
             )
@@ -256,15 +359,18 @@ class MHChain:
             cfg.independence_prob > 0 and float(self.rng.uniform()) < cfg.independence_prob
         )
         U = None
+        prior, step = self.scales.prior, self.scales.proposal
         if independent:
-            proposal = self.rng.normal(0.0, cfg.prior_std, self.theta.shape)
+            proposal = self._scaled(self.rng.normal(0.0, cfg.prior_std, self.theta.shape), prior)
         elif cfg.adaptation == "ram":
             U = self.rng.standard_normal(self.theta.shape)
             proposal = self.theta + self.proposal_chol @ U
         elif cfg.adaptation == "scale":
-            proposal = self.theta + self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
+            step_draw = self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
+            proposal = self.theta + self._scaled(step_draw, step)
         else:  # s_n = s_0: proposal_std, or the scale a warm start brought along
-            proposal = self.theta + self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
+            step_draw = self.rng.normal(0.0, self.proposal_scale, self.theta.shape)
+            proposal = self.theta + self._scaled(step_draw, step)
         self._pending = (proposal_id, proposal, independent, U)
         return proposal_id, proposal.copy(), self.theta.copy()
 
@@ -311,8 +417,8 @@ class MHChain:
             lp_proposal = lp_current = 0.0
             self.independent_proposals += 1
         else:
-            lp_proposal = log_prior(proposal, self.config.prior_std)
-            lp_current = log_prior(self.theta, self.config.prior_std)
+            lp_proposal = log_prior(proposal, self.config.prior_std, self.scales.prior)
+            lp_current = log_prior(self.theta, self.config.prior_std, self.scales.prior)
         log_p, clamped = log_acceptance_ratio(
             self.config, r_proposal, r_current, lp_proposal, lp_current
         )

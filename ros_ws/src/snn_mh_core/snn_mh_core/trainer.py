@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from snn_mh_core.config import TrainConfig
-from snn_mh_core.mh import MHChain
+from snn_mh_core.mh import BlockScales, MHChain
 from snn_mh_core.seeds import MAX_CHAIN_SEED, Role, seeds_for_test, train_seed, validation_seed
 from snn_mh_core.validation import SequentialCheck, Verdict, usable_bounds
 
@@ -136,9 +136,11 @@ class Trainer:
         reward_threshold: float | None,
         return_bounds=None,
         init: WarmStart | None = None,
+        scales: BlockScales | None = None,
     ):
         """`init`: start the chain at another run's best (snn_mh_core.warm_start), not at a
-        draw from the prior."""
+        draw from the prior; `scales`: the per-block prior and step factors of the chain
+        (BlockScales.of(config.mh, the policy's layout); None: all 1)."""
         if not 0 <= seed < MAX_CHAIN_SEED:
             raise ValueError(f"seed must be in [0, {MAX_CHAIN_SEED}), got {seed}")
         if init is not None and init.n_params != n_params:
@@ -146,15 +148,16 @@ class Trainer:
         self.config = config
         self.seed = seed
         self.n_params = n_params
+        self.scales = scales or BlockScales()
         self.reward_threshold = reward_threshold
         self.return_bounds = None if return_bounds is None else tuple(return_bounds)
         self.candidate_bar = candidate_bar(
             reward_threshold, self.return_bounds, config.candidate_margin
         )
         self.chain = (
-            MHChain.from_prior(config.mh, n_params, seed)
+            MHChain.from_prior(config.mh, n_params, seed, self.scales)
             if init is None
-            else init.chain(config.mh, seed)
+            else init.chain(config.mh, seed, self.scales)
         )
         self.rows: list[EpisodeRow] = []
         self.validation_rows: list[ValidationRow] = []

@@ -71,14 +71,16 @@ class WarmStart:
     def n_params(self) -> int:
         return len(self.theta)
 
-    def chain(self, config: MHConfig, seed: int) -> MHChain:
-        """A new chain at W_0 = theta_init, with the inherited proposal."""
+    def chain(self, config: MHConfig, seed: int, scales=None) -> MHChain:
+        """A new chain at W_0 = theta_init, with the inherited proposal (and `scales`, the
+        chain's per-block factors, snn_mh_core.mh.BlockScales)."""
         return MHChain.warm_start(
             config,
             np.asarray(self.theta, dtype=np.float64),
             seed,
             self.proposal_scale,
             None if self.proposal_chol is None else np.asarray(self.proposal_chol),
+            scales,
         )
 
     def mismatch(self, plant: dict, layout: dict) -> str | None:
