@@ -24,6 +24,9 @@ Probes (PROBES):
 
 --hidden-neurons H ...: the network with a hidden layer of H LIF neurons (0: the paper's
 one layer; snn_mh_core.lif.Architecture), each H a network of its own in the table.
+--add: run only what the command line asks for and add its runs to <out>/ceiling.json beside
+the runs there (a run of the same env, H, probe and seed is replaced), on that file's test
+episodes; the rendering says which rows came later and how.
 
 Seeds 100.. are the tuning seeds: disjoint from the study's 0..19.  Writes <out>/ceiling.json
 and <out>/ceiling.md (its rendering; --render-only renders the json again).  When
@@ -51,7 +54,7 @@ sys.path.insert(0, str(HERE))
 
 import study_methods as sm  # noqa: E402
 
-from snn_mh_core.lif import Architecture  # noqa: E402
+from snn_mh_core.lif import Architecture, LifShape  # noqa: E402
 from snn_mh_core.seeds import seeds_for_test, train_seed  # noqa: E402
 
 REFERENCE_METHOD = "mh_default"  # the study's row copied beside the probe
@@ -179,7 +182,12 @@ def summarize(runs: list[dict]) -> list[dict]:
     sizes: dict[tuple, tuple] = {}
     for run in runs:
         hidden = run.get("hidden_neurons", 0)  # (a file from before hidden layers: 0)
-        sizes[(run["env_id"], hidden)] = (run.get("neurons"), run.get("n_params"))
+        env = sm.ENVS[run["env_id"]]
+        shape = LifShape(env["obs_dim"], env["n_actions"], hidden)
+        sizes[(run["env_id"], hidden)] = (
+            run.get("neurons", shape.n_neurons),
+            run.get("n_params", shape.n_params),
+        )
         for row in run["checkpoints"]:
             key = (run["env_id"], hidden, run["probe"], row["training_episodes"])
             groups.setdefault(key, []).append(row["test_mean"])
@@ -215,6 +223,16 @@ def render(doc: dict) -> str:
         f"Training seeds {meta['first_seed']}..{meta['first_seed'] + meta['seeds'] - 1} "
         "(tuning seeds, not the study's). Every training episode is counted.",
         "",
+    ]
+    for added in meta.get("added", []):
+        L += [
+            f"Added later ({added['when']}, {added['wall_s']:.0f} s): "
+            f"hidden neurons {', '.join(map(str, added['hidden_neurons']))}, seeds "
+            f"{added['first_seed']}..{added['first_seed'] + added['seeds'] - 1}, training "
+            f"episodes up to {added['max_episodes'] or 'the last checkpoint'}.",
+            "",
+        ]
+    L += [
         "| env | hidden neurons | neurons (parameters) | probe | training episodes | seeds | "
         "test mean over seeds (min … max) |",
         "|---|---|---|---|---|---|---|",
@@ -268,6 +286,9 @@ def main(argv=None) -> int:
     ap.add_argument("--test-episodes", type=int, default=300)
     ap.add_argument("--jobs", type=int, default=max(1, os.cpu_count() or 1))
     ap.add_argument("--render-only", action="store_true", help="render ceiling.json again")
+    ap.add_argument(
+        "--add", action="store_true", help="add these runs to <out>/ceiling.json (its test)"
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.render_only:
@@ -286,6 +307,14 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"ceiling: --hidden-neurons: {exc}", file=sys.stderr)
         return 2
+    base = None
+    if args.add:
+        path = out / "ceiling.json"
+        if not path.is_file():
+            print(f"ceiling: --add: no {path} to add to", file=sys.stderr)
+            return 2
+        base = json.loads(path.read_text())
+        args.test_episodes = base["meta"]["test_episodes"]  # one test for every row
     tasks = [
         (env_id, PROBES[p], seed, args.test_episodes, args.max_episodes, h)
         for env_id in args.envs
@@ -296,21 +325,39 @@ def main(argv=None) -> int:
     start = time.monotonic()
     with get_context("fork").Pool(max(1, min(args.jobs, len(tasks)))) as pool:
         runs = pool.map(_task, tasks, chunksize=1)
-    doc = {
-        "meta": {
-            "when": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} jobs",
-            "wall_s": time.monotonic() - start,
-            "seeds": args.seeds,
-            "first_seed": args.first_seed,
-            "test_episodes": args.test_episodes,
-            "probes": {p: asdict(PROBES[p]) for p in args.probes},
-            "hidden_neurons": list(args.hidden_neurons),
-        },
-        "summary": summarize(runs),
-        "reference": reference(out / "results.json"),
-        "runs": runs,
-    }
+    if base is not None:
+        key = lambda r: (r["env_id"], r.get("hidden_neurons", 0), r["probe"], r["seed"])  # noqa: E731
+        new = {key(r) for r in runs}
+        base["runs"] = [r for r in base["runs"] if key(r) not in new] + runs
+        base["meta"].setdefault("added", []).append(
+            {
+                "when": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                "wall_s": time.monotonic() - start,
+                "hidden_neurons": list(args.hidden_neurons),
+                "seeds": args.seeds,
+                "first_seed": args.first_seed,
+                "max_episodes": args.max_episodes,
+                "probes": {p: asdict(PROBES[p]) for p in args.probes},
+            }
+        )
+        base["summary"] = summarize(base["runs"])
+        doc = base
+    else:
+        doc = {
+            "meta": {
+                "when": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} jobs",
+                "wall_s": time.monotonic() - start,
+                "seeds": args.seeds,
+                "first_seed": args.first_seed,
+                "test_episodes": args.test_episodes,
+                "probes": {p: asdict(PROBES[p]) for p in args.probes},
+                "hidden_neurons": list(args.hidden_neurons),
+            },
+            "summary": summarize(runs),
+            "reference": reference(out / "results.json"),
+            "runs": runs,
+        }
     out.mkdir(parents=True, exist_ok=True)
     (out / "ceiling.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "ceiling.md").write_text(render(doc))

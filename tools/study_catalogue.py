@@ -209,10 +209,24 @@ for _h in HIDDEN:
         "make": (lambda h: lambda env: {**project_default_config(env), "hidden_neurons": h})(_h),
     }
 # Opt-in levers of the hidden layer, tried on the tuning seeds (--first-seed 100): the smaller
-# step of before #6, the adaptive step per direction (ram: a proposal scale of its own for every
-# block, learnt), and ternary weights (a chip's 2-bit weights {-w, 0, +w} per matrix, trained on).
+# step of before #6, half the step in the hidden layer's blocks only (proposal_scales), a
+# fan-in prior on W_out (prior_scales: 1/sqrt(8), so the output current of 8 hidden spikes has
+# the spread of one input's), the adaptive step per direction (ram: a proposal scale of its own
+# for every block, learnt), and ternary weights (a chip's 2-bit weights {-w, 0, +w} per matrix,
+# trained on).
+HIDDEN_BLOCKS = ("W_in", "W_out", "alpha_hidden", "mu_hidden")
 HIDDEN_LEVERS = {
     "hidden_8_sigma_0.3": ("proposal_std 0.3", {"proposal_std": 0.3}, None),
+    "hidden_8_hidden_step_0.5": (
+        "half the step in the hidden layer (proposal_scales)",
+        {"proposal_scales": tuple(f"{b}=0.5" for b in HIDDEN_BLOCKS)},
+        None,
+    ),
+    "hidden_8_fan_in_prior": (
+        "a fan-in prior on W_out (prior_scales W_out=0.354)",
+        {"prior_scales": ("W_out=0.354",)},
+        None,
+    ),
     "hidden_8_ram": ("robust adaptive Metropolis (adaptation ram)", {"adaptation": "ram"}, None),
     "hidden_8_ternary": (
         "ternary weights (an emulated chip, weight_bits 2)",

@@ -95,3 +95,25 @@ def test_a_hidden_layer_is_a_network_of_its_own_in_the_table(tmp_path, capsys):
 
 
 META = {"when": "now", "machine": "here", "wall_s": 1.0, "test_episodes": 3, "first_seed": 100}
+
+
+def test_add_puts_new_networks_beside_the_runs_there(tmp_path, monkeypatch):
+    tiny = {"tiny": TINY}
+    monkeypatch.setattr(ceiling, "PROBES", tiny)
+    argv = ["--out", str(tmp_path), "--probes", "tiny", "--seeds", "1", "--jobs", "1"]
+    assert ceiling.main([*argv, "--test-episodes", "3"]) == 0
+    before = json.loads((tmp_path / "ceiling.json").read_text())
+    assert ceiling.main([*argv, "--add", "--hidden-neurons", "4", "--test-episodes", "9"]) == 0
+    doc = json.loads((tmp_path / "ceiling.json").read_text())
+    assert doc["runs"][0] == before["runs"][0]  # the one-layer run is kept as it was
+    assert [
+        (r["hidden_neurons"], r["checkpoints"][0]["training_episodes"]) for r in doc["runs"]
+    ] == [
+        (0, 8),
+        (4, 8),
+    ]
+    assert doc["meta"]["test_episodes"] == 3  # the file's test, for every row
+    assert [s["hidden_neurons"] for s in doc["summary"]] == [0, 0, 4, 4]
+    md = (tmp_path / "ceiling.md").read_text()
+    assert md == ceiling.render(doc) and "Added later" in md and "hidden neurons 4" in md
+    assert ceiling.main(["--out", str(tmp_path / "none"), "--add"]) == 2
