@@ -200,6 +200,8 @@ class LifParams:
 
     def rows(self, rows) -> "LifParams":
         """The networks of `rows` (a slice or index array)."""
+        if self.W_out is None:
+            return LifParams(self.W_in[rows], self.W_lateral[rows], self.alpha[rows], self.mu[rows])
         return LifParams(**{name: getattr(self, name)[rows] for name in self.names()})
 
     def as_dict(self, index: int = 0) -> dict:
@@ -639,10 +641,19 @@ class LifPool:
         if self.device.membrane_noise_std:
             std, rngs = self.device.membrane_noise_std, [self.noise_rngs[i] for i in slots.tolist()]
             noise = lambda shape: std * np.stack([g.standard_normal(shape[1]) for g in rngs])  # noqa: E731
+        hidden = self.shape.hidden_neurons
         actions, _, V, u, Vh = simulate(
-            sub, self.V[rows], self.u[rows], s, self.sim_steps, noise, self.Vh[rows]
+            sub,
+            self.V[rows],
+            self.u[rows],
+            s,
+            self.sim_steps,
+            noise,
+            self.Vh[rows] if hidden else None,
         )
-        self.V[rows], self.u[rows], self.Vh[rows] = V, u, Vh
+        self.V[rows], self.u[rows] = V, u
+        if hidden:
+            self.Vh[rows] = Vh
         return actions
 
 
