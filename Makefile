@@ -126,13 +126,12 @@ deploy: setup
 	    $(foreach p,$(CONTROLLER_PARAMS),--controller-param $(p))
 
 # Everything CI checks: lint, then every test (real processes over DDS included): most of
-# them on TEST_WORKERS pytest-xdist workers (disjoint domain ids; the tests of an xdist_group,
-# which share module fixtures, on one worker),
+# them on TEST_WORKERS pytest-xdist workers (disjoint domain ids),
 # then the timing-sensitive ones alone (`solo`, tests/conftest.py).  Both passes always run;
 # "no test selected" (exit 5, e.g. a PYTEST_ARGS -k that only one pass matches) is no failure.
 test: setup lint
 	@rc=0; \
-	$(WS) $(VPY) -m pytest tests -m "not solo" -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS) \
+	$(WS) $(VPY) -m pytest tests -m "not solo" -n $(TEST_WORKERS) $(PYTEST_ARGS) \
 	    || rc=$$?; [ $$rc -eq 5 ] && rc=0; \
 	$(WS) $(VPY) -m pytest tests -m solo $(PYTEST_ARGS) || { s=$$?; [ $$s -eq 5 ] || rc=$$s; }; \
 	exit $$rc

@@ -14,10 +14,12 @@ loopback and the real bags of the runs (`make train`'s launcher, snn_mh_launch t
 5. bag_report's summary.json is the run's, key for key but the wall time, and it prints the
    budget line the live run printed (plant time and 95 % CI included).
 
-The two runs are made once for the module (one pytest-xdist worker runs it: xdist_group).
+The two runs are made once per test session, whichever pytest-xdist workers run the tests.
 """
 
+import fcntl
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -31,8 +33,6 @@ from rosbags.typesys import Stores, get_typestore
 from snn_mh_core.run_folder import budget_line
 from snn_mh_launch import graph
 
-pytestmark = pytest.mark.xdist_group("hostile")
-
 INTRUDER = r"""
 import struct, sys, time, rclpy
 from rclpy.duration import Duration
@@ -40,15 +40,14 @@ from std_msgs.msg import String
 from snn_mh_contract import contract as c
 rclpy.init()
 node = rclpy.create_node("intruder")
-seen = []
-node.create_subscription(String, c.TOPIC_EPISODE_REQUEST, seen.append, c.CONTROL_QOS)
 # a second publisher of results from the start: once training has begun, the sampler pauses
 # (a graph conflict) until it is gone, so the attack lands mid-run however slow this machine
 hold = node.create_publisher(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
-while len(seen) < 2:                                  # the run is under way
+started = []  # mh/run_info is latched: it comes however late this node hears the sampler
+node.create_subscription(String, c.TOPIC_RUN_INFO, started.append, c.LATCHED_QOS)
+while not started:                                    # training has begun
     rclpy.spin_once(node, timeout_sec=0.05)
-req = c.decode_request(seen[-1])
-print(f"{time.monotonic():.3f} attacking after request {req.episode_id}", flush=True)
+print(f"{time.monotonic():.3f} attacking", flush=True)
 
 def raw(text: bytes) -> bytes:                        # a std_msgs/String holding any bytes
     return b"\x00\x01\x00\x00" + struct.pack("<I", len(text) + 1) + text + b"\x00"
@@ -67,7 +66,7 @@ def send(topic, qos, msgs, listeners, stay=True):
 
 if sys.argv[1] == "junk":  # a deep request first (the plant and policy drop it unread)
     send(c.TOPIC_EPISODE_REQUEST, c.CONTROL_QOS, [String(data="[" * 100000)], listeners=3)
-    res = c.EpisodeResult(req.episode_id, req.attempt, req.proposal_id, req.role, req.seed, 1.0, 1)
+    res = c.EpisodeResult(1, 0, 0, "current", 0, 1.0, 1)
     send(c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS, [
         String(data="[" * 100000),                                      # too_deep
         raw(b'{"episode_id": \xff\xfe 1}'),                             # not UTF-8
@@ -89,7 +88,7 @@ rclpy.shutdown()
 
 def attacked_run(folder: Path, attack: str, seed: int) -> dict:
     """A recorded training run (the launcher, every node a process) while the intruder
-    attacks it; the launcher's exit code and output, the run folder."""
+    attacks it: the launcher's exit code and output, the intruder's, the run folder."""
     folder.mkdir(parents=True, exist_ok=True)
     domain = new_domain_id()
     out = folder / "run"
@@ -121,20 +120,38 @@ def attacked_run(folder: Path, attack: str, seed: int) -> dict:
         "code": front.returncode,
         "stdout": (folder / "launcher.out").read_text(),
         "stderr": (folder / "launcher.err").read_text(),
-        "intruder": intruder,
-        "out": out,
-        "env": env,
+        "intruder_code": intruder.returncode,
+        "intruder_output": intruder.stdout + intruder.stderr,
+        "out": str(out),
+        "domain": domain,
     }
 
 
-@pytest.fixture(scope="module")
+def shared_run(tmp_path_factory, attack: str, seed: int) -> dict:
+    """attacked_run once per test session: pytest-xdist's workers share it (a file lock in
+    their common temporary folder), however they split this module's tests."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's folder, above each worker's own
+    done = root / f"hostile-{attack}.json"
+    with open(root / f"hostile-{attack}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other worker waits for the run, then reads it
+        if not done.exists():
+            done.write_text(json.dumps(attacked_run(root / f"hostile-{attack}", attack, seed)))
+    run = json.loads(done.read_text())
+    run["out"] = Path(run["out"])
+    run["env"] = graph.workspace_env(run["domain"])
+    return run
+
+
+@pytest.fixture(scope="session")
 def junk_run(tmp_path_factory):
-    return attacked_run(tmp_path_factory.mktemp("junk"), "junk", seed=3)
+    return shared_run(tmp_path_factory, "junk", seed=3)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def forged_run(tmp_path_factory):
-    return attacked_run(tmp_path_factory.mktemp("forged"), "forged", seed=4)
+    return shared_run(tmp_path_factory, "forged", seed=4)
 
 
 def logs(run) -> str:
@@ -144,7 +161,7 @@ def logs(run) -> str:
 def assert_finished_unharmed(run) -> dict:
     """The launcher exited 0 with no node restarted and no traceback anywhere; the chain is
     exactly the in-process one.  Returns summary.json."""
-    assert run["intruder"].returncode == 0, run["intruder"].stderr[-3000:]
+    assert run["intruder_code"] == 0, run["intruder_output"][-3000:]
     assert run["code"] == 0, run["stdout"][-3000:] + run["stderr"][-3000:]
     assert "exited with code" not in run["stdout"] + run["stderr"]  # no node died
     assert "Traceback" not in logs(run) + run["stderr"]
@@ -175,7 +192,8 @@ def test_a_forged_or_empty_plant_info_is_a_counted_drop_not_the_end_of_the_run(f
     assert set(dropped) <= {
         "dropped.announcement_conflict",
         "dropped.bad_field",
-        "dropped.graph_conflict",  # (results in flight while the intruder held the run)
+        "dropped.graph_conflict",  # results in flight while the intruder held the run,
+        "dropped.stale_attempt",  # and the late ones of the attempts re-run after it
         "dropped.total",
     }, dropped
     assert (
