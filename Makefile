@@ -185,3 +185,18 @@ ceiling: setup
 RIG_STUDY_ARGS ?=
 rig-study: setup
 	$(WS) nice -n $(STUDY_NICE) $(VPY) tools/rig_study.py --out docs $(RIG_STUDY_ARGS)
+
+# Docker (issue #35; docs/distributed.md#docker): the image, and a training as containers.
+# docker-engine: installs docker.io/docker-compose/mmdebstrap when missing, starts dockerd when
+# none runs (root); docker-base: DOCKER_BASE, built from Debian's packages (snn-mh-base:bookworm)
+# or pulled (ros:jazzy-ros-base); docker-image: the wheelhouse on the host, then an offline build.
+DOCKER_BASE  ?= snn-mh-base:bookworm
+DOCKER_IMAGE ?= snn-mh:latest
+DOCKER_SUBNET ?=
+.PHONY: docker-engine docker-base docker-image
+docker-engine:
+	@docker/engine.sh
+docker-base: docker-engine
+	@docker/base.sh $(DOCKER_BASE)
+docker-image: docker-base $(DEPS_STAMP)
+	@docker/image.sh $(VPY) $(DOCKER_BASE) $(DOCKER_IMAGE)

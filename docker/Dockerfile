@@ -1,34 +1,46 @@
-# The training graph on the official ROS 2 Jazzy image: the workspace built with colcon (the
-# Makefile's build step, same options) after rosdep has installed the packages' system
-# dependencies, so `ros2 run <package> <executable>` works inside.  From the repository root:
+# The training graph as an image: `make setup` inside a container.  The same pinned
+# requirements (requirements.txt + constraints.txt) go into a venv, and the whole of
+# ros_ws/src is built with the Makefile's colcon command, on either base:
 #
-#     docker build -f docker/Dockerfile -t snn-mh:jazzy .
+#   BASE=snn-mh-base:bookworm   Debian bookworm + Python 3.11, built from Debian's packages by
+#                               `make docker-base` (mmdebstrap | docker import): no registry
+#   BASE=ros:jazzy-ros-base     the official ROS 2 Jazzy image, where a registry is reachable
+#                               (its /opt/ros is not used: ROS comes from the same wheels)
 #
-# See docker/compose.yaml for a whole training (sampler, N worker pairs, bag recorder).
-FROM ros:jazzy-ros-base
+# The build needs no network: the wheels come from a wheelhouse that `make docker-image`
+# fills on the host with the host's pip set-up (docker/wheelhouse.sh), and `docker build`
+# runs with --network none.  `make docker-image` (docs/distributed.md#docker) does all of it:
+#
+#   docker build --network none --build-arg BASE=snn-mh-base:bookworm \
+#       --build-arg WHEELS=docker/wheels/cp311 -f docker/Dockerfile -t snn-mh:latest .
+ARG BASE=snn-mh-base:bookworm
 
+# -- build: venv from the wheelhouse, then colcon; only the venv and install/ are kept -----
+FROM ${BASE} AS build
+ARG WHEELS=docker/wheels/cp311
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
-ENV PYTHONUNBUFFERED=1 PIP_BREAK_SYSTEM_PACKAGES=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PIP_CONFIG_FILE=/dev/null
+COPY requirements.txt constraints.txt /tmp/req/
+COPY ${WHEELS} /tmp/wheels
+# A base without ensurepip (Ubuntu without python3-venv) gets pip from the wheelhouse.
+RUN (python3 -m venv /opt/venv 2>/dev/null \
+     || { python3 -m venv --without-pip /opt/venv \
+          && /opt/venv/bin/python3 /tmp/wheels/pip-*.whl/pip install -q --no-index /tmp/wheels/pip-*.whl; }) \
+ && /opt/venv/bin/python3 -m pip install -q --no-index --find-links /tmp/wheels \
+        -r /tmp/req/requirements.txt -c /tmp/req/constraints.txt
 
 WORKDIR /ws
 COPY ros_ws/src src
-
-# System dependencies declared in the package.xml files (rclpy, std_msgs, diagnostic_msgs,
-# numpy, matplotlib, yaml, ...).  Keys ending in -pip have no Ubuntu package: skipped here and
-# installed from requirements-image.txt below, pinned as in requirements.txt.
-RUN apt-get update \
- && apt-get install -y --no-install-recommends python3-pip \
- && rosdep update --rosdistro jazzy \
- && rosdep install --from-paths src --ignore-src --rosdistro jazzy -y --skip-keys "python3-gymnasium-pip" \
- && rm -rf /var/lib/apt/lists/*
-
-COPY docker/requirements-image.txt /tmp/requirements-image.txt
-RUN pip3 install --no-cache-dir -r /tmp/requirements-image.txt
-
 # The Makefile's build step (ros_ws: colcon build with these options)
-RUN source /opt/ros/jazzy/setup.bash \
- && colcon --log-base log build --build-base build --install-base install --event-handlers console_cohesion- summary-
+RUN PATH=/opt/venv/bin:$PATH /opt/venv/bin/colcon \
+    --log-base log build --build-base build --install-base install --event-handlers console_cohesion- summary-
 
-COPY docker/entrypoint.sh /entrypoint.sh
-ENTRYPOINT ["/entrypoint.sh"]
+# -- the image: the base, the venv, the workspace's install tree, two small scripts --------
+FROM ${BASE}
+ENV PYTHONUNBUFFERED=1 PATH=/opt/venv/bin:$PATH MPLCONFIGDIR=/tmp/matplotlib HOME=/tmp
+COPY --from=build /opt/venv /opt/venv
+COPY --from=build /ws/install /ws/install
+COPY docker/entrypoint.sh docker/run-node.sh docker/worker-pair.sh /usr/local/bin/
+WORKDIR /ws
+ENTRYPOINT ["/usr/local/bin/entrypoint.sh"]
 CMD ["bash"]

@@ -1,6 +1,6 @@
 #!/bin/bash
-# Source ROS 2 Jazzy and the workspace, then run the command (e.g. `ros2 run mh_sampler mh_sampler_node`).
+# Source the workspace (ROS 2 comes from the venv's wheels, not /opt/ros), then run the command:
+# e.g. ros_ws-style `mh_sampler_node`s as /ws/install/<pkg>/lib/<pkg>/<exe> --ros-args ...
 set -e
-source /opt/ros/jazzy/setup.bash
-source /ws/install/setup.bash
+. /ws/install/setup.sh
 exec "$@"
