@@ -187,16 +187,25 @@ rig-study: setup
 	$(WS) nice -n $(STUDY_NICE) $(VPY) tools/rig_study.py --out docs $(RIG_STUDY_ARGS)
 
 # Docker (issue #35; docs/distributed.md#docker): the image, and a training as containers.
+#   make docker-train WORKERS=4 SEED=0 [OUT=...] [EPISODES=...] [SAMPLER_PARAMS=...] ...
 # docker-engine: installs docker.io/docker-compose/mmdebstrap when missing, starts dockerd when
 # none runs (root); docker-base: DOCKER_BASE, built from Debian's packages (snn-mh-base:bookworm)
 # or pulled (ros:jazzy-ros-base); docker-image: the wheelhouse on the host, then an offline build.
 DOCKER_BASE  ?= snn-mh-base:bookworm
 DOCKER_IMAGE ?= snn-mh:latest
 DOCKER_SUBNET ?=
-.PHONY: docker-engine docker-base docker-image
+.PHONY: docker-engine docker-base docker-image docker-train
 docker-engine:
 	@docker/engine.sh
 docker-base: docker-engine
 	@docker/base.sh $(DOCKER_BASE)
 docker-image: docker-base $(DEPS_STAMP)
 	@docker/image.sh $(VPY) $(DOCKER_BASE) $(DOCKER_IMAGE)
+docker-train: docker-image setup
+	$(WS) $(VPY) tools/docker_train.py --image $(DOCKER_IMAGE) --env $(ENV) --seed $(SEED) \
+	    --episodes $(EPISODES) --out $(OUT) --workers $(or $(WORKERS),1) --batch $(or $(BATCH),auto) \
+	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) \
+	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(if $(DOCKER_SUBNET),--subnet $(DOCKER_SUBNET)) \
+	    $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
+	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p))

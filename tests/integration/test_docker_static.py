@@ -1,77 +1,18 @@
-"""docker/ without a container engine (none runs on these machines): the compose file parses
-and describes the documented deployment, every command it runs is an executable our packages
-install, and the Dockerfile builds the workspace the way the Makefile does."""
+"""docker/ without a container engine (the real builds and runs: test_docker.py): the
+Dockerfile builds the workspace the way the Makefile does from the same pinned requirements,
+the build context holds what it copies, and the compose project `make docker-train` generates
+keeps the run on an internal network of its own, with unicast discovery to its containers
+only, and runs only executables and parameter files our packages install."""
 
-import re
 import shlex
 from pathlib import Path
 
-import yaml
+import docker_train
 from conftest import REPO
 
 from snn_mh_launch import graph
 
 DOCKER = REPO / "docker"
-
-
-def compose():
-    return yaml.safe_load((DOCKER / "compose.yaml").read_text())
-
-
-def command_text(service) -> str:
-    cmd = service["command"]
-    return cmd if isinstance(cmd, str) else " ".join(cmd)
-
-
-def test_compose_has_sampler_workers_recorder_and_a_shared_run_volume():
-    c = compose()
-    services = c["services"]
-    assert set(services) == {"sampler", "worker", "recorder"}
-    for name, s in services.items():
-        env = s["environment"]
-        assert "ROS_DOMAIN_ID" in env and "ROS_AUTOMATIC_DISCOVERY_RANGE" in env, name
-        assert s["image"] == "snn-mh:jazzy", name
-    assert services["sampler"]["build"]["dockerfile"] == "docker/Dockerfile"
-    assert (
-        DOCKER / services["sampler"]["build"]["context"] / "docker" / "Dockerfile"
-    ).resolve() == (DOCKER / "Dockerfile").resolve()
-    mounts = {name: s.get("volumes", []) for name, s in services.items()}
-    assert (
-        "runs:/runs" in mounts["sampler"]
-        and "runs:/runs" in mounts["recorder"]
-        and "runs" in c["volumes"]
-    )
-    assert "workers:=auto" in command_text(services["sampler"])  # finds every worker pair
-    assert "/runs/" in command_text(services["sampler"]) and "/runs/" in command_text(
-        services["recorder"]
-    )
-    assert services["worker"]["deploy"]["replicas"] >= 2
-    worker = command_text(services["worker"])
-    assert worker.count("-r __ns:=$$ns") == 2  # bridge and policy share a namespace
-
-
-def test_every_command_in_compose_is_an_installed_executable_with_its_params_file():
-    env = graph.workspace_env(0)
-    found = []
-    for name, service in compose()["services"].items():
-        text = command_text(service)
-        for package, executable in re.findall(r"ros2 run (\S+) (\S+)", text):
-            assert graph.resolve_executable(package, executable, env).is_file(), (
-                name,
-                package,
-                executable,
-            )
-            found.append(executable)
-        for path in re.findall(r"--params-file (\S+)", text):
-            # /ws/install/<pkg>/share/<pkg>/config/<pkg>.yaml in the image = our colcon install tree
-            local = REPO / "ros_ws" / Path(path).relative_to("/ws")
-            assert local.is_file(), (name, path)
-    assert sorted(found) == [
-        "gym_bridge_node",
-        "mh_sampler_node",
-        "recorder_node",
-        "snn_policy_node",
-    ]
 
 
 def makefile_colcon_options() -> list[str]:
@@ -81,41 +22,99 @@ def makefile_colcon_options() -> list[str]:
     return [w for w in words[1:] if not w.startswith("$")]
 
 
-def test_dockerfile_builds_like_the_makefile():
-    text = (DOCKER / "Dockerfile").read_text()
-    assert re.search(r"^FROM ros:jazzy", text, re.M)  # the official Jazzy image
-    assert "COPY ros_ws/src src" in text
-    assert "rosdep install --from-paths src --ignore-src" in text
-    build = next(
-        ln
-        for ln in text.replace("\\\n", " ").splitlines()
-        if "colcon " in ln and " build " in ln and not ln.lstrip().startswith("#")
-    )
+def dockerfile_lines() -> list[str]:
+    text = (DOCKER / "Dockerfile").read_text().replace("\\\n", " ")
+    return [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def test_dockerfile_builds_like_make_setup_on_a_base_given_as_argument():
+    lines = dockerfile_lines()
+    assert lines[0] == "ARG BASE=snn-mh-base:bookworm"
+    assert [ln for ln in lines if ln.startswith("FROM")] == [
+        "FROM ${BASE} AS build",
+        "FROM ${BASE}",
+    ]
+    build = next(ln for ln in lines if "colcon " in ln and " build " in ln)
     assert shlex.split(build[build.index("colcon") :])[1:] == makefile_colcon_options()
-    assert "source /ws/install/setup.bash" in (DOCKER / "entrypoint.sh").read_text()
-
-    # PyPI packages of the image: exactly the Makefile venv's pins
-    def pins(path):
-        return dict(
-            ln.split("==")
-            for ln in path.read_text().splitlines()
-            if ln.strip() and not ln.startswith("#")
-        )
-
-    image, venv = pins(DOCKER / "requirements-image.txt"), pins(REPO / "requirements.txt")
-    assert image and all(venv.get(name) == version for name, version in image.items()), (
-        image,
-        venv,
+    assert "COPY ros_ws/src src" in lines  # all of ros_ws/src: every package, the launcher's too
+    # the same pins as make setup, offline from the wheelhouse: no index, no network
+    install = next(ln for ln in lines if "pip install" in ln and "-r " in ln)
+    assert "--no-index --find-links /tmp/wheels" in install
+    assert "-r /tmp/req/requirements.txt -c /tmp/req/constraints.txt" in install
+    assert "COPY requirements.txt constraints.txt /tmp/req/" in lines
+    make_setup = (REPO / "Makefile").read_text()
+    assert (
+        "pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt"
+        in make_setup
     )
 
 
-def test_pip_only_rosdep_keys_are_skipped_and_installed_from_pypi():
-    text = (DOCKER / "Dockerfile").read_text()
-    skipped = set(re.search(r'--skip-keys "([^"]*)"', text).group(1).split())
-    image = (DOCKER / "requirements-image.txt").read_text()
-    keys = set()
-    for xml in (REPO / "ros_ws" / "src").glob("*/package.xml"):
-        keys |= set(re.findall(r"<exec_depend>(python3-[\w-]+-pip)</exec_depend>", xml.read_text()))
-    assert keys and keys == skipped
-    for key in keys:  # python3-gymnasium-pip -> gymnasium==...
-        assert re.search(rf"^{key[len('python3-') : -len('-pip')]}==", image, re.M), key
+def test_the_build_context_holds_what_the_dockerfile_copies():
+    allowed = [
+        ln[1:] for ln in (REPO / ".dockerignore").read_text().splitlines() if ln.startswith("!")
+    ]
+    copied = []
+    for ln in dockerfile_lines():
+        if ln.startswith("COPY ") and "--from=" not in ln:
+            copied += ln.split()[1:-1]
+    for path in copied:
+        path = "docker/wheels" if path == "${WHEELS}" else path
+        assert any(path == a or path.startswith(a + "/") for a in allowed), path
+        assert path == "docker/wheels" or (REPO / path).exists(), path
+    image_sh = (DOCKER / "image.sh").read_text()
+    assert "--network none" in image_sh and "WHEELS=$wheels" in image_sh
+
+
+def compose(workers=4, record=1, domain=37):
+    args = docker_train.build_parser().parse_args(
+        ["--out", "/tmp/run", "--workers", str(workers), "--record", str(record)]
+    )
+    args.batch = docker_train.train_graph.resolve_batch(args.batch, "gym")
+    args.subnet, args.project = docker_train.subnet_of(domain), f"snnmh-d{domain}"
+    bag = Path("/tmp/run/bag") if record else None
+    return docker_train.compose_file(args, Path("/tmp/run"), bag, domain)
+
+
+def test_compose_keeps_the_run_on_an_internal_network_with_unicast_discovery():
+    c = compose()
+    assert set(c["services"]) == {"recorder", "sampler", *(f"worker{i}" for i in range(4))}
+    (network,) = c["networks"].values()
+    assert network["internal"] is True and network["driver"] == "bridge"
+    assert network["ipam"]["config"] == [{"subnet": "10.232.37.0/24"}]
+    addresses = sorted(s["networks"]["graph"]["ipv4_address"] for s in c["services"].values())
+    assert len(set(addresses)) == 6 and all(a.startswith("10.232.37.") for a in addresses)
+    for name, s in c["services"].items():
+        env = s["environment"]
+        assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST", name  # no multicast
+        assert sorted(env["ROS_STATIC_PEERS"].split(";")) == addresses, name
+        assert env["ROS_DOMAIN_ID"] == "37"
+        assert s["volumes"][0] == "/tmp/run:/tmp/run" and s["init"] is True
+        assert "network_mode" not in s and "ports" not in s
+    assert "recorder" not in compose(record=0)["services"]
+
+
+def test_every_compose_command_is_an_installed_node_with_its_parameters():
+    from test_docs_commands import check_ros_args
+
+    found = []
+    for name, s in compose()["services"].items():
+        cmd = s["command"]
+        if cmd[0] == "worker-pair.sh":
+            split = cmd.index("--")
+            nodes = [cmd[2:split], ["snn_policy", "snn_policy_node", *cmd[split + 1 :]]]
+        else:
+            assert cmd[0] == "run-node.sh", name
+            nodes = [cmd[1:]]
+        for package, executable, *args in nodes:
+            check_ros_args(package, executable, args, name)
+            env = graph.workspace_env(1)
+            assert graph.default_params_file(package, env).is_file()
+            found.append(executable)
+    assert sorted(set(found)) == [
+        "gym_bridge_node",
+        "mh_sampler_node",
+        "recorder_node",
+        "snn_policy_node",
+    ]
+    run_node = (DOCKER / "run-node.sh").read_text()
+    assert '"/ws/install/$pkg/lib/$pkg/$exe" --ros-args --params-file' in run_node
