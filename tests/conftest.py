@@ -41,12 +41,14 @@ _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 
 # Tests that run alone, after the others (make test's second pass, `-m solo`): real-time
 # plants and the controller's latency and watchdog timing, the conformance suites' timeouts,
-# the broken suites' 30-odd node processes, and a 12 ms publisher whose discovery is timed.
+# the broken suites' 30-odd node processes, a 12 ms publisher whose discovery is timed, and
+# the docker training (an image build and 6 containers).
 # A folder, a file, or one test (file::name).
 SOLO = {
     "tests/contract",
     "tests/integration/test_controller.py",
     "tests/integration/test_deploy.py",
+    "tests/integration/test_docker.py",
     "tests/integration/test_emulator.py",
     "tests/integration/test_lean_loop.py",
     "tests/integration/test_requester.py"
