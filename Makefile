@@ -202,10 +202,11 @@ docker-base: docker-engine
 docker-image: docker-base $(DEPS_STAMP)
 	@docker/image.sh $(VPY) $(DOCKER_BASE) $(DOCKER_IMAGE)
 docker-train: docker-image setup
-	$(WS) $(VPY) tools/docker_train.py --image $(DOCKER_IMAGE) --env $(ENV) --seed $(SEED) \
-	    --episodes $(EPISODES) --out $(OUT) --workers $(or $(WORKERS),1) --batch $(or $(BATCH),auto) \
-	    --record $(RECORD) --storage $(STORAGE) --record-steps $(RECORD_STEPS) \
-	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(if $(DOCKER_SUBNET),--subnet $(DOCKER_SUBNET)) \
-	    $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
+	$(WS) $(VPY) tools/docker_train.py --image '$(DOCKER_IMAGE)' --env $(ENV) --seed '$(SEED)' \
+	    $(if $(EPISODES),--episodes '$(EPISODES)') --out $(OUT) --workers '$(or $(WORKERS),1)' \
+	    --record '$(RECORD)' --storage '$(STORAGE)' --record-steps '$(RECORD_STEPS)' --plant '$(PLANT)' \
+	    --batch '$(or $(BATCH),auto)' $(if $(DOMAIN),--domain-id '$(DOMAIN)') \
+	    $(if $(DOCKER_SUBNET),--subnet '$(DOCKER_SUBNET)') $(foreach p,$(SAMPLER_PARAMS),--sampler-param $(p)) \
 	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
-	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p))
+	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
+	    $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)')

@@ -1,26 +1,29 @@
 #!/usr/bin/env python3
-"""Run one training as containers (`make docker-train`): the sampler, N worker containers (a
-plant and snn_policy each, in /w0 .. /w<N-1>) and the bag recorder, with docker compose.
+"""Run one training as containers (`make docker-train`): the recorder, N worker containers (a
+plant and snn_policy each, in /w0 .. /w<N-1>) and the sampler, with docker compose.
 
-Each container has its own network namespace on one compose network of its own: a bridge
-with an explicit subnet and `internal: true` (no route out of it).  DDS discovery stays on
-that network: every container gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (no multicast)
-and ROS_STATIC_PEERS naming the other containers' fixed addresses, so participants find
-each other by unicast to those addresses only (docs/distributed.md says why).  The run folder
-is a bind mount at the same path as on the host, so the host reads the run and the bag as
-they are written.
+The nodes, their parameter files and values come from the launcher's table
+(snn_mh_launch.tables.train_plan, the one `make train` and train.launch.py use), with the
+image's install tree; the options are the launcher's, less what a container run does not have
+(--restart, --plant-cmd), plus the docker ones below.
+
+Each container has its own network namespace on one compose network of its own: a bridge with
+an explicit subnet and `internal: true` (no route out of it).  DDS discovery stays on that
+network: every container gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (no multicast) and
+ROS_STATIC_PEERS naming the containers' fixed addresses, so participants find each other by
+unicast to those addresses only (docs/distributed.md says why).  The run folder is a bind mount
+at the same path as on the host, so the host reads the run and the bag as they are written.
 
 The order is `make train`'s: recorder and workers first, the sampler once the recorder has
-matched every worker's contract topics.  A worker container that dies mid-run is not
-restarted; the sampler re-runs its episodes on the others (the same chain).  A sampler that
-dies leaves its checkpoint: the same command (same --out) resumes the run, into a new bag.
-The compose project (containers and network) is removed at the end, also on failure or
-Ctrl-C.  Exit code: the sampler's (2 bad parameter, 3 training failed, 137 killed, ...).
+matched every worker's contract topics.  A worker container that dies mid-run is not restarted;
+the sampler re-runs its episodes on the others (the same chain).  A sampler that dies leaves
+its checkpoint: the same command (same --out) resumes the run, into a new bag.  The compose
+project (containers and network) is removed at the end, also on failure or Ctrl-C.  Exit code:
+the sampler's (2 bad parameter, 3 training failed, 137 killed, ...), 130 when interrupted.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import queue
@@ -32,27 +35,45 @@ import threading
 import time
 from pathlib import Path
 
-import graph
-import train_graph
-
+from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_INTERRUPTED
 from snn_mh_core.run_folder import budget_line
+from snn_mh_launch import cli, graph, tables, train
 
-REPO = Path(__file__).resolve().parents[1]
-PLANT = ("gym_bridge", "gym_bridge_node")
-POLICY = ("snn_policy", "snn_policy_node")
-SAMPLER = ("mh_sampler", "mh_sampler_node")
-RECORDER = ("snn_mh_bag", "recorder_node")
+TOOL = "docker-train"
+IMAGE_INSTALL = "/ws/install"  # the image's colcon install tree (docker/Dockerfile)
 START_TIMEOUT_S = 300.0  # containers of a loaded 2-core machine import rclpy slowly
+NOT_IN_CONTAINERS = ("--restart", "--plant-cmd")  # launcher options a container run lacks
+DOCKER_ARGUMENTS = (
+    tables.Argument("--image", "the image (make docker-image)", "snn-mh:latest"),
+    tables.Argument("--subnet", "the compose network's subnet (default 10.232.<domain>.0/24)"),
+    tables.Argument("--project", "compose project name (default snnmh-d<domain>)"),
+    tables.Argument(
+        "--fastdds-profile",
+        "a Fast DDS profile file for every container (default $FASTRTPS_DEFAULT_PROFILES_FILE)",
+        os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", ""),
+        metavar="XML",
+    ),
+)
 
 
 def say(line: str) -> None:
-    print(f"[docker-train] {line}", file=sys.stderr, flush=True)
+    print(f"[{TOOL}] {line}", file=sys.stderr, flush=True)
 
 
-def node(package: str, exe: str, params: dict, extra: list[str]) -> list[str]:
-    """The image's `ros2 run`: docker/run-node.sh PACKAGE EXECUTABLE (the package's installed
-    parameter file), then -p overrides (later wins), as train_graph does."""
-    return [package, exe, *graph.param_args(params), *[a for x in extra for a in ("-p", x)]]
+def build_parser():
+    arguments = [a for a in tables.TRAIN_ARGUMENTS if a.option not in NOT_IN_CONTAINERS]
+    for i, a in enumerate(arguments):  # a container run has worker containers: 1 or more
+        if a.option == "--workers":
+            arguments[i] = tables.Argument(
+                "--workers", "N >= 1 worker containers, pairs in /w0 .. /w<N-1>", "1", int
+            )
+    return cli.parser(TOOL, [*arguments, *DOCKER_ARGUMENTS], __doc__)
+
+
+def plan_of(args, out: Path) -> tables.TrainPlan:
+    """The launcher's plan of this training (no restarts, no plant command in containers);
+    raises ValueError with the reason the arguments cannot run."""
+    return tables.train_plan({**vars(args), "restart": 0, "plant_cmd": ""}, str(out))
 
 
 def subnet_of(domain: int) -> str:
@@ -68,10 +89,18 @@ def addresses(subnet: str, workers: int) -> dict[str, str]:
     return out
 
 
-def compose_file(args, out: Path, bag: Path | None, domain: int) -> dict:
+def command(start: tables.NodeStart) -> list[str]:
+    """A node of the plan as the image runs it: its executable in the image's install tree,
+    --ros-args, the installed parameter file, the plan's values, the user's overrides."""
+    spec = start.node
+    exe = f"{IMAGE_INSTALL}/{spec.package}/lib/{spec.package}/{spec.executable}"
+    return [exe, "--ros-args", *start.ros_args(lambda pkg: f"{IMAGE_INSTALL}/{pkg}/share/{pkg}")]
+
+
+def compose_file(args, plan: tables.TrainPlan, out: Path, domain: int) -> dict:
     """The compose project of one run (written to <out>/logs/compose.yaml as JSON, which is
     YAML)."""
-    ips = addresses(args.subnet, args.workers)
+    ips = addresses(args.subnet, len(plan.namespaces))
     environment = {
         "ROS_DOMAIN_ID": str(domain),
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
@@ -83,7 +112,7 @@ def compose_file(args, out: Path, bag: Path | None, domain: int) -> dict:
         environment["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
         volumes.append(f"{profile}:{profile}:ro")
 
-    def service(name: str, command: list[str]) -> dict:
+    def service(name: str, argv: list[str]) -> dict:
         return {
             "image": args.image,
             "container_name": f"{args.project}-{name}",
@@ -94,44 +123,18 @@ def compose_file(args, out: Path, bag: Path | None, domain: int) -> dict:
             "volumes": volumes,
             "networks": {"graph": {"ipv4_address": ips[name]}},
             "stop_grace_period": "30s" if name == "recorder" else "10s",
-            "command": command,
+            "command": argv,
         }
 
     services = {}
-    if bag is not None:
-        services["recorder"] = service(
-            "recorder",
-            [
-                "run-node.sh",
-                *node(
-                    *RECORDER,
-                    {
-                        "output_dir": str(bag),
-                        "storage": args.storage,
-                        "record_steps": bool(args.record_steps),
-                    },
-                    [],
-                ),
-            ],
-        )
-    plant = {"env_id": args.env, "batch_size": args.batch}
-    for i in range(args.workers):
+    if plan.recorder is not None:
+        services["recorder"] = service("recorder", command(plan.recorder))
+    for i, ns in enumerate(plan.namespaces):  # the plan's plant + policy of each namespace
+        plant, policy = [w for w in plan.workers if w.namespace == ns]
         services[f"worker{i}"] = service(
-            f"worker{i}",
-            ["worker-pair.sh", f"/w{i}", *node(*PLANT, plant, args.plant_param), "--"]
-            + node(*POLICY, {}, args.policy_param)[2:],
+            f"worker{i}", ["worker-pair.sh", *command(plant), "--", *command(policy)]
         )
-    sampler = {
-        "seed": args.seed,
-        "episodes": args.episodes,
-        "output_dir": str(out),
-        "min_request_subscribers": 3 if bag is not None else 2,
-        "workers": "auto",
-        "min_workers": args.workers,  # every pair works from the first round
-    }
-    services["sampler"] = service(
-        "sampler", ["run-node.sh", *node(*SAMPLER, sampler, args.sampler_param)]
-    )
+    services["sampler"] = service("sampler", command(plan.sampler))
     return {
         "services": services,
         "networks": {
@@ -258,47 +261,12 @@ class Project:
         self.run("down", "--remove-orphans", "--timeout", "10", check=False)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("--env", default="CartPole-v1", help="Gymnasium id (gym_bridge)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--episodes", type=int, default=400, help="training + validation budget")
-    ap.add_argument("--out", required=True, help="run folder (an unfinished one is resumed)")
-    ap.add_argument("--workers", type=int, default=1, help="worker containers (>= 1)")
-    ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (random 1..200)")
-    ap.add_argument("--record", type=int, default=1, choices=(0, 1))
-    ap.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
-    ap.add_argument("--record-steps", type=int, default=1, choices=(0, 1))
-    ap.add_argument("--batch", type=train_graph.batch_arg, default="auto")
-    ap.add_argument("--sampler-param", action="append", default=[], metavar="NAME:=VALUE")
-    ap.add_argument("--policy-param", action="append", default=[], metavar="NAME:=VALUE")
-    ap.add_argument("--plant-param", action="append", default=[], metavar="NAME:=VALUE")
-    ap.add_argument("--image", default="snn-mh:latest", help="the image (make docker-image)")
-    ap.add_argument(
-        "--subnet", default=None, help="the compose network's subnet (default 10.232.<domain>.0/24)"
-    )
-    ap.add_argument(
-        "--project", default=None, help="compose project name (default snnmh-d<domain>)"
-    )
-    ap.add_argument(
-        "--fastdds-profile",
-        default=os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", ""),
-        metavar="XML",
-        help="a Fast DDS profile for every container (default $FASTRTPS_DEFAULT_PROFILES_FILE)",
-    )
-    return ap
-
-
-def wait_until_recorder_matched(project: Project, lines: queue.Queue, args, services) -> None:
+def wait_until_recorder_matched(project, lines: queue.Queue, plan, record_steps, services):
     """The recorder's "; ready", then "matched /wI/<topic>" for every worker's contract topics
-    (train_graph's rule: every message of the run reaches the bag), while no container may
+    (the launcher's rule: every message of the run reaches the bag), while no container may
     exit."""
-    wanted = {"; ready"}
-    topics = ["plant/info", "policy/layout", "mh/episode_result"]
-    topics += ["plant/state", "policy/action"] if args.record_steps else []
-    wanted |= {f"matched /w{i}/{t}\n" for i in range(args.workers) for t in topics}
+    topics = list(tables.RECORDED_TOPICS) + (list(tables.STEP_TOPICS) if record_steps else [])
+    wanted = {"; ready"} | {f"matched {ns}/{t}\n" for ns in plan.namespaces for t in topics}
     seen = ""
     deadline = time.monotonic() + START_TIMEOUT_S
     while wanted:
@@ -328,28 +296,32 @@ def last_line(project: Project, service: str) -> str:
     return (errors or text or [""])[-1]
 
 
-def main(argv=None) -> int:
+def run(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.workers < 1:
-        say("--workers must be >= 1")
-        return 2
-    args.batch = train_graph.resolve_batch(args.batch, "gym")
-    domain = args.domain_id if args.domain_id is not None else graph.pick_domain_id()
+        say(f"--workers must be >= 1, not {args.workers}")
+        return EXIT_CONFIG_ERROR
+    out = Path(args.out or tables.default_run_folder(args.env, args.seed)).resolve()
+    try:
+        plan = plan_of(args, out)
+    except ValueError as exc:
+        say(str(exc))
+        return EXIT_CONFIG_ERROR
+    domain = tables.pick_domain_id(args.domain_id)
     args.subnet = args.subnet or subnet_of(domain)
     args.project = args.project or f"snnmh-d{domain}"
-    out = Path(args.out).resolve()
     try:
-        note = train_graph.prepare_run_folder(out)
+        note = train.prepare_run_folder(out)
         logs = out / "logs"
         (logs / "ros").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         say(f"cannot use run folder {out}: {exc.strerror or exc}")
-        return 2
+        return EXIT_CONFIG_ERROR
     if note:
         say(note)
     if subprocess.run(["docker", "image", "inspect", args.image], capture_output=True).returncode:
         say(f"no image {args.image}: build it with make docker-image")
-        return 2
+        return EXIT_CONFIG_ERROR
     existing = subprocess.run(
         ["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={args.project}"],
         capture_output=True,
@@ -361,15 +333,18 @@ def main(argv=None) -> int:
             f"{domain}?): pick another DOMAIN=, or remove them: docker rm -f $(docker ps -aq "
             f"--filter label=com.docker.compose.project={args.project})"
         )
-        return 2
-    bag = train_graph.next_bag(out) if args.record else None
+        return EXIT_CONFIG_ERROR
+    bag = None
+    if plan.recorder is not None:
+        bag = tables.next_bag(out)
+        plan.recorder.params["output_dir"] = str(bag)
     file = logs / "compose.yaml"
-    file.write_text(json.dumps(compose_file(args, out, bag, domain), indent=2) + "\n")
+    file.write_text(json.dumps(compose_file(args, plan, out, domain), indent=2) + "\n")
     try:
         project = Project(args, file)
     except RuntimeError as exc:
         say(str(exc))
-        return 2
+        return EXIT_CONFIG_ERROR
     interrupted: list[int] = []
 
     def on_signal(signum, _frame):
@@ -377,11 +352,12 @@ def main(argv=None) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_signal)
-    workers = [f"worker{i}" for i in range(args.workers)]
+    workers = [f"worker{i}" for i in range(len(plan.namespaces))]
     first = (["recorder"] if bag else []) + workers
     say(
         f"project {args.project}: network {args.subnet} (internal), ROS_DOMAIN_ID={domain}, "
-        f"{args.workers} worker container(s), run folder {out}"
+        f"{len(workers)} worker container(s), {plan.batch} episode(s) per state message, "
+        f"run folder {out}"
     )
     started = time.monotonic()
     code = 1
@@ -391,7 +367,7 @@ def main(argv=None) -> int:
         if bag is not None:
             lines: queue.Queue = queue.Queue()
             project.follow("recorder", lines, echo=False)
-            wait_until_recorder_matched(project, lines, args, first)
+            wait_until_recorder_matched(project, lines, plan, args.record_steps, first)
         project.run("up", "-d", "--no-color", "--no-deps", "sampler")
         project.follow("sampler", None, echo=True)
         while (service := project.next_exit()) != "sampler":
@@ -404,7 +380,7 @@ def main(argv=None) -> int:
                 say(f"the recorder exited ({project.died[service]}); the bag ends here")
         code = project.died["sampler"]
     except KeyboardInterrupt:
-        code = 130
+        code = EXIT_INTERRUPTED
     except RuntimeError as exc:
         say(str(exc))
         for service in first:  # the container that ended the start, with its own line
@@ -420,9 +396,9 @@ def main(argv=None) -> int:
         project.save_logs([*first, "sampler"], logs)
         project.down()
         say(f"removed the containers and network of {args.project}")
-    if interrupted or code == 130:
+    if interrupted or code == EXIT_INTERRUPTED:
         say("interrupted; all containers stopped")
-        return 130
+        return EXIT_INTERRUPTED
     summary = out / "summary.json"
     if code != 0 or not summary.is_file() or (out / "checkpoint.json").is_file():
         say(f"the sampler failed with exit code {code}; logs in {logs}")
@@ -435,18 +411,13 @@ def main(argv=None) -> int:
         f"{s['solved']}, {time.monotonic() - started:.1f} s; run folder {out}"
     )
     if bag is not None:
-        env = graph.workspace_env(domain)
-        bags = train_graph.run_bags(out)
-        excluded = [] if args.record_steps else ["/plant/state", "/policy/action"]
-        check = subprocess.run(
-            [str(graph.resolve_executable("snn_mh_bag", "bag_check", env)), *map(str, bags)]
-            + [a for t in excluded for a in ("--exclude", t)],
-            env=env,
-        )
-        if check.returncode != 0:
-            say(f"warning: bag_check of {' '.join(map(str, bags))} exited {check.returncode}")
-    print(f"[docker-train] {budget_line(s)}", flush=True)
+        train.check_bags(out, bool(args.record_steps), graph.workspace_env(domain))
+    print(f"[{TOOL}] {budget_line(s)}", flush=True)
     return 0
+
+
+def main(argv=None) -> int:
+    return cli.finish(TOOL, run(argv))
 
 
 if __name__ == "__main__":

@@ -18,9 +18,10 @@ import threading
 import time
 from pathlib import Path
 
-import graph
 import pytest
 from conftest import REPO, assert_true_chain
+
+from snn_mh_launch import graph
 
 IMAGE_BUILD_TIMEOUT_S = 1800  # a first build on a loaded 2-core machine: base, wheels, colcon
 RUN_TIMEOUT_S = 1200

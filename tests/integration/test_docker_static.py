@@ -4,13 +4,12 @@ the build context holds what it copies, and the compose project `make docker-tra
 keeps the run on an internal network of its own, with unicast discovery to its containers
 only, and runs only executables and parameter files our packages install."""
 
+import re
 import shlex
 from pathlib import Path
 
 import docker_train
 from conftest import REPO
-
-from snn_mh_launch import graph
 
 DOCKER = REPO / "docker"
 
@@ -66,13 +65,15 @@ def test_the_build_context_holds_what_the_dockerfile_copies():
 
 
 def compose(workers=4, record=1, domain=37):
+    """The compose project docker_train writes for these options (no docker needed)."""
     args = docker_train.build_parser().parse_args(
         ["--out", "/tmp/run", "--workers", str(workers), "--record", str(record)]
     )
-    args.batch = docker_train.train_graph.resolve_batch(args.batch, "gym")
+    plan = docker_train.plan_of(args, Path("/tmp/run"))
+    if plan.recorder:
+        plan.recorder.params["output_dir"] = "/tmp/run/bag"
     args.subnet, args.project = docker_train.subnet_of(domain), f"snnmh-d{domain}"
-    bag = Path("/tmp/run/bag") if record else None
-    return docker_train.compose_file(args, Path("/tmp/run"), bag, domain)
+    return docker_train.compose_file(args, plan, Path("/tmp/run"), domain)
 
 
 def test_compose_keeps_the_run_on_an_internal_network_with_unicast_discovery():
@@ -93,22 +94,25 @@ def test_compose_keeps_the_run_on_an_internal_network_with_unicast_discovery():
     assert "recorder" not in compose(record=0)["services"]
 
 
-def test_every_compose_command_is_an_installed_node_with_its_parameters():
+def test_every_compose_command_is_the_launchers_node_with_its_parameters():
     from test_docs_commands import check_ros_args
 
     found = []
     for name, s in compose()["services"].items():
         cmd = s["command"]
-        if cmd[0] == "worker-pair.sh":
+        if cmd[0] == "worker-pair.sh":  # PLANT_COMMAND -- POLICY_COMMAND
             split = cmd.index("--")
-            nodes = [cmd[2:split], ["snn_policy", "snn_policy_node", *cmd[split + 1 :]]]
+            commands = [cmd[1:split], cmd[split + 1 :]]
         else:
-            assert cmd[0] == "run-node.sh", name
-            nodes = [cmd[1:]]
-        for package, executable, *args in nodes:
-            check_ros_args(package, executable, args, name)
-            env = graph.workspace_env(1)
-            assert graph.default_params_file(package, env).is_file()
+            commands = [cmd]
+        for argv in commands:
+            match = re.fullmatch(r"/ws/install/(\w+)/lib/\1/(\w+)", argv[0])
+            assert match and argv[1:3] == ["--ros-args", "--params-file"], (name, argv[:3])
+            package, executable = match.groups()
+            # the image's install tree is our colcon install tree
+            params = argv[3].replace("/ws/install/", str(REPO / "ros_ws" / "install") + "/")
+            assert Path(params).is_file(), (name, argv[3])
+            check_ros_args(package, executable, argv[4:], name)
             found.append(executable)
     assert sorted(set(found)) == [
         "gym_bridge_node",
@@ -116,5 +120,10 @@ def test_every_compose_command_is_an_installed_node_with_its_parameters():
         "recorder_node",
         "snn_policy_node",
     ]
+    worker = compose()["services"]["worker3"]["command"]
+    assert worker.count("__ns:=/w3") == 2  # plant and policy in the container's namespace
+    sampler = compose()["services"]["sampler"]["command"]
+    for value in ("workers:=auto", "min_workers:=4", "min_request_subscribers:=3"):
+        assert value in sampler  # the launcher's plan for 4 workers with a recorder
     run_node = (DOCKER / "run-node.sh").read_text()
     assert '"/ws/install/$pkg/lib/$pkg/$exe" --ros-args --params-file' in run_node
