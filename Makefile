@@ -202,7 +202,7 @@ docker-base: docker-engine
 docker-image: docker-base $(DEPS_STAMP)
 	@docker/image.sh $(VPY) $(DOCKER_BASE) $(DOCKER_IMAGE)
 docker-train: docker-image setup
-	$(WS) $(VPY) tools/docker_train.py --image '$(DOCKER_IMAGE)' --env $(ENV) --seed '$(SEED)' \
+	$(LAUNCH)/docker_train --image '$(DOCKER_IMAGE)' --env $(ENV) --seed '$(SEED)' \
 	    $(if $(EPISODES),--episodes '$(EPISODES)') --out $(OUT) --workers '$(or $(WORKERS),1)' \
 	    --record '$(RECORD)' --storage '$(STORAGE)' --record-steps '$(RECORD_STEPS)' --plant '$(PLANT)' \
 	    --batch '$(or $(BATCH),auto)' $(if $(DOMAIN),--domain-id '$(DOMAIN)') \

@@ -8,8 +8,9 @@ import re
 import shlex
 from pathlib import Path
 
-import docker_train
 from conftest import REPO
+
+from snn_mh_launch import docker_train
 
 DOCKER = REPO / "docker"
 

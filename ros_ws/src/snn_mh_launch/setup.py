@@ -27,6 +27,7 @@ setup(
             "train = snn_mh_launch.train:main",
             "evaluate = snn_mh_launch.evaluate:main",
             "deploy = snn_mh_launch.deploy:main",
+            "docker_train = snn_mh_launch.docker_train:main",
         ],
     },
 )

@@ -1,6 +1,7 @@
-#!/usr/bin/env python3
-"""Run one training as containers (`make docker-train`): the recorder, N worker containers (a
-plant and snn_policy each, in /w0 .. /w<N-1>) and the sampler, with docker compose.
+"""Run one training as containers: the recorder, N worker containers (a plant and snn_policy
+each, in /w0 .. /w<N-1>) and the sampler, with docker compose.
+
+    make docker-train WORKERS=4 SEED=0      (ros2 run snn_mh_launch docker_train --workers 4 ...)
 
 The nodes, their parameter files and values come from the launcher's table
 (snn_mh_launch.tables.train_plan, the one `make train` and train.launch.py use), with the
