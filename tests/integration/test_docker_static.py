@@ -30,12 +30,10 @@ def dockerfile_lines() -> list[str]:
 def test_dockerfile_builds_like_make_setup_on_a_base_given_as_argument():
     lines = dockerfile_lines()
     assert lines[0] == "ARG BASE=snn-mh-base:bookworm"
-    assert [ln for ln in lines if ln.startswith("FROM")] == [
-        "FROM ${BASE} AS build",
-        "FROM ${BASE}",
-    ]
+    assert [ln for ln in lines if ln.startswith("FROM")] == ["FROM ${BASE}"]
     build = next(ln for ln in lines if "colcon " in ln and " build " in ln)
-    assert shlex.split(build[build.index("colcon") :])[1:] == makefile_colcon_options()
+    colcon = build[build.index("colcon") :].split("&&")[0]
+    assert shlex.split(colcon)[1:] == makefile_colcon_options()
     assert "COPY ros_ws/src src" in lines  # all of ros_ws/src: every package, the launcher's too
     # the same pins as make setup, offline from the wheelhouse: no index, no network
     install = next(ln for ln in lines if "pip install" in ln and "-r " in ln)
