@@ -54,6 +54,25 @@ def image():
     return "snn-mh:latest"
 
 
+def test_the_image_holds_exactly_the_packages_of_make_setup(image):
+    """The same pins as the host's venv (requirements.txt + constraints.txt), and every
+    package of ros_ws/src built into the image."""
+    image_freeze = run_quiet(
+        ["docker", "run", "--rm", "--network", "none", image, "pip", "freeze"], 300
+    )
+    assert image_freeze.returncode == 0, image_freeze.stderr
+    ours = {p.name for p in (REPO / "ros_ws" / "src").iterdir() if (p / "package.xml").is_file()}
+    inside = set(image_freeze.stdout.split())
+    built = {line.split("==")[0] for line in inside} & ours
+    assert built == ours  # the whole workspace, the launcher's package too
+    host = run_quiet([str(REPO / ".venv" / "bin" / "pip"), "freeze"], 300).stdout.split()
+
+    def pins(lines):
+        return sorted(x for x in lines if x.split("==")[0] not in ours)
+
+    assert pins(inside) == pins(host)
+
+
 def host_interfaces() -> list[str]:
     """The host's own interfaces that are up: not loopback, not docker's bridges and veths."""
     out = []
@@ -154,10 +173,12 @@ def test_docker_train_is_the_inprocess_chain_through_a_killed_worker_and_sampler
     project, subnet = f"snnmh-d{domain_id}", f"10.232.{domain_id}.0/24"
     command = ["WORKERS=4", "SEED=0", f"OUT={out}", f"DOMAIN={domain_id}"]
     assert leftovers(project) == []
-    # the run's packets: none may appear on the host's own interfaces
+    # the run's packets: none may appear on the host's own interfaces (its subnet, the RTPS
+    # ports of its domain: 7400 + 250 d + 0..249, DDS multicast)
+    rtps = 7400 + 250 * domain_id
     outside = Capture(
         host_interfaces(),
-        f"net {subnet} or (udp and not port 53 and not port 123) or dst net 224.0.0.0/4",
+        f"net {subnet} or udp portrange {rtps}-{rtps + 249} or dst net 239.255.0.0/16",
     )
     first = Training(command)
     first.wait_for(r"project \S+: network (\S+) \(internal\)", lambda m: m[1] == subnet)
