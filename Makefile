@@ -194,7 +194,7 @@ rig-study: setup
 DOCKER_BASE  ?= snn-mh-base:bookworm
 DOCKER_IMAGE ?= snn-mh:latest
 DOCKER_SUBNET ?=
-.PHONY: docker-engine docker-base docker-image docker-train
+.PHONY: docker-engine docker-base docker-image docker-train bench-sampler
 docker-engine:
 	@docker/engine.sh
 docker-base: docker-engine
@@ -210,3 +210,8 @@ docker-train: docker-image setup
 	    $(if $(TEST_EPISODES),--sampler-param test_episodes:=$(TEST_EPISODES)) \
 	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
 	    $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)')
+
+# Measured figures of docs/distributed.md (not part of `make test`): bench/sampler.{json,md} (one
+# sampler's cost; where it saturates).
+bench-sampler: setup
+	$(WS) $(VPY) tools/bench_sampler.py --out bench
