@@ -194,7 +194,7 @@ rig-study: setup
 DOCKER_BASE  ?= snn-mh-base:bookworm
 DOCKER_IMAGE ?= snn-mh:latest
 DOCKER_SUBNET ?=
-.PHONY: docker-engine docker-base docker-image docker-train bench-sampler
+.PHONY: docker-engine docker-base docker-image docker-train bench-docker bench-sampler
 docker-engine:
 	@docker/engine.sh
 docker-base: docker-engine
@@ -211,7 +211,9 @@ docker-train: docker-image setup
 	    $(foreach p,$(PLANT_PARAMS),--plant-param $(p)) $(foreach p,$(POLICY_PARAMS),--policy-param $(p)) \
 	    $(if $(RANDOMIZE),--randomize '$(RANDOMIZE)')
 
-# Measured figures of docs/distributed.md (not part of `make test`): bench/sampler.{json,md} (one
-# sampler's cost; where it saturates).
+# Measured figures of docs/distributed.md (not part of `make test`): bench/docker.{json,md} (the
+# image from nothing: time, size) and bench/sampler.{json,md} (one sampler's cost; where it saturates).
+bench-docker: docker-engine setup
+	$(WS) $(VPY) tools/bench_docker.py --out bench
 bench-sampler: setup
 	$(WS) $(VPY) tools/bench_sampler.py --out bench
