@@ -10,7 +10,9 @@ workspace: each shell block line is parsed, and
 * `ros2 run PKG EXE --ros-args -p NAME:=...`: the executable is installed and NAME is one of
   that node's parameters; `ros2 launch PKG FILE NAME:=...`: the file is installed and declares
   NAME;
-* `pip install PATH`, `docker compose -f FILE`: the path exists.
+* `pip install PATH`: the path exists; `docker run ... snn-mh:TAG run-node.sh PKG EXE ARGS`
+  (`worker-pair.sh` of two of those): the image's helper runs an installed node with
+  parameters it has.
 
 Lines that only prepare a shell (`. ros_ws/install/setup.sh`, `export`, `source`, `cd`, a
 full ROS install's `colcon build`) are not checked; a placeholder package of the user's own
@@ -203,8 +205,17 @@ def check(command: str, where: str) -> None:
     elif program == "pip":
         path = next(a for a in args[1:] if not a.startswith("-"))
         assert (REPO / path).exists(), f"{where}: no {path}"
-    elif program == "docker":
-        assert (REPO / args[args.index("-f") + 1]).is_file(), where
+    elif program == "docker" and args[:1] == ["run"]:
+        image = next(i for i, a in enumerate(args) if a.startswith("snn-mh:"))
+        words = args[image + 1 :]
+        if words[0] == "worker-pair.sh":  # PLANT_COMMAND -- POLICY_COMMAND
+            split = words.index("--")
+            commands = [words[1:split], words[split + 1 :]]
+        else:
+            commands = [words]
+        for helper, package, executable, *rest in commands:
+            assert helper == "run-node.sh" and (REPO / "docker" / helper).is_file(), where
+            check_ros_args(package, executable, rest, where)
     else:
         raise AssertionError(f"{where}: no rule to check {program!r}: {command}")
 
