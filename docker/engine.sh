@@ -14,9 +14,10 @@ if [ ${#missing[@]} -gt 0 ]; then
     || { apt-get update -qq >>/tmp/snn-mh-apt.log 2>&1 && apt-get install -y -qq "${missing[@]}" >>/tmp/snn-mh-apt.log 2>&1; } \
     || { echo "docker: apt-get install ${missing[*]} failed: $(tail -1 /tmp/snn-mh-apt.log)"; exit 2; }
 fi
-docker info >/dev/null 2>&1 && exit 0
-command -v dockerd >/dev/null 2>&1 || { echo "docker: no engine answers and there is no dockerd to start"; exit 2; }
-[ "$(id -u)" = 0 ] || { echo "docker: no engine answers and only root can start dockerd"; exit 2; }
+why=$(docker info 2>&1 >/dev/null) && exit 0
+why=$(printf '%s\n' "$why" | grep -v '^ *$' | tail -1)
+[ "$(id -u)" = 0 ] || { echo "docker: no engine answers this user ($why); only root can start dockerd"; exit 2; }
+command -v dockerd >/dev/null 2>&1 || { echo "docker: no engine answers ($why) and there is no dockerd to start"; exit 2; }
 log=/var/log/snn-mh-dockerd.log
 setsid dockerd >"$log" 2>&1 </dev/null &
 for _ in $(seq 120); do
