@@ -36,7 +36,6 @@ import json
 import math
 
 import numpy as np
-from rclpy.duration import Duration
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
@@ -156,12 +155,6 @@ class RobotCounters(DropCounters):
 
     def snapshot(self) -> dict:
         return {**super().snapshot(), **self.robot.figures()}
-
-    def publish_final(self):
-        """The figures at the stop, delivered: a node that exits right after a publish can
-        take unsent data with it, so wait (at most 1 s) until every subscriber has them."""
-        self.publish()
-        self._pub.wait_for_all_acked(Duration(seconds=1.0))
 
 
 class RobotMode:

@@ -32,7 +32,7 @@ from std_msgs.msg import String
 from snn_mh_contract import contract as c
 
 TAKEN, DROPPED, CONFIRM = "taken", "dropped", "confirm"  # what a handler did with a message
-CHECK_S = 0.1  # how often a pending read is looked at
+CHECK_S = 0.1  # how often a pending read or re-read is looked at (no timer runs otherwise)
 READ_TIMEOUT_S = 3.0  # a read that has not heard every publisher by then is taken as it is
 # a reader of the latched topic that keeps one message of each of several publishers
 READ_QOS = QoSProfile(
@@ -75,7 +75,14 @@ class Announcements:
         self.last: str | None = None  # the text of the last announcement taken
         self.last_from: tuple | None = None  # and the publisher (endpoint gid) it came from
         node.create_subscription(String, topic, self.on_message, c.LATCHED_QOS)
+        # runs only while a read is pending or a re-read is due: an idle worker's topics cost
+        # the executor no wake-ups (a sampler has two of them per worker pair)
         self.timer = node.create_timer(CHECK_S, self.check)
+        self.timer.cancel()
+
+    def arm(self) -> None:
+        if self.timer.is_canceled():
+            self.timer.reset()
 
     def publishers(self) -> int:
         return self.node.count_publishers(self.resolved)
@@ -93,6 +100,7 @@ class Announcements:
         if n > 1:
             self.conflict(f"{n} nodes publish on {self.resolved}, where one may")
             self.reread = True
+            self.arm()
             return
         # no publisher in the graph (yet, or any more): read what the topic holds instead
         verdict = self.handle(msg, False) if n == 1 else CONFIRM
@@ -101,6 +109,7 @@ class Announcements:
         elif verdict == CONFIRM:
             if self.read is None:
                 self.read = LatchedRead(self.node, self.topic, msg)
+                self.arm()
             else:  # a read runs: confirm the latest
                 self.read.expect = msg
 
@@ -112,6 +121,8 @@ class Announcements:
             if self.reread and self.publishers() == 1:
                 self.reread = False
                 self.read = LatchedRead(self.node, self.topic, None)
+            elif not self.reread:
+                self.timer.cancel()  # nothing pending
             return
         if not self.read.done():
             return

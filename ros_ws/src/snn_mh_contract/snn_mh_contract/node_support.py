@@ -13,6 +13,7 @@ from collections import Counter
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
@@ -239,6 +240,13 @@ class DropCounters:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self._pub.publish(msg)
+
+    def publish_final(self, timeout_s: float = 1.0):
+        """The counters at the stop, delivered: a node that exits right after a publish can
+        take unsent data with it (the recorder then holds an older report), so wait -- at most
+        timeout_s -- until every subscriber has acknowledged them."""
+        self.publish()
+        self._pub.wait_for_all_acked(Duration(seconds=timeout_s))
 
 
 MAX_DETAIL = 300  # characters of a drop's detail on /diagnostics

@@ -197,7 +197,7 @@ class PlantNode(Node):
 
     def close(self) -> None:
         if hasattr(self, "counters"):
-            self.counters.publish()  # final counters, for recorders and monitors
+            self.counters.publish_final()  # final counters, for recorders and monitors
 
 
 @dataclass(frozen=True)

@@ -656,4 +656,4 @@ class RequesterNode(Node):
         """The node's own periodic work (progress lines)."""
 
     def close(self) -> None:
-        self.counters.publish()  # final counters, for recorders and monitors
+        self.counters.publish_final()  # final counters, for recorders and monitors

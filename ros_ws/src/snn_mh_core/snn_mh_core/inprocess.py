@@ -186,8 +186,7 @@ def main(argv=None) -> int:
         layout = shape.layout()
         if args.input_scale == 0.0:
             print(
-                "--input-scale 0 is deprecated: write nan (or leave it out), the same (the "
-                "task's)",
+                "--input-scale 0 is deprecated: write nan (or leave it out), the same (the task's)",
                 file=sys.stderr,
             )
             args.input_scale = AUTO

@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
@@ -78,12 +77,6 @@ class ControllerCounters(DropCounters):
         self.latency, self.compute = latency, compute
         self.commands = self.safe_commands = 0  # counted per state: plain attributes
         super().__init__(node, hardware_id="snn_controller")
-
-    def publish_final(self):
-        """The counters at the stop, delivered: a node that exits right after a publish can
-        take unsent data with it, so wait (at most 1 s) until every subscriber has them."""
-        self.publish()
-        self._pub.wait_for_all_acked(Duration(seconds=1.0))
 
     def snapshot(self) -> dict:
         for name in ("commands", "safe_commands"):  # as the other counters: once counted

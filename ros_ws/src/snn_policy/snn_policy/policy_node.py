@@ -344,7 +344,7 @@ class SnnPolicy(Node):
             )
 
     def close(self):
-        self.counters.publish()  # final counters, for recorders and monitors
+        self.counters.publish_final()  # final counters, for recorders and monitors
 
 
 def main(args=None):
