@@ -21,6 +21,7 @@ numerical that the ROS nodes wire to topics lives here and runs alone too.
     evaluator       BatchEvaluator: many episodes at once
     best_params     best_params.json: reading, checking, constrained values (its one owner)
     evaluation      evaluation.json and its histogram (`make evaluate`)
+    hold            falls, times to fall and MTBF of long episodes (`HOLD_S=`, rig-study)
     run_folder      summary.json, episodes.csv, validation.csv, reward_curve.png
     inprocess       the whole training in one process (`train_inprocess`)
     nir_export      best_params.json -> policy.nir (`export_nir`)

@@ -18,6 +18,7 @@ from snn_mh_core.episode_runner import (
 from snn_mh_core.randomization import RandomizedCartPoleBatch
 
 RANDOMIZABLE_ENVS = ("CartPole-v1",)
+MAX_EPISODE_STEPS = 10**7  # a step limit a plant takes at most (the rig's own bound)
 
 
 def require_randomizable(env_id: str) -> None:
@@ -34,19 +35,27 @@ def make_batch(
     vectorised: bool | None = None,
     randomization=None,
     spec: str | None = None,
+    max_episode_steps: int | None = None,
 ):
     """A batch of `batch_size` episode slots: the numpy CartPole / Acrobot for those ids (from
     VECTORISED_FROM slots on, unless `vectorised` says otherwise), else Gymnasium envs.
     Both give the same numbers bit for bit.  With a `randomization`
     (snn_mh_core.randomization.Randomization): CartPole-v1 on a rig drawn per episode; `spec`,
-    the string it was parsed from, goes into info `details.randomization.randomize`."""
+    the string it was parsed from, goes into info `details.randomization.randomize`.
+    `max_episode_steps`: the step limit instead of the env's own (None), e.g. a hold's."""
+    if max_episode_steps is not None and not 1 <= int(max_episode_steps) <= MAX_EPISODE_STEPS:
+        raise ValueError(
+            f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}"
+        )
     if randomization is not None:
         require_randomizable(env_id)
-        return RandomizedCartPoleBatch(batch_size, randomization, spec=spec)
+        return RandomizedCartPoleBatch(
+            batch_size, randomization, max_episode_steps or 500, spec=spec
+        )
     if vectorised is None:
         vectorised = batch_size >= VECTORISED_FROM
     numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)
     if vectorised and numpy_batch is not None:
         make_env(env_id).close()  # same validation as every other id
-        return numpy_batch(batch_size)
-    return GymBatch(env_id, batch_size)
+        return numpy_batch(batch_size, max_episode_steps or 500)
+    return GymBatch(env_id, batch_size, max_episode_steps)

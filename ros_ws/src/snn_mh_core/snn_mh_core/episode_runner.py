@@ -17,13 +17,15 @@ class EnvSpecError(ValueError):
     """The environment id is unknown or its spaces are not what the SNN policy can drive."""
 
 
-def make_env(env_id: str):
-    """gym.make(env_id), checking for a Box observation and a Discrete action space."""
+def make_env(env_id: str, max_episode_steps: int | None = None):
+    """gym.make(env_id), checking for a Box observation and a Discrete action space;
+    `max_episode_steps`: the step limit instead of the env's own (a hold, snn_mh_core.hold)."""
     import gymnasium as gym
     from gymnasium import spaces
 
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
     try:
-        env = gym.make(env_id)
+        env = gym.make(env_id, **kwargs)
     except Exception as exc:  # gymnasium raises several error types for bad ids
         raise EnvSpecError(f"cannot create Gymnasium environment {env_id!r}: {exc}") from exc
     if not isinstance(env.observation_space, spaces.Box) or len(env.observation_space.shape) != 1:
@@ -102,9 +104,9 @@ class EpisodeOutcome:
 class EpisodeRunner:
     """Runs episodes of one environment; `begin(seed)`, then `step(action)` until done."""
 
-    def __init__(self, env_id: str):
+    def __init__(self, env_id: str, max_episode_steps: int | None = None):
         self.env_id = env_id
-        self.env = make_env(env_id)
+        self.env = make_env(env_id, max_episode_steps)
         self.info = env_info(self.env, env_id)
         self.n_actions = self.info["n_actions"]
         self.seed = None
@@ -161,9 +163,10 @@ def run_episode(runner: EpisodeRunner, act, seed: int) -> EpisodeOutcome:
 class GymBatch:
     """B slots, one Gymnasium env each: any env id; steps the slots one after the other."""
 
-    def __init__(self, env_id: str, batch_size: int):
-        self.runners = [EpisodeRunner(env_id) for _ in range(batch_size)]
+    def __init__(self, env_id: str, batch_size: int, max_episode_steps: int | None = None):
+        self.runners = [EpisodeRunner(env_id, max_episode_steps) for _ in range(batch_size)]
         self.info = self.runners[0].info
+        self.max_episode_steps = self.info["max_episode_steps"]
 
     def begin(self, slot: int, seed: int) -> np.ndarray:
         return self.runners[slot].begin(seed)

@@ -49,6 +49,7 @@ class BatchEvaluator:
             device=device,
         )
         self.steps = 0
+        self.outcome = None  # the EpisodeOutcome of the episode on_result is called for
 
     def run(self, jobs, on_result) -> None:
         """Run every job (anything with .theta and .seed); on_result(job, episode_return, steps)
@@ -67,7 +68,7 @@ class BatchEvaluator:
             obs[slots], done = self.envs.step(slots, actions)
             self.steps += slots.size
             for slot in slots[done].tolist():
-                out = self.envs.outcome(slot)
+                out = self.outcome = self.envs.outcome(slot)
                 on_result(active.pop(slot), out.episode_return, out.steps)
 
     def submit(self, jobs) -> None:
