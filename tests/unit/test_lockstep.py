@@ -89,3 +89,50 @@ def test_bad_latency_and_info():
     assert info["control_period_s"] == 0.02 and info["return_bounds"] == [0.0, 500.0]
     assert info["details"]["actuation_delay_s"] == 0.01
     assert info["details"]["command_latency_s"] == DEFAULT_COMMAND_LATENCY_S
+
+
+def test_a_batch_of_several_rigs_runs_each_episode_on_its_seeds_rig():
+    """seed_configs: each seed's episode is the one a batch of that rig alone runs."""
+    from dataclasses import replace
+
+    third = RigConfig(actuation_delay_s=0.03, force_mag_n=7.5, cart_mass_kg=1.5)
+    configs = {11: SECOND, 12: third}
+    mixed = RigLockstepBatch(
+        3,
+        RigConfig(max_episode_steps=200),
+        seed_configs={s: replace(c, max_episode_steps=200) for s, c in configs.items()},
+    )
+
+    def run(batch, slot, seed):
+        obs = batch.begin(slot, seed)
+        while True:
+            got, done = batch.step([slot], [rule(obs)])
+            obs = got[0]
+            if done[0]:
+                return batch.outcome(slot).steps, obs.tolist()
+
+    for slot, seed in ((0, 11), (1, 12), (2, 13)):
+        alone = RigLockstepBatch(1, replace(configs.get(seed, RigConfig()), max_episode_steps=200))
+        assert run(mixed, slot, seed) == run(alone, 0, seed)
+    with pytest.raises(ValueError, match="share max_episode_steps"):
+        RigLockstepBatch(1, RigConfig(), seed_configs={1: RigConfig(max_episode_steps=9)})
+
+
+def test_a_profile_draw_is_the_rig_with_those_constants():
+    from rig_emulator.lockstep import profile_rig_config
+    from snn_mh_core.randomization import PROFILES, profile_rigs
+
+    rigs = profile_rigs(PROFILES["rig"])
+    assert len(rigs) >= 20 and rigs[0][0] == "all low" and rigs[1][0] == "all high"
+    corners = [v for name, v in rigs if name.startswith("corner")]
+    assert len(corners) == 7  # the eighth is "all high"
+    for name, values in rigs:
+        for field, value in values.items():
+            low, high = getattr(PROFILES["rig"], field)
+            assert low <= value <= high, (name, field)
+        config = profile_rig_config(values)
+        assert config.force_mag_n == values["force_n"]
+        assert config.actuation_delay_s == pytest.approx(
+            max(0.0, values["actuation_delay_s"] - DEFAULT_COMMAND_LATENCY_S)
+        )
+    assert profile_rigs(PROFILES["rig"]) == rigs  # a fixed draw

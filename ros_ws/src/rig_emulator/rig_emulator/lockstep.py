@@ -17,12 +17,18 @@ the real-time node adds, replayed without a clock:
   * no deadline is ever missed (the node holds the last force on a miss; here the policy
     always answers), and the homing time between episodes is not simulated.
 
+One batch may also run different rigs (`seed_configs`: the RigConfig of each episode seed, e.g.
+the rig study's rigs drawn from the `rig` profile, `profile_rig_config`); they share the
+control period, physics step, gravity, limits, homing range and episode limit of `config`.
+
 Default latency: 0.5 ms, the measured state -> action round trip of the graph at B = 1 rounded
 up (bench/results.md: p50 0.34 ms, p99 0.70 ms, plant side as the plants run it).  With the
 default 1 ms physics step every latency in (0, 1 ms] gives the same force schedule.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -41,6 +47,7 @@ class RigLockstepBatch(CartPoleRigBatch):
         batch_size: int,
         config: RigConfig = RigConfig(),
         command_latency_s: float = DEFAULT_COMMAND_LATENCY_S,
+        seed_configs: dict | None = None,
     ):
         config = config.validate()
         if not 0.0 <= command_latency_s < config.control_period_s:
@@ -48,8 +55,17 @@ class RigLockstepBatch(CartPoleRigBatch):
                 f"command_latency_s = {command_latency_s!r} must be in [0, control_period_s)"
             )
         self.config, self.command_latency_s = config, float(command_latency_s)
+        self.seed_configs = {int(k): v.validate() for k, v in (seed_configs or {}).items()}
+        shared = ("control_period_s", "physics_dt_s", "gravity", "track_limit_m")
+        shared += ("angle_limit_rad", "reset_range", "max_episode_steps")
+        for other in self.seed_configs.values():
+            differ = [n for n in shared if getattr(other, n) != getattr(config, n)]
+            if differ:
+                raise ValueError(f"seed_configs must share {', '.join(differ)} with config")
         substeps = int(round(config.control_period_s / config.physics_dt_s))
-        delay = self.command_latency_s + config.actuation_delay_s
+        delay = self.command_latency_s + max(
+            c.actuation_delay_s for c in [config, *self.seed_configs.values()]
+        )
         super().__init__(
             {
                 "env_id": "CartPole-v1",
@@ -73,8 +89,11 @@ class RigLockstepBatch(CartPoleRigBatch):
             theta_limit=config.angle_limit_rad,
             finite_difference_velocities=True,
         )
-        cfg = config
-        self.constants = {
+        self.constants = self.constants_of(config)
+
+    def constants_of(self, cfg: RigConfig) -> dict:
+        """The batch's per-slot constants of one rig."""
+        return {
             "cart_mass_kg": cfg.cart_mass_kg,
             "pole_mass_kg": cfg.pole_mass_kg,
             "pole_half_length_m": cfg.pole_half_length_m,
@@ -84,7 +103,7 @@ class RigLockstepBatch(CartPoleRigBatch):
             "position_resolution_m": cfg.position_resolution_m,
             "angle_resolution_rad": cfg.angle_resolution_rad,
             "first_delay_s": cfg.actuation_delay_s,  # the releasing command arrives at 0
-            "delay_s": delay,
+            "delay_s": self.command_latency_s + cfg.actuation_delay_s,
         }
 
     def rng_for(self, seed: int) -> np.random.Generator:
@@ -96,4 +115,27 @@ class RigLockstepBatch(CartPoleRigBatch):
         r = self.config.reset_range
         state = rng.uniform(-r, r, size=(1, 4))[0]  # CartPoleRig.reset's homing
         noise = rng.standard_normal((self.max_episode_steps + 2, 2))  # then x, θ per reading
-        return self._load(slot, seed, state, self.constants, noise)
+        other = self.seed_configs.get(int(seed))
+        constants = self.constants if other is None else self.constants_of(other)
+        return self._load(slot, seed, state, constants, noise)
+
+
+def profile_rig_config(
+    values: dict, base: RigConfig = RigConfig(), latency_s: float = DEFAULT_COMMAND_LATENCY_S
+) -> RigConfig:
+    """The rig whose constants are a randomisation draw (snn_mh_core.randomization
+    profile_rigs): masses, pole length, force, sensors; the draw's delay is from a step's
+    start to the force, so the rig's actuation_delay_s is that less the graph's latency (at
+    least 0).  Everything else is `base`'s."""
+    return replace(
+        base,
+        cart_mass_kg=values["cart_mass_kg"],
+        pole_mass_kg=values["pole_mass_kg"],
+        pole_half_length_m=values["pole_half_length_m"],
+        force_mag_n=values["force_n"],
+        actuation_delay_s=max(0.0, values["actuation_delay_s"] - latency_s),
+        position_noise_std_m=values["position_noise_std_m"],
+        angle_noise_std_rad=values["angle_noise_std_rad"],
+        position_resolution_m=values["position_resolution_m"],
+        angle_resolution_rad=values["angle_resolution_rad"],
+    )

@@ -196,6 +196,59 @@ def parse_randomize(spec: str) -> Randomization | None:
         raise ValueError(f"randomize: {exc}") from None
 
 
+# -- rigs drawn from a profile (the rig study's fleet) --------------------------------------------
+# Which end of each range is the hard one for a controller: a longer delay, more noise, a
+# coarser encoder.  The mechanics have no hard end (a light cart with a strong motor overshoots,
+# a heavy one with a weak motor is slow), so all 8 corners of them are drawn.
+HARD_END = {
+    "actuation_delay_s": 1,
+    "position_noise_std_m": 1,
+    "angle_noise_std_rad": 1,
+    "position_resolution_m": 1,
+    "angle_resolution_rad": 1,
+    "pole_mass_kg": 1,
+}
+MECHANICS = ("cart_mass_kg", "pole_half_length_m", "force_n")
+PROFILE_DRAW_SEED = 33  # the fleet's fixed draw (issue #33)
+
+
+def profile_rigs(randomization: Randomization, draws: int = 15, seed: int = PROFILE_DRAW_SEED):
+    """A fixed set of rigs inside the profile's ranges, as [(name, {field: value})]:
+
+    * "all low", "all high": every range at its lower, at its upper end;
+    * 8 corners: every combination of the ends of cart mass, pole half-length and motor force,
+      with delay, sensor noise, encoder counts and pole mass at their hard end (HARD_END);
+    * `draws` rigs drawn uniformly from the ranges by default_rng(seed), as training draws
+      them (in `ranges` order).
+
+    Fixed ranges (low == high) give the same value everywhere, so duplicates are dropped."""
+    names = randomization.ranges
+    low = {n: getattr(randomization, n)[0] for n in names}
+    high = {n: getattr(randomization, n)[1] for n in names}
+    rigs = [("all low", low), ("all high", high)]
+    for ends in range(8):
+        values = {n: getattr(randomization, n)[HARD_END.get(n, 0)] for n in names}
+        for bit, name in enumerate(MECHANICS):
+            values[name] = getattr(randomization, name)[(ends >> (2 - bit)) & 1]
+        label = ", ".join(
+            f"{short} {'high' if (ends >> (2 - b)) & 1 else 'low'}"
+            for b, short in enumerate(("cart mass", "length", "force"))
+        )
+        rigs.append((f"corner: {label}", values))
+    rng = np.random.default_rng(seed)
+    for i in range(draws):
+        rigs.append(
+            (f"draw {i}", {n: float(rng.uniform(*getattr(randomization, n))) for n in names})
+        )
+    seen, out = set(), []
+    for name, values in rigs:
+        key = tuple(values[n] for n in names)
+        if key not in seen:
+            seen.add(key)
+            out.append((name, {n: float(values[n]) for n in names}))
+    return out
+
+
 # -- the batch -----------------------------------------------------------------------------------
 class CartPoleRigBatch(NumpyBatch):
     """B cart-poles with a rig's sensors and motor, each slot with its own constants.
