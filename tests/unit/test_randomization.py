@@ -220,6 +220,9 @@ def test_randomize_specs(spec, check):
         ("rig:substeps=1.5", "is not a whole number"),
         ("rig:force_n=9,force_n=10", "force_n given twice"),
         ("rig:finite_difference_velocities=maybe", "is not true or false"),
+        ("rig:initial_x_m=-3..3", "initial_x_m must be a range"),
+        ("rig:truncation_penalty=1..2", "is one number, not a range"),
+        ("rig:truncation_penalty=-1", "truncation_penalty must be in"),
     ],
 )
 def test_bad_randomize_specs_say_what_is_wrong_in_one_line(spec, message):
@@ -256,3 +259,34 @@ def test_train_inprocess_command_records_the_randomization(tmp_path, capsys):
         "configuration error: randomize: force_n='x' is not a number or LOW..HIGH"
     ]
     assert main([*args, "--env", "Acrobot-v1", "--randomize", "rig"]) == 2
+
+
+def test_initial_states_across_a_region_leave_every_other_draw_alone():
+    """initial_* ranges move the start (drawn from default_rng(seed) as Gymnasium draws it)
+    and nothing else: the rig's constants and its noise are the same episode's."""
+    wide = parse_randomize("rig:initial_x_m=-1..1,initial_x_dot_m_s=-0.1..0.1")
+    a, b = RandomizedCartPoleBatch(1, RIG), RandomizedCartPoleBatch(1, wide)
+    for seed in (3, 4_000_000_001):
+        (sa, ca, na), (sb, cb, nb) = a.draw(seed), b.draw(seed)
+        assert ca == cb and np.array_equal(na, nb)
+        u = np.random.default_rng(seed).uniform(size=4)
+        np.testing.assert_allclose(sb, [-1 + 2 * u[0], -0.1 + 0.2 * u[1], *sa[2:]], rtol=1e-12)
+    starts = np.array([b.draw(s)[0] for s in range(400)])
+    assert starts[:, 0].min() < -0.9 and starts[:, 0].max() > 0.9
+    assert np.abs(starts[:, 2]).max() <= 0.05
+
+
+def test_a_truncation_penalty_sees_where_the_cart_was_left():
+    """c: a truncated episode's return is steps - c min(|x| / 2.4, 1); a fall keeps its steps."""
+    penal = parse_randomize("rig:truncation_penalty=30")
+    plain, cut = RandomizedCartPoleBatch(2, RIG, 60), RandomizedCartPoleBatch(2, penal, 60)
+    seeds = [11, 12]
+    ra, rb = run(plain, seeds, [0, 1]), run(cut, seeds, [0, 1])
+    for slot, seed in enumerate(seeds):
+        np.testing.assert_array_equal(ra[seed][0], rb[seed][0])  # the same episode
+        if cut.truncated[slot] and not cut.terminated[slot]:
+            x = abs(cut.state[slot, 0])
+            assert rb[seed][1] == pytest.approx(60 - 30 * min(x / 2.4, 1.0))
+        else:
+            assert rb[seed][1] == ra[seed][1]
+    assert any(cut.truncated) and RIG.truncation_penalty == 0.0

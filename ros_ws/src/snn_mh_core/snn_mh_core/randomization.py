@@ -44,6 +44,7 @@ DELAY_TOLERANCE = 1e-9  # a command due within 1e-9 of a sub-step boundary acts 
 
 
 PROFILE_NAMES = ("nominal", "rig")
+INITIAL_STATE = ["initial_x_m", "initial_x_dot_m_s", "initial_theta_rad", "initial_theta_dot_rad_s"]
 
 
 def range_rule(lo: float, hi: float):
@@ -88,6 +89,20 @@ class Randomization:
     angle_resolution_rad: tuple = _range(
         (0.0, 0.0), "rotary encoder count [rad] (0: exact)", 0.0, 1.0
     )
+    # The initial state, drawn per component from default_rng(seed) as Gymnasium draws it (the
+    # defaults are Gymnasium's U(-0.05, 0.05)^4, bit for bit); not among `ranges`.
+    initial_x_m: tuple = _range((-0.05, 0.05), "initial cart position x0 [m]", -2.4, 2.4)
+    initial_x_dot_m_s: tuple = _range((-0.05, 0.05), "initial cart velocity [m/s]", -10.0, 10.0)
+    initial_theta_rad: tuple = _range((-0.05, 0.05), "initial pole angle [rad]", -0.2, 0.2)
+    initial_theta_dot_rad_s: tuple = _range(
+        (-0.05, 0.05), "initial pole angular velocity [rad/s]", -10.0, 10.0
+    )
+    truncation_penalty: float = param(
+        0.0,
+        "c: a truncated episode's return loses c * min(|x| / 2.4 m, 1), where the cart was "
+        "left (0: CartPole-v1's return)",
+        in_range(0.0, 100.0),
+    )
     finite_difference_velocities: bool = param(
         False, "velocities are differences of successive readings over T (else the true ones)"
     )
@@ -97,13 +112,23 @@ class Randomization:
 
     def __post_init__(self):
         validate(self)
-        for name in self.ranges:  # (1, 2) and (1.0, 2.0) mean the same range
+        for name in self.ranges + INITIAL_STATE:  # (1, 2) and (1.0, 2.0) mean the same range
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
     @property
     def ranges(self) -> list[str]:
-        """The range fields, in the order their values are drawn."""
-        return [f.name for f in fields(self) if f.type in ("tuple", tuple)]
+        """The range fields of the plant, in the order their values are drawn."""
+        return [
+            f.name
+            for f in fields(self)
+            if f.type in ("tuple", tuple) and f.name not in INITIAL_STATE
+        ]
+
+    def initial_state(self, seed: int) -> np.ndarray:
+        """The episode's initial state (x, ẋ, θ, θ̇): default_rng(seed).uniform(low, high) of
+        the initial_* ranges, Gymnasium's draw for its default U(-0.05, 0.05)^4."""
+        low, high = zip(*(getattr(self, n) for n in INITIAL_STATE))
+        return np.random.default_rng(int(seed)).uniform(low=low, high=high, size=(4,))
 
     def details(self, spec: str | None = None) -> dict:
         """What a plant announces in plant/info `details` (summary.json `config.plant`)."""
@@ -186,6 +211,11 @@ def parse_randomize(spec: str) -> Randomization | None:
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(f"randomize: {field_name}={text!r} is not true or false")
             changes[field_name] = text.lower() in ("true", "1")
+        elif kind in ("float", float):
+            low, high = _numbers(text, field_name)
+            if ".." in text:
+                raise ValueError(f"randomize: {field_name}={text!r} is one number, not a range")
+            changes[field_name] = low
         else:
             if not text.isdigit():
                 raise ValueError(f"randomize: {field_name}={text!r} is not a whole number")
@@ -304,6 +334,7 @@ class CartPoleRigBatch(NumpyBatch):
         self.history = np.zeros((B, max_lag_periods + 2), dtype=np.int64)  # commands, ring
         self.force = np.zeros(B)  # force at the cart now
         self.noise = np.zeros((B, self.max_episode_steps + 2, 2))  # per reading: x, θ
+        self.truncation_penalty = 0.0  # c: a truncated episode's return loses c min(|x|/x_lim, 1)
         self.last_reading = np.zeros((B, 2))
 
     def lag_of(self, delay_s: float) -> int:
@@ -405,6 +436,12 @@ class CartPoleRigBatch(NumpyBatch):
         terminated = (np.abs(x) > self.x_limit) | (np.abs(theta) > self.theta_limit)
         truncated = steps >= self.max_episode_steps
         self.terminated[slots], self.truncated[slots] = terminated, truncated
+        if self.truncation_penalty:  # the score sees where the cart was left
+            cut = truncated & ~terminated
+            self.returns[slots[cut]] -= np.minimum(
+                self.truncation_penalty * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
+                steps[cut],  # a return stays >= 0
+            )
         return self._observe(slots, new, steps + 1), terminated | truncated
 
 
@@ -444,10 +481,11 @@ class RandomizedCartPoleBatch(CartPoleRigBatch):
             control_period_s=period,
             finite_difference_velocities=randomization.finite_difference_velocities,
         )
+        self.truncation_penalty = randomization.truncation_penalty
 
     def draw(self, seed: int) -> tuple[np.ndarray, dict, np.ndarray]:
         """(initial state, constants, noise) of the episode with this seed."""
-        state = np.random.default_rng(int(seed)).uniform(low=-0.05, high=0.05, size=(4,))
+        state = self.randomization.initial_state(seed)
         rng = np.random.default_rng([int(seed), RANDOMIZATION_TAG])
         r = self.randomization
         constants = {name: float(rng.uniform(*getattr(r, name))) for name in r.ranges}
