@@ -50,13 +50,22 @@ sys.path.insert(0, str(HERE))
 import mismatch_experiment  # noqa: E402
 
 from rig_emulator.cartpole_rig import RigConfig  # noqa: E402
-from rig_emulator.lockstep import DEFAULT_COMMAND_LATENCY_S, RigLockstepBatch  # noqa: E402
+from rig_emulator.lockstep import (  # noqa: E402
+    DEFAULT_COMMAND_LATENCY_S,
+    RigLockstepBatch,
+    profile_rig_config,
+)
 from snn_mh_core.chains import ChainSet  # noqa: E402
 from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
+from snn_mh_core.hold import hold_figure, hold_steps_of  # noqa: E402
 from snn_mh_core.lif import DeviceModel  # noqa: E402
-from snn_mh_core.randomization import RandomizedCartPoleBatch, parse_randomize  # noqa: E402
+from snn_mh_core.randomization import (  # noqa: E402
+    RandomizedCartPoleBatch,
+    parse_randomize,
+    profile_rigs,
+)
 from snn_mh_core.seeds import seeds_for_test  # noqa: E402
 from snn_mh_core.warm_start import WarmStart  # noqa: E402
 
@@ -169,10 +178,18 @@ def train(
 
 
 def evaluate(
-    theta, rig_episodes: int, hold_episodes: int, hold_steps: int, gym_episodes: int = 100
+    theta,
+    rig_episodes: int,
+    hold_episodes: int,
+    hold_steps: int,
+    gym_episodes: int = 100,
+    fleet: list | None = None,
+    fleet_episodes: int = 0,
 ) -> dict:
-    """The gym test, both rigs, and the long hold of one controller."""
-    test = seeds_for_test(max(gym_episodes, rig_episodes, hold_episodes))
+    """The gym test, both rigs, and the long hold of one controller: `hold_episodes` episodes
+    of `hold_steps` on each rig and `fleet_episodes` on each rig of `fleet` [(name,
+    RigConfig)], all in one lockstep batch (each episode seed on its own rig)."""
+    test = seeds_for_test(max(gym_episodes, rig_episodes))
     gym, _ = run_episodes(theta, CartPoleBatch(BATCH), test[:gym_episodes])
     out = {"gym_test": {"mean": float(gym.mean()), "min": float(gym.min())}}
     for name, config in RIGS.items():
@@ -182,17 +199,54 @@ def evaluate(
             "min": float(returns.min()),
             "falls": int(np.sum(returns < config.max_episode_steps)),
         }
-        if hold_episodes:
-            long = replace(config, max_episode_steps=hold_steps)
-            _, steps = run_episodes(theta, RigLockstepBatch(BATCH, long), test[:hold_episodes])
-            fell = steps[steps < hold_steps]
-            out[name]["hold"] = {
-                "episodes": hold_episodes,
-                "steps": hold_steps,
-                "falls": int(fell.size),
-                "first_fall_steps": int(fell.min()) if fell.size else None,
-                "median_steps": float(np.median(steps)),
+    groups = [(name, config, hold_episodes) for name, config in RIGS.items()]
+    groups += [(name, config, fleet_episodes) for name, config in (fleet or [])]
+    groups = [g for g in groups if g[2] > 0]
+    if not groups:
+        return out
+    seeds = seeds_for_test(sum(n for _, _, n in groups))
+    owner, configs, first = [], {}, 0
+    for name, config, n in groups:
+        for s in seeds[first : first + n]:
+            configs[s] = replace(config, max_episode_steps=hold_steps)
+        owner.append((name, seeds[first : first + n]))
+        first += n
+    envs = RigLockstepBatch(
+        min(len(seeds), 4 * BATCH),
+        replace(RigConfig(), max_episode_steps=hold_steps),
+        seed_configs=configs,
+    )
+    evaluator = BatchEvaluator(ENV_ID, len(envs.seeds), envs=envs)
+    ends = {}
+    try:
+        evaluator.run(
+            [_Job(np.asarray(theta, dtype=float), s) for s in seeds],
+            lambda job, ret, steps: ends.__setitem__(
+                job.seed, (steps, evaluator.outcome.terminated)
+            ),
+        )
+    finally:
+        evaluator.close()
+    figures = {
+        name: hold_figure(
+            [ends[s][0] for s in mine], [ends[s][1] for s in mine], hold_steps, PERIOD_S
+        )
+        for name, mine in owner
+    }
+    for name in RIGS:
+        if name in figures:
+            out[name]["hold"] = figures.pop(name)
+    if figures:
+        out["fleet"] = [
+            {
+                "rig": name,
+                "episodes": f["episodes"],
+                "falls": f["falls"],
+                "first_fall_s": f["first_fall_s"],
+                "plant_time_s": f["plant_time_s"],
             }
+            for name, f in figures.items()
+        ]
     return out
 
 
@@ -224,6 +278,8 @@ def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
             args["hold_episodes"],
             args["hold_steps"],
             args["gym_episodes"],
+            args.get("fleet"),
+            args.get("fleet_episodes", 0),
         ),
     }
     row["wall_time_s"] = time.monotonic() - started
@@ -269,14 +325,50 @@ def summarize(rows: list[dict], rig_episodes: int, hold: bool) -> dict:
         }
         if hold:
             for k in ("rig", "rig_2"):
-                entry[f"{k}_hold_seeds"] = int(sum(r[k]["hold"]["falls"] == 0 for r in mine))
-                entry[f"{k}_hold_falls"] = int(sum(r[k]["hold"]["falls"] for r in mine))
-                entry[f"{k}_hold_episodes"] = int(sum(r[k]["hold"]["episodes"] for r in mine))
-                entry[f"{k}_hold_first_fall_median"] = _median(
-                    [r[k]["hold"]["first_fall_steps"] for r in mine]
-                )
+                figs = [r[k]["hold"] for r in mine]
+                falls = int(sum(f["falls"] for f in figs))
+                up = float(sum(f["plant_time_s"] for f in figs))
+                entry[f"{k}_hold_seeds"] = int(sum(f["falls"] == 0 for f in figs))
+                entry[f"{k}_hold_falls"] = falls
+                entry[f"{k}_hold_episodes"] = int(sum(f["episodes"] for f in figs))
+                entry[f"{k}_hold_first_fall_median_s"] = _median([f["first_fall_s"] for f in figs])
+                entry[f"{k}_hold_plant_time_s"] = up
+                entry[f"{k}_mtbf_s"] = up / falls if falls else None
+        if all("fleet" in r for r in mine):
+            entry["fleet"] = fleet_summary(mine)
         out[name] = entry
     return out
+
+
+FLEET_SHARE = 0.95  # issue #33: hold on at least 95 % of the profile's rigs, for every seed
+
+
+def fleet_summary(rows: list[dict]) -> dict:
+    """Of one recipe's seeds on the rigs drawn from the profile: rigs held (no fall in any of
+    their episodes) per seed, the seeds holding on >= FLEET_SHARE of them, and the worst rig:
+    held by the fewest seeds (ties: the most falls, then the first drawn)."""
+    names = [f["rig"] for f in rows[0]["fleet"]]
+    held = {r["seed"]: [f["falls"] == 0 for f in r["fleet"]] for r in rows}
+    per_rig = {
+        n: (
+            sum(r["fleet"][i]["falls"] == 0 for r in rows),
+            sum(r["fleet"][i]["falls"] for r in rows),
+        )
+        for i, n in enumerate(names)
+    }
+    worst = min(names, key=lambda n: (per_rig[n][0], -per_rig[n][1], names.index(n)))
+    counts = [sum(v) for v in held.values()]
+    return {
+        "rigs": len(names),
+        "held_per_seed": {str(seed): sum(v) for seed, v in held.items()},
+        "min_held": min(counts),
+        "median_held": _median(counts),
+        "seeds_at_share": int(sum(c >= FLEET_SHARE * len(names) for c in counts)),
+        "share": FLEET_SHARE,
+        "falls": int(sum(f["falls"] for r in rows for f in r["fleet"])),
+        "episodes": int(sum(f["episodes"] for r in rows for f in r["fleet"])),
+        "worst_rig": {"rig": worst, "seeds_held": per_rig[worst][0], "falls": per_rig[worst][1]},
+    }
 
 
 SUBSTEPS = (1, 2, 5, 10, 20, 40)  # the last is the reference
@@ -337,6 +429,21 @@ def _f(v, digits=1):
     return "—" if v is None else f"{v:.{digits}f}"
 
 
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:g} min" if seconds >= 60 else f"{seconds:g} s"
+
+
+def _seconds(v) -> str:
+    return "—" if v is None else (f"{v / 60:.1f} min" if v >= 120 else f"{v:.1f} s")
+
+
+def mtbf_text(s: dict, rig: str) -> str:
+    """A recipe's MTBF on one rig: plant time / falls, or > the plant time with no fall."""
+    if s[f"{rig}_mtbf_s"] is not None:
+        return _seconds(s[f"{rig}_mtbf_s"])
+    return f"> {s[f'{rig}_hold_plant_time_s'] / 3600:.1f} h"
+
+
 def render(doc: dict, image: str | None) -> str:
     meta, summary = doc["meta"], doc["summary"]
     n = meta["seeds"]
@@ -380,29 +487,81 @@ def render(doc: dict, image: str | None) -> str:
         )
     L.append("")
     if meta["hold_episodes"]:
+        hold_s = meta["hold_steps"] * PERIOD_S
         L += [
-            f"**Long hold (issue #24).** {meta['hold_episodes']} episodes of "
-            f"{meta['hold_steps']} steps ({meta['hold_steps'] * PERIOD_S:.0f} s) per seed on "
-            "each rig, `max_episode_steps` lifted:",
+            f"**Hold (issue #33).** {meta['hold_episodes']} episodes of {_minutes(hold_s)} "
+            f"({meta['hold_steps']} steps) per seed on each rig, `max_episode_steps` lifted "
+            "(`snn_mh_core.hold`): a fall is an episode that terminated (the pole fell or the "
+            "cart reached the end of the track); MTBF = plant time / falls over every seed's "
+            "episodes (no fall: longer than the plant time, shown as > …):",
             "",
             "| training | seeds with no fall: rig / rig 2 | falls (of episodes): rig / rig 2 | "
-            "median steps to the first fall: rig / rig 2 |",
-            "|---|---|---|---|",
+            "median time to the first fall: rig / rig 2 | MTBF: rig / rig 2 |",
+            "|---|---|---|---|---|",
         ]
         for name, s in summary.items():
             L.append(
                 f"| {doc['recipes'][name]['description']} | {s['rig_hold_seeds']} / "
                 f"{s['rig_2_hold_seeds']} of {s['seeds']} | {s['rig_hold_falls']} / "
                 f"{s['rig_2_hold_falls']} (of {s['rig_hold_episodes']}) | "
-                f"{_f(s['rig_hold_first_fall_median'], 0)} / "
-                f"{_f(s['rig_2_hold_first_fall_median'], 0)} |"
+                f"{_seconds(s['rig_hold_first_fall_median_s'])} / "
+                f"{_seconds(s['rig_2_hold_first_fall_median_s'])} | "
+                f"{mtbf_text(s, 'rig')} / {mtbf_text(s, 'rig_2')} |"
+            )
+        L.append("")
+    fleet = meta.get("fleet")
+    if fleet:
+        L += [
+            f"**Rigs drawn from the profile's ranges.** {len(fleet['rigs'])} rigs inside the "
+            f"`{fleet['profile']}` profile's ranges (`randomization.profile_rigs`, a fixed "
+            "draw: every range at its low end, at its high end, the corners of cart mass, "
+            "pole length and force with delay, noise and encoder counts at their hard end, "
+            f"and {fleet['draws']} uniform draws), each the rig emulator's model in lockstep "
+            f"(the draw's delay from the step's start to the force); {fleet['episodes']} "
+            f"episodes of {_minutes(hold_s)} per rig and seed. A rig is held if none of its "
+            f"episodes falls; the target is {FLEET_SHARE:.0%} of the rigs for every seed:",
+            "",
+            f"| training | seeds holding ≥ {FLEET_SHARE:.0%} of the rigs | rigs held per seed: "
+            "min (median) | falls (of episodes) | worst rig (seeds holding it) |",
+            "|---|---|---|---|---|",
+        ]
+        for name, s in summary.items():
+            f = s.get("fleet")
+            if not f:
+                continue
+            worst = f["worst_rig"]
+            L.append(
+                f"| {doc['recipes'][name]['description']} | {f['seeds_at_share']} of "
+                f"{s['seeds']} | {f['min_held']} ({_f(f['median_held'], 0)}) of {f['rigs']} | "
+                f"{f['falls']} (of {f['episodes']}) | {worst['rig']} ({worst['seeds_held']}) |"
+            )
+        L += [
+            "",
+            "The rigs (`cart_mass_kg`, `pole_mass_kg`, `pole_half_length_m`, `force_n`, "
+            "`actuation_delay_s` in ms, noise std in mm / mrad, encoder counts in mm / "
+            "counts per turn):",
+            "",
+            "| rig | m_c | m_p | l | F | delay | noise x / θ | count x / counts per turn |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for rig in fleet["rigs"]:
+            v = rig["values"]
+            turn = 2 * np.pi / v["angle_resolution_rad"] if v["angle_resolution_rad"] else 0
+            L.append(
+                f"| {rig['name']} | {v['cart_mass_kg']:.2f} | {v['pole_mass_kg']:.3f} | "
+                f"{v['pole_half_length_m']:.2f} | {v['force_n']:.1f} | "
+                f"{v['actuation_delay_s'] * 1000:.1f} | {v['position_noise_std_m'] * 1000:.2f} / "
+                f"{v['angle_noise_std_rad'] * 1000:.2f} | "
+                f"{v['position_resolution_m'] * 1000:.2f} / {turn:.0f} |"
             )
         L.append("")
     L += [
-        "Per seed (test means; hold: falls of the long episodes on rig / rig 2):",
+        "Per seed (test means; hold: falls of the long episodes on rig / rig 2; profile rigs: "
+        "rigs held of those drawn):",
         "",
-        "| training | seed | gym test | rig | rig 2 | hold falls | plant episodes | plant time |",
-        "|---|---|---|---|---|---|---|---|",
+        "| training | seed | gym test | rig | rig 2 | hold falls | profile rigs held | "
+        "plant episodes | plant time |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         hold = (
@@ -410,9 +569,14 @@ def render(doc: dict, image: str | None) -> str:
             if "hold" in r["rig"]
             else "—"
         )
+        held = (
+            f"{sum(f['falls'] == 0 for f in r['fleet'])} / {len(r['fleet'])}"
+            if r.get("fleet")
+            else "—"
+        )
         L.append(
             f"| {r['recipe']} | {r['seed']} | {r['gym_test']['mean']:.1f} | "
-            f"{r['rig']['mean']:.1f} | {r['rig_2']['mean']:.1f} | {hold} | "
+            f"{r['rig']['mean']:.1f} | {r['rig_2']['mean']:.1f} | {hold} | {held} | "
             f"{r['plant_episodes']['total']} | "
             f"{r['plant_time_s']['training_validation'] / 60:.1f} min |"
         )
@@ -522,8 +686,17 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--test-episodes", type=int, default=None, help="the runs' own test (default: config's)"
     )
-    ap.add_argument("--hold-episodes", type=int, default=10, help="0: no long hold")
-    ap.add_argument("--hold-steps", type=int, default=3000)
+    ap.add_argument("--hold-episodes", type=int, default=10, help="per rig; 0: no hold")
+    ap.add_argument("--hold-s", type=float, default=600.0, help="plant time of a hold episode")
+    ap.add_argument(
+        "--fleet-episodes",
+        type=int,
+        default=3,
+        help="hold episodes on each rig drawn from the profile (0: no such rigs)",
+    )
+    ap.add_argument(
+        "--fleet-draws", type=int, default=15, help="uniform draws among the profile's rigs"
+    )
     ap.add_argument("--chip-seeds", default="0,1,2", help="'' for no chip row")
     ap.add_argument(
         "--substep-episodes",
@@ -558,6 +731,9 @@ def main(argv=None) -> int:
     if args.rows_dir:
         Path(args.rows_dir).mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
+    hold_steps = hold_steps_of(args.hold_s, PERIOD_S)
+    profile = parse_randomize(args.randomize)
+    fleet = profile_rigs(profile, args.fleet_draws) if args.fleet_episodes and profile else []
     options = {
         "episodes": args.episodes,
         "rig_episodes": args.rig_episodes,
@@ -565,7 +741,9 @@ def main(argv=None) -> int:
         "test_episodes": args.test_episodes,
         "rows_dir": args.rows_dir,
         "hold_episodes": args.hold_episodes,
-        "hold_steps": args.hold_steps,
+        "hold_steps": hold_steps,
+        "fleet": [(name, profile_rig_config(values)) for name, values in fleet],
+        "fleet_episodes": args.fleet_episodes,
     }
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     missing = {table[r].init_from for r in args.recipes} - set(args.recipes) - {""}
@@ -609,7 +787,15 @@ def main(argv=None) -> int:
             "rig_episodes": args.rig_episodes,
             "gym_episodes": args.gym_episodes,
             "hold_episodes": args.hold_episodes,
-            "hold_steps": args.hold_steps,
+            "hold_steps": hold_steps,
+            "fleet": {
+                "profile": args.randomize,
+                "draws": args.fleet_draws,
+                "episodes": args.fleet_episodes,
+                "rigs": [{"name": name, "values": values} for name, values in fleet],
+            }
+            if fleet
+            else None,
             "command_latency_s": DEFAULT_COMMAND_LATENCY_S,
             "rig_2_changes": {k: v for k, v in RIG_2.as_dict().items() if v != base[k]},
             "wall_time_s": time.monotonic() - started,

@@ -48,7 +48,8 @@ def test_a_rows_training_is_train_inprocess(spec):
 
 def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
     args = ["--out", str(tmp_path), "--seeds", "2", "--first-seed", "5", "--episodes", "6"]
-    args += ["--rig-episodes", "3", "--hold-episodes", "2", "--hold-steps", "80"]
+    args += ["--rig-episodes", "3", "--hold-episodes", "2", "--hold-s", "1.6"]
+    args += ["--fleet-episodes", "1", "--fleet-draws", "1"]
     args += ["--gym-episodes", "5", "--test-episodes", "3"]
     args += ["--chip-seeds", "", "--substep-episodes", "2", "--jobs", "2"]
     assert rig_study.main(args) == 0
@@ -75,11 +76,22 @@ def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
         )
         assert row["rig"]["mean"] == returns.mean()
         assert f"| {row['recipe']} | {row['seed']} | {row['gym_test']['mean']:.1f} |" in md
-        assert row["rig"]["hold"]["episodes"] == 2
+        assert row["rig"]["hold"]["episodes"] == 2 and row["rig"]["hold"]["hold_steps"] == 80
+        assert [f["rig"] for f in row["fleet"]] == [r["name"] for r in doc["meta"]["fleet"]["rigs"]]
+        assert len(row["fleet"]) == 10  # all low, all high, 7 more corners, 1 draw
         steps = row["plant_steps"]
         assert row["plant_time_s"]["training_validation"] == pytest.approx(
             (steps["training"] + steps["validation"]) * 0.02
         )
+    for name, s in doc["summary"].items():  # the fleet's worst rig is one that fewest seeds hold
+        fleet = s["fleet"]
+        held = {f["rig"]: 0 for f in doc["rows"][0]["fleet"]}
+        for r in (r for r in doc["rows"] if r["recipe"] == name):
+            for f in r["fleet"]:
+                held[f["rig"]] += f["falls"] == 0
+        assert fleet["worst_rig"]["seeds_held"] == min(held.values())
+        assert held[fleet["worst_rig"]["rig"]] == min(held.values())
+        assert f"| {fleet['seeds_at_share']} of 2 |" in md
     assert [r["substeps"] for r in doc["substeps"]["rows"]] == list(rig_study.SUBSTEPS)
     assert rig_study.main(["--out", str(tmp_path), "--render-only"]) == 0
     assert (tmp_path / "rig.md").read_text() == md
