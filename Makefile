@@ -104,10 +104,13 @@ export: setup
 # (params_file) + evaluator on the test seeds -> <run>/evaluation.{json,png}.
 #   make evaluate RUN=<run folder> [PLANT=emulator] [EPISODES=N]   (N: default the run's
 #   test_episodes; 0 = until Ctrl-C, then uptime and falls) [BATCH=B] [PLANT_PARAMS=...]
+#   [HOLD_S=600: a hold, episodes of up to 600 s of plant time (default 10 of them): falls, MTBF]
+HOLD_S    ?=
 evaluate: setup
 	@test -n "$(RUN)" || { echo "make evaluate needs RUN=<run folder>" >&2; exit 2; }
 	$(LAUNCH)/evaluate --run $(RUN) --plant '$(PLANT)' \
 	    $(if $(EPISODES),--episodes '$(EPISODES)') $(if $(BATCH),--batch '$(BATCH)') \
+	    $(if $(HOLD_S),--hold-s '$(HOLD_S)') \
 	    $(if $(DOMAIN),--domain-id $(DOMAIN)) $(foreach p,$(PLANT_PARAMS),--plant-param $(p))
 
 # Drive a robot with a run's controller (docs/deploy.md): snn_controller_node (the network of

@@ -317,6 +317,14 @@ def test_make_deploy_writes_deploy_json_and_a_bag_that_replays_through_both_netw
     assert ctl["latency_us"]["p50"] <= ctl["latency_us"]["p99"] <= ctl["latency_us"]["max"]
     assert f"falls {rig['falls']};" in proc.stdout and "watchdog events 0," in proc.stdout
     assert "p99" in proc.stdout and "wrote" in proc.stdout
+    # the MTBF over the run (snn_mh_core.hold), in deploy.json and in the last line; the run
+    # folder holds no hold figure, so it was warned about in one line
+    hold = report["hold"]
+    assert hold["falls"] == rig["falls"] and hold["fall_times_s"] == rig["balances_s"]
+    assert hold["mtbf_s"] == pytest.approx(rig["uptime_s"] / rig["falls"])
+    last = proc.stdout.strip().splitlines()[-1]
+    assert f"MTBF {hold['mtbf_s']:.1f} s" in last and "wrote" in last, last
+    assert proc.stderr.count("has no hold figure") == 1, proc.stderr
     # both asked for SCHED_FIFO 50, as ros2_control's controller manager does
     realtime = report["host"]["realtime"]
     assert {r["priority"] for r in realtime.values()} == {50} and set(realtime) == {

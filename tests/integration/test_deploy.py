@@ -125,6 +125,41 @@ def test_evaluate_on_the_rig_emulator(trained, tmp_path, domain_id):
     assert 0 <= ev["failures"] <= 2 and (run / "evaluation.png").read_bytes()[:8] == PNG_MAGIC
 
 
+@pytest.mark.parametrize("plant", ["gym", "emulator"])
+def test_a_hold_lifts_the_episode_limit_and_reports_falls_and_mtbf(
+    trained, tmp_path, domain_id, plant
+):
+    """--hold-s: the plant's episodes last up to hold_s of plant time; evaluation.json's hold
+    is snn_mh_core.hold's figure of them (on gym_bridge: the in-process hold, value for
+    value), and the console line names it."""
+    from snn_mh_core.batches import make_batch
+    from snn_mh_core.hold import run_hold
+
+    run = copy_run(trained, "CartPole-v1", tmp_path)
+    args = ["--hold-s", "12", "--episodes", "3"]
+    if plant == "emulator":
+        args += ["--plant", "emulator", "--plant-param", "time_scale:=4"]
+    proc = launch(run, domain_id, *args)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    ev = json.loads((run / "evaluation.json").read_text())
+    hold = ev["hold"]
+    assert ev["plant_info"]["max_episode_steps"] == 600 == hold["hold_steps"]
+    assert hold["episodes"] == 3 and hold["hold_s"] == pytest.approx(12.0)
+    assert hold["steps"] == [int(r) for r in ev["returns"]]  # +1 per step: returns are lengths
+    assert hold["falls"] == ev["terminated"] and hold["held"] == ev["truncated"]
+    assert hold["plant_time_s"] == pytest.approx(ev["plant_time_s"])
+    if hold["falls"]:
+        assert hold["mtbf_s"] == pytest.approx(hold["plant_time_s"] / hold["falls"])
+    if plant == "gym":
+        net = best_params.load_best_params(run / "best_params.json")
+        envs = make_batch("CartPole-v1", 3, max_episode_steps=600)
+        ref = run_hold(net.theta_array, envs, seeds_for_test(3))
+        assert {k: hold[k] for k in ref} == ref
+    assert f"{hold['falls']} falls in" in proc.stdout and "MTBF" in proc.stdout
+    bad = launch(run, domain_id, "--hold-s", "12", "--plant-param", "max_episode_steps:=500")
+    assert bad.returncode == 2 and "max_episode_steps:=600" in bad.stderr, bad.stderr[-2000:]
+
+
 def test_episodes_0_balances_on_the_rig_until_ctrl_c(trained, tmp_path, domain_id):
     """--episodes 0: episodes follow one another until SIGINT; the evaluator is stopped first
     and reports uptime (plant and wall time), episodes, falls and mean steps; exit 0."""

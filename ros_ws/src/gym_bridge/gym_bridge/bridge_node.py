@@ -40,6 +40,7 @@ class GymBridge(LockstepPlant):
                 settings.batch_size,
                 randomization=randomization,
                 spec=settings.randomize,
+                max_episode_steps=settings.max_episode_steps or None,
             )
         except (ValueError, EnvSpecError) as exc:
             raise ConfigError(str(exc)) from exc

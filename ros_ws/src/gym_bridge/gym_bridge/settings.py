@@ -26,6 +26,12 @@ class BridgeSettings:
         "domain randomisation of each episode (CartPole-v1 only): PROFILE[:NAME=VALUE,...], "
         "e.g. rig or rig:force_n=8..12; '' or none = the plain env (docs/randomization.md)",
     )
+    max_episode_steps: int = param(
+        0,
+        "step limit of every episode instead of the env's own (0), e.g. a hold "
+        "(make evaluate HOLD_S=)",
+        in_range(0, 10**7),
+    )
     lockstep: LockstepSettings = field(default_factory=LockstepSettings)
 
     def __post_init__(self):

@@ -55,6 +55,7 @@ from snn_mh_core.evaluation import (
     summary_line,
     write_evaluation,
 )
+from snn_mh_core.hold import hold_problem
 from snn_mh_core.params import from_flat
 from snn_mh_core.seeds import Role
 from snn_mh_core.trainer import EpisodeJob
@@ -105,7 +106,11 @@ class Evaluator(RequesterNode):
                 self.net = from_layout(layout)
             except BestParamsError as exc:
                 return str(exc)
-        return check_against(self.net, plant.__dict__) or check_layout(self.net, layout)
+        return (
+            check_against(self.net, plant.__dict__)
+            or check_layout(self.net, layout)
+            or hold_problem(self.settings.hold_s, plant.max_episode_steps, plant.control_period_s)
+        )
 
     def start(self, plant: c.PlantInfo, layout: dict) -> bool:
         self.started_at = time.monotonic()
@@ -198,6 +203,7 @@ class Evaluator(RequesterNode):
             wall_time_s=time.monotonic() - self.started_at,
             counters=self.counters.snapshot(),
             continuous=continuous,
+            hold_s=self.settings.hold_s or None,
         )
         try:
             path, png = write_evaluation(self.output_dir, report, self.scored)

@@ -27,6 +27,13 @@ class EvaluatorSettings:
         "then report uptime and falls",
         in_range(0, STREAM_SIZE),
     )
+    hold_s: float = param(
+        0.0,
+        "a hold (docs/deploy.md): the plant's episodes last up to this much plant time (its "
+        "max_episode_steps must be hold_s / control_period_s), and evaluation.json gets the "
+        "falls, the time to each fall and the MTBF; 0 = no hold",
+        in_range(0.0, 1e7),
+    )
     progress_period_s: float = param(
         10.0, "log a progress line at most this often", positive_finite()
     )
@@ -34,6 +41,8 @@ class EvaluatorSettings:
 
     def __post_init__(self):
         validate(self)
+        if self.hold_s > 0 and self.episodes == 0:
+            raise ValueError("hold_s needs episodes > 0 (a hold is a number of long episodes)")
 
 
 PARAMETERS: list[ParamSpec] = param_table(EvaluatorSettings)

@@ -23,6 +23,8 @@ import numpy as np
 
 from snn_mh_core.best_params import DeployedNetwork
 from snn_mh_core.confidence import test_interval
+from snn_mh_core.hold import describe as describe_hold
+from snn_mh_core.hold import hold_figure, hold_steps_of
 from snn_mh_core.seeds import SEED_RULES, STREAM_SIZE, TEST_SEED_BASE
 
 EVALUATION_JSON = "evaluation.json"
@@ -57,9 +59,12 @@ def evaluation_report(
     wall_time_s: float,
     counters: dict | None = None,
     continuous: dict | None = None,
+    hold_s: float | None = None,
 ) -> dict:
     """evaluation.json.  `continuous` (the episodes=0 mode, stopped by a signal) adds the
     uptime: {"unfinished_steps": steps of the episode running at the stop, "stopped_by": ...}.
+    `hold_s`: the episodes were a hold (the plant's max_episode_steps lifted to hold_s of
+    plant time): `hold` has their falls, times to fall and MTBF (snn_mh_core.hold).
     Plant time is steps x the plant's control_period_s (None if it announced none)."""
     episodes = sorted(episodes, key=lambda e: e.episode_id)  # arrival order never matters
     returns = np.array([e.episode_return for e in episodes], dtype=np.float64)
@@ -110,6 +115,14 @@ def evaluation_report(
         "plant_info": plant,
         "counters": counters or {},
     }
+    report["hold"] = None
+    if hold_s and n:
+        report["hold"] = hold_figure(
+            steps,
+            [e.terminated for e in episodes],
+            int(plant.get("max_episode_steps") or hold_steps_of(hold_s, period)),
+            period,
+        )
     if continuous is not None:
         unfinished = int(continuous.get("unfinished_steps", 0))
         up_steps = total_steps + unfinished
@@ -144,10 +157,11 @@ def summary_line(report: dict) -> str:
     if not report["episodes"]:
         return f"{where}: no episodes"
     failures = "" if report["failures"] is None else f", {report['failures']} failures"
+    hold = f"; {describe_hold(report['hold'])}" if report.get("hold") else ""
     return (
         f"{where}: {report['episodes']} episodes, mean {report['mean']:.1f} ± "
         f"{report['std']:.1f} (min {report['min']:.1f}){failures}, "
-        f"{report['deadline_misses']} deadline misses"
+        f"{report['deadline_misses']} deadline misses{hold}"
     )
 
 

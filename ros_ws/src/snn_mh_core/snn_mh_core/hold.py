@@ -47,6 +47,23 @@ def hold_steps_of(hold_s: float, control_period_s: float) -> int:
     return max(1, int(round(hold_s / control_period_s)))
 
 
+def hold_problem(hold_s: float, max_episode_steps, control_period_s) -> str | None:
+    """Why a plant announcing (max_episode_steps, control_period_s) cannot run a hold of hold_s
+    (0: no hold), or None: its episodes must end at hold_s / control_period_s steps."""
+    if not hold_s:
+        return None
+    if not control_period_s:
+        return f"a hold of {hold_s:g} s needs a plant that announces control_period_s"
+    steps = hold_steps_of(hold_s, control_period_s)
+    if max_episode_steps != steps:
+        return (
+            f"a hold of {hold_s:g} s is {steps} steps of {control_period_s:g} s, but the "
+            f"plant's episodes end at {max_episode_steps} steps: start it with "
+            f"max_episode_steps:={steps}"
+        )
+    return None
+
+
 def _mtbf(plant_time_s: float, falls: int) -> dict:
     return {
         "mtbf_s": plant_time_s / falls if falls else None,
@@ -91,6 +108,24 @@ def balance_figure(balances_s, balance_at_stop_s: float, uptime_s: float) -> dic
     }
 
 
+def known_holds(folder) -> list[tuple[str, dict]]:
+    """The hold figures a run folder keeps for its controller, as [(file, figure)]: RUN/hold.json
+    (python -m snn_mh_core.hold) and evaluation.json's `hold` (make evaluate HOLD_S=).  An
+    unreadable file counts as none."""
+    out = []
+    for name, key in ((HOLD_FILE, None), ("evaluation.json", "hold")):
+        path = os.path.join(folder, name)
+        try:
+            with open(path) as fh:
+                doc = json.load(fh)
+        except (OSError, ValueError):
+            continue
+        figure = doc.get(key) if key and isinstance(doc, dict) else doc
+        if isinstance(figure, dict) and "falls" in figure and "plant_time_s" in figure:
+            out.append((path, figure))
+    return out
+
+
 def describe(figure: dict) -> str:
     """One line: falls, MTBF, over how much plant time."""
     up = figure["plant_time_s"]
@@ -99,11 +134,11 @@ def describe(figure: dict) -> str:
     else:
         mtbf = f"MTBF > {_duration(up)} (no fall)"
     episodes = (
-        f"{figure['episodes']} episodes of {_duration(figure['hold_s'])}: "
+        f"hold of {figure['episodes']} episodes of {_duration(figure['hold_s'])}: "
         if "episodes" in figure
         else ""
     )
-    return f"hold {episodes}{figure['falls']} falls in {_duration(up)} of plant time, {mtbf}"
+    return f"{episodes}{figure['falls']} falls in {_duration(up)} of plant time, {mtbf}"
 
 
 def _duration(seconds: float) -> str:

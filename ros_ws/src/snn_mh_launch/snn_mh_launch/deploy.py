@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR
+from snn_mh_core.hold import balance_figure, describe, known_holds
 from snn_mh_launch import cli, graph, tables
 from snn_policy.controller_core import NetworkError, load_network
 
@@ -177,6 +178,11 @@ def deploy(argv=None) -> int:
         say(f"[deploy] {exc}")
         return EXIT_CONFIG_ERROR
     run = Path(network.path).parent
+    if not known_holds(run):  # how long it balances beyond an episode is not known
+        say(
+            f"[deploy] warning: {run} has no hold figure (falls and MTBF over long episodes): "
+            f"measure one first, make evaluate RUN={run} HOLD_S=600 (docs/deploy.md)"
+        )
     if args.duration < 0 or not math.isfinite(args.duration):
         say(f"[deploy] --duration must be >= 0 seconds, got {args.duration}")
         return 2
@@ -289,6 +295,12 @@ def deploy(argv=None) -> int:
             "load_average_end": os.getloadavg()[0],
         },
     }
+    rig_fig = report["rig"]
+    report["hold"] = (
+        balance_figure(rig_fig["balances_s"], rig_fig["balance_at_stop_s"], rig_fig["uptime_s"])
+        if rig_fig is not None and rig_fig["uptime_s"] is not None
+        else None
+    )
     path = run / DEPLOY_JSON
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
@@ -302,7 +314,8 @@ def deploy(argv=None) -> int:
             f"timing figures (latency, watchdog events) are as much the machine's as the "
             f"controller's"
         )
-    print(f"[deploy] wrote {path}; bag {bag}", flush=True)
+    hold = describe(report["hold"]) if report["hold"] else "no rig figures, no MTBF"
+    print(f"[deploy] {hold}; wrote {path}; bag {bag}", flush=True)
     return 0
 
 

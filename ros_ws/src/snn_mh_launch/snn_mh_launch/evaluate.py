@@ -29,6 +29,7 @@ from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_INTERRUPTED
 from snn_mh_core import best_params
 from snn_mh_core.best_params import BestParamsError, load_best_params
 from snn_mh_core.evaluation import EVALUATION_JSON, EVALUATION_PNG, summary_line
+from snn_mh_core.hold import hold_steps_of
 from snn_mh_launch import cli, graph, tables
 
 TOOL = "evaluate"
@@ -72,10 +73,17 @@ def evaluate(argv=None) -> int:
     if not os.access(run, os.W_OK):
         say(f"[evaluate] cannot write the evaluation into {run}: not writable")
         return 2
-    episodes = args.episodes if args.episodes is not None else default_episodes(run)
+    hold = args.hold_s
+    if args.episodes is not None:
+        episodes = args.episodes
+    else:
+        episodes = tables.HOLD_EPISODES if hold else default_episodes(run)
     if episodes < 0:
         say(f"[evaluate] --episodes must be >= 0, got {episodes}")
         return 2
+    if hold < 0 or (hold and episodes == 0):
+        say("[evaluate] --hold-s must be > 0 with --episodes > 0 (or 0: no hold)")
+        return EXIT_CONFIG_ERROR
     plant = tables.PLANTS[args.plant].node
     if tables.PLANTS[args.plant].timing == "realtime":
         if args.batch not in ("auto", 1):
@@ -87,6 +95,18 @@ def evaluate(argv=None) -> int:
         plant_params = {"batch_size": auto if args.batch == "auto" else args.batch}
         if net.env_id:
             plant_params["env_id"] = net.env_id
+    evaluator_params = {"params_file": str(params_file), "output_dir": str(run)}
+    evaluator_params["episodes"] = episodes
+    if hold:
+        try:
+            period = tables.plant_period(
+                args.plant, net.env_id or "CartPole-v1", tables.overrides(args.plant_param)
+            )
+            plant_params["max_episode_steps"] = hold_steps_of(hold, period)
+        except ValueError as exc:
+            say(f"[evaluate] --hold-s: {exc}")
+            return EXIT_CONFIG_ERROR
+        evaluator_params["hold_s"] = hold
     logs = run / "logs" / f"evaluate-{args.plant}"
     try:
         logs.mkdir(parents=True, exist_ok=True)
@@ -113,6 +133,8 @@ def evaluate(argv=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     what = "episodes until Ctrl-C" if continuous else f"{episodes} episodes"
+    if hold:
+        what += f" of up to {hold:g} s (a hold, {plant_params['max_episode_steps']} steps)"
     print(
         f"[evaluate] {net.describe()} on {plant.name}, {what}; ROS_DOMAIN_ID={domain} "
         f"ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST",
@@ -134,7 +156,7 @@ def evaluate(argv=None) -> int:
         evaluator_start = tables.NodeStart(
             tables.EVALUATOR,
             tables.EVALUATOR.name,
-            {"params_file": str(params_file), "output_dir": str(run), "episodes": episodes},
+            evaluator_params,
             args.evaluator_param,
         )
         # its lines go to this console, as the sampler's do in `train`

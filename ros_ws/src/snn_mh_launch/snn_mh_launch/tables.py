@@ -65,10 +65,16 @@ CONTROLLER = NodeSpec(
 AUTO_BATCH = 128
 # batch "auto" in an evaluation: min(episodes, EVALUATE_AUTO_BATCH) on a lockstep plant
 EVALUATE_AUTO_BATCH = 32
+HOLD_EPISODES = 10  # an evaluation's episodes by default when it is a hold (--hold-s)
 # SCHED_FIFO priority the rig (the robot's driver) and the controller ask for in a deployment,
 # as ros2_control's controller_manager does (thread_priority 50); realtime_priority:=0 in the
 # rig's or the controller's overrides turns it off.  The nodes' own default is 0 (docs/deploy.md).
 REALTIME_PRIORITY = 50
+# Training on a real-time plant (the emulator): its plant and policy ask for REALTIME_PRIORITY
+# too, and an episode with more than TRAIN_MAX_DEADLINE_MISSES missed deadlines is aborted and
+# re-run (the rig's max_deadline_misses), so a busy computer cannot score a controller
+# (issue #33).  PLANT_PARAMS / POLICY_PARAMS override both.
+TRAIN_MAX_DEADLINE_MISSES = 5
 ROBOTS = ("rig", "none")
 STATE_TOPIC = "/joint_states"  # the defaults of the controller and the rig
 COMMAND_TOPIC = "/effort_controller/commands"
@@ -232,6 +238,14 @@ EVALUATE_ARGUMENTS = (
         f"gym_bridge batch_size; auto: min(episodes, {EVALUATE_AUTO_BATCH}); the emulator: 1",
         "auto",
         batch_value,
+    ),
+    Argument(
+        "--hold-s",
+        "a hold: every episode lasts up to this much plant time (the plant's max_episode_steps "
+        f"lifted); evaluation.json gets falls, times to fall and MTBF (default episodes "
+        f"{HOLD_EPISODES}); 0 = the plant's own episodes",
+        0.0,
+        float,
     ),
     Argument("--plant-param", "extra plant parameter", repeat=True, metavar=OVERRIDE),
     Argument("--policy-param", "extra snn_policy parameter", repeat=True, metavar=OVERRIDE),
@@ -472,6 +486,22 @@ def train_plan(v: dict, out: str, plant_cmd: list[str] | None = None) -> TrainPl
 
 
 # -- the deployment graph ------------------------------------------------------------------------
+def plant_period(plant: str, env_id: str, plant_params: dict) -> float | None:
+    """The control period a plant will announce: the rig's control_period_s (its parameter,
+    else RigConfig's), or the Gymnasium env's own step."""
+    if PLANTS[plant].timing == "realtime":
+        from rig_emulator.cartpole_rig import RigConfig
+
+        return float(plant_params.get("control_period_s", RigConfig().control_period_s))
+    from snn_mh_core.episode_runner import control_period_of, make_env
+
+    env = make_env(env_id)
+    try:
+        return control_period_of(env)
+    finally:
+        env.close()
+
+
 def cartpole_limits(rig_params: dict) -> tuple[list, list]:
     """The controller's observation limits: the rig's fall rule, |x| <= track_limit_m and
     |θ| <= angle_limit_rad (its parameters, else RigConfig's defaults); no velocity limit."""
