@@ -3,6 +3,7 @@ to sampler or policy; and a policy killed mid-episode on the rig."""
 
 import csv
 import json
+import os
 import subprocess
 
 from conftest import launcher
@@ -52,6 +53,18 @@ def test_make_train_through_the_emulator_records_the_plant(tmp_path, domain_id):
     for r in rows:  # +1 per control period: the return is the episode length
         assert float(r["return"]) == int(r["steps"]) and 1 <= int(r["steps"]) <= 500
     assert s["counters"]["plant_deadline_misses"] >= 0
+    # as make deploy: the rig and the policy ask for SCHED_FIFO 50 (root gets it), the rig
+    # aborts an episode with more than 5 misses, and the console counts the misses in one line
+    assert plant["details"]["max_deadline_misses"] == 5
+    for node in ("cartpole_rig", "snn_policy"):
+        log = (out / "logs" / f"{node}.log").read_text()
+        granted = "SCHED_FIFO priority 50 on" in log
+        assert granted == (os.geteuid() == 0) or "the OS refused SCHED_FIFO" in log, log[-2000:]
+    missed = [line for line in proc.stdout.splitlines() if "the plant missed" in line]
+    misses = s["counters"]["plant_deadline_misses"]
+    assert len(missed) == (1 if misses or s["counters"].get("episodes_aborted", 0) else 0)
+    if missed:
+        assert f"the plant missed {misses} deadlines" in missed[0], missed
     # it learns through the rig (a real-time plant: actions that come late count as misses)
     assert s["best_score"] > s["initial_return"], (
         f"best {s['best_score']} after initial {s['initial_return']}, "
@@ -102,3 +115,45 @@ def test_policy_killed_mid_episode_on_the_rig(nodes, probe, tmp_path):
         rerun = [x for x in decoded if x.episode_id == r.episode_id and x.status == "completed"]
         assert len(rerun) == 1 and rerun[0].attempt > r.attempt
         assert float(rows[(r.seed, r.role)]["return"]) == rerun[0].episode_return
+
+
+def test_an_episode_with_too_many_missed_deadlines_is_aborted_and_re_run(nodes, probe, tmp_path):
+    """max_deadline_misses: a policy paused mid-episode (SIGSTOP, as a busy computer would)
+    misses deadlines; past the limit the rig aborts the episode (deadline_misses) and the
+    sampler re-runs it instead of scoring it."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    results = probe.collect(String, c.TOPIC_EPISODE_RESULT, c.CONTROL_QOS)
+    # real-time priority where the OS grants it: only the pause, not the busy machine, misses
+    realtime = {"realtime_priority": 50 if os.geteuid() == 0 else 0}
+    rig = {"time_scale": 4.0, "max_deadline_misses": 3, "max_consecutive_misses": 100000}
+    nodes.start("rig_emulator", "cartpole_rig_node", {**rig, **realtime})
+    nodes.start("snn_policy", "snn_policy_node", realtime)
+    infos = probe.collect(String, c.TOPIC_PLANT_INFO, c.LATCHED_QOS)
+    probe.wait_for(lambda: infos, what="the plant (so the probe hears every result)")
+    params = {"seed": 4, "episodes": 30, "test_episodes": 2, "validation": False}
+    nodes.start("mh_sampler", "mh_sampler_node", {**params, "output_dir": str(run)})
+    probe.wait_for(lambda: len(results) >= 2, timeout=120, what="training under way")
+    policy, sampler = nodes.procs["snn_policy"], nodes.procs["mh_sampler"]
+
+    def aborts():
+        return [m for m in list(results) if c.decode_result(m).status == "aborted"]
+
+    for _ in range(20):  # a pause that falls mid-episode (not between two) aborts it
+        if aborts() or sampler.poll() is not None:
+            break
+        policy.send_signal(signal.SIGSTOP)  # 0.1 s of wall time: 20 periods at time_scale 4
+        time.sleep(0.1)
+        policy.send_signal(signal.SIGCONT)
+        time.sleep(0.4)
+    assert sampler.wait(300) == 0, nodes.log("mh_sampler")
+    decoded = [c.decode_result(m) for m in list(results)]
+    aborted = [r for r in decoded if r.status == "aborted"]
+    assert aborted and all(r.reason == "deadline_misses" for r in aborted), aborted
+    assert all(r.deadline_misses == 4 for r in aborted)  # one past the limit
+    s = json.loads((run / "summary.json").read_text())
+    assert s["counters"]["episodes_aborted.deadline_misses"] == len(aborted)
+    for r in aborted:  # each was run again under the next attempt
+        assert any(x.episode_id == r.episode_id and x.attempt > r.attempt for x in decoded)

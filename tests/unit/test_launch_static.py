@@ -328,3 +328,22 @@ def test_the_controller_launch_file_starts_the_launchers_nodes(monkeypatch, tmp_
     ]
     (timer,) = [a for a in actions if a.kind == "TimerAction"]
     assert timer.kwargs["period"] == 60.0
+
+
+def test_training_on_a_real_time_plant_asks_for_real_time_priority(tmp_path):
+    """As make deploy does: the emulator and the policy ask for SCHED_FIFO, and the rig aborts
+    an episode with more than TRAIN_MAX_DEADLINE_MISSES misses; a lockstep plant asks for
+    neither; PLANT_PARAMS / POLICY_PARAMS come after, so they override."""
+    emulator = tables.train_plan(vars(train.parse_args(["--plant", "emulator"])), str(tmp_path))
+    plant, policy = emulator.workers
+    assert plant.params["realtime_priority"] == policy.params["realtime_priority"] == 50
+    assert plant.params["max_deadline_misses"] == tables.TRAIN_MAX_DEADLINE_MISSES
+    argv = ["--plant", "emulator", "--plant-param", "realtime_priority:=0"]
+    args = (
+        tables.train_plan(vars(train.parse_args(argv)), str(tmp_path))
+        .workers[0]
+        .ros_args(lambda package: str(tmp_path))
+    )
+    assert args.index("realtime_priority:=0") > args.index("realtime_priority:=50")
+    gym = tables.train_plan(vars(train.parse_args([])), str(tmp_path))
+    assert all("realtime_priority" not in w.params for w in gym.workers)

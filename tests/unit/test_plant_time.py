@@ -120,3 +120,22 @@ def test_the_last_line_says_plant_time_and_interval_only_when_known():
         "plant time); test"
     )
     assert "plant/info" in NO_PLANT_TIME
+
+
+def test_a_plant_that_missed_deadlines_says_so_in_one_line():
+    from snn_mh_core.run_folder import deadline_line
+
+    quiet = {"counters": {"plant_deadline_misses": 0}, "plant_steps": {"total": 1000}}
+    assert deadline_line(quiet) is None and deadline_line({}) is None
+    busy = {
+        "counters": {
+            "plant_deadline_misses": 2195,
+            "episodes_aborted": 40,
+            "episodes_aborted.policy_timeout": 36,
+            "episodes_aborted.deadline_misses": 4,
+        },
+        "plant_steps": {"total": 50000},
+    }
+    line = deadline_line(busy)
+    assert "\n" not in line and "missed 2195 deadlines (4.39% of 50000 scored steps)" in line
+    assert "4 for deadline_misses, 36 for policy_timeout" in line

@@ -19,7 +19,9 @@ An action counts only if it answers the latest state; it takes effect actuation_
 after it arrives.  A state left unanswered at the next tick is a missed deadline: the last
 force is held.  After max_consecutive_misses misses in a row the policy is taken to be gone:
 the episode is aborted (reason policy_timeout) so the sampler re-runs it rather than
-scoring a return the policy did not earn.
+scoring a return the policy did not earn; so is an episode with more than max_deadline_misses
+misses in all (reason deadline_misses; 0: no limit), whose return says more about a busy
+computer than about the controller.
 
 The contract side -- topics, request queue and cache, the action rule, results, counters -- is
 snn_mh_contract.plant.PlantNode; this node keeps the rig's clock.  Its parameters are one table
@@ -59,6 +61,7 @@ class CartPoleRigNode(PlantNode):
             raise ConfigError(str(exc)) from exc
         self.config, self.time_scale = settings.rig, settings.time_scale
         self.max_consecutive_misses = settings.max_consecutive_misses
+        self.max_deadline_misses = settings.max_deadline_misses
         self.reset_duration_s = settings.reset_duration_s
         self.start_timeout_s = settings.start_timeout_s
         self.mode = settings.mode
@@ -90,6 +93,7 @@ class CartPoleRigNode(PlantNode):
                 **self.config.as_dict(),
                 "time_scale": self.time_scale,
                 "max_consecutive_misses": self.max_consecutive_misses,
+                "max_deadline_misses": self.max_deadline_misses,
                 "reset_duration_s": self.reset_duration_s,
                 "start_timeout_s": self.start_timeout_s,
             },
@@ -150,6 +154,13 @@ class CartPoleRigNode(PlantNode):
                     f"no action for {self.misses_in_row} periods; aborting"
                 )
                 self.end(reason="policy_timeout")
+                return
+            if 0 < self.max_deadline_misses < self.misses:
+                self.get_logger().warning(
+                    f"episode {self.current.episode_id} attempt {self.current.attempt}: "
+                    f"{self.misses} missed deadlines; aborting"
+                )
+                self.end(reason="deadline_misses")
                 return
         out = self.rig.advance()
         self.counters.count("steps")

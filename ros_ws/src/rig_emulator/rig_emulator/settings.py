@@ -70,6 +70,12 @@ class RigSettings:
         "missed deadlines in a row after which the episode is aborted (policy gone)",
         in_range(1, 100000),
     )
+    max_deadline_misses: int = param(
+        0,
+        "missed deadlines in one episode after which it is aborted (deadline_misses), so the "
+        "sampler re-runs it rather than score a controller on a late graph (0 = no limit)",
+        in_range(0, 100000),
+    )
     reset_duration_s: float = param(
         0.2, "homing time between episodes [s of plant time]", in_range(0.0, 60.0)
     )

@@ -61,6 +61,13 @@ def _workers_rule():
     return check, "'', 'auto' or a list /ns1,/ns2,..."
 
 
+def abort_reason_key(reason: str) -> str:
+    """A plant's abort reason as a counter key (episodes_aborted.<key>): the reason itself if
+    it is a short identifier (policy_timeout, deadline_misses, ...), else "other"."""
+    ok = 0 < len(reason) <= 40 and reason.replace("_", "").isalnum() and reason.isascii()
+    return reason if ok else "other"
+
+
 @dataclass(frozen=True)
 class RequesterSettings:
     """How a node that requests episodes treats its workers (the sampler's and the evaluator's
@@ -453,6 +460,8 @@ class EpisodeClient:
             self.log.info(f"{self.describe(worker)}: answering again")
         if verdict == Verdict.ABORTED:
             self.counters.count("episodes_aborted")
+            self.counters.count(f"episodes_aborted.{abort_reason_key(res.reason)}")
+            self.counters.count("plant_deadline_misses", res.deadline_misses)  # unscored, paid
             aborts = self.ledger.abort(res.episode_id)  # re-run it under the next attempt
             if aborts >= self.settings.max_attempts:
                 refusal = self.peers.refusal(worker.ns)

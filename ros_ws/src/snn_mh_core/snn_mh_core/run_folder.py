@@ -175,6 +175,29 @@ def duration_text(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
+def deadline_line(summary: dict) -> str | None:
+    """A console line when a real-time plant missed deadlines (the sampler's counters
+    plant_deadline_misses, of every episode the plant reported, and the episodes it aborted
+    for them or for a policy gone: episodes_aborted.deadline_misses, .policy_timeout), or
+    None when it missed none."""
+    counters = summary.get("counters") or {}
+    misses = int(counters.get("plant_deadline_misses", 0))
+    reasons = {
+        k.split(".", 1)[1]: int(v)
+        for k, v in counters.items()
+        if k.startswith("episodes_aborted.") and v
+    }
+    if not misses and not reasons:
+        return None
+    steps = (summary.get("plant_steps") or {}).get("total")
+    share = f" ({misses / steps:.2%} of {steps} scored steps)" if steps else ""
+    aborted = ", ".join(f"{n} for {r}" for r, n in sorted(reasons.items()))
+    return (
+        f"the plant missed {misses} deadlines{share} (the last force held: a busy computer); "
+        f"episodes aborted and re-run: {aborted or 'none'}"
+    )
+
+
 def budget_line(summary: dict) -> str:
     """The run's last console line: what the plant paid (episodes and plant time) and what the
     untouched test says (mean ± std, its confidence interval, its plant time)."""

@@ -446,6 +446,10 @@ def train_plan(v: dict, out: str, plant_cmd: list[str] | None = None) -> TrainPl
         plant_params = {}
     if v["randomize"]:
         plant_params["randomize"] = v["randomize"]
+    policy_params = {}
+    if not plant_cmd and PLANTS[v["plant"]].timing == "realtime":
+        plant_params["realtime_priority"] = policy_params["realtime_priority"] = REALTIME_PRIORITY
+        plant_params["max_deadline_misses"] = TRAIN_MAX_DEADLINE_MISSES
     namespaces = [f"/w{i}" for i in range(v["workers"])] or [""]
     workers = []
     for ns in namespaces:
@@ -461,7 +465,12 @@ def train_plan(v: dict, out: str, plant_cmd: list[str] | None = None) -> TrainPl
                 command=plant_cmd,
             ),
             NodeStart(
-                POLICY, f"{POLICY.name}{suffix}", {}, list(v["policy_param"]), ns, respawn=True
+                POLICY,
+                f"{POLICY.name}{suffix}",
+                dict(policy_params),
+                list(v["policy_param"]),
+                ns,
+                respawn=True,
             ),
         ]
     recorder = None

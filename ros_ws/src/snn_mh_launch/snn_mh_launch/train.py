@@ -32,7 +32,7 @@ from pathlib import Path
 
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR, EXIT_INTERRUPTED
 from snn_mh_core import run_folder
-from snn_mh_core.run_folder import budget_line
+from snn_mh_core.run_folder import budget_line, deadline_line
 from snn_mh_core.warm_start import summary_line
 from snn_mh_launch import cli, graph, tables
 
@@ -219,6 +219,8 @@ class Training:
         print(f"[train] run folder: {self.out}", flush=True)
         if summary_line(s):  # a warm start's source, beside (never in) this run's figures
             print(f"[train] {summary_line(s)}", flush=True)
+        if deadline_line(s):  # a real-time plant that missed deadlines says so
+            print(f"[train] {deadline_line(s)}", flush=True)
         print(f"[train] {budget_line(s)}", flush=True)  # what the plant paid, and the test
 
 

@@ -49,6 +49,7 @@ from snn_mh_contract.node_support import (
     RequestIntake,
     declare_table,
     run_node,
+    set_realtime_priority,
 )
 from snn_mh_core.best_params import (
     BestParamsError,
@@ -92,6 +93,7 @@ class SnnPolicy(Node):
             Float64MultiArray, c.TOPIC_STATE, self.on_state, c.STEP_QOS, raw=True
         )
         self.create_timer(0.5, self.expire_orphans)
+        set_realtime_priority(self, settings.realtime_priority)  # a real-time plant's partner
 
         self.shape: LifShape | None = None
         self.layout: dict | None = None

@@ -7,7 +7,14 @@ import dataclasses
 from dataclasses import dataclass
 
 from snn_mh_core.lif import Architecture, DeviceModel
-from snn_mh_core.params import ParamSpec, in_range, param, param_table, validate
+from snn_mh_core.params import (
+    ParamSpec,
+    in_range,
+    param,
+    param_table,
+    realtime_priority_param,
+    validate,
+)
 from snn_mh_core.task_defaults import AUTO, check_input_scale
 
 
@@ -39,6 +46,7 @@ class PolicySettings:
         "node's (the file is the truth); plant/info must match its layout and env_id (else "
         "exit 2), and a request whose theta is not the file's is dropped (theta_mismatch)",
     )
+    realtime_priority: int = realtime_priority_param("policy")
 
     def __post_init__(self):
         validate(self)
