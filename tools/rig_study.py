@@ -85,6 +85,10 @@ RIG_2 = RigConfig(
     force_mag_n=0.9 * RigConfig.force_mag_n,
 )
 RIGS = {"rig": RigConfig(), "rig_2": RIG_2}
+# The recipe that holds (issue #33), chosen on tuning seeds 100+ (docs/randomization.md):
+# episodes start across the recoverable region, with twice the default budget.
+HOLD_RANDOMIZE = "rig_hold"
+HOLD_EPISODES = 800
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ class Recipe:
     description: str = ""
     plant: str = "gym"  # gym: CartPole-v1 (randomised or not); rig: the default rig's model
     init_from: str = ""  # a recipe whose controller of the same seed starts every chain
+    episodes: int | None = None  # its plant budget (None: the study's, --episodes)
 
 
 def recipes(randomize: str) -> dict[str, Recipe]:
@@ -113,6 +118,18 @@ def recipes(randomize: str) -> dict[str, Recipe]:
             plant="rig",
             init_from="randomized",
             description="trained on the rig, warm-started from the randomised controller",
+        ),
+        "hold": Recipe(
+            "hold",
+            HOLD_RANDOMIZE,
+            description=f"trained to hold: `{HOLD_RANDOMIZE}`, budget {HOLD_EPISODES}",
+            episodes=HOLD_EPISODES,
+        ),
+        "hold_warm": Recipe(
+            "hold_warm",
+            plant="rig",
+            init_from="hold",
+            description="trained on the rig, warm-started from the `hold` controller",
         ),
     }
 
@@ -252,7 +269,8 @@ def evaluate(
 
 def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
     started = time.monotonic()
-    chains = train(recipe, seed, args["episodes"], args["test_episodes"], init_theta)
+    budget = args["episodes"] if args["episodes"] is not None else recipe.episodes
+    chains = train(recipe, seed, budget, args["test_episodes"], init_theta)
     theta = chains.chosen_best()[1]
     steps = chains.plant_steps()
     row = {
@@ -672,9 +690,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs", help="folder for rig.md, rig.json, img/")
     ap.add_argument("--seeds", type=int, default=10, help="training seeds per recipe")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first..first+N-1")
-    ap.add_argument("--recipes", nargs="+", default=["gym", "randomized", "rig", "warm"])
+    ap.add_argument(
+        "--recipes", nargs="+", default=["gym", "randomized", "rig", "warm", "hold", "hold_warm"]
+    )
     ap.add_argument("--randomize", default="rig", help="the randomized row's spec")
-    ap.add_argument("--episodes", type=int, default=None, help="plant budget (default: config's)")
+    ap.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="plant budget of every recipe (default: the recipe's, else the config's)",
+    )
     ap.add_argument(
         "--train-episode-steps",
         type=int,

@@ -195,10 +195,13 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
     assert ros_best["settings"]["input_scale"] == input_scale_for("CartPole-v1")
 
 
-def test_a_randomised_run_is_the_same_chain_over_ros_and_in_process(tmp_path, domain_id):
+def test_a_randomised_run_is_the_same_chain_over_ros_in_process_and_bag(tmp_path, domain_id):
+    """The hold profile (initial states off-centre, a truncation penalty) and overrides, via
+    -p: the graph's chain is the in-process one, and its bag replays it."""
+    from snn_mh_bag import bag_run
     from snn_mh_core.inprocess import main as train_inprocess_main
 
-    spec = "rig:force_n=8..12,actuation_delay_s=0..0.025"  # a profile and overrides, via -p
+    spec = "rig_hold:force_n=8..12,actuation_delay_s=0..0.025,truncation_penalty=20"
     out, s, rows = train(
         tmp_path,
         domain_id,
@@ -207,12 +210,21 @@ def test_a_randomised_run_is_the_same_chain_over_ros_and_in_process(tmp_path, do
         40,
         "test_episodes:=16",
         batch=16,
-        extra=("--record", "0", "--randomize", spec),
+        extra=("--record-steps", "0", "--randomize", spec),
     )
     randomization = s["config"]["plant"]["details"]["randomization"]
     assert randomization["randomize"] == spec and randomization["force_n"] == [8.0, 12.0]
+    assert randomization["initial_x_m"] == [-1.0, 1.0]
+    assert randomization["truncation_penalty"] == 20.0
     assert_true_chain(out)  # train_inprocess with the recorded randomisation, B = 1
     assert_every_plant_episode_counted(out, s, rows)
+    run = bag_run.load(out / "bag")
+    assert [(r.episode, r.episode_return) for r in run.rows] == [
+        (int(r["episode"]), float(r["return"])) for r in rows
+    ]
+    rebuilt = bag_run.summary(run)
+    for key in bag_run.SUMMARY_KEYS:
+        assert rebuilt[key] == s[key], key
     # the in-process command with the same spec writes the same run folder, plant time included
     inproc = tmp_path / "inprocess"
     args = ["--seed", "5", "--episodes", "40", "--out", str(inproc), "--batch-size", "16"]

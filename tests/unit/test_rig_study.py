@@ -30,7 +30,7 @@ def test_the_second_rig_differs_as_the_issue_says():
     assert second.force_mag_n == pytest.approx(0.9 * base.force_mag_n)
 
 
-@pytest.mark.parametrize("spec", ["", "rig"])
+@pytest.mark.parametrize("spec", ["", "rig", "rig_hold"])
 def test_a_rows_training_is_train_inprocess(spec):
     recipe = rig_study.Recipe("r", spec)
     ours = rig_study.train(recipe, 3, 12, test_episodes=5)
@@ -57,18 +57,19 @@ def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
     md = (tmp_path / "rig.md").read_text()
     assert md.startswith("# From simulator to rig") and "do not edit by hand" in md
     assert (tmp_path / "img" / "rig_study.png").stat().st_size > 1000
-    recipes = ("gym", "randomized", "rig", "warm")
+    recipes = ("gym", "randomized", "rig", "warm", "hold", "hold_warm")
     assert [(r["recipe"], r["seed"]) for r in doc["rows"]] == [
         (n, s) for n in recipes for s in (5, 6)
     ]
     rows = {(r["recipe"], r["seed"]): r for r in doc["rows"]}
-    for seed in (5, 6):  # a warm row trained on the rig from its seed's randomised controller
-        warm, source = rows[("warm", seed)], rows[("randomized", seed)]
-        again = rig_study.train(
-            rig_study.recipes("rig")["warm"], seed, 6, test_episodes=3, init_theta=source["theta"]
-        )
-        assert list(again.chosen_best()[1]) == warm["theta"] and warm["plant"] == "rig"
-        assert again.init.theta == tuple(source["theta"])  # every chain started there
+    for seed in (5, 6):  # a warm row trained on the rig from its seed's source controller
+        for name, source_name in (("warm", "randomized"), ("hold_warm", "hold")):
+            warm, source = rows[(name, seed)], rows[(source_name, seed)]
+            again = rig_study.train(
+                rig_study.recipes("rig")[name], seed, 6, test_episodes=3, init_theta=source["theta"]
+            )
+            assert list(again.chosen_best()[1]) == warm["theta"] and warm["plant"] == "rig"
+            assert again.init.theta == tuple(source["theta"])  # every chain started there
     for row in doc["rows"]:  # the figures are the controller's on the rig model, re-measured
         theta = np.array(row["theta"])
         returns, _ = rig_study.run_episodes(

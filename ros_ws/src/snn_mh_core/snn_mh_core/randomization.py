@@ -43,7 +43,7 @@ N_STATE = 4  # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
 DELAY_TOLERANCE = 1e-9  # a command due within 1e-9 of a sub-step boundary acts from that sub-step
 
 
-PROFILE_NAMES = ("nominal", "rig")
+PROFILE_NAMES = ("nominal", "rig", "rig_hold")
 INITIAL_STATE = ["initial_x_m", "initial_x_dot_m_s", "initial_theta_rad", "initial_theta_dot_rad_s"]
 
 
@@ -159,6 +159,15 @@ PROFILES = {
         finite_difference_velocities=True,
     ),
 }
+# `rig_hold` (issue #33): the `rig` profile's rigs, each episode starting across the region a
+# controller must recover from -- the cart up to 1 m off-centre and moving at up to 0.1 m/s --
+# so that a controller that lets the cart drift falls within the episode instead of after it.
+PROFILES["rig_hold"] = replace(
+    PROFILES["rig"],
+    profile="rig_hold",
+    initial_x_m=(-1.0, 1.0),
+    initial_x_dot_m_s=(-0.1, 0.1),
+)
 
 SPEC_SYNTAX = (
     "PROFILE[:NAME=VALUE,...] with PROFILE one of "
