@@ -11,21 +11,26 @@ graph; the training config is TrainConfig's defaults of the code this runs with)
   warm        trained on the default rig, every chain starting at the same seed's
               `randomized` controller (a warm start, as make train INIT= does): what the rig
               time to a rig-validated controller is once simulation has done its part;
+  hold        trained to hold (issue #33): randomised per episode from starts across the
+              recoverable region (profile HOLD_RANDOMIZE), budget HOLD_EPISODES;
+  hold_warm   on the default rig, warm-started from the same seed's `hold` controller;
 
 each seed's returned controller evaluated on
   * the gym test: plain CartPole-v1 on the 100 test seeds (snn_mh_core.seeds.seeds_for_test);
   * the default rig: the rig emulator's model in lockstep (rig_emulator.lockstep, RigConfig());
   * a second rig (RIG_2 below): heavier and longer pole, heavier cart, twice the sensor noise,
     a 10 ms actuation delay and a 10 % weaker motor;
-  * a long hold (issue #24): episodes of 3000 steps (60 s) on both rigs, max_episode_steps
-    lifted: how many fall, and after how many steps;
+  * a hold (issue #33): 10 episodes of 10 minutes (30,000 steps) on both rigs, and 3 on each
+    of 24 rigs drawn from the profile's ranges (randomization.profile_rigs), max_episode_steps
+    lifted: the falls, the time to each and the MTBF (snn_mh_core.hold);
 plus the plant cost of the training (episodes, steps, plant time = steps x 0.02 s) and a chip
 row (tools/mismatch_experiment.py: one-chip against per-episode-chip training, tested on chips
 neither saw).  Writes <out>/rig.md (generated), <out>/rig.json and <out>/img/rig_study.png.
 
     make rig-study                      (tools/rig_study.py --out docs, niced)
     .venv/bin/python tools/rig_study.py --out runs/rig [--seeds 10] [--first-seed 0] [--jobs 2]
-        [--randomize rig] [--episodes N] [--rig-episodes 50] [--hold-episodes 10]
+        [--randomize rig] [--episodes N] [--rig-episodes 50] [--hold-episodes 10] [--hold-s 600]
+        [--fleet-episodes 3] [--fleet-draws 15]
         [--chip-seeds 0,1,2] [--recipes gym randomized]
 """
 
@@ -340,6 +345,7 @@ def summarize(rows: list[dict], rig_episodes: int, hold: bool) -> dict:
             "total_plant_time_s": float(
                 sum(r["plant_time_s"]["training_validation"] for r in mine)
             ),
+            "max_plant_time_s": float(max(r["plant_time_s"]["training_validation"] for r in mine)),
         }
         if hold:
             for k in ("rig", "rig_2"):
@@ -455,6 +461,61 @@ def _seconds(v) -> str:
     return "—" if v is None else (f"{v / 60:.1f} min" if v >= 120 else f"{v:.1f} s")
 
 
+RECIPE, RECIPE_ON_RIG = "hold", "hold_warm"  # what README and docs/deploy.md recommend
+
+
+def recipe_lines(doc: dict) -> list[str]:
+    """The recommended recipe's figures in two lines (README and docs/deploy.md quote them)."""
+    summary, meta = doc["summary"], doc["meta"]
+    if RECIPE not in summary or not meta["hold_episodes"]:
+        return []
+    hold = _minutes(meta["hold_steps"] * PERIOD_S)
+    out = []
+    for name, where in ((RECIPE, "in simulation"), (RECIPE_ON_RIG, "then on the rig")):
+        s = summary.get(name)
+        if s is None:
+            continue
+        recipe = doc["recipes"][name]
+        train = (
+            f"`make train RANDOMIZE={recipe['randomize']} EPISODES={recipe['episodes']}`"
+            if recipe["plant"] == "gym"
+            else "`make train PLANT=emulator INIT=<that run>`"
+        )
+        kind = "simulated plant time" if recipe["plant"] == "gym" else "rig time"
+        fleet = s.get("fleet")
+        fleet_text = (
+            f"; on {fleet['rigs']} rigs drawn from the profile, {fleet['seeds_at_share']} of "
+            f"{s['seeds']} seeds hold {FLEET_SHARE:.0%} of them "
+            f"(worst: {fleet['worst_rig']['rig']})"
+            if fleet
+            else ""
+        )
+        out.append(
+            f"- {where}, {train}: validated on {s['validated']} of {s['seeds']} seeds, median "
+            f"{_f(s['median_plant_time_s'] / 60)} min of {kind} (max "
+            f"{_f(s['max_plant_time_s'] / 60)} min); {hold} holds with no fall in "
+            f"{s['rig_hold_seeds']} / {s['rig_2_hold_seeds']} of {s['seeds']} seeds on the rig "
+            f"/ the second rig, MTBF {mtbf_text(s, 'rig')} / {mtbf_text(s, 'rig_2')}; gym test "
+            f"≥ {THRESHOLD:.0f} on {s['gym_test_ok']} of {s['seeds']} seeds{fleet_text}."
+        )
+    return out
+
+
+def readme_line(doc: dict) -> str | None:
+    """The recipe's figures in one short line (README quotes it)."""
+    summary, meta = doc["summary"], doc["meta"]
+    s, w = summary.get(RECIPE), summary.get(RECIPE_ON_RIG)
+    if s is None or w is None or not meta["hold_episodes"]:
+        return None
+    hold = _minutes(meta["hold_steps"] * PERIOD_S)
+    return (
+        f"- validated {s['validated']}, {w['validated']} of {s['seeds']} (sim. median "
+        f"{_f(s['median_plant_time_s'] / 60)} min; rig {_f(w['median_plant_time_s'] / 60)} min)"
+        f"; {hold} without a fall: {w['rig_hold_seeds']}, {w['rig_2_hold_seeds']} of "
+        f"{w['seeds']} (two rigs), MTBF {mtbf_text(w, 'rig')}"
+    )
+
+
 def mtbf_text(s: dict, rig: str) -> str:
     """A recipe's MTBF on one rig: plant time / falls, or > the plant time with no fall."""
     if s[f"{rig}_mtbf_s"] is not None:
@@ -504,6 +565,10 @@ def render(doc: dict, image: str | None) -> str:
             f"{_f(s['median_plant_time_s'] / 60 if s['median_plant_time_s'] else None)} min |"
         )
     L.append("")
+    recipe = recipe_lines(doc)
+    if recipe:
+        L += ["**The recipe that holds** (docs/deploy.md quotes these lines, README the last):", ""]
+        L += recipe + ([readme_line(doc)] if readme_line(doc) else []) + [""]
     if meta["hold_episodes"]:
         hold_s = meta["hold_steps"] * PERIOD_S
         L += [

@@ -161,12 +161,15 @@ PROFILES = {
 }
 # `rig_hold` (issue #33): the `rig` profile's rigs, each episode starting across the region a
 # controller must recover from -- the cart up to 1 m off-centre and moving at up to 0.1 m/s --
-# so that a controller that lets the cart drift falls within the episode instead of after it.
+# so that a controller that lets the cart drift falls within the episode instead of after it,
+# and a score that sees where a truncated episode left the cart (a cart left at the end of the
+# track loses 100 of its 500).  Chosen on tuning seeds 100-105 (docs/randomization.md).
 PROFILES["rig_hold"] = replace(
     PROFILES["rig"],
     profile="rig_hold",
     initial_x_m=(-1.0, 1.0),
     initial_x_dot_m_s=(-0.1, 0.1),
+    truncation_penalty=100.0,
 )
 
 SPEC_SYNTAX = (
