@@ -100,16 +100,18 @@ def test_an_auto_is_spelled_one_way_per_kind_and_old_spellings_map_to_it():
     assert AUTO_RULE in param_table.render()
 
 
-def test_the_readme_and_deploy_md_quote_the_rig_study_recipe():
-    """The recipe that holds is recommended with docs/rig.md's own figures: the quoted lines of
-    README's "From simulator to rig" and docs/deploy.md's "Which controller" (list items) are
-    lines of docs/rig.md."""
-    generated = (REPO / "docs" / "rig.md").read_text().splitlines()
-    for doc, heading, n in (
-        ("README.md", "## From simulator to rig", 1),
-        ("docs/deploy.md", "**Which controller.**", 2),
+def test_the_readme_and_deploy_md_recommend_the_rig_studys_hold_recipe():
+    """The recipe README's "From simulator to rig" and docs/deploy.md's "Which controller"
+    recommend is the one whose figures docs/rig.md has (tools/rig_study.py's `hold` row: its
+    profile and budget), and both send the reader to rig.md for the figures."""
+    import rig_study
+
+    recipe = f"make train RANDOMIZE={rig_study.HOLD_RANDOMIZE} EPISODES={rig_study.HOLD_EPISODES}"
+    for doc, heading, link in (
+        ("README.md", "## From simulator to rig", "(docs/rig.md)"),
+        ("docs/deploy.md", "**Which controller.**", "(rig.md)"),
     ):
         text = (REPO / doc).read_text()
         section = text.split(heading, 1)[1].split("\n## ", 1)[0].split("\n### ", 1)[0]
-        quoted = [line for line in section.splitlines() if line.startswith("- ")]
-        assert len(quoted) == n and all(line in generated for line in quoted), (doc, quoted)
+        flat = " ".join(section.replace("`", "").split())
+        assert recipe in flat and link in section, doc
