@@ -501,21 +501,6 @@ def recipe_lines(doc: dict) -> list[str]:
     return out
 
 
-def readme_line(doc: dict) -> str | None:
-    """The recipe's figures in one short line (README quotes it)."""
-    summary, meta = doc["summary"], doc["meta"]
-    s, w = summary.get(RECIPE), summary.get(RECIPE_ON_RIG)
-    if s is None or w is None or not meta["hold_episodes"]:
-        return None
-    hold = _minutes(meta["hold_steps"] * PERIOD_S)
-    return (
-        f"- validated {s['validated']}, {w['validated']} of {s['seeds']} (sim. median "
-        f"{_f(s['median_plant_time_s'] / 60)} min; rig {_f(w['median_plant_time_s'] / 60)} min)"
-        f"; {hold} without a fall: {w['rig_hold_seeds']}, {w['rig_2_hold_seeds']} of "
-        f"{w['seeds']} (two rigs), MTBF {mtbf_text(w, 'rig')}"
-    )
-
-
 def mtbf_text(s: dict, rig: str) -> str:
     """A recipe's MTBF on one rig: plant time / falls, or > the plant time with no fall."""
     if s[f"{rig}_mtbf_s"] is not None:
@@ -567,8 +552,8 @@ def render(doc: dict, image: str | None) -> str:
     L.append("")
     recipe = recipe_lines(doc)
     if recipe:
-        L += ["**The recipe that holds** (docs/deploy.md quotes these lines, README the last):", ""]
-        L += recipe + ([readme_line(doc)] if readme_line(doc) else []) + [""]
+        L += ["**The recipe that holds** (README and docs/deploy.md recommend it):", ""]
+        L += recipe + [""]
     if meta["hold_episodes"]:
         hold_s = meta["hold_steps"] * PERIOD_S
         L += [
