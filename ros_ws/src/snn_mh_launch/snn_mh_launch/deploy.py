@@ -181,7 +181,8 @@ def deploy(argv=None) -> int:
     if not known_holds(run):  # how long it balances beyond an episode is not known
         say(
             f"[deploy] warning: {run} has no hold figure (falls and MTBF over long episodes): "
-            f"measure one first, make evaluate RUN={run} HOLD_S=600 (docs/deploy.md)"
+            f"measure one first, make evaluate RUN={run} HOLD_S=600 "
+            f'PLANT_PARAMS="randomize:=rig" (docs/deploy.md)'
         )
     if args.duration < 0 or not math.isfinite(args.duration):
         say(f"[deploy] --duration must be >= 0 seconds, got {args.duration}")
