@@ -64,7 +64,7 @@ from snn_mh_core.chains import ChainSet  # noqa: E402
 from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
-from snn_mh_core.hold import hold_figure, hold_steps_of  # noqa: E402
+from snn_mh_core.hold import episode_ends, hold_figure, hold_steps_of  # noqa: E402
 from snn_mh_core.lif import DeviceModel  # noqa: E402
 from snn_mh_core.randomization import (  # noqa: E402
     RandomizedCartPoleBatch,
@@ -238,17 +238,7 @@ def evaluate(
         replace(RigConfig(), max_episode_steps=hold_steps),
         seed_configs=configs,
     )
-    evaluator = BatchEvaluator(ENV_ID, len(envs.seeds), envs=envs)
-    ends = {}
-    try:
-        evaluator.run(
-            [_Job(np.asarray(theta, dtype=float), s) for s in seeds],
-            lambda job, ret, steps: ends.__setitem__(
-                job.seed, (steps, evaluator.outcome.terminated)
-            ),
-        )
-    finally:
-        evaluator.close()
+    ends = episode_ends(theta, envs, seeds)  # {seed: (steps, terminated)}
     figures = {
         name: hold_figure(
             [ends[s][0] for s in mine], [ends[s][1] for s in mine], hold_steps, PERIOD_S

@@ -47,15 +47,14 @@ def make_batch(
         raise ValueError(
             f"max_episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {max_episode_steps}"
         )
+    limit = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
     if randomization is not None:
         require_randomizable(env_id)
-        return RandomizedCartPoleBatch(
-            batch_size, randomization, max_episode_steps or 500, spec=spec
-        )
+        return RandomizedCartPoleBatch(batch_size, randomization, spec=spec, **limit)
     if vectorised is None:
         vectorised = batch_size >= VECTORISED_FROM
     numpy_batch = {"CartPole-v1": CartPoleBatch, "Acrobot-v1": AcrobotBatch}.get(env_id)
     if vectorised and numpy_batch is not None:
         make_env(env_id).close()  # same validation as every other id
-        return numpy_batch(batch_size, max_episode_steps or 500)
+        return numpy_batch(batch_size, **limit)
     return GymBatch(env_id, batch_size, max_episode_steps)

@@ -153,10 +153,10 @@ class _Job:
     seed: int
 
 
-def run_hold(theta, envs, seeds, evaluator=None) -> dict:
-    """Run one episode per seed on `envs` (a numpy batch whose max_episode_steps is the hold's
-    H) with the network theta; its hold_figure.  `evaluator`: a BatchEvaluator over `envs`
-    (default: one with the task's policy settings)."""
+def episode_ends(theta, envs, seeds, evaluator=None) -> dict[int, tuple[int, bool]]:
+    """Run one episode per seed on `envs` (a numpy batch) with the network theta:
+    {seed: (steps, terminated)}.  `evaluator`: a BatchEvaluator over `envs` (default: one with
+    the task's policy settings)."""
     from snn_mh_core.evaluator import BatchEvaluator
 
     own = evaluator is None
@@ -174,6 +174,13 @@ def run_hold(theta, envs, seeds, evaluator=None) -> dict:
     finally:
         if own:
             evaluator.close()
+    return ends
+
+
+def run_hold(theta, envs, seeds, evaluator=None) -> dict:
+    """The hold_figure of one episode per seed on `envs`, whose max_episode_steps is the
+    hold's H (episode_ends)."""
+    ends = episode_ends(theta, envs, seeds, evaluator)
     steps = [ends[int(s)][0] for s in seeds]
     terminated = [ends[int(s)][1] for s in seeds]
     return hold_figure(steps, terminated, envs.max_episode_steps, envs.info["control_period_s"])

@@ -95,8 +95,11 @@ def evaluate(argv=None) -> int:
         plant_params = {"batch_size": auto if args.batch == "auto" else args.batch}
         if net.env_id:
             plant_params["env_id"] = net.env_id
-    evaluator_params = {"params_file": str(params_file), "output_dir": str(run)}
-    evaluator_params["episodes"] = episodes
+    evaluator_params = {
+        "params_file": str(params_file),
+        "output_dir": str(run),
+        "episodes": episodes,
+    }
     if hold:
         try:
             period = tables.plant_period(
