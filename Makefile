@@ -57,7 +57,7 @@ $(BUILD_STAMP): $(DEPS_STAMP) $(WS_SOURCES)
 # TRANSPORT=ros2: the node graph (PLANT=gym|emulator, or PLANT_CMD="your plant's command";
 # BATCH= episodes per plant round; empty: auto, snn_mh_launch.tables AUTO_BATCH for gym, 1 for
 # the real-time emulator); TRANSPORT=inprocess: the same cores in one process, no ROS (BATCH=
-# episodes at once; empty: 1; POLICY_PARAMS: hidden_neurons only).  INIT=<run folder>: warm start, every chain at that run's best
+# episodes at once; empty: 1; POLICY_PARAMS: hidden_neurons, hidden_skip only).  INIT=<run folder>: warm start, every chain at that run's best
 # theta (docs/model.md#warm-start).  EPISODES= empty: the sampler's `episodes` default.
 # The front doors (ros2 run snn_mh_launch train|evaluate|deploy) exit with the codes of
 # docs/faults.md and name the code in their last line; make itself then ends with its exit 2.

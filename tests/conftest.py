@@ -105,6 +105,7 @@ def assert_true_chain(run: Path) -> dict:
         randomization=randomization,
         init=from_run_config(summary["config"]),
         hidden_neurons=summary.get("hidden_neurons", 0),
+        hidden_skip=summary.get("hidden_skip", False),
     )
     with open(run / "episodes.csv") as fh:
         rows = [

@@ -308,7 +308,10 @@ def network_size(method: str, env_id: str) -> tuple[int, int]:
         sizes = [obs, *m["arch"](env_id), actions]
         params = sum(a * b + b for a, b in zip(sizes, sizes[1:]))
         return sum(sizes), params
-    shape = LifShape(obs, actions, int(m["make"](env_id).get("hidden_neurons", 0)))
+    cfg = m["make"](env_id)
+    shape = LifShape(
+        obs, actions, int(cfg.get("hidden_neurons", 0)), bool(cfg.get("hidden_skip", False))
+    )
     return shape.n_neurons, shape.n_params
 
 
@@ -325,6 +328,7 @@ def method_config_text(method: str, env_id: str) -> str:
     if cfg["kind"] == "mh":
         chains = f", chains={cfg['chains']}" if cfg.get("chains", 1) > 1 else ""
         hidden = f", hidden_neurons={cfg['hidden_neurons']}" if cfg.get("hidden_neurons") else ""
+        hidden += ", hidden_skip=True" if cfg.get("hidden_skip") else ""
         chip = f", device={cfg['device'].as_dict()}" if cfg.get("device") is not None else ""
         return f"{_describe_mh(cfg)}{chains}{hidden}{chip}, {scale}"
     return ", ".join(

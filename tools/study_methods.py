@@ -117,6 +117,7 @@ class Engine:
         input_scale=None,
         hidden_neurons: int = 0,
         device=None,
+        hidden_skip: bool = False,
     ):
         # the numpy CartPole / Acrobot batches at any size (bit-exact with Gymnasium); device:
         # the emulated chip every episode runs on (snn_mh_core.lif.DeviceModel; None: ideal)
@@ -128,6 +129,7 @@ class Engine:
             device,
             vectorised=True,
             hidden_neurons=hidden_neurons,
+            hidden_skip=hidden_skip,
         )
         self.shape = self.evaluator.shape
         self.info = self.evaluator.info
@@ -631,6 +633,8 @@ def run_snn_method(
     scale = method.get("input_scale") if input_scale is None else input_scale  # None: the task's
     hidden = int(method.get("hidden_neurons", 0))  # the network's hidden layer (0: the paper's)
     extra = {"device": method["device"]} if method.get("device") is not None else {}
+    if method.get("hidden_skip"):  # its skip path (snn_mh_core.lif.Architecture)
+        extra["hidden_skip"] = True
     engine = (engine_factory or Engine)(
         env_id, batch_size, input_scale=scale, hidden_neurons=hidden, **extra
     )

@@ -3,8 +3,8 @@
 
 By default it runs against the policies of this repository: the policy template
 (examples/policy_template.py, behind a plant of batch_size 4) and snn_policy (behind a plant of
-batch_size 1 and one of batch_size 4, and with a hidden layer of 8 neurons behind one of
-batch_size 4).  To check your own policy (a network on a chip, a
+batch_size 1 and one of batch_size 4, and with a hidden layer of 8 neurons, without and with
+the skip path, behind one of batch_size 4).  To check your own policy (a network on a chip, a
 simulator), give the command that starts it:
 
     POLICY_CMD="ros2 run my_chip chip_policy_node --ros-args -p device:=/dev/chip0" \\
@@ -41,6 +41,12 @@ OWN_POLICIES = {
     "snn_policy_batch4": (("snn_policy", "snn_policy_node"), QUICK, 4),
     # a hidden LIF layer between the inputs and the outputs (hidden_neurons)
     "snn_policy_hidden": (("snn_policy", "snn_policy_node"), {**QUICK, "hidden_neurons": 8}, 4),
+    # and its direct input -> output path (hidden_skip)
+    "snn_policy_skip": (
+        ("snn_policy", "snn_policy_node"),
+        {**QUICK, "hidden_neurons": 8, "hidden_skip": True},
+        4,
+    ),
 }
 POLICIES = ["POLICY_CMD"] if os.environ.get("POLICY_CMD") else list(OWN_POLICIES)
 

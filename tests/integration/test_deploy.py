@@ -51,7 +51,15 @@ def launch(run, domain_id, *args, timeout=120):
 def in_process_returns(params_file, env_id, seeds):
     """The same network on the same seeds with no ROS at all (snn_mh_core's evaluator)."""
     net = best_params.load_best_params(params_file)
-    evaluator = BatchEvaluator(env_id, 1, net.sim_steps, net.input_scale, net.device)
+    evaluator = BatchEvaluator(
+        env_id,
+        1,
+        net.sim_steps,
+        net.input_scale,
+        net.device,
+        hidden_neurons=net.shape.hidden_neurons,
+        hidden_skip=net.shape.hidden_skip,
+    )
     jobs = [type("Job", (), {"theta": net.theta_array, "seed": s})() for s in seeds]
     returns = {}
     try:
@@ -94,6 +102,24 @@ def test_evaluate_on_gym_is_the_in_process_evaluation(trained, tmp_path, domain_
     assert f"8 episodes, mean {ev['mean']:.1f}" in proc.stdout
     policy_log = (run / "logs" / "evaluate-gym" / "snn_policy.log").read_text()
     assert "deploying" in policy_log and "dropped input" not in policy_log
+
+
+def test_a_network_with_the_skip_path_deploys_as_it_was_trained(tmp_path, domain_id):
+    """A run trained with hidden_neurons:=4 hidden_skip:=true: snn_policy takes its hidden layer
+    and skip path from the file (whatever its own parameters say), and the evaluation's
+    returns are the in-process ones, value for value."""
+    run = tmp_path / "skip"
+    args = ["--seed", "3", "--episodes", "8", "--out", str(run), "test_episodes:=4"]
+    assert train_inprocess([*args, "hidden_neurons:=4", "hidden_skip:=true"]) == 0
+    proc = launch(run, domain_id, "--episodes", "4")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    ev = json.loads((run / "evaluation.json").read_text())
+    assert ev["returns"] == in_process_returns(
+        run / "best_params.json", "CartPole-v1", seeds_for_test(4)
+    )
+    policy_log = (run / "logs" / "evaluate-gym" / "snn_policy.log").read_text()
+    assert "4 hidden, a skip path, 2 actions" in policy_log
+    assert "hidden_neurons=0, hidden_skip=False unused" in policy_log
 
 
 def test_evaluate_on_the_rig_emulator(trained, tmp_path, domain_id):

@@ -71,6 +71,12 @@ def test_nodes_exit_cleanly_on_signal(nodes, sig):
         ("snn_policy", "snn_policy_node", {"sim_steps": 0}, "sim_steps"),
         ("snn_policy", "snn_policy_node", {"input_scale": -1.0}, "input_scale"),
         ("snn_policy", "snn_policy_node", {"weight_bits": 1}, "weight_bits"),
+        (
+            "snn_policy",
+            "snn_policy_node",
+            {"hidden_skip": True},
+            "hidden_skip must be false unless hidden_neurons > 0",
+        ),
         ("mh_sampler", "mh_sampler_node", {"acceptance": "raw"}, "acceptance"),
         ("mh_sampler", "mh_sampler_node", {"proposal_std": 0.0}, "proposal_std"),
         ("mh_sampler", "mh_sampler_node", {"seed": "abc"}, "seed"),

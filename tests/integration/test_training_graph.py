@@ -240,18 +240,21 @@ def test_a_randomised_run_is_the_same_chain_over_ros_in_process_and_bag(tmp_path
     assert [r.episode_return for r in plain.rows] != [float(r["return"]) for r in rows[:2]]
 
 
+@pytest.mark.parametrize("skip", [False, True])
 def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_process(
-    tmp_path, domain_id
+    tmp_path, domain_id, skip
 ):
-    """hidden_neurons:=4 (snn_policy's parameter) on a non-ideal chip, 16 episodes per state
-    message, a per-block step and prior (the sampler's proposal_scales, prior_scales): the
-    graph's chain, best_params.json and test are the in-process ones."""
+    """hidden_neurons:=4 (snn_policy's parameter; and hidden_skip:=true, its skip path) on a
+    non-ideal chip, 16 episodes per state message, a per-block step and prior (the sampler's
+    proposal_scales, prior_scales; W_skip's too): the graph's chain, best_params.json and
+    test are the in-process ones."""
     from snn_mh_core.lif import DeviceModel
 
     chip = ("weight_bits:=6", "mismatch_std:=0.1", "membrane_noise_std:=0.05", "device_seed:=2")
     extra = ["--record", "0"]
-    for p in ("hidden_neurons:=4", *chip):
+    for p in ("hidden_neurons:=4", *(["hidden_skip:=true"] if skip else []), *chip):
         extra += ["--policy-param", p]
+    steps = "W_in=0.5, W_out=0.5" + (", W_skip=0.5" if skip else "")
     out, s, rows = train(
         tmp_path,
         domain_id,
@@ -259,19 +262,22 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
         4,
         40,
         "test_episodes:=8",
-        "proposal_scales:=[W_in=0.5, W_out=0.5]",
+        f"proposal_scales:=[{steps}]",
         "prior_scales:=[W_out=2.0]",
         batch=16,
         extra=extra,
     )
-    assert s["config"]["proposal_scales"] == ["W_in=0.5", "W_out=0.5"]
-    assert (s["hidden_neurons"], s["n_neurons"], s["n_params"]) == (
+    assert s["config"]["proposal_scales"] == steps.split(", ")
+    assert (s["hidden_neurons"], s["hidden_skip"], s["n_neurons"], s["n_params"]) == (
         4,
+        skip,
         10,
-        4 * 4 + 2 * 4 + 4 + 8 + 4,
+        4 * 4 + 2 * 4 + 4 + 8 + 4 + (2 * 4 if skip else 0),
     )
     best = json.loads((out / "best_params.json").read_text())
-    assert best["layout"]["kind"] == "snn_policy/lif-2layer/v1" and "W_out" in best["values"]
+    kind = "snn_policy/lif-2layer-skip/v1" if skip else "snn_policy/lif-2layer/v1"
+    assert best["layout"]["kind"] == kind and "W_out" in best["values"]
+    assert ("W_skip" in best["values"]) == skip
     device = s["config"]["policy_settings"]["device"]
     ref = train_inprocess(
         "CartPole-v1",
@@ -279,6 +285,7 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
         TrainConfig.from_flat(s["config"]),
         device=DeviceModel(**device),
         hidden_neurons=4,
+        hidden_skip=skip,
     )
     assert [(int(r["episode"]), r["role"], float(r["return"])) for r in rows] == [
         (r.episode, r.role, r.episode_return) for r in ref.rows
@@ -291,6 +298,7 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
         TrainConfig.from_flat({**s["config"], "proposal_scales": [], "prior_scales": []}),
         device=DeviceModel(**device),
         hidden_neurons=4,
+        hidden_skip=skip,
     )
     assert [r.episode_return for r in unscaled.rows] != [r.episode_return for r in ref.rows]
 

@@ -75,9 +75,11 @@ def test_run_hold_on_the_randomised_plant_counts_what_the_episodes_did():
         make_batch("CartPole-v1", 1, max_episode_steps=0)
 
 
-def test_hold_command_writes_hold_json(tmp_path, capsys):
+@pytest.mark.parametrize("network", [(), ("hidden_neurons:=3", "hidden_skip:=true")])
+def test_hold_command_writes_hold_json(tmp_path, capsys, network):
+    """(the run's own network: the paper's, or one with a hidden layer and the skip path)"""
     run = tmp_path / "run"
-    assert train_main(["--out", str(run), "--episodes", "6", "test_episodes:=2"]) == 0
+    assert train_main(["--out", str(run), "--episodes", "6", "test_episodes:=2", *network]) == 0
     capsys.readouterr()
     assert hold.main([str(run), "--hold-s", "4", "--episodes", "3", "--randomize", "rig"]) == 0
     line = capsys.readouterr().out

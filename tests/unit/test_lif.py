@@ -326,11 +326,12 @@ HIDDEN_DEVICES = [
 ]
 
 
+@pytest.mark.parametrize("skip", [False, True])
 @pytest.mark.parametrize("device", HIDDEN_DEVICES)
-def test_hidden_pool_steps_each_slot_like_its_own_network(device):
+def test_hidden_pool_steps_each_slot_like_its_own_network(device, skip):
     from snn_mh_core.lif import LifPool
 
-    shape = LifShape(4, 3, 6)
+    shape = LifShape(4, 3, 6, hidden_skip=skip)
     rng = np.random.default_rng(4)
     thetas = rng.normal(0.0, 1.5, (4, shape.n_params))
     singles = [
@@ -356,12 +357,15 @@ def test_hidden_pool_steps_each_slot_like_its_own_network(device):
     assert spikes > 100
 
 
-def test_the_device_programs_every_layer():
-    shape = LifShape(4, 2, 5)
+@pytest.mark.parametrize("skip", [False, True])
+def test_the_device_programs_every_layer(skip):
+    shape = LifShape(4, 2, 5, hidden_skip=skip)
     theta = np.random.default_rng(6).normal(0, 1, shape.n_params)
     ideal = LifNetwork(shape, theta).params
     q = LifNetwork(shape, theta, device=DeviceModel(weight_bits=3)).params
-    for name in ("W_in", "W_out", "W_lateral"):  # 3 bits: at most 7 levels per matrix
+    assert ("W_skip" in q.names()) == skip
+    for name in ("W_in", "W_out", "W_lateral") + (("W_skip",) if skip else ()):  # 3 bits: <= 7
+        # levels per matrix
         assert np.unique(getattr(q, name)).size <= 7
         assert not np.array_equal(getattr(q, name), getattr(ideal, name))
     m = LifNetwork(shape, theta, device=DeviceModel(mismatch_std=0.2, device_seed=1)).params
@@ -375,8 +379,9 @@ def test_the_device_programs_every_layer():
     assert not np.array_equal(noisy.Vh, clean.Vh)  # noise on the hidden membranes too
 
 
+@pytest.mark.parametrize("skip", [False, True])
 @pytest.mark.parametrize("device", [None, DeviceModel(weight_bits=4)])
-def test_the_single_network_step_is_simulate_bit_for_bit_with_a_hidden_layer(device):
+def test_the_single_network_step_is_simulate_bit_for_bit_with_a_hidden_layer(device, skip):
     rng = np.random.default_rng(12)
     spikes = hidden_spikes = 0
     for _ in range(60):
@@ -384,6 +389,7 @@ def test_the_single_network_step_is_simulate_bit_for_bit_with_a_hidden_layer(dev
             int(rng.integers(1, 7)),
             int(rng.integers(2, LifSingle.MAX_ACTIONS + 1)),
             int(rng.integers(1, 17)),
+            hidden_skip=skip,
         )
         theta = rng.normal(0.0, float(rng.choice([0.3, 1.0, 3.0])), shape.n_params)
         scale, sim_steps = rng.uniform(0.5, 2.0, shape.obs_dim), int(rng.integers(1, 12))
@@ -402,3 +408,132 @@ def test_the_single_network_step_is_simulate_bit_for_bit_with_a_hidden_layer(dev
             spikes += int(counts.sum())
             hidden_spikes += int(np.sum(ref.Vh == 0.0) - np.sum(before == 0.0) > 0)
     assert spikes > 500 and hidden_spikes > 50
+
+
+# -- the skip path (hidden_skip) ----------------------------------------------------------------
+def skip_network_of(one: LifShape, one_theta, H: int, rng, silent: bool):
+    """The skip network (H hidden neurons) whose W_skip, W_lateral, alpha and mu are those of
+    the one-layer network `one_theta` (its theta's very blocks, W_in as W_skip), and whose
+    hidden layer drives the outputs with nothing: either W_out = 0 (the hidden layer spiking
+    freely) or a random W_out behind a hidden layer that never fires (`silent`: mu_hidden far
+    above any input current)."""
+    shape = LifShape(one.obs_dim, one.n_actions, H, hidden_skip=True)
+    theta = pack(
+        shape,
+        rng.normal(0.0, 2.0, (H, one.obs_dim)),
+        np.zeros((one.n_actions, one.n_actions)),
+        np.full(one.n_actions, 0.5),
+        np.ones(one.n_actions),
+        W_out=rng.normal(0.0, 2.0, (one.n_actions, H)) if silent else np.zeros((one.n_actions, H)),
+        alpha_hidden=rng.uniform(0.1, 0.9, H),
+        mu_hidden=np.full(H, 1e12) if silent else rng.uniform(0.05, 0.5, H),
+        W_skip=np.zeros((one.n_actions, one.obs_dim)),
+    )
+    at = {b["name"]: b for b in shape.layout()["blocks"]}
+    for b in one.layout()["blocks"]:  # the one-layer theta's blocks, copied (no round trip)
+        to = at["W_skip" if b["name"] == "W_in" else b["name"]]
+        theta[to["offset"] : to["offset"] + to["size"]] = one_theta[
+            b["offset"] : b["offset"] + b["size"]
+        ]
+    return shape, theta
+
+
+def s_h(net, obs):
+    """The hidden layer's input current W_in · s (B, H) of LifNetwork `net` on obs."""
+    return np.einsum("bao,bo->ba", net.params.W_in, obs * net.input_scale)
+
+
+@pytest.mark.parametrize("silent", [False, True])
+@pytest.mark.parametrize("device", [None, DeviceModel(weight_bits=5)])
+def test_skip_with_a_mute_hidden_layer_is_the_one_layer_network(device, silent):
+    """W_out = 0 (or a hidden layer that never fires): J = 0 + W_skip s + W_lateral u, the
+    one-layer network's current with W_in := W_skip -- the same spikes, potentials and actions
+    on every step, through LifNetwork, LifPool and the lean LifSingle (the chip quantises
+    W_skip as the one-layer chip quantises W_in)."""
+    from snn_mh_core.lif import LifPool
+
+    rng = np.random.default_rng(21)
+    spikes = hidden_spikes = 0
+    for _ in range(20):
+        one = LifShape(int(rng.integers(1, 7)), int(rng.integers(2, 5)))
+        one_theta = rng.normal(0.0, 1.5, one.n_params)
+        shape, theta = skip_network_of(one, one_theta, int(rng.integers(1, 9)), rng, silent)
+        ref = LifNetwork(one, one_theta, 6, 1.5, device)
+        net = LifNetwork(shape, theta, 6, 1.5, device)
+        single = LifSingle(LifNetwork(shape, theta, 6, 1.5, device))
+        pool = LifPool(shape, 2, 6, 1.5, device)
+        pool.load(1, theta)
+        for _ in range(25):
+            obs = rng.normal(0.0, 1.0, (1, one.obs_dim))
+            want, counts = ref.step(obs)
+            got, got_counts = net.step(obs)
+            assert got.tolist() == want.tolist() and np.array_equal(got_counts, counts)
+            assert np.array_equal(net.V, ref.V) and np.array_equal(net.u, ref.u)
+            assert single.act(obs[0]) == int(want[0]) and single.V == ref.V[0].tolist()
+            assert pool.step([1], obs).tolist() == want.tolist()
+            spikes += int(counts.sum())
+            if not silent:  # (Vh = 0 despite a current: a reset, the neuron fired)
+                hidden_spikes += int(np.sum((net.Vh == 0.0) & (np.abs(s_h(net, obs)) > 0)))
+    assert spikes > 300
+    assert silent or hidden_spikes > 100
+
+
+def test_the_skip_path_adds_its_current_to_the_hidden_layers():
+    """By hand, one input (s = 1), one hidden neuron that fires at every step (W_in 1, alpha_h
+    0.5, mu_h 0.5: Vh1 = 0.5 -> spike, reset; Vh2 = 0.5 -> spike), M = 2,
+    outputs alpha 0.5, mu 1, no lateral weights, W_out = [0.5, 0], W_skip = [1, 1.5]:
+        o0: J = 0.5 + 1 = 1.5: V1 = 0.75; V2 = 0.375 + 0.75 = 1.125 >= 1 -> spike, reset
+        o1: J = 0 + 1.5 = 1.5: the same, one spike
+    then ties at one spike each and V = 0: the lowest index, action 0.  Without the skip path
+    o0 gets J = 0.5 (V2 = 0.375, silent) and o1 nothing."""
+    shape = LifShape(1, 2, 1, hidden_skip=True)
+    kw = dict(W_out=[[0.5], [0.0]], alpha_hidden=[0.5], mu_hidden=[0.5])
+    theta = pack(
+        shape, [[1.0]], np.zeros((2, 2)), [0.5, 0.5], [1.0, 1.0], **kw, W_skip=[[1.0], [1.5]]
+    )
+    net = LifNetwork(shape, theta, sim_steps=2)
+    action, counts = net.step([[1.0]])
+    np.testing.assert_allclose(counts, [[1.0, 1.0]])
+    np.testing.assert_allclose(net.V, [[0.0, 0.0]])
+    assert action.tolist() == [0]
+    plain = LifShape(1, 2, 1)
+    net = LifNetwork(plain, pack(plain, [[1.0]], np.zeros((2, 2)), [0.5, 0.5], [1.0, 1.0], **kw), 2)
+    action, counts = net.step([[1.0]])
+    np.testing.assert_allclose(counts, [[0.0, 0.0]])
+    np.testing.assert_allclose(net.V, [[0.375, 0.0]])
+
+
+def test_skip_layout_is_a_kind_of_its_own():
+    """hidden_skip: the H > 0 blocks and W_skip last, under its own kind, so a file of the
+    one kind is never read as the other; hidden_skip needs a hidden layer."""
+    from snn_mh_core.lif import HIDDEN_LAYOUT_KIND, SKIP_LAYOUT_KIND, Architecture
+
+    plain, shape = LifShape(6, 3, 8), LifShape(6, 3, 8, hidden_skip=True)
+    layout = shape.layout()
+    assert layout["kind"] == SKIP_LAYOUT_KIND == "snn_policy/lif-2layer-skip/v1"
+    assert plain.layout()["kind"] == HIDDEN_LAYOUT_KIND  # unchanged
+    assert layout["blocks"][:-1] == plain.layout()["blocks"]  # same offsets, W_skip appended
+    assert layout["blocks"][-1] == {
+        "name": "W_skip",
+        "shape": [3, 6],
+        "offset": plain.n_params,
+        "size": 18,
+        "transform": "identity",
+        "constraint": "real",
+    }
+    assert layout["n_params"] == plain.n_params + 18 and layout["n_neurons"] == 6 + 8 + 3
+    assert LifShape.of_layout(layout) == shape != plain == LifShape.of_layout(plain.layout())
+    with pytest.raises(ValueError, match="hidden_neurons >= 1"):
+        LifShape.of_layout({**layout, "hidden_neurons": 0})
+    for bad in (lambda: LifShape(6, 3, 0, True), lambda: Architecture(hidden_skip=True)):
+        with pytest.raises(ValueError, match="hidden_skip must be false unless hidden_neurons > 0"):
+            bad()
+    assert Architecture(8, True).shape(6, 3) == shape
+    p = unpack(shape, np.random.default_rng(1).normal(size=(2, shape.n_params)))
+    assert p.names()[-1] == "W_skip" and p.W_skip.shape == (2, 3, 6)
+    assert p.rows([1]).W_skip.shape == (1, 3, 6)
+    theta = np.random.default_rng(1).normal(size=(2, shape.n_params))
+    round_trip = pack(shape, **{k: np.asarray(v) for k, v in p.as_dict(1).items()})
+    np.testing.assert_allclose(round_trip, theta[1], rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="blocks are"):
+        pack(plain, **{k: np.asarray(v) for k, v in p.as_dict(1).items()})

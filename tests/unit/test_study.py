@@ -520,13 +520,24 @@ def test_every_method_describes_its_config():
                 assert "futility" in text and "candidate gate" in text, name
 
 
-def test_network_sizes_beside_every_row():
+def test_network_sizes_beside_every_row(monkeypatch):
     assert catalogue.network_size("mh_default", "CartPole-v1") == (6, 16)
     assert catalogue.network_size("mh_default", "Acrobot-v1") == (9, 33)
     # a hidden layer of 8: 6 inputs + 8 + 3 outputs; W_in 8x6, W_out 3x8, W_lateral 3x3, and
     # alpha, mu of 8 + 3 neurons
     assert catalogue.network_size("hidden_8", "Acrobot-v1") == (17, 48 + 24 + 9 + 16 + 6)
     assert catalogue.network_size("dqn_zoo", "CartPole-v1") == (518, 1280 + 65792 + 514)
+    # and its skip path (hidden_skip): W_skip 3x6 more, the same neurons; the engine runs it
+    hidden_8 = catalogue.METHODS["hidden_8"]
+    skip = {**hidden_8, "make": lambda env: {**hidden_8["make"](env), "hidden_skip": True}}
+    monkeypatch.setitem(catalogue.METHODS, "hidden_8_skip", skip)
+    assert catalogue.network_size("hidden_8_skip", "Acrobot-v1") == (17, 103 + 18)
+    assert "hidden_neurons=8, hidden_skip=True" in catalogue.method_config_text(
+        "hidden_8_skip", "Acrobot-v1"
+    )
+    engine = sm.Engine("Acrobot-v1", 2, hidden_neurons=8, hidden_skip=True)
+    assert engine.shape.hidden_skip and engine.n_params == 103 + 18
+    engine.close()
     assert report.size_text({"neurons": 10, "n_params": 40}) == "10 (40)"
     assert report.size_text({}) == "—"  # a row written before sizes were recorded
 

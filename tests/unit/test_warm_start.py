@@ -163,3 +163,27 @@ def test_a_resumed_warm_start_goes_on_as_the_unbroken_run(tmp_path, source):
     # resumed without the warm start (or from another source), the file is refused
     with pytest.raises(checkpoint.CheckpointError, match="warm-started from .*from the prior"):
         checkpoint.load(path, cfg, 16, 7)
+
+
+def test_a_skip_network_warm_starts_only_a_skip_network(tmp_path, capsys):
+    """hidden_skip:=true: a warm start from a run with the skip path starts every chain at its
+    theta (W_skip included) when the new run has the skip path too; a run with the same hidden
+    layer but no skip path is refused (the layout kinds differ), and so is hidden_skip:=true
+    without a hidden layer."""
+    src = tmp_path / "skip"
+    assert train(src, "--seed", "3", "hidden_neurons:=2", "hidden_skip:=true") == 0
+    best = read(src / "best_params.json")
+    assert best["layout"]["kind"] == "snn_policy/lif-2layer-skip/v1" and "W_skip" in best["values"]
+    new = tmp_path / "new"
+    skip = ("hidden_neurons:=2", "hidden_skip:=true")
+    assert train(new, "--seed", "4", "--init", str(src), "--episodes", "4", *skip) == 0
+    s = read(new / "summary.json")
+    assert s["hidden_skip"] and s["config"]["init"]["theta"] == best["theta"]
+    capsys.readouterr()
+    for argv, says in (
+        (("--init", str(src), "hidden_neurons:=2"), "kind='snn_policy/lif-2layer/v1'"),
+        (("hidden_skip:=true",), "hidden_skip must be false unless hidden_neurons > 0"),
+    ):
+        assert train(tmp_path / "refused", *argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith("configuration error:") and says in err

@@ -10,7 +10,8 @@ best_params.json (written by snn_mh_core.run_folder) holds everything the networ
     env_id     the task it was trained on
     proposal_id, score   which sample it is and its training score
     layout     the LIF layout the policy announced (kind, obs_dim, n_actions, hidden_neurons
-               of a network with a hidden layer, blocks)
+               of a network with a hidden layer, blocks; the kind tells a network with the
+               skip path, snn_mh_core.lif.SKIP_LAYOUT_KIND, from one without)
     theta      the unconstrained parameter vector, n_params values
     values     the constrained values by block name (optional: a check of theta)
     settings   sim_steps M, input_scale, readout, membrane_state, device (the emulated chip)
@@ -113,6 +114,7 @@ class DeployedNetwork:
             f"{self.path}: proposal {self.proposal_id} of {self.env_id or 'an unnamed task'}, "
             f"{self.shape.obs_dim} inputs, "
             + (f"{self.shape.hidden_neurons} hidden, " if self.shape.hidden_neurons else "")
+            + ("a skip path, " if self.shape.hidden_skip else "")
             + f"{self.shape.n_actions} actions, "
             f"{self.shape.n_params} parameters, sim_steps={self.sim_steps}, "
             f"input_scale={scale_text(self.input_scale)}"
@@ -173,7 +175,9 @@ def from_payload(payload, path: str = FILE_NAME) -> DeployedNetwork:
         if layout.get(key) != expected[key]:
             raise bad(
                 f"layout {key} is not that of the LIF network with {shape.obs_dim} inputs, "
-                f"{shape.hidden_neurons} hidden neurons and {shape.n_actions} actions (got "
+                f"{shape.hidden_neurons} hidden neurons"
+                + (", the skip path" if shape.hidden_skip else "")
+                + f" and {shape.n_actions} actions (got "
                 f"{layout.get(key)!r}, expected {expected[key]!r})"
             )
     theta = payload.get("theta")

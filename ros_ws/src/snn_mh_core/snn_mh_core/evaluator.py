@@ -29,8 +29,10 @@ class BatchEvaluator:
         randomization=None,
         envs=None,
         hidden_neurons: int = 0,
+        hidden_skip: bool = False,
     ):
-        """`hidden_neurons`: the network's hidden layer (snn_mh_core.lif.Architecture; 0: none);
+        """`hidden_neurons`, `hidden_skip`: the network's hidden layer and its skip path
+        (snn_mh_core.lif.Architecture; 0, False: none);
         `randomization`: a snn_mh_core.randomization.Randomization (see make_batch); `envs`:
         any batch of `batch_size` slots with the numpy batches' interface (e.g. the rig model,
         rig_emulator.lockstep) to run instead of make_batch's; `input_scale` None (or nan): the
@@ -40,7 +42,9 @@ class BatchEvaluator:
         )  # same numbers whether vectorised or not
         self.batch_size = batch_size
         self.info = self.envs.info
-        self.shape = LifShape(self.info["obs_dim"], self.info["n_actions"], hidden_neurons)
+        self.shape = LifShape(
+            self.info["obs_dim"], self.info["n_actions"], hidden_neurons, hidden_skip
+        )
         self.pool = LifPool(
             self.shape,
             batch_size,

@@ -221,7 +221,14 @@ def main(argv=None) -> int:
         print(f"configuration error: {exc}", file=sys.stderr)
         return 2
     evaluator = BatchEvaluator(
-        net.env_id, args.episodes, net.sim_steps, net.input_scale, net.device, envs=envs
+        net.env_id,
+        args.episodes,
+        net.sim_steps,
+        net.input_scale,
+        net.device,
+        envs=envs,
+        hidden_neurons=net.shape.hidden_neurons,  # the file's network, hidden layer and all
+        hidden_skip=net.shape.hidden_skip,
     )
     try:
         figure = run_hold(net.theta_array, envs, seeds_for_test(args.episodes), evaluator)

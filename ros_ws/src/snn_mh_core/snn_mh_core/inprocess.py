@@ -11,7 +11,7 @@ measured against, and a fast path for users who only want the algorithm.
         [--init RUN] [name:=value ...]
 
 name:=value sets an mh_sampler parameter, or the network's architecture (snn_policy's
-hidden_neurons, snn_mh_core.lif.Architecture).
+hidden_neurons and hidden_skip, snn_mh_core.lif.Architecture).
     python -m snn_mh_core.inprocess ...          (the same, with only this package installed)
 """
 
@@ -27,7 +27,7 @@ from snn_mh_core.chains import ChainSet
 from snn_mh_core.config import TrainConfig, flat_defaults, resolve_reward_shift
 from snn_mh_core.episode_runner import EnvSpecError, env_info, make_env
 from snn_mh_core.evaluator import BatchEvaluator
-from snn_mh_core.lif import Architecture, DeviceModel, LifShape, policy_settings
+from snn_mh_core.lif import Architecture, DeviceModel, policy_settings
 from snn_mh_core.mh import BlockScales
 from snn_mh_core.params import from_flat, param_table
 from snn_mh_core.randomization import Randomization, parse_randomize
@@ -47,11 +47,12 @@ def train_inprocess(
     randomization: Randomization | None = None,
     init: WarmStart | None = None,
     hidden_neurons: int = 0,
+    hidden_skip: bool = False,
 ) -> ChainSet:
     """Train on `env_id` (with `randomization`: a rig drawn per episode, CartPole-v1 only;
     with `init`: every chain starts at that warm start's theta, snn_mh_core.warm_start;
-    `input_scale` None: the task's, snn_mh_core.task_defaults; `hidden_neurons`: the
-    network's hidden layer, 0 = none)."""
+    `input_scale` None: the task's, snn_mh_core.task_defaults; `hidden_neurons`,
+    `hidden_skip`: the network's hidden layer, 0 = none, and its skip path)."""
     evaluator = BatchEvaluator(
         env_id,
         batch_size,
@@ -60,6 +61,7 @@ def train_inprocess(
         device,
         randomization=randomization,
         hidden_neurons=hidden_neurons,
+        hidden_skip=hidden_skip,
     )
     try:
         info = evaluator.info
@@ -132,7 +134,7 @@ def main(argv=None) -> int:
         "params",
         nargs="*",
         metavar="NAME:=VALUE",
-        help="mh_sampler parameters, and snn_policy's hidden_neurons",
+        help="mh_sampler parameters, and snn_policy's hidden_neurons and hidden_skip",
     )
     args = ap.parse_args(argv)
     network = {spec.name: spec.default for spec in param_table(Architecture)}
@@ -182,7 +184,7 @@ def main(argv=None) -> int:
         env.close()
         params = resolve_reward_shift(params, info["max_episode_steps"])
         config = TrainConfig.from_flat(params)
-        shape = LifShape(info["obs_dim"], info["n_actions"], architecture.hidden_neurons)
+        shape = architecture.shape(info["obs_dim"], info["n_actions"])
         layout = shape.layout()
         if args.input_scale == 0.0:
             print(
@@ -214,6 +216,7 @@ def main(argv=None) -> int:
         randomization=randomization,
         init=init,
         hidden_neurons=architecture.hidden_neurons,
+        hidden_skip=architecture.hidden_skip,
     )
     wall = time.monotonic() - started
     run_config = {

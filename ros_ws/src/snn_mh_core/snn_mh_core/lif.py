@@ -17,6 +17,14 @@ With a hidden layer (H > 0; feed-forward, no lateral weights of its own), at ste
 The hidden spikes of step m drive the outputs in the same step m (a feed-forward edge has
 no delay); the output's lateral weights carry the previous step's spikes, as for H = 0.
 
+A skip path (hidden_skip, H > 0 only) adds a direct input -> output current, constant over the
+M steps like W_in · s is for the hidden layer:
+
+    J[m]  = W_out · h[m] + W_skip · s + W_lateral · u[m-1]                 (added in this order)
+
+so a network with a silent hidden layer (or W_out = 0) is still the one-layer network with
+W_in := W_skip.
+
 The observation s is held constant for the M simulation steps of one environment step.
 The network has obs_dim input neurons (the observation itself, as in the paper's
 "6 neurons (4 input, 2 output)"), H hidden LIF neurons and one LIF output neuron per action.
@@ -30,6 +38,7 @@ The learnable parameters live in an unconstrained vector theta (what MH samples)
     H = 0:  theta = [ W_in (A*O) | W_lateral (A*A) | alpha_raw (A) | mu_raw (A) ]
     H > 0:  theta = [ W_in (H*O) | W_out (A*H) | W_lateral (A*A) | alpha_hidden_raw (H) |
                       mu_hidden_raw (H) | alpha_raw (A) | mu_raw (A) ]
+    skip:   theta = [ the H > 0 blocks | W_skip (A*O) ]   (its own layout kind)
     alpha = sigmoid(alpha_raw)  in (0, 1)        per neuron (alpha_hidden alike)
     mu    = exp(mu_raw)         in (0, inf)      per neuron (mu_hidden alike)
 
@@ -48,7 +57,9 @@ from snn_mh_core.params import in_range, param, validate
 
 LAYOUT_KIND = "snn_policy/lif-1layer/v1"  # hidden_neurons 0: the paper's network
 HIDDEN_LAYOUT_KIND = "snn_policy/lif-2layer/v1"  # hidden_neurons > 0
-LAYOUT_KINDS = (LAYOUT_KIND, HIDDEN_LAYOUT_KIND)
+SKIP_LAYOUT_KIND = "snn_policy/lif-2layer-skip/v1"  # hidden_neurons > 0 and hidden_skip
+LAYOUT_KINDS = (LAYOUT_KIND, HIDDEN_LAYOUT_KIND, SKIP_LAYOUT_KIND)
+SKIP_RULE = "false unless hidden_neurons > 0"  # hidden_skip's constraint (a skip needs a layer)
 MAX_HIDDEN = 256  # the largest hidden layer a layout may announce
 READOUT = (
     "argmax spike count over sim_steps; ties: larger final membrane potential, then lowest index"
@@ -67,10 +78,17 @@ def logit(p):
     return np.log(p) - np.log1p(-p)
 
 
+def skip_problem(hidden_neurons: int, hidden_skip: bool) -> str | None:
+    """Why hidden_skip cannot be set with hidden_neurons (SKIP_RULE), or None."""
+    if hidden_skip and not hidden_neurons:
+        return f"hidden_skip must be {SKIP_RULE}, got true with hidden_neurons {hidden_neurons}"
+    return None
+
+
 @dataclass(frozen=True)
 class Architecture:
-    """The network's size beyond what the plant fixes (its inputs and actions): one setting,
-    a parameter of snn_policy and of the in-process trainer."""
+    """The network's shape beyond what the plant fixes (its inputs and actions): parameters
+    of snn_policy and of the in-process trainer."""
 
     hidden_neurons: int = param(
         0,
@@ -78,22 +96,38 @@ class Architecture:
         "(feed-forward; 0 = the paper's one-layer network)",
         in_range(0, MAX_HIDDEN),
     )
+    hidden_skip: bool = param(
+        False,
+        "with a hidden layer, also a direct input -> output current W_skip · s (J = W_out h + "
+        "W_skip s + W_lateral u; theta gets the block W_skip, the layout its own kind); "
+        "recommended whenever hidden_neurons > 0 (docs/model.md)",
+        (None, SKIP_RULE),
+    )
 
     def __post_init__(self):
         validate(self)
+        problem = skip_problem(self.hidden_neurons, self.hidden_skip)
+        if problem:
+            raise ValueError(problem)
+
+    def shape(self, obs_dim: int, n_actions: int) -> "LifShape":
+        """The network of this architecture for a plant's observation and action sizes."""
+        return LifShape(obs_dim, n_actions, self.hidden_neurons, self.hidden_skip)
 
 
 @dataclass(frozen=True)
 class LifShape:
-    """Sizes of the network; everything else follows from these three numbers."""
+    """Sizes of the network (and whether it has the skip path); everything else follows."""
 
     obs_dim: int
     n_actions: int
     hidden_neurons: int = 0
+    hidden_skip: bool = False  # W_skip · s into the outputs (H > 0 only; Architecture)
 
     def __post_init__(self):
         for name in ("obs_dim", "n_actions", "hidden_neurons"):  # (numpy integers too)
             object.__setattr__(self, name, int(getattr(self, name)))
+        object.__setattr__(self, "hidden_skip", bool(self.hidden_skip))
         if self.obs_dim < 1 or self.n_actions < 2:
             raise ValueError(
                 f"need obs_dim >= 1 and n_actions >= 2, got {self.obs_dim}, {self.n_actions}"
@@ -102,6 +136,9 @@ class LifShape:
             raise ValueError(
                 f"hidden_neurons must be in [0, {MAX_HIDDEN}], got {self.hidden_neurons}"
             )
+        problem = skip_problem(self.hidden_neurons, self.hidden_skip)
+        if problem:
+            raise ValueError(problem)
 
     @property
     def n_neurons(self) -> int:
@@ -109,6 +146,8 @@ class LifShape:
 
     @property
     def kind(self) -> str:
+        if self.hidden_skip:
+            return SKIP_LAYOUT_KIND
         return HIDDEN_LAYOUT_KIND if self.hidden_neurons else LAYOUT_KIND
 
     def blocks(self):
@@ -129,7 +168,7 @@ class LifShape:
             ("mu_hidden", (H,), "exp", "mu_hidden > 0"),
             ("alpha", (A,), "sigmoid", "0 < alpha < 1"),
             ("mu", (A,), "exp", "mu > 0"),
-        )
+        ) + ((("W_skip", (A, Ob), "identity", "real"),) if self.hidden_skip else ())
 
     @property
     def n_params(self) -> int:
@@ -166,7 +205,7 @@ class LifShape:
         if kind not in LAYOUT_KINDS:
             raise ValueError(f"layout kind {kind!r} is not one of {', '.join(LAYOUT_KINDS)}")
         sizes = [layout.get("obs_dim"), layout.get("n_actions")]
-        if kind == HIDDEN_LAYOUT_KIND:
+        if kind in (HIDDEN_LAYOUT_KIND, SKIP_LAYOUT_KIND):
             sizes.append(layout.get("hidden_neurons"))
             if (
                 not isinstance(sizes[2], numbers.Integral)
@@ -178,7 +217,7 @@ class LifShape:
             raise ValueError(f"a {kind} layout has no hidden_neurons")
         if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in sizes):
             raise ValueError(f"layout obs_dim/n_actions must be integers, got {sizes[:2]!r}")
-        return cls(*sizes)
+        return cls(*sizes, hidden_skip=kind == SKIP_LAYOUT_KIND)
 
 
 @dataclass
@@ -192,11 +231,14 @@ class LifParams:
     W_out: np.ndarray | None = None  # (B, A, H)
     alpha_hidden: np.ndarray | None = None  # (B, H)
     mu_hidden: np.ndarray | None = None  # (B, H)
+    W_skip: np.ndarray | None = None  # (B, A, O): the skip path (hidden_skip)
 
     def names(self) -> tuple[str, ...]:
         """The fields this network has."""
         base = ("W_in", "W_lateral", "alpha", "mu")
-        return base if self.W_out is None else base + ("W_out", "alpha_hidden", "mu_hidden")
+        if self.W_out is not None:
+            base += ("W_out", "alpha_hidden", "mu_hidden")
+        return base if self.W_skip is None else base + ("W_skip",)
 
     def rows(self, rows) -> "LifParams":
         """The networks of `rows` (a slice or index array)."""
@@ -227,7 +269,8 @@ def unpack(shape: LifShape, theta) -> LifParams:
 
 def pack(shape: LifShape, W_in, W_lateral, alpha, mu, **hidden) -> np.ndarray:
     """Inverse of unpack for one network: constrained values -> theta (n_params,).  A network
-    with a hidden layer also takes W_out, alpha_hidden and mu_hidden (keywords)."""
+    with a hidden layer also takes W_out, alpha_hidden and mu_hidden (keywords), and W_skip
+    with the skip path."""
     values = {"W_in": W_in, "W_lateral": W_lateral, "alpha": alpha, "mu": mu, **hidden}
     names = [name for name, *_ in shape.blocks()]
     if set(values) != set(names):
@@ -248,9 +291,10 @@ class DeviceModel:
     """Non-idealities of an analog neuromorphic chip running the network (all off by default).
 
     Every layer is on the chip: the hidden layer's weights and neurons (hidden_neurons > 0)
-    get the same non-idealities as the output layer's.
+    and the skip path's weights (hidden_skip) get the same non-idealities as the output
+    layer's.
 
-    weight_bits         every weight matrix (W_in, W_out, W_lateral) is programmed as signed
+    weight_bits         every weight matrix (W_in, W_out, W_lateral, W_skip) is programmed as signed
                         N-bit levels (per matrix, scale = max|w| / (2^(N-1) - 1)); 0 = exact.
     mismatch_std        fixed-pattern mismatch, drawn once per device (device_seed): every
                         weight, threshold mu and decay alpha is multiplied by
@@ -296,7 +340,7 @@ class DeviceModel:
     def apply(self, shape: LifShape, p: LifParams, episode_seed: int | None = None) -> LifParams:
         """The network as this device runs it (in the episode with `episode_seed`)."""
         values = {name: getattr(p, name) for name in p.names()}
-        weights = [w for w in ("W_in", "W_lateral", "W_out") if w in values]
+        weights = [w for w in ("W_in", "W_lateral", "W_out", "W_skip") if w in values]
         if self.weight_bits:
             for w in weights:
                 values[w] = quantize(values[w], self.weight_bits)
@@ -307,9 +351,12 @@ class DeviceModel:
         if self.mismatch_std and chip is not None:
             rng = np.random.default_rng(chip)
             gain = lambda x: 1.0 + self.mismatch_std * rng.standard_normal(x.shape[1:])  # noqa: E731
-            # drawn in this order (the one-layer network's first, as it always was)
-            for w, alpha, mu in (("W_in", None, None), ("W_lateral", "alpha", "mu")) + (
-                (("W_out", "alpha_hidden", "mu_hidden"),) if "W_out" in values else ()
+            # drawn in this order (the one-layer network's first, as it always was; then the
+            # hidden layer's, then the skip path's)
+            for w, alpha, mu in (
+                (("W_in", None, None), ("W_lateral", "alpha", "mu"))
+                + ((("W_out", "alpha_hidden", "mu_hidden"),) if "W_out" in values else ())
+                + ((("W_skip", None, None),) if "W_skip" in values else ())
             ):
                 values[w] = values[w] * gain(values[w])
                 if alpha is not None:
@@ -424,11 +471,13 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None, Vh=None):
     independently of the others, bit for bit, whatever B is: a batch gives exactly the B = 1
     results.  noise(shape) -> membrane noise added at every step (None: no noise), to the
     hidden layer's membranes first, then the outputs'.  Vh: the hidden layer's membranes
-    (B, H) of a network with one (p.W_out set), else ignored.
+    (B, H) of a network with one (p.W_out set), else ignored.  p.W_skip set: the skip path's
+    W_skip · s is added to W_out · h[m] at every step.
     """
     counts = np.zeros_like(V)
     leak = 1.0 - p.alpha
     hidden = p.W_out is not None
+    skip = None if p.W_skip is None else np.einsum(DRIVE, p.W_skip, s)  # W_skip·s, constant
     if hidden:  # Vh[m] = αh Vh[m-1] + (1-αh) W_in·s;  h[m] = [Vh[m] >= μh];  drive = W_out·h[m]
         drive_h, leak_h = np.einsum(DRIVE, p.W_in, s), 1.0 - p.alpha_hidden
     else:
@@ -441,6 +490,8 @@ def simulate(p: LifParams, V, u, s, sim_steps: int, noise=None, Vh=None):
             fired_h = Vh >= p.mu_hidden
             Vh = np.where(fired_h, 0.0, Vh)  # reset to 0 after a spike
             drive = np.einsum(RECURRENT, p.W_out, fired_h.astype(np.float64))  # W_out · h[m]
+            if skip is not None:
+                drive = drive + skip  # + W_skip · s
         J = drive + np.einsum(RECURRENT, p.W_lateral, u)  # J[m] = drive + W_lateral·u[m-1]
         V = p.alpha * V + leak * J  # V[m] = αV[m-1] + (1-α)J[m]
         if noise is not None:
@@ -463,11 +514,12 @@ class LifSingle:
     W_lateral · u[m-1] takes only 2^A values, one per spike pattern u in {0, 1}^A, each computed
     once by simulate's own einsum; so does the hidden layer's current into the outputs
     W_out · h[m], per hidden spike pattern h, computed (by simulate's einsum) the first time a
-    pattern occurs and kept; the rest is elementwise (one rounding per operation, in numpy as
-    in Python):
+    pattern occurs and kept; the skip path's W_skip · s is simulate's einsum once per
+    environment step; the rest is elementwise (one rounding per operation, in numpy as in
+    Python):
 
         Vh = alpha_h · Vh + (1 - alpha_h) · drive_h      (hidden layer, H > 0)
-        h = Vh >= mu_h;  Vh = 0 where h;  drive = out[h]
+        h = Vh >= mu_h;  Vh = 0 where h;  drive = out[h]  (+ skip, with the skip path)
         J = drive + lateral[u]        V = alpha · V + (1 - alpha) · J
         fired = V >= mu               V = 0 where fired;  counts += fired
 
@@ -514,6 +566,7 @@ class LifSingle:
             self.hidden_neurons = range(H)
             self.Vh = net.Vh[0].tolist()
             self.out: dict[tuple, list] = {}  # hidden spike pattern -> W_out · h, simulate's
+        self.W_skip = p.W_skip  # (None: no skip path)
 
     def reset(self) -> None:
         """Membrane potentials and spikes back to zero (the start of an episode)."""
@@ -551,6 +604,7 @@ class LifSingle:
         if hidden:
             drive_h, Vh, hidden_neurons = drive, self.Vh, self.hidden_neurons
             alpha_h, leak_h, mu_h = self.alpha_h, self.leak_h, self.mu_h
+            skip = None if self.W_skip is None else np.einsum(DRIVE, self.W_skip, s)[0].tolist()
         for _ in range(self.sim_steps):
             if hidden:
                 fired = [0] * len(Vh)
@@ -560,6 +614,8 @@ class LifSingle:
                         fired[h], v = 1, 0.0
                     Vh[h] = v
                 drive = self._out(tuple(fired))  # W_out · h[m]
+                if skip is not None:  # + W_skip · s
+                    drive = [o + k for o, k in zip(drive, skip)]
             lat, pattern = lateral[pattern], 0
             for a in neurons:
                 v = alpha[a] * V[a] + leak[a] * (drive[a] + lat[a])  # V[m] = αV[m-1] + (1-α)J[m]

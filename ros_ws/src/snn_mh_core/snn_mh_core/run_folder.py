@@ -16,6 +16,7 @@ import numpy as np
 from snn_mh_core import best_params as params_file
 from snn_mh_core.chains import ChainSet
 from snn_mh_core.confidence import test_interval
+from snn_mh_core.lif import SKIP_LAYOUT_KIND
 from snn_mh_core.seeds import SEED_RULES, TEST_SEED_BASE
 
 # the files every front end writes into a run folder
@@ -129,6 +130,7 @@ def summarize(
         "solved": final["solved"],  # on the test episodes
         "n_neurons": layout["n_neurons"],
         "hidden_neurons": layout.get("hidden_neurons", 0),
+        "hidden_skip": layout.get("kind") == SKIP_LAYOUT_KIND,
         "n_params": layout["n_params"],
         "wall_time_s": wall_time_s,
         "transport": transport,

@@ -1,7 +1,8 @@
 """snn_policy node: the LIF SNN answering plant states with actions.
 
     sub  plant/info          (LATCHED_QOS)   sizes the network (obs_dim inputs, n_actions outputs;
-                                             hidden_neurons, a parameter, in between)
+                                             hidden_neurons and hidden_skip, parameters,
+                                             in between)
     pub  policy/layout       (LATCHED_QOS)   parameter layout + settings, for the sampler
     sub  mh/episode_request  (CONTROL_QOS)   the parameters theta of one episode
     sub  plant/state         (STEP_QOS)      [episode_id, attempt, step, obs...]
@@ -57,7 +58,7 @@ from snn_mh_core.best_params import (
     check_against,
     load_best_params,
 )
-from snn_mh_core.lif import LifPool, LifShape, policy_settings, scale_text
+from snn_mh_core.lif import Architecture, LifPool, LifShape, policy_settings, scale_text
 from snn_mh_core.params import is_auto
 from snn_mh_core.task_defaults import resolve_input_scale
 from snn_policy.settings import PARAMETERS, split
@@ -73,7 +74,7 @@ class SnnPolicy(Node):
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         self.sim_steps, self.input_scale = settings.sim_steps, settings.input_scale
-        self.hidden_neurons = architecture.hidden_neurons
+        self.architecture = architecture  # the hidden layer and its skip path
         self.max_episodes, self.orphan_timeout_s = settings.max_episodes, settings.orphan_timeout_s
         self.deployed: DeployedNetwork | None = None
         if settings.params_file:
@@ -131,13 +132,14 @@ class SnnPolicy(Node):
                 ("sim_steps", self.sim_steps, net.sim_steps),
                 ("input_scale", self.input_scale, net.input_scale),
                 ("device", self.device.as_dict(), net.device.as_dict()),
-                ("hidden_neurons", self.hidden_neurons, net.shape.hidden_neurons),
+                ("hidden_neurons", self.architecture.hidden_neurons, net.shape.hidden_neurons),
+                ("hidden_skip", self.architecture.hidden_skip, net.shape.hidden_skip),
             )
             if mine != theirs and not (name == "input_scale" and is_auto(mine))
         ]
         self.deployed = net
         self.sim_steps, self.input_scale, self.device = net.sim_steps, net.input_scale, net.device
-        self.hidden_neurons = net.shape.hidden_neurons
+        self.architecture = Architecture(net.shape.hidden_neurons, net.shape.hidden_skip)
         self.get_logger().info(
             f"deploying {net.describe()}"
             + (
@@ -163,7 +165,7 @@ class SnnPolicy(Node):
                 if not self.finished.done():
                     self.finished.set_result(EXIT_CONFIG_ERROR)
                 return DROPPED
-        shape = LifShape(info.obs_dim, info.n_actions, self.hidden_neurons)
+        shape = self.architecture.shape(info.obs_dim, info.n_actions)
         if shape == self.shape:
             return TAKEN
         if self.shape is not None and not confirmed:
