@@ -38,7 +38,7 @@ import numpy as np
 
 from snn_mh_core.lif import DeviceModel, LifNetwork, LifPool, pack, unpack
 from snn_mh_core.nir_export import NIR_FILE, export_run, graph_from_params, load_network
-from snn_mh_core.nir_sim import NirPolicy
+from snn_mh_core.nir_sim import NirPolicy, schedule
 from snn_mh_core.seeds import seeds_for_test
 
 
@@ -119,25 +119,39 @@ class Ours:
 
 
 def fold_scale(graph):
-    """The graph with every Scale node folded into the Linear it feeds (W diag(s)): what Norse
+    """The graph with every Scale node folded into the Linears it feeds (W diag(s); w_in, and
+    w_skip of a network with the skip path): what Norse
     needs, whose importer (1.1.0) has no Scale mapping and drops the node without a word (the
     observation then reaches w_in unscaled).  Exact for the power-of-two scales of the task
     defaults (snn_mh_core.task_defaults), within rounding otherwise."""
     nodes, edges = dict(graph.nodes), list(graph.edges)
     for name in [n for n, node in nodes.items() if isinstance(node, nir.Scale)]:
         into = [b for a, b in edges if a == name]
-        if len(into) != 1 or not isinstance(nodes[into[0]], nir.Linear):
-            raise ValueError(f"Scale node {name!r} does not feed exactly one Linear")
-        target = into[0]
-        nodes[target] = nir.Linear(weight=nodes[target].weight * nodes[name].scale[None, :])
+        if not into or not all(isinstance(nodes[b], nir.Linear) for b in into):
+            raise ValueError(f"Scale node {name!r} does not feed Linear nodes only")
         sources = [a for a, b in edges if b == name]
-        edges = [(a, b) for a, b in edges if name not in (a, b)] + [(a, target) for a in sources]
+        for target in into:
+            nodes[target] = nir.Linear(weight=nodes[target].weight * nodes[name].scale[None, :])
+        # each (scale, target) edge becomes (source, target), in its place (the order of sums)
+        edges = [
+            new
+            for a, b in edges
+            if b != name
+            for new in ([(s, b) for s in sources] if a == name else [(a, b)])
+        ]
         del nodes[name]
     return nir.NIRGraph(nodes=nodes, edges=edges, metadata=graph.metadata)
 
 
 class Norse:
-    """norse.torch.from_nir on the graph with its Scale node folded into w_in (fold_scale)."""
+    """norse.torch.from_nir on the graph with its Scale node folded into w_in (fold_scale),
+    run in the graph's topological order (nir_sim.schedule).  The importer's executor
+    (nirtorch 2.6 GraphExecutor) lists the nodes depth-first in pre-order from the input, so a
+    node with two feed-forward inputs (lif of a network with the skip path: w_out and w_skip)
+    runs before its second branch and gets that branch's output of the previous step (zero at
+    the start): a one-step delay the graph does not have.  Every other graph of the export
+    runs in the same order either way (its Output node last: the executor returns the last
+    node's output)."""
 
     def __init__(self, graph, double=False):
         import torch
@@ -153,10 +167,15 @@ class Norse:
                 if isinstance(t, np.ndarray)
                 else original(t).to(torch.float64)
             )
+        folded = fold_scale(graph)
         try:
-            self.module = from_nir(fold_scale(graph), dt=float(graph.metadata["dt"]))
+            self.module = from_nir(folded, dt=float(graph.metadata["dt"]))
         finally:
             import_nir._to_tensor = original
+        # (the executor returns what its last node returns: the Output node stays last)
+        rank = {name: i for i, name in enumerate(schedule(folded.nodes, list(folded.edges))[0])}
+        outputs = {n for n, node in folded.nodes.items() if isinstance(node, nir.Output)}
+        self.module.execution_order.sort(key=lambda n: (n.name in outputs, rank[n.name]))
         self.neuron = feeding_node(graph)
 
     def reset(self):

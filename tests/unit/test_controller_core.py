@@ -30,9 +30,9 @@ from snn_policy.controller_settings import ControllerSettings
 CARTPOLE = (("cart", "cart", "pole", "pole"), ("position", "velocity", "position", "velocity"))
 
 
-def write_run(folder, theta, sim_steps=8, hidden_neurons=0):
+def write_run(folder, theta, sim_steps=8, hidden_neurons=0, hidden_skip=False):
     """A run folder with a best_params.json of a CartPole network."""
-    shape = LifShape(4, 2, hidden_neurons)
+    shape = LifShape(4, 2, hidden_neurons, hidden_skip)
     folder.mkdir(parents=True, exist_ok=True)
     payload = {
         "env_id": "CartPole-v1",
@@ -184,15 +184,20 @@ def test_the_nir_file_gives_the_actions_of_best_params(run):
     assert [net.act(o) for o in obs] == [nir_net.act(o) for o in obs]
 
 
-def test_a_network_with_a_hidden_layer_runs_the_lean_path_and_its_nir_file_agrees(tmp_path):
-    """hidden_neurons > 0 on the controller: LifSingle (the lean path) from best_params.json,
-    NirPolicy from the exported file, the same actions as the trained LifNetwork."""
-    shape = LifShape(4, 2, 8)
+@pytest.mark.parametrize("skip", [False, True])
+def test_a_network_with_a_hidden_layer_runs_the_lean_path_and_its_nir_file_agrees(tmp_path, skip):
+    """hidden_neurons > 0 (and hidden_skip) on the controller: LifSingle (the lean path) from
+    best_params.json, NirPolicy from the exported file, the same actions as the trained
+    LifNetwork."""
+    shape = LifShape(4, 2, 8, skip)
     theta = np.random.default_rng(5).normal(0.0, 2.0, shape.n_params)
-    run = write_run(tmp_path / "hidden", theta, hidden_neurons=8)
+    run = write_run(tmp_path / "hidden", theta, hidden_neurons=8, hidden_skip=skip)
     export_run(run)
     net, nir_net = load_network(str(run)), load_network(str(run / "policy.nir"))
     assert net.single is not None and "8 hidden" in net.describe()
+    assert ("skip path" in net.describe()) == skip and (
+        "w_skip" in nir_net.engine.sim.units
+    ) == skip
     ref = LifNetwork(shape, theta, sim_steps=8)
     obs = observations(300, seed=2)
     actions = [net.act(o) for o in obs]

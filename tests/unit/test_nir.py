@@ -137,6 +137,30 @@ def test_a_hidden_layer_is_a_second_lif_node(tmp_path):
     assert np.array_equal(g.metadata["mu_hidden"], p.mu_hidden[0])
 
 
+def test_the_skip_path_is_a_third_edge_into_the_output_lif_node(tmp_path):
+    """hidden_skip: w_skip (W_skip, (A, O)) takes the scaled input straight into lif, which
+    sums its incoming edges in the network's order: w_out, w_skip, w_lateral; the kind is the
+    skip layout's, and the file's edges read back in that order."""
+    shape = LifShape(4, 2, 5, hidden_skip=True)
+    theta = np.random.default_rng(9).normal(0, 1, shape.n_params)
+    p = unpack(shape, theta)
+    g = write_and_read(
+        graph_from_best_params(best_params_of(shape, theta, 6, [1.0, 0.5, 2.0, 1.0])),
+        tmp_path / "s.nir",
+    )
+    assert type(g.nodes["w_skip"]).__name__ == "Linear"
+    assert np.array_equal(g.nodes["w_skip"].weight, p.W_skip[0])  # (2, 4)
+    assert {("scale", "w_in"), ("scale", "w_skip"), ("w_skip", "lif")} <= set(g.edges)
+    assert [a for a, b in g.edges if b == "lif"] == ["w_out", "w_skip", "w_lateral"]
+    assert g.metadata["format"] == "snn_policy/lif-2layer-skip/v1"
+    assert "W_out h[m] + W_skip s + W_lateral u[m-1]" in g.metadata["discrete_update"]
+    plain = graph_from_best_params(best_params_of(LifShape(4, 2, 5), theta[: -2 * 4], 6))
+    assert "w_skip" not in plain.nodes  # (and the network without it is what it was)
+    with pytest.raises(ValueError, match="needs the hidden layer"):
+        graph_from_params(p.W_skip[0], p.W_lateral[0], p.alpha[0], p.mu[0], sim_steps=2,
+                          W_skip=p.W_skip[0])  # fmt: skip
+
+
 def test_a_membrane_exactly_at_threshold_fires_in_both():
     """V[1] = (1 - 0.5) * 2 = 1.0 = mu exactly: the network fires (V >= mu); NIR's v > v_thr
     must too.  Neuron 1 ends one ulp below its threshold and stays silent in both."""
@@ -195,22 +219,24 @@ def replay(policy: NirPolicy, observations):
 
 
 @pytest.mark.parametrize(
-    "env_id, input_scale, hidden",
+    "env_id, input_scale, hidden, skip",
     [
-        ("CartPole-v1", [1.0, 0.5, 2.0, 1.0], 0),
-        ("Acrobot-v1", 1.0, 0),
-        ("CartPole-v1", 0.5, 8),  # a hidden layer: two LIF layers in the graph
-        ("Acrobot-v1", [0.5, 0.5, 0.5, 0.5, 2.0, 2.0], 4),
+        ("CartPole-v1", [1.0, 0.5, 2.0, 1.0], 0, False),
+        ("Acrobot-v1", 1.0, 0, False),
+        ("CartPole-v1", 0.5, 8, False),  # a hidden layer: two LIF layers in the graph
+        ("Acrobot-v1", [0.5, 0.5, 0.5, 0.5, 2.0, 2.0], 4, False),
+        ("CartPole-v1", 0.5, 8, True),  # and the skip path: a third edge into lif
+        ("Acrobot-v1", [0.5, 0.5, 0.5, 0.5, 2.0, 2.0], 4, True),
     ],
 )
 def test_the_interpreter_acts_as_the_policy_on_recorded_episodes(
-    tmp_path, env_id, input_scale, hidden
+    tmp_path, env_id, input_scale, hidden, skip
 ):
     env = gym.make(env_id)
-    shape = LifShape(env.observation_space.shape[0], int(env.action_space.n), hidden)
+    shape = LifShape(env.observation_space.shape[0], int(env.action_space.n), hidden, skip)
     env.close()
     total, ties, spiking = 0, 0, 0
-    thetas = trained_looking_thetas(env_id, shape, 1 if hidden else 2, 11, input_scale)
+    thetas = trained_looking_thetas(env_id, shape, 1 if hidden and not skip else 2, 11, input_scale)
     for i, theta in enumerate(thetas):
         episodes = record_episodes(env_id, shape, theta, [100 + i, 200 + i], 8, input_scale)
         g = write_and_read(
@@ -304,25 +330,35 @@ def test_a_chip_per_episode_exports_the_network_without_mismatch():
     assert "mismatch_per_episode" in g.metadata["device"]["not_represented"]
 
 
-def test_export_of_a_run_with_a_hidden_layer_on_a_quantised_chip(tmp_path, capsys):
-    """make export of a network trained in-process with hidden_neurons:=6 on a 6-bit chip:
-    two LIF layers, the programmed (quantised) weights of both, and the same action as the
-    training network on every step of real CartPole episodes."""
+@pytest.mark.parametrize("skip", [False, True])
+def test_export_of_a_run_with_a_hidden_layer_on_a_quantised_chip(tmp_path, capsys, skip):
+    """make export of a network trained in-process with hidden_neurons:=6 (and hidden_skip:=
+    true) on a 6-bit chip: two LIF layers (and the skip edge), the programmed (quantised)
+    weights of every block, and the same action as the training network on every step of real
+    CartPole episodes."""
     run = tmp_path / "run"
     argv = ["--env", "CartPole-v1", "--seed", "1", "--episodes", "6", "--out", str(run)]
-    assert train_inprocess_main([*argv, "test_episodes:=1", "hidden_neurons:=6"]) == 0
+    argv += ["test_episodes:=1", "hidden_neurons:=6"] + (["hidden_skip:=true"] if skip else [])
+    assert train_inprocess_main(argv) == 0
     best = json.loads((run / "best_params.json").read_text())
     assert best["layout"]["hidden_neurons"] == 6 and "W_out" in best["values"]
+    assert ("W_skip" in best["values"]) == skip
+    assert json.loads((run / "summary.json").read_text())["hidden_skip"] == skip
     chip = DeviceModel(weight_bits=6)
     best["settings"]["device"] = chip.as_dict()
     (run / "best_params.json").write_text(json.dumps(best))
     assert export_main([str(run)]) == 0
-    assert "6 hidden + 2 LIF neurons" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "6 hidden + 2 LIF neurons" in out and ("skip path" in out) == skip
     g = nir.read(str(run / NIR_FILE))
     shape = LifShape.of_layout(best["layout"])
+    assert shape.hidden_skip == skip
     programmed = chip.apply(shape, unpack(shape, best["theta"]))
     assert np.array_equal(g.nodes["w_out"].weight, programmed.W_out[0])
     assert np.unique(g.nodes["w_in"].weight).size <= 2**5 - 1 + 2**5  # 6-bit levels
+    if skip:
+        assert np.array_equal(g.nodes["w_skip"].weight, programmed.W_skip[0])
+        assert np.unique(g.nodes["w_skip"].weight).size <= 2**5 - 1 + 2**5
     scale = best["settings"]["input_scale"]
     # any controller-looking theta of this shape, on the same chip
     for theta in [best["theta"], *trained_looking_thetas("CartPole-v1", shape, 1, 5, scale)]:
@@ -338,31 +374,39 @@ def test_export_of_a_run_with_a_hidden_layer_on_a_quantised_chip(tmp_path, capsy
             assert [int(net.step(o[None])[0][0]) for o in observations] == actions.tolist()
 
 
-def test_folding_the_scale_node_keeps_the_network_for_power_of_two_scales():
+@pytest.mark.parametrize("skip", [False, True])
+def test_folding_the_scale_node_keeps_the_network_for_power_of_two_scales(skip):
     """nir_agreement.fold_scale (for Norse, which drops Scale nodes): the folded graph acts as
-    the file does, bit for bit with the task's power-of-two input scales."""
-    shape = LifShape(6, 3, 5)
+    the file does, bit for bit with the task's power-of-two input scales (the skip path's
+    w_skip folded as w_in is, lif's edges in their order)."""
+    shape = LifShape(6, 3, 5, skip)
     scale = input_scale_for("Acrobot-v1")
     (theta,) = trained_looking_thetas("Acrobot-v1", shape, 1, 3, scale)
     g = graph_from_best_params(best_params_of(shape, theta, 8, scale))
     folded = nir_agreement.fold_scale(g)
     assert "scale" not in folded.nodes and ("input", "w_in") in folded.edges
+    if skip:
+        assert [a for a, b in folded.edges if b == "lif"] == ["w_out", "w_skip", "w_lateral"]
     (observations, actions) = record_episodes("Acrobot-v1", shape, theta, [7], 8, scale)[0]
     assert replay(NirPolicy(folded), observations)[0].tolist() == actions.tolist()
 
 
-def test_norse_reads_a_hidden_layer_network_back(tmp_path):
-    """Norse (only where it is installed: .venv-study) runs the exported two-layer graph, its
-    Scale node folded into w_in, to the same action on every step of real episodes."""
+@pytest.mark.parametrize("skip", [False, True])
+def test_norse_reads_a_hidden_layer_network_back(tmp_path, skip):
+    """Norse (only where it is installed: .venv-study) runs the exported two-layer graph (with
+    the skip path: three edges into lif), its Scale node folded into w_in (and w_skip), to
+    the same action on every step of real episodes."""
     pytest.importorskip("norse")
-    shape = LifShape(4, 2, 8)
+    shape = LifShape(4, 2, 8, skip)
     scale = input_scale_for("CartPole-v1")
     (theta,) = trained_looking_thetas("CartPole-v1", shape, 1, 21, scale)
     g = write_and_read(
         graph_from_best_params(best_params_of(shape, theta, 8, scale)), tmp_path / "n.nir"
     )
     norse, ours = nir_agreement.Norse(g, double=True), nir_agreement.Ours(g)
-    episodes = record_episodes("CartPole-v1", shape, theta, [3, 4], 8, scale)
+    episodes = record_episodes(
+        "CartPole-v1", shape, theta, [3, 4, 5, 6] if skip else [3, 4], 8, scale
+    )
     same, total, causes = nir_agreement.compare(
         norse, ours, episodes, 8, g.nodes["lif"].v_threshold
     )

@@ -27,6 +27,13 @@ the output neurons through W_out (feed-forward edges, no delay: the same step m)
     lif_hidden  nir.LIF(...)                      H neurons, from alpha_hidden and mu_hidden
     w_out       nir.Linear(W_out)      (A, H)     J[m] = W_out · h[m] + W_lateral · u[m-1]
 
+With the skip path as well (hidden_skip) a third edge into lif carries the input straight to
+the outputs (NIR sums a node's incoming edges; the graph lists lif's in the order the network
+adds them, w_out, w_skip, w_lateral):
+
+    [scale] ──▶ w_skip ──▶ lif          w_skip  nir.Linear(W_skip)  (A, O)
+                                        J[m] = W_out · h[m] + W_skip · s + W_lateral · u[m-1]
+
 Our discrete update (snn_mh_core.lif) at simulation step m of one environment step:
 
     J[m] = W_in · s + W_lateral · u[m-1]
@@ -153,9 +160,11 @@ def graph_from_params(
     W_out=None,
     alpha_hidden=None,
     mu_hidden=None,
+    W_skip=None,
 ):
     """The NIR graph of one network (constrained values, no batch dimension); W_out,
-    alpha_hidden and mu_hidden (all or none) give it the hidden layer."""
+    alpha_hidden and mu_hidden (all or none) give it the hidden layer, W_skip (with them)
+    the skip path."""
     import nir
 
     W_in = np.asarray(W_in, np.float64)
@@ -173,6 +182,11 @@ def graph_from_params(
         mu_hidden = _checked("mu_hidden", mu_hidden, (n_first,))
     else:
         A = n_first
+    skip = W_skip is not None
+    if skip and not hidden:
+        raise ExportError("W_skip (the skip path) needs the hidden layer (W_out, ...)")
+    if skip:
+        W_skip = _checked("W_skip", W_skip, (A, n_obs))
     W_in = _checked("W_in", W_in, (n_first, n_obs))
     W_lateral = _checked("W_lateral", W_lateral, (A, A))
     alpha, mu = _checked("alpha", alpha, (A,)), _checked("mu", mu, (A,))
@@ -196,6 +210,9 @@ def graph_from_params(
         nodes["lif_hidden"] = nir.LIF(**lif_constants(alpha_hidden, mu_hidden, dt))
         nodes["w_out"] = nir.Linear(weight=W_out.copy())
         edges += [("w_in", "lif_hidden"), ("lif_hidden", "w_out"), ("w_out", "lif")]
+        if skip:  # the input straight into lif, after w_out (the network's order of the sum)
+            nodes["w_skip"] = nir.Linear(weight=W_skip.copy())
+            edges += [(upstream, "w_skip"), ("w_skip", "lif")]
     else:
         edges.append(("w_in", "lif"))
     nodes["lif"] = nir.LIF(**lif)
@@ -206,10 +223,11 @@ def graph_from_params(
         "J[m] = W_in s + W_lateral u[m-1]"
         if not hidden
         else "Vh[m] = alpha_hidden Vh[m-1] + (1 - alpha_hidden) W_in s; h[m] = (Vh[m] >= "
-        "mu_hidden); Vh[m] <- 0 where h[m] = 1; J[m] = W_out h[m] + W_lateral u[m-1]"
+        f"mu_hidden); Vh[m] <- 0 where h[m] = 1; J[m] = W_out h[m] + "
+        f"{'W_skip s + ' if skip else ''}W_lateral u[m-1]"
     )
     metadata = {
-        "format": LifShape(n_obs, A, n_first if hidden else 0).kind,
+        "format": LifShape(n_obs, A, n_first if hidden else 0, skip).kind,
         "nir_version": str(nir.version),
         "dt": float(dt),
         "integration": "forward Euler, one step of dt per simulation step: "
@@ -235,7 +253,8 @@ def graph_from_params(
             ", and so are lif_hidden -> w_out -> lif (the hidden spikes of step m)"
             if hidden
             else ""
-        ),
+        )
+        + (", and w_skip -> lif" if skip else ""),
         "readout": READOUT,
         "readout_rule": "per environment step: counts = output spikes summed over the "
         "sim_steps steps; action = argmax counts; ties: larger lif.v after the last step "
@@ -333,6 +352,8 @@ def main(argv=None) -> int:
     neurons = f"{graph.nodes['lif'].tau.size} LIF neurons"
     if "lif_hidden" in graph.nodes:
         neurons = f"{graph.nodes['lif_hidden'].tau.size} hidden + {neurons}"
+    if "w_skip" in graph.nodes:
+        neurons += " (and the skip path)"
     dropped = graph.metadata["device"].get("not_represented")
     if dropped:
         print(f"[export] note: not represented in the file: {dropped}", file=sys.stderr)
