@@ -208,6 +208,21 @@ for _h in HIDDEN:
         "kind": "snn",
         "make": (lambda h: lambda env: {**project_default_config(env), "hidden_neurons": h})(_h),
     }
+    # the same with the skip path (hidden_skip: W_skip · s straight into the outputs, so the
+    # network contains the one-layer one), which the tuning seeds preferred for every H > 0
+    METHODS[f"hidden_{_h}_skip"] = {
+        "label": f"MH, project default with a hidden layer of {_h} LIF neurons and the skip path",
+        "kind": "snn",
+        "make": (
+            lambda h: (
+                lambda env: {
+                    **project_default_config(env),
+                    "hidden_neurons": h,
+                    "hidden_skip": True,
+                }
+            )
+        )(_h),
+    }
 # Opt-in levers of the hidden layer, tried on the tuning seeds (--first-seed 100): the smaller
 # step of before #6, half the step in the hidden layer's blocks only (proposal_scales), a
 # fan-in prior on W_out (prior_scales: 1/sqrt(8), so the output current of 8 hidden spikes has
