@@ -290,3 +290,33 @@ def test_a_truncation_penalty_sees_where_the_cart_was_left():
         else:
             assert rb[seed][1] == ra[seed][1]
     assert any(cut.truncated) and RIG.truncation_penalty == 0.0
+
+
+def test_a_test_seed_runs_the_task_s_own_start_and_score_on_the_drawn_rig():
+    """rig_hold's off-centre starts and truncation penalty are training's and validation's: a
+    test-stream seed starts where CartPole-v1 starts and returns its steps, on the same rig
+    (constants and noise) that the seed draws under the plain `rig` profile."""
+    from snn_mh_core.seeds import TEST_SEED_BASE, seeds_for_test, validation_seed
+
+    hold, plain = PROFILES["rig_hold"], RandomizedCartPoleBatch(2, RIG, 60)
+    batch = RandomizedCartPoleBatch(2, hold, 60)
+    test_seeds = seeds_for_test(6)
+    for seed in test_seeds:
+        (sa, ca, na), (sb, cb, nb) = plain.draw(seed), batch.draw(seed)
+        assert np.array_equal(sa, sb) and ca == cb and np.array_equal(na, nb)
+        np.testing.assert_array_equal(sb, np.random.default_rng(seed).uniform(-0.05, 0.05, 4))
+    ra, rb = run(plain, test_seeds[:2], [0, 1]), run(batch, test_seeds[:2], [0, 1])
+    assert ra.keys() == rb.keys()
+    for seed in ra:  # the same episode and CartPole-v1's return: steps, no penalty
+        np.testing.assert_array_equal(ra[seed][0], rb[seed][0])
+        assert rb[seed][1] == ra[seed][1] == rb[seed][2]
+    # a validation or training seed keeps the profile's start and penalty, in any slot after
+    # a test episode ran there
+    for seed in (validation_seed(3), 17):
+        assert abs(batch.draw(seed)[0][0]) != abs(plain.draw(seed)[0][0])
+    off = run(batch, [validation_seed(3), 17], [0, 1])
+    for seed, (_, ret, steps) in off.items():
+        if steps == 60:  # truncated: the cart's place counts
+            assert ret < steps
+    assert TEST_SEED_BASE - 1 not in test_seeds  # the stream's edge: an ordinary seed
+    assert abs(batch.draw(TEST_SEED_BASE - 1)[0][0]) != abs(plain.draw(TEST_SEED_BASE - 1)[0][0])

@@ -37,6 +37,7 @@ import numpy as np
 
 from snn_mh_core.episode_runner import NumpyBatch
 from snn_mh_core.params import in_range, one_of, param, validate
+from snn_mh_core.seeds import is_test_seed
 
 RANDOMIZATION_TAG = 0x52A4D  # second word of every episode's perturbation seed
 N_STATE = 4  # x, ẋ, θ, θ̇ (CartPole-v1's observation order)
@@ -171,6 +172,10 @@ PROFILES["rig_hold"] = replace(
     initial_x_dot_m_s=(-0.1, 0.1),
     truncation_penalty=100.0,
 )
+
+# What a test episode's start and score are on every profile: CartPole-v1's own (Gymnasium's
+# U(±0.05)⁴ start, no truncation penalty); only the rig is the profile's.
+TASK_FORM = PROFILES["nominal"]
 
 SPEC_SYNTAX = (
     "PROFILE[:NAME=VALUE,...] with PROFILE one of "
@@ -346,7 +351,7 @@ class CartPoleRigBatch(NumpyBatch):
         self.history = np.zeros((B, max_lag_periods + 2), dtype=np.int64)  # commands, ring
         self.force = np.zeros(B)  # force at the cart now
         self.noise = np.zeros((B, self.max_episode_steps + 2, 2))  # per reading: x, θ
-        self.truncation_penalty = 0.0  # c: a truncated episode's return loses c min(|x|/x_lim, 1)
+        self.penalty = np.zeros(B)  # c per slot: a truncated return loses c min(|x|/x_lim, 1)
         self.last_reading = np.zeros((B, 2))
 
     def lag_of(self, delay_s: float) -> int:
@@ -448,10 +453,11 @@ class CartPoleRigBatch(NumpyBatch):
         terminated = (np.abs(x) > self.x_limit) | (np.abs(theta) > self.theta_limit)
         truncated = steps >= self.max_episode_steps
         self.terminated[slots], self.truncated[slots] = terminated, truncated
-        if self.truncation_penalty:  # the score sees where the cart was left
-            cut = truncated & ~terminated
+        penalty = self.penalty[slots]
+        cut = truncated & ~terminated & (penalty > 0)
+        if cut.any():  # the score sees where the cart was left
             self.returns[slots[cut]] -= np.minimum(
-                self.truncation_penalty * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
+                penalty[cut] * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
                 steps[cut],  # a return stays >= 0
             )
         return self._observe(slots, new, steps + 1), terminated | truncated
@@ -460,12 +466,16 @@ class CartPoleRigBatch(NumpyBatch):
 class RandomizedCartPoleBatch(CartPoleRigBatch):
     """B CartPole-v1 episodes, each on a rig drawn from `randomization` by the episode's seed.
 
-    begin(slot, seed): the initial state is Gymnasium's, ``default_rng(seed).uniform(-0.05,
-    0.05, 4)``; then ``default_rng([seed, RANDOMIZATION_TAG])`` draws one value per range field
+    begin(slot, seed): the initial state is ``default_rng(seed).uniform(low, high, 4)`` of the
+    initial_* ranges (by default Gymnasium's U(-0.05, 0.05)^4, bit for bit); then
+    ``default_rng([seed, RANDOMIZATION_TAG])`` draws one value per range field
     (in `Randomization.ranges` order, also for fixed ones, so narrowing one range leaves the
     other draws alone) and then the noise of every reading of the episode.  Gravity 9.8,
     T = 0.02 s, limits ±2.4 m and ±12°, +1 per step, truncated at max_episode_steps (500):
-    CartPole-v1's task on a different plant each episode.
+    CartPole-v1's task on a different plant each episode.  A profile's initial_* ranges and
+    truncation_penalty (what changes the score, e.g. `rig_hold`) apply to training and
+    validation seeds only: a test-stream seed (snn_mh_core.seeds) runs CartPole-v1's own task,
+    its start and its return, on the rig its seed draws, so the reported test stays the task's.
     """
 
     def __init__(
@@ -493,11 +503,11 @@ class RandomizedCartPoleBatch(CartPoleRigBatch):
             control_period_s=period,
             finite_difference_velocities=randomization.finite_difference_velocities,
         )
-        self.truncation_penalty = randomization.truncation_penalty
 
     def draw(self, seed: int) -> tuple[np.ndarray, dict, np.ndarray]:
-        """(initial state, constants, noise) of the episode with this seed."""
-        state = self.randomization.initial_state(seed)
+        """(initial state, constants, noise) of the episode with this seed.  A test seed
+        starts where CartPole-v1 starts (TASK_FORM), whatever the profile's initial_* ranges."""
+        state = (TASK_FORM if is_test_seed(seed) else self.randomization).initial_state(seed)
         rng = np.random.default_rng([int(seed), RANDOMIZATION_TAG])
         r = self.randomization
         constants = {name: float(rng.uniform(*getattr(r, name))) for name in r.ranges}
@@ -506,4 +516,6 @@ class RandomizedCartPoleBatch(CartPoleRigBatch):
         return state, constants, noise
 
     def begin(self, slot: int, seed: int) -> np.ndarray:
+        test = is_test_seed(seed)  # the report's episode: CartPole-v1's start and score
+        self.penalty[slot] = 0.0 if test else self.randomization.truncation_penalty
         return self._load(slot, seed, *self.draw(seed))

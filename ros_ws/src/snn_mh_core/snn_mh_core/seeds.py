@@ -76,6 +76,11 @@ def stream_of(seed: int) -> str:
     raise ValueError(f"seed {seed} is in no stream")
 
 
+def is_test_seed(seed: int) -> bool:
+    """Whether an env seed is in the test stream (any integer; no error outside the streams)."""
+    return TEST_SEED_BASE <= seed < TEST_SEED_BASE + STREAM_SIZE
+
+
 SEED_RULES = {
     "training": "chain_seed * 10**6 + k (chain_seed < 4000, k < 10**6)",
     "validation": "4 * 10**9 + j, j = the chain's validation episodes so far",
