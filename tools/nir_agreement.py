@@ -120,9 +120,9 @@ class Ours:
 
 def fold_scale(graph):
     """The graph with every Scale node folded into the Linears it feeds (W diag(s); w_in, and
-    w_skip of a network with the skip path): what Norse
-    needs, whose importer (1.1.0) has no Scale mapping and drops the node without a word (the
-    observation then reaches w_in unscaled).  Exact for the power-of-two scales of the task
+    w_skip of a network with the skip path): what Norse needs, whose importer (1.1.0) has no
+    Scale mapping and drops the node without a word (the observation then reaches w_in
+    unscaled).  Exact for the power-of-two scales of the task
     defaults (snn_mh_core.task_defaults), within rounding otherwise."""
     nodes, edges = dict(graph.nodes), list(graph.edges)
     for name in [n for n, node in nodes.items() if isinstance(node, nir.Scale)]:

@@ -64,7 +64,7 @@ from snn_mh_core.chains import ChainSet  # noqa: E402
 from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
-from snn_mh_core.hold import episode_ends, hold_figure, hold_steps_of  # noqa: E402
+from snn_mh_core.hold import duration, episode_ends, hold_figure, hold_steps_of  # noqa: E402
 from snn_mh_core.lif import DeviceModel  # noqa: E402
 from snn_mh_core.randomization import (  # noqa: E402
     RandomizedCartPoleBatch,
@@ -448,7 +448,7 @@ def _minutes(seconds: float) -> str:
 
 
 def _seconds(v) -> str:
-    return "—" if v is None else (f"{v / 60:.1f} min" if v >= 120 else f"{v:.1f} s")
+    return "—" if v is None else duration(v)
 
 
 RECIPE, RECIPE_ON_RIG = "hold", "hold_warm"  # what README and docs/deploy.md recommend

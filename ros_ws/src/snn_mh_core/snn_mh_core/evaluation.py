@@ -23,8 +23,8 @@ import numpy as np
 
 from snn_mh_core.best_params import DeployedNetwork
 from snn_mh_core.confidence import test_interval
+from snn_mh_core.hold import HOLD_FILE, hold_figure, hold_steps_of
 from snn_mh_core.hold import describe as describe_hold
-from snn_mh_core.hold import hold_figure, hold_steps_of
 from snn_mh_core.seeds import SEED_RULES, STREAM_SIZE, TEST_SEED_BASE
 
 EVALUATION_JSON = "evaluation.json"
@@ -141,6 +141,24 @@ def evaluation_report(
             }
         )
     return report
+
+
+def known_holds(folder) -> list[tuple[str, dict]]:
+    """The hold figures a run folder keeps for its controller, as [(file, figure)]: RUN/hold.json
+    (python -m snn_mh_core.hold) and evaluation.json's `hold` (make evaluate HOLD_S=).  An
+    unreadable file counts as none."""
+    out = []
+    for name, key in ((HOLD_FILE, None), (EVALUATION_JSON, "hold")):
+        path = os.path.join(folder, name)
+        try:
+            with open(path) as fh:
+                doc = json.load(fh)
+        except (OSError, ValueError):
+            continue
+        figure = doc.get(key) if key and isinstance(doc, dict) else doc
+        if isinstance(figure, dict) and "falls" in figure and "plant_time_s" in figure:
+            out.append((path, figure))
+    return out
 
 
 def summary_line(report: dict) -> str:

@@ -108,40 +108,23 @@ def balance_figure(balances_s, balance_at_stop_s: float, uptime_s: float) -> dic
     }
 
 
-def known_holds(folder) -> list[tuple[str, dict]]:
-    """The hold figures a run folder keeps for its controller, as [(file, figure)]: RUN/hold.json
-    (python -m snn_mh_core.hold) and evaluation.json's `hold` (make evaluate HOLD_S=).  An
-    unreadable file counts as none."""
-    out = []
-    for name, key in ((HOLD_FILE, None), ("evaluation.json", "hold")):
-        path = os.path.join(folder, name)
-        try:
-            with open(path) as fh:
-                doc = json.load(fh)
-        except (OSError, ValueError):
-            continue
-        figure = doc.get(key) if key and isinstance(doc, dict) else doc
-        if isinstance(figure, dict) and "falls" in figure and "plant_time_s" in figure:
-            out.append((path, figure))
-    return out
-
-
 def describe(figure: dict) -> str:
     """One line: falls, MTBF, over how much plant time."""
     up = figure["plant_time_s"]
     if figure["falls"]:
-        mtbf = f"MTBF {_duration(figure['mtbf_s'])}"
+        mtbf = f"MTBF {duration(figure['mtbf_s'])}"
     else:
-        mtbf = f"MTBF > {_duration(up)} (no fall)"
+        mtbf = f"MTBF > {duration(up)} (no fall)"
     episodes = (
-        f"hold of {figure['episodes']} episodes of {_duration(figure['hold_s'])}: "
+        f"hold of {figure['episodes']} episodes of {duration(figure['hold_s'])}: "
         if "episodes" in figure
         else ""
     )
-    return f"{episodes}{figure['falls']} falls in {_duration(up)} of plant time, {mtbf}"
+    return f"{episodes}{figure['falls']} falls in {duration(up)} of plant time, {mtbf}"
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
+    """A plant time as the hold figures print it: seconds below 2 min, else minutes."""
     if seconds >= 120:
         return f"{seconds / 60:.1f} min"
     return f"{seconds:.1f} s"

@@ -453,11 +453,11 @@ class CartPoleRigBatch(NumpyBatch):
         terminated = (np.abs(x) > self.x_limit) | (np.abs(theta) > self.theta_limit)
         truncated = steps >= self.max_episode_steps
         self.terminated[slots], self.truncated[slots] = terminated, truncated
-        penalty = self.penalty[slots]
-        cut = truncated & ~terminated & (penalty > 0)
-        if cut.any():  # the score sees where the cart was left
-            self.returns[slots[cut]] -= np.minimum(
-                penalty[cut] * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
+        cut = truncated & ~terminated
+        if cut.any():  # the score sees where the cart was left (penalty 0: the task's return)
+            ended = slots[cut]
+            self.returns[ended] -= np.minimum(
+                self.penalty[ended] * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
                 steps[cut],  # a return stays >= 0
             )
         return self._observe(slots, new, steps + 1), terminated | truncated

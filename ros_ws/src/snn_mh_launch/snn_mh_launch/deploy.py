@@ -37,7 +37,8 @@ import time
 from pathlib import Path
 
 from snn_mh_contract.node_support import EXIT_CONFIG_ERROR
-from snn_mh_core.hold import balance_figure, describe, known_holds
+from snn_mh_core.evaluation import known_holds
+from snn_mh_core.hold import balance_figure, describe
 from snn_mh_launch import cli, graph, tables
 from snn_policy.controller_core import NetworkError, load_network
 

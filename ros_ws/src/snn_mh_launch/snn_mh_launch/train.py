@@ -219,8 +219,8 @@ class Training:
         print(f"[train] run folder: {self.out}", flush=True)
         if summary_line(s):  # a warm start's source, beside (never in) this run's figures
             print(f"[train] {summary_line(s)}", flush=True)
-        if deadline_line(s):  # a real-time plant that missed deadlines says so
-            print(f"[train] {deadline_line(s)}", flush=True)
+        if line := deadline_line(s):  # a real-time plant that missed deadlines says so
+            print(f"[train] {line}", flush=True)
         print(f"[train] {budget_line(s)}", flush=True)  # what the plant paid, and the test
 
 
