@@ -750,7 +750,10 @@ def check_actions(client, episode_id=31):
         client.act(episode_id, 1, 0)
         sent += ", the answer, the answer again, and the answer to step 1"
         client.wait_state(episode_id, 2, rule="P10", sent=sent)
-        time.sleep(0.2)
+        # The stale answer is counted as soon as it is dropped (a plant that applied it as the
+        # answer to step 1 never counts it), so this does not depend on how late step 3 is.
+        counted = {"mismatched_action": 2, "bad_action": 1, "stale_action": 1}
+        client.expect_drops(before, counted, "P10", sent)
         ahead = [r.step for r in client.rows(episode_id) if r.step > 2]
         expect(not ahead, "P10", sent, f"the plant stepped on to step {ahead[:1]}")
         wanted["stale_action"] += 1

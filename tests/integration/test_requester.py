@@ -210,7 +210,11 @@ def test_the_evaluator_reruns_a_restarted_plants_episodes_under_the_next_attempt
     probe.wait_for(lambda: len(results) >= 2, timeout=60, what="the evaluation under way")
     nodes.kill("gym_bridge")  # mid-episode: the policy holds that attempt's network
     nodes.start("gym_bridge", "gym_bridge_node", plant, name="gym_bridge_2")
-    assert nodes.procs["evaluator"].wait(120) == 0, nodes.log("evaluator")
+    try:
+        code = nodes.procs["evaluator"].wait(120)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the evaluator did not end in 120 s:\n" + nodes.log("evaluator"))
+    assert code == 0, nodes.log("evaluator")
     report = json.loads((run / "evaluation.json").read_text())
     counters = report["counters"]
     assert counters["plant_announcements"] >= 1, counters
