@@ -23,7 +23,9 @@ each seed's returned controller evaluated on
   * a hold (issue #33): 10 episodes of 10 minutes (30,000 steps) on both rigs, and 3 on each
     of 24 rigs drawn from the profile's ranges (randomization.profile_rigs), max_episode_steps
     lifted: the falls, the time to each and the MTBF (snn_mh_core.hold);
-plus the plant cost of the training (episodes, steps, plant time = steps x 0.02 s) and a chip
+plus the issue's hand-written linear rule run as this network's θ (REFERENCE_RULE, rule_theta)
+on the same episodes: the figures of a controller nobody trained; the plant cost of the
+training (episodes, steps, plant time = steps x 0.02 s) and a chip
 row (tools/mismatch_experiment.py: one-chip against per-episode-chip training, tested on chips
 neither saw).  Writes <out>/rig.md (generated), <out>/rig.json and <out>/img/rig_study.png.
 
@@ -65,13 +67,14 @@ from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
 from snn_mh_core.hold import duration, episode_ends, hold_figure, hold_steps_of  # noqa: E402
-from snn_mh_core.lif import DeviceModel  # noqa: E402
+from snn_mh_core.lif import DeviceModel, LifShape, pack, sigmoid  # noqa: E402
 from snn_mh_core.randomization import (  # noqa: E402
     RandomizedCartPoleBatch,
     parse_randomize,
     profile_rigs,
 )
 from snn_mh_core.seeds import seeds_for_test  # noqa: E402
+from snn_mh_core.task_defaults import input_scale_for  # noqa: E402
 from snn_mh_core.warm_start import WarmStart  # noqa: E402
 
 ENV_ID = "CartPole-v1"
@@ -94,6 +97,10 @@ RIGS = {"rig": RigConfig(), "rig_2": RIG_2}
 # episodes start across the recoverable region, with twice the default budget.
 HOLD_RANDOMIZE = "rig_hold"
 HOLD_EPISODES = 800
+# The issue's hand-written rule (#33): push right when 0.1 x + 0.5 ẋ + 3 θ + θ̇ > 0 on the
+# readings.  Nobody trains it; held on the same rigs and episodes as the trained controllers,
+# it shows what the hold and fleet figures are for a rule this network can express.
+REFERENCE_RULE = (0.1, 0.5, 3.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,22 @@ def recipes(randomize: str) -> dict[str, Recipe]:
             description="trained on the rig, warm-started from the `hold` controller",
         ),
     }
+
+
+def rule_theta(rule=REFERENCE_RULE) -> np.ndarray:
+    """The one-layer LIF network (CartPole-v1's input scale s) that acts as the linear rule
+    "push right (action 1) when rule · obs > 0, else left":
+
+        W_in = [−rule / s, +rule / s]   so  J_left = −rule · obs,  J_right = +rule · obs
+        α = sigmoid(−20) ≈ 2e−9           so  V[M] = J to 1e−8
+        μ = exp(20) ≈ 5e8                 so  no neuron fires on any reading a cart-pole gives
+
+    With no spike the readout's tie goes to the larger V[M], the sign of rule · obs (0: the
+    lowest index, left).  W_lateral = 0."""
+    shape = LifShape(4, 2)
+    scale = np.broadcast_to(np.asarray(input_scale_for(ENV_ID), float), (4,))
+    w = np.asarray(rule, float) / scale
+    return pack(shape, np.stack([-w, w]), np.zeros((2, 2)), sigmoid(-20.0), np.exp(20.0))
 
 
 @dataclass
@@ -491,6 +514,33 @@ def recipe_lines(doc: dict) -> list[str]:
     return out
 
 
+def reference_lines(doc: dict) -> list[str]:
+    """The paragraph on the issue's hand-written rule, held as the trained controllers are."""
+    ref = doc.get("reference")
+    if not ref:
+        return []
+    a, b, c, d = (f"{v:g}" for v in ref["rule"])
+    text = (
+        f"**Reference: a rule nobody trained.** The issue's rule, push right when {a} x + "
+        f"{b} ẋ + {c} θ + {d} θ̇ > 0 on the readings, run as this network's θ "
+        "(`rig_study.rule_theta`: no neuron fires, the readout's tie goes to the sign of the "
+        f"rule) on the same episodes: gym test {ref['gym_test']['mean']:.1f} (min "
+        f"{ref['gym_test']['min']:.1f}), rig {ref['rig']['mean']:.1f}, rig 2 "
+        f"{ref['rig_2']['mean']:.1f}"
+    )
+    if "hold" in ref["rig"]:
+        text += (
+            f"; hold falls {ref['rig']['hold']['falls']} / {ref['rig_2']['hold']['falls']} "
+            f"of {ref['rig']['hold']['episodes']} episodes on rig / rig 2"
+        )
+    if ref.get("fleet"):
+        fell = [f["rig"] for f in ref["fleet"] if f["falls"]]
+        text += f"; {len(ref['fleet']) - len(fell)} of {len(ref['fleet'])} profile rigs held" + (
+            f" (falls on {'; '.join(fell)})" if fell else ""
+        )
+    return [text + ".", ""]
+
+
 def mtbf_text(s: dict, rig: str) -> str:
     """A recipe's MTBF on one rig: plant time / falls, or > the plant time with no fall."""
     if s[f"{rig}_mtbf_s"] is not None:
@@ -613,6 +663,7 @@ def render(doc: dict, image: str | None) -> str:
                 f"{v['position_resolution_m'] * 1000:.2f} / {turn:.0f} |"
             )
         L.append("")
+    L += reference_lines(doc)
     L += [
         "Per seed (test means; hold: falls of the long episodes on rig / rig 2; profile rigs: "
         "rigs held of those drawn):",
@@ -839,6 +890,20 @@ def main(argv=None) -> int:
         if chip_seeds
         else None
     )
+    reference_theta = rule_theta()
+    reference = {
+        "rule": list(REFERENCE_RULE),
+        "theta": reference_theta.tolist(),
+        **evaluate(
+            reference_theta,
+            args.rig_episodes,
+            args.hold_episodes,
+            hold_steps,
+            args.gym_episodes,
+            options["fleet"],
+            args.fleet_episodes,
+        ),
+    }
     base = RigConfig().as_dict()
     doc = {
         "meta": {
@@ -868,6 +933,7 @@ def main(argv=None) -> int:
         "recipes": {name: table[name].__dict__ for name in args.recipes},
         "summary": summarize(rows, args.rig_episodes, bool(args.hold_episodes)),
         "rows": rows,
+        "reference": reference,
         "chip": chip,
         "substeps": substeps,
     }

@@ -16,7 +16,9 @@ import rig_study  # noqa: E402
 from rig_emulator.cartpole_rig import RigConfig  # noqa: E402
 from snn_mh_core.config import TrainConfig  # noqa: E402
 from snn_mh_core.inprocess import train_inprocess  # noqa: E402
+from snn_mh_core.lif import LifNetwork, LifShape  # noqa: E402
 from snn_mh_core.randomization import parse_randomize  # noqa: E402
+from snn_mh_core.task_defaults import input_scale_for  # noqa: E402
 
 
 def test_the_second_rig_differs_as_the_issue_says():
@@ -28,6 +30,20 @@ def test_the_second_rig_differs_as_the_issue_says():
     assert second.angle_noise_std_rad == 2 * base.angle_noise_std_rad
     assert second.actuation_delay_s == 0.010
     assert second.force_mag_n == pytest.approx(0.9 * base.force_mag_n)
+
+
+@pytest.mark.parametrize("rule", [rig_study.REFERENCE_RULE, (-0.3, 0.0, 2.0, 0.25)])
+def test_the_reference_network_acts_as_its_linear_rule(rule):
+    rng = np.random.default_rng(4)
+    obs = rng.uniform(-1, 1, (2000, 4)) * [2.4, 5.0, 0.21, 5.0]  # inside a cart-pole's readings
+    obs[:10] = 0.0  # the rule at 0: left, as "push right when > 0" says
+    theta = np.tile(rig_study.rule_theta(rule), (len(obs), 1))  # one network per observation
+    net = LifNetwork(LifShape(4, 2), theta, input_scale=input_scale_for("CartPole-v1"))
+    expected = (obs @ np.asarray(rule) > 0).astype(int)
+    for _ in range(3):  # membranes carry over between steps, and change nothing
+        actions, counts = net.step(obs)
+        assert counts.sum() == 0
+        assert np.array_equal(actions, expected)
 
 
 @pytest.mark.parametrize("spec", ["", "rig", "rig_hold"])
@@ -93,6 +109,17 @@ def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
         assert fleet["worst_rig"]["seeds_held"] == min(held.values())
         assert held[fleet["worst_rig"]["rig"]] == min(held.values())
         assert f"| {fleet['seeds_at_share']} of 2 |" in md
+    ref = doc["reference"]  # the hand-written rule, on the same episodes as the rows
+    assert ref["rule"] == list(rig_study.REFERENCE_RULE)
+    returns, _ = rig_study.run_episodes(
+        rig_study.rule_theta(),
+        rig_study.RigLockstepBatch(4, RigConfig()),
+        rig_study.seeds_for_test(3),
+    )
+    assert ref["rig"]["mean"] == returns.mean() and ref["rig"]["hold"]["episodes"] == 2
+    assert [f["rig"] for f in ref["fleet"]] == [r["name"] for r in doc["meta"]["fleet"]["rigs"]]
+    held = sum(f["falls"] == 0 for f in ref["fleet"])
+    assert f"{held} of {len(ref['fleet'])} profile rigs held" in md
     assert [r["substeps"] for r in doc["substeps"]["rows"]] == list(rig_study.SUBSTEPS)
     assert rig_study.main(["--out", str(tmp_path), "--render-only"]) == 0
     assert (tmp_path / "rig.md").read_text() == md
