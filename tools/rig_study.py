@@ -519,10 +519,12 @@ def reference_lines(doc: dict) -> list[str]:
     ref = doc.get("reference")
     if not ref:
         return []
-    a, b, c, d = (f"{v:g}" for v in ref["rule"])
+    terms = " + ".join(
+        f"{'' if v == 1 else f'{v:g} '}{name}" for v, name in zip(ref["rule"], ("x", "ẋ", "θ", "θ̇"))
+    )
     text = (
-        f"**Reference: a rule nobody trained.** The issue's rule, push right when {a} x + "
-        f"{b} ẋ + {c} θ + {d} θ̇ > 0 on the readings, run as this network's θ "
+        f"**Reference: a rule nobody trained.** The issue's rule, push right when {terms} > 0 "
+        "on the readings, run as this network's θ "
         "(`rig_study.rule_theta`: no neuron fires, the readout's tie goes to the sign of the "
         f"rule) on the same episodes: gym test {ref['gym_test']['mean']:.1f} (min "
         f"{ref['gym_test']['min']:.1f}), rig {ref['rig']['mean']:.1f}, rig 2 "
