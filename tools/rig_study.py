@@ -285,6 +285,20 @@ def evaluate(
     return out
 
 
+def evaluate_with(theta, options: dict) -> dict:
+    """`evaluate` with the study's options (the dict main builds): every controller of the
+    study, trained or not, is held on the same episodes."""
+    return evaluate(
+        theta,
+        options["rig_episodes"],
+        options["hold_episodes"],
+        options["hold_steps"],
+        options["gym_episodes"],
+        options.get("fleet"),
+        options.get("fleet_episodes", 0),
+    )
+
+
 def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
     started = time.monotonic()
     budget = args["episodes"] if args["episodes"] is not None else recipe.episodes
@@ -308,15 +322,7 @@ def seed_task(recipe: Recipe, seed: int, args: dict, init_theta=None) -> dict:
         "plant": recipe.plant,
         "own_test_mean": chains.final_eval["mean"],  # on the plant it trained on
         "theta": [float(v) for v in theta],
-        **evaluate(
-            theta,
-            args["rig_episodes"],
-            args["hold_episodes"],
-            args["hold_steps"],
-            args["gym_episodes"],
-            args.get("fleet"),
-            args.get("fleet_episodes", 0),
-        ),
+        **evaluate_with(theta, args),
     }
     row["wall_time_s"] = time.monotonic() - started
     if args.get("rows_dir"):  # each row as it is done, for a look before the study ends
@@ -896,15 +902,7 @@ def main(argv=None) -> int:
     reference = {
         "rule": list(REFERENCE_RULE),
         "theta": reference_theta.tolist(),
-        **evaluate(
-            reference_theta,
-            args.rig_episodes,
-            args.hold_episodes,
-            hold_steps,
-            args.gym_episodes,
-            options["fleet"],
-            args.fleet_episodes,
-        ),
+        **evaluate_with(reference_theta, options),
     }
     base = RigConfig().as_dict()
     doc = {
