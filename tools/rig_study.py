@@ -94,9 +94,9 @@ RIG_2 = RigConfig(
 )
 RIGS = {"rig": RigConfig(), "rig_2": RIG_2}
 # The recipe that holds (issue #33), chosen on tuning seeds 100+ (docs/randomization.md):
-# episodes start across the recoverable region, with twice the default budget.
+# episodes start across the recoverable region, with four times the default budget.
 HOLD_RANDOMIZE = "rig_hold"
-HOLD_EPISODES = 800
+HOLD_EPISODES = 1600
 # The issue's hand-written rule (#33): push right when 0.1 x + 0.5 ẋ + 3 θ + θ̇ > 0 on the
 # readings.  Nobody trains it; held on the same rigs and episodes as the trained controllers,
 # it shows what the hold and fleet figures are for a rule this network can express.

@@ -166,6 +166,27 @@ def test_the_budget_counts_validation_episodes():
     assert t.episodes_run < 60 - 2 + 1  # validation took part of the budget
 
 
+@pytest.mark.parametrize("chains", [1, 3])
+def test_a_larger_budget_leaves_a_run_that_validated_within_the_smaller_alone(chains):
+    """The budget only ends a run (docs/randomization.md, the recipe's EPISODES=): a run that
+    validates within N episodes is the same run with 2 N, episode for episode."""
+    small_config = dataclasses.replace(SOLVABLE, episodes=SOLVABLE.episodes * chains, chains=chains)
+    small = drive(ChainSet(small_config, 3, 2, 95.0))
+    assert small.plant_episodes_to_solve is not None
+    assert small.episodes_run + small.validation_run < small_config.episodes
+    large_config = dataclasses.replace(small_config, episodes=2 * small_config.episodes)
+    large = drive(ChainSet(large_config, 3, 2, 95.0))
+    assert large.rows == small.rows and large.validation_rows == small.validation_rows
+    assert [d.record for d in large.decisions] == [d.record for d in small.decisions]
+    assert (large.episodes_run, large.validation_run, large.final_chain) == (
+        small.episodes_run,
+        small.validation_run,
+        small.final_chain,
+    )
+    assert large.plant_episodes_to_solve == small.plant_episodes_to_solve
+    assert large.final_eval == small.final_eval
+
+
 def test_config_validation():
     for bad in (
         dict(episodes=1),
