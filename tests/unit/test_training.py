@@ -133,6 +133,18 @@ def score_test_with(value):
     return score
 
 
+def assert_same_run(a: ChainSet, b: ChainSet):
+    """Two runs decided everything alike: the episodes, the checks, the decisions, the chain the
+    chosen best comes from and when it was solved."""
+    assert a.rows == b.rows and a.validation_rows == b.validation_rows
+    assert [d.record for d in a.decisions] == [d.record for d in b.decisions]
+    assert (a.final_chain, a.plant_episodes_to_solve, a.episodes_to_solve) == (
+        b.final_chain,
+        b.plant_episodes_to_solve,
+        b.episodes_to_solve,
+    )
+
+
 @pytest.mark.parametrize("chains", [1, 3])
 def test_no_decision_reads_a_test_result(chains):
     """Two runs that differ only in what the test episodes return decide everything alike: the
@@ -147,13 +159,7 @@ def test_no_decision_reads_a_test_result(chains):
     roles = [j.role for j in seen_low]
     first_test = roles.index("test")
     assert set(roles[first_test:]) == {"test"}  # nothing is decided after the test starts
-    assert low.rows == high.rows and low.validation_rows == high.validation_rows
-    assert [d.record for d in low.decisions] == [d.record for d in high.decisions]
-    assert (low.final_chain, low.plant_episodes_to_solve, low.episodes_to_solve) == (
-        high.final_chain,
-        high.plant_episodes_to_solve,
-        high.episodes_to_solve,
-    )
+    assert_same_run(low, high)
     assert low.final_eval["proposal_id"] == high.final_eval["proposal_id"]
     assert low.final_eval["mean"] == -1e6 and high.final_eval["mean"] == 1e6
 
@@ -176,14 +182,8 @@ def test_a_larger_budget_leaves_a_run_that_validated_within_the_smaller_alone(ch
     assert small.episodes_run + small.validation_run < small_config.episodes
     large_config = dataclasses.replace(small_config, episodes=2 * small_config.episodes)
     large = drive(ChainSet(large_config, 3, 2, 95.0))
-    assert large.rows == small.rows and large.validation_rows == small.validation_rows
-    assert [d.record for d in large.decisions] == [d.record for d in small.decisions]
-    assert (large.episodes_run, large.validation_run, large.final_chain) == (
-        small.episodes_run,
-        small.validation_run,
-        small.final_chain,
-    )
-    assert large.plant_episodes_to_solve == small.plant_episodes_to_solve
+    assert_same_run(large, small)
+    assert (large.episodes_run, large.validation_run) == (small.episodes_run, small.validation_run)
     assert large.final_eval == small.final_eval
 
 
