@@ -11,6 +11,7 @@ from conftest import assert_true_chain, launcher
 from snn_mh_bag.report import reeval
 from snn_mh_core.config import TrainConfig
 from snn_mh_core.inprocess import train_inprocess
+from snn_mh_core.randomization import PROFILES
 from snn_mh_core.run_folder import EPISODE_COLUMNS, RUN_FILES, budget_line
 from snn_mh_core.seeds import seeds_for_test
 from snn_mh_core.task_defaults import input_scale_for
@@ -196,8 +197,8 @@ def test_cartpole_solves_over_ros_and_matches_in_process_chain(tmp_path, domain_
 
 
 def test_a_randomised_run_is_the_same_chain_over_ros_in_process_and_bag(tmp_path, domain_id):
-    """The hold profile (initial states off-centre, a truncation penalty) and overrides, via
-    -p: the graph's chain is the in-process one, and its bag replays it."""
+    """The hold profile (initial states off-centre, a truncation and an angle penalty) and
+    overrides, via -p: the graph's chain is the in-process one, and its bag replays it."""
     from snn_mh_bag import bag_run
     from snn_mh_core.inprocess import main as train_inprocess_main
 
@@ -216,6 +217,7 @@ def test_a_randomised_run_is_the_same_chain_over_ros_in_process_and_bag(tmp_path
     assert randomization["randomize"] == spec and randomization["force_n"] == [8.0, 12.0]
     assert randomization["initial_x_m"] == [-1.0, 1.0]
     assert randomization["truncation_penalty"] == 20.0
+    assert randomization["angle_penalty"] == PROFILES["rig_hold"].angle_penalty > 0
     assert_true_chain(out)  # train_inprocess with the recorded randomisation, B = 1
     assert_every_plant_episode_counted(out, s, rows)
     run = bag_run.load(out / "bag")

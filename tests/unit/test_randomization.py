@@ -223,6 +223,7 @@ def test_randomize_specs(spec, check):
         ("rig:initial_x_m=-3..3", "initial_x_m must be a range"),
         ("rig:truncation_penalty=1..2", "is one number, not a range"),
         ("rig:truncation_penalty=-1", "truncation_penalty must be in"),
+        ("rig:angle_penalty=1.5", "angle_penalty must be in"),
     ],
 )
 def test_bad_randomize_specs_say_what_is_wrong_in_one_line(spec, message):
@@ -292,13 +293,36 @@ def test_a_truncation_penalty_sees_where_the_cart_was_left():
     assert any(cut.truncated) and RIG.truncation_penalty == 0.0
 
 
+def test_an_angle_penalty_sees_how_far_the_pole_leans():
+    """k: every step's reward is 1 - k min(|θ| / 12°, 1)², θ the true angle at the step's end;
+    the episode is the same one, step for step."""
+    k = 0.4
+    plain = RandomizedCartPoleBatch(1, RIG, 80)
+    leaning = RandomizedCartPoleBatch(1, parse_randomize(f"rig:angle_penalty={k}"), 80)
+    for seed in (5, 6, 7):
+        a, b = plain.begin(0, seed), leaning.begin(0, seed)
+        expected, done = 0.0, False
+        while not done:
+            np.testing.assert_array_equal(a, b)
+            action = [policy(a)]
+            (a,), _ = plain.step([0], action)
+            (b,), (done,) = leaning.step([0], action)
+            np.testing.assert_array_equal(plain.state, leaning.state)
+            lean = min(abs(leaning.state[0, 2]) / leaning.theta_limit, 1.0)
+            expected += 1.0 - k * lean**2
+        assert leaning.outcome(0).episode_return == pytest.approx(expected, rel=1e-12)
+        assert plain.outcome(0).episode_return - expected > 1e-3  # the pole leant
+    assert RIG.angle_penalty == 0.0
+
+
 def test_a_test_seed_runs_the_task_s_own_start_and_score_on_the_drawn_rig():
-    """rig_hold's off-centre starts and truncation penalty are training's and validation's: a
-    test-stream seed starts where CartPole-v1 starts and returns its steps, on the same rig
-    (constants and noise) that the seed draws under the plain `rig` profile."""
+    """rig_hold's off-centre starts, truncation penalty and angle penalty are training's and
+    validation's: a test-stream seed starts where CartPole-v1 starts and returns its steps, on
+    the same rig (constants and noise) that the seed draws under the plain `rig` profile."""
     from snn_mh_core.seeds import TEST_SEED_BASE, seeds_for_test, validation_seed
 
     hold, plain = PROFILES["rig_hold"], RandomizedCartPoleBatch(2, RIG, 60)
+    assert hold.truncation_penalty > 0 and hold.angle_penalty > 0
     batch = RandomizedCartPoleBatch(2, hold, 60)
     test_seeds = seeds_for_test(6)
     for seed in test_seeds:

@@ -104,6 +104,12 @@ class Randomization:
         "left (0: CartPole-v1's return)",
         in_range(0.0, 100.0),
     )
+    angle_penalty: float = param(
+        0.0,
+        "k: every step's reward is 1 - k * min(|θ| / 12°, 1)², the pole's lean at the step's "
+        "end (0: CartPole-v1's +1)",
+        in_range(0.0, 1.0),
+    )
     finite_difference_velocities: bool = param(
         False, "velocities are differences of successive readings over T (else the true ones)"
     )
@@ -164,13 +170,15 @@ PROFILES = {
 # controller must recover from -- the cart up to 1 m off-centre and moving at up to 0.1 m/s --
 # so that a controller that lets the cart drift falls within the episode instead of after it,
 # and a score that sees where a truncated episode left the cart (a cart left at the end of the
-# track loses 100 of its 500).  Chosen on tuning seeds 100-105 (docs/randomization.md).
+# track loses 100 of its 500) and how far the pole leans in every step (a step at the angle
+# limit earns 0.8, upright 1).  Chosen on tuning seeds 100-123 (docs/randomization.md).
 PROFILES["rig_hold"] = replace(
     PROFILES["rig"],
     profile="rig_hold",
     initial_x_m=(-1.0, 1.0),
     initial_x_dot_m_s=(-0.1, 0.1),
     truncation_penalty=100.0,
+    angle_penalty=0.2,
 )
 
 # What a test episode's start and score are on every profile: CartPole-v1's own (Gymnasium's
@@ -318,7 +326,12 @@ class CartPoleRigBatch(NumpyBatch):
     the differentiator's first reading is of the state extrapolated one period back,
     (x − T ẋ, θ − T θ̇), as the rig emulator's firmware has it.  Termination on the true state
     (|x| > x_limit, |θ| > θ_limit), +1 per step including the terminating one, truncation at
-    max_episode_steps (TimeLimit's rule).
+    max_episode_steps (TimeLimit's rule).  Two per-slot weights change the score (both 0, the
+    task's, unless a subclass sets them):
+
+        r_k = 1 − k · min(|θ_k| / θ_limit, 1)²            the step's reward (angle_weight k)
+        R   = Σ r_k − min(c · min(|x_T| / x_limit, 1), Σ r_k)  if truncated, not terminated
+                                                            (penalty c: where the cart was left)
 
     Subclasses draw an episode in `begin` and hand it to `_load`.
     """
@@ -352,6 +365,7 @@ class CartPoleRigBatch(NumpyBatch):
         self.force = np.zeros(B)  # force at the cart now
         self.noise = np.zeros((B, self.max_episode_steps + 2, 2))  # per reading: x, θ
         self.penalty = np.zeros(B)  # c per slot: a truncated return loses c min(|x|/x_lim, 1)
+        self.angle_weight = np.zeros(B)  # k per slot: a step's reward is 1 - k min(|θ|/θ_lim, 1)²
         self.last_reading = np.zeros((B, 2))
 
     def lag_of(self, delay_s: float) -> int:
@@ -450,6 +464,9 @@ class CartPoleRigBatch(NumpyBatch):
         steps = self.steps[slots] + 1
         self.steps[slots] = steps
         self.returns[slots] += 1.0
+        weight = self.angle_weight[slots]
+        if weight.any():  # the score sees how far the pole leans (k = 0: the task's +1)
+            self.returns[slots] -= weight * np.minimum(np.abs(theta) / self.theta_limit, 1.0) ** 2
         terminated = (np.abs(x) > self.x_limit) | (np.abs(theta) > self.theta_limit)
         truncated = steps >= self.max_episode_steps
         self.terminated[slots], self.truncated[slots] = terminated, truncated
@@ -458,7 +475,7 @@ class CartPoleRigBatch(NumpyBatch):
             ended = slots[cut]
             self.returns[ended] -= np.minimum(
                 self.penalty[ended] * np.minimum(np.abs(x[cut]) / self.x_limit, 1.0),
-                steps[cut],  # a return stays >= 0
+                self.returns[ended],  # a return stays >= 0
             )
         return self._observe(slots, new, steps + 1), terminated | truncated
 
@@ -472,10 +489,11 @@ class RandomizedCartPoleBatch(CartPoleRigBatch):
     (in `Randomization.ranges` order, also for fixed ones, so narrowing one range leaves the
     other draws alone) and then the noise of every reading of the episode.  Gravity 9.8,
     T = 0.02 s, limits ±2.4 m and ±12°, +1 per step, truncated at max_episode_steps (500):
-    CartPole-v1's task on a different plant each episode.  A profile's initial_* ranges and
-    truncation_penalty (what changes the score, e.g. `rig_hold`) apply to training and
-    validation seeds only: a test-stream seed (snn_mh_core.seeds) runs CartPole-v1's own task,
-    its start and its return, on the rig its seed draws, so the reported test stays the task's.
+    CartPole-v1's task on a different plant each episode.  A profile's initial_* ranges,
+    truncation_penalty and angle_penalty (what changes the score, e.g. `rig_hold`) apply to
+    training and validation seeds only: a test-stream seed (snn_mh_core.seeds) runs
+    CartPole-v1's own task, its start and its return, on the rig its seed draws, so the
+    reported test stays the task's.
     """
 
     def __init__(
@@ -518,4 +536,5 @@ class RandomizedCartPoleBatch(CartPoleRigBatch):
     def begin(self, slot: int, seed: int) -> np.ndarray:
         test = is_test_seed(seed)  # the report's episode: CartPole-v1's start and score
         self.penalty[slot] = 0.0 if test else self.randomization.truncation_penalty
+        self.angle_weight[slot] = 0.0 if test else self.randomization.angle_penalty
         return self._load(slot, seed, *self.draw(seed))
