@@ -34,6 +34,16 @@ neither saw).  Writes <out>/rig.md (generated), <out>/rig.json and <out>/img/rig
         [--randomize rig] [--episodes N] [--rig-episodes 50] [--hold-episodes 10] [--hold-s 600]
         [--fleet-episodes 3] [--fleet-draws 15]
         [--chip-seeds 0,1,2] [--recipes gym randomized]
+        [--hold-randomize rig_hold] [--sampler-param NAME:=VALUE ...]
+
+A lever is measured as the hold row was chosen, on tuning seeds (100 and up, never the study's
+0..9) and into a folder of its own, e.g. a smaller random-walk step:
+
+    .venv/bin/python tools/rig_study.py --out runs/lever --first-seed 100 --seeds 24 \
+        --recipes hold --chip-seeds '' --substep-episodes 0 --sampler-param proposal_std:=0.35
+
+--sampler-param takes the names and values of `make train SAMPLER_PARAMS=` and applies to
+every recipe's training (not to the chip row's, tools/mismatch_experiment.py's own).
 """
 
 from __future__ import annotations
@@ -63,10 +73,11 @@ from rig_emulator.lockstep import (  # noqa: E402
     profile_rig_config,
 )
 from snn_mh_core.chains import ChainSet  # noqa: E402
-from snn_mh_core.config import TrainConfig  # noqa: E402
+from snn_mh_core.config import TrainConfig, flat_defaults  # noqa: E402
 from snn_mh_core.episode_runner import CartPoleBatch  # noqa: E402
 from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
 from snn_mh_core.hold import duration, episode_ends, hold_figure, hold_steps_of  # noqa: E402
+from snn_mh_core.inprocess import param_value  # noqa: E402
 from snn_mh_core.lif import DeviceModel, LifShape, pack, sigmoid  # noqa: E402
 from snn_mh_core.randomization import (  # noqa: E402
     RandomizedCartPoleBatch,
@@ -114,9 +125,30 @@ class Recipe:
     plant: str = "gym"  # gym: CartPole-v1 (randomised or not); rig: the default rig's model
     init_from: str = ""  # a recipe whose controller of the same seed starts every chain
     episodes: int | None = None  # its plant budget (None: the study's, --episodes)
+    sampler_params: tuple = ()  # (name, value) pairs replacing TrainConfig defaults
 
 
-def recipes(randomize: str) -> dict[str, Recipe]:
+def sampler_params(items) -> tuple:
+    """((name, value), ...) of NAME:=VALUE items with make train SAMPLER_PARAMS= names and
+    values (the last of a name wins); ValueError (one line) for a malformed item, an unknown
+    name or a value the parameter's rule refuses.  The budget and the test have their own
+    options (--episodes, --test-episodes)."""
+    known = sorted(set(flat_defaults()) - {"episodes", "test_episodes"})
+    params = {}
+    for item in items:
+        name, sep, text = item.partition(":=")
+        if not sep or name not in known:
+            raise ValueError(
+                f"--sampler-param {item!r} is not NAME:=VALUE with a sampler parameter "
+                f"(known: {', '.join(known)}; the budget and the test: --episodes, "
+                "--test-episodes)"
+            )
+        params[name] = param_value(text)
+    TrainConfig.from_flat(params)  # the parameters' own rules
+    return tuple(params.items())
+
+
+def recipes(randomize: str, hold_randomize: str = HOLD_RANDOMIZE) -> dict[str, Recipe]:
     return {
         "gym": Recipe("gym", "", description="trained on Gymnasium CartPole-v1"),
         "randomized": Recipe(
@@ -133,8 +165,8 @@ def recipes(randomize: str) -> dict[str, Recipe]:
         ),
         "hold": Recipe(
             "hold",
-            HOLD_RANDOMIZE,
-            description=f"trained to hold: `{HOLD_RANDOMIZE}`, budget {HOLD_EPISODES}",
+            hold_randomize,
+            description=f"trained to hold: `{hold_randomize}`, budget {HOLD_EPISODES}",
             episodes=HOLD_EPISODES,
         ),
         "hold_warm": Recipe(
@@ -189,12 +221,14 @@ def train(
     test_episodes: int | None = None,
     init_theta=None,
 ):
-    """One in-process run of the recipe (TrainConfig defaults; `episodes`, `test_episodes` if
-    given; every chain at `init_theta` if given, a warm start): the ChainSet, trained and
-    tested.  On the rig (recipe.plant "rig") the runs are the rig's model in lockstep, so a
-    step is 0.02 s of rig time."""
+    """One in-process run of the recipe (TrainConfig defaults but the recipe's sampler_params;
+    `episodes`, `test_episodes` if given; every chain at `init_theta` if given, a warm start):
+    the ChainSet, trained and tested.  On the rig (recipe.plant "rig") the runs are the rig's
+    model in lockstep, so a step is 0.02 s of rig time."""
     changes = {"episodes": episodes, "test_episodes": test_episodes}
-    config = TrainConfig(**{k: v for k, v in changes.items() if v is not None})
+    config = TrainConfig.from_flat(
+        {**dict(recipe.sampler_params), **{k: v for k, v in changes.items() if v is not None}}
+    )
     randomization = parse_randomize(recipe.randomize)
     if recipe.plant == "rig":
         envs = RigLockstepBatch(BATCH, RIGS["rig"])
@@ -500,6 +534,9 @@ def recipe_lines(doc: dict) -> list[str]:
             if recipe["plant"] == "gym"
             else "`make train PLANT=emulator INIT=<that run>`"
         )
+        if recipe.get("sampler_params"):
+            pairs = " ".join(f"{k}:={v}" for k, v in recipe["sampler_params"])
+            train = f'{train[:-1]} SAMPLER_PARAMS="{pairs}"`'
         kind = "simulated plant time" if recipe["plant"] == "gym" else "rig time"
         fleet = s.get("fleet")
         fleet_text = (
@@ -556,6 +593,11 @@ def mtbf_text(s: dict, rig: str) -> str:
     return f"> {s[f'{rig}_hold_plant_time_s'] / 3600:.1f} h"
 
 
+def _but(params) -> str:
+    """' but `a:=1`, `b:=x`' for the study's sampler parameters, '' without any."""
+    return " but " + ", ".join(f"`{k}:={v}`" for k, v in params) if params else ""
+
+
 def render(doc: dict, image: str | None) -> str:
     meta, summary = doc["meta"], doc["summary"]
     n = meta["seeds"]
@@ -567,7 +609,8 @@ def render(doc: dict, image: str | None) -> str:
         "that wrote this page ([rig.json](rig.json)).",
         "",
         f"Seeds {meta['first_seed']}..{meta['first_seed'] + n - 1}, in-process, "
-        f"`TrainConfig` defaults (budget {meta['episodes']} plant episodes). Each seed's "
+        f"`TrainConfig` defaults{_but(meta.get('sampler_params'))} (budget {meta['episodes']} "
+        "plant episodes). Each seed's "
         f"returned controller is evaluated on the gym test (CartPole-v1, the first "
         f"{meta['gym_episodes']} test seeds), on the default rig and on the second rig "
         f"({meta['rig_episodes']} episodes "
@@ -793,6 +836,14 @@ def main(argv=None) -> int:
         "--recipes", nargs="+", default=["gym", "randomized", "rig", "warm", "hold", "hold_warm"]
     )
     ap.add_argument("--randomize", default="rig", help="the randomized row's spec")
+    ap.add_argument("--hold-randomize", default=HOLD_RANDOMIZE, help="the hold row's spec")
+    ap.add_argument(
+        "--sampler-param",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="a sampler parameter of every recipe's training (make train SAMPLER_PARAMS=)",
+    )
     ap.add_argument(
         "--episodes",
         type=int,
@@ -844,9 +895,14 @@ def main(argv=None) -> int:
         return 0
     try:
         parse_randomize(args.randomize)
+        parse_randomize(args.hold_randomize)
+        params = sampler_params(args.sampler_param)
     except ValueError as exc:
         ap.error(str(exc))
-    table = recipes(args.randomize)
+    table = {
+        name: replace(recipe, sampler_params=params)
+        for name, recipe in recipes(args.randomize, args.hold_randomize).items()
+    }
     table["randomized"] = replace(table["randomized"], train_episode_steps=args.train_episode_steps)
     unknown = [r for r in args.recipes if r not in table]
     if unknown:
@@ -913,6 +969,7 @@ def main(argv=None) -> int:
             "first_seed": args.first_seed,
             "episodes": args.episodes or TrainConfig().episodes,
             "randomize": args.randomize,
+            "sampler_params": params,
             "train_episode_steps": args.train_episode_steps,
             "rig_episodes": args.rig_episodes,
             "gym_episodes": args.gym_episodes,

@@ -62,6 +62,70 @@ def test_a_rows_training_is_train_inprocess(spec):
     assert ours.final_eval["returns"] == core.final_eval["returns"]
 
 
+def test_a_sampler_parameter_reaches_a_rows_training_as_train_inprocess_takes_it():
+    params = rig_study.sampler_params(["proposal_std:=0.35", "independence_prob:=0"])
+    assert params == (("proposal_std", 0.35), ("independence_prob", 0))
+    recipe = rig_study.Recipe("r", "rig", sampler_params=params)
+    ours = rig_study.train(recipe, 3, 12, test_episodes=5)
+    core = train_inprocess(
+        "CartPole-v1",
+        3,
+        TrainConfig.from_flat({**dict(params), "episodes": 12, "test_episodes": 5}),
+        randomization=parse_randomize("rig"),
+    )
+    plain = rig_study.train(rig_study.Recipe("r", "rig"), 3, 12, test_episodes=5)
+    rows = [(r.seed, r.episode_return) for r in ours.rows]
+    assert rows == [(r.seed, r.episode_return) for r in core.rows]
+    assert rows != [(r.seed, r.episode_return) for r in plain.rows]  # the parameter acts
+
+
+@pytest.mark.parametrize(
+    "item, says",
+    [
+        ("proposal_sdt:=0.3", "'proposal_sdt:=0.3' is not NAME:=VALUE with a sampler parameter"),
+        ("proposal_std=0.3", "'proposal_std=0.3' is not NAME:=VALUE"),
+        ("episodes:=8", "the budget and the test: --episodes, --test-episodes"),
+        ("proposal_std:=-1", "proposal_std"),
+    ],
+)
+def test_a_bad_sampler_parameter_is_refused_in_one_line(item, says, capsys, tmp_path):
+    with pytest.raises(SystemExit) as stop:
+        rig_study.main(["--out", str(tmp_path), "--sampler-param", item])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and says in err and "Traceback" not in err
+    assert not (tmp_path / "rig.json").exists()
+
+
+def test_a_lever_row_on_its_own_spec_and_parameters(tmp_path):
+    args = ["--out", str(tmp_path), "--seeds", "1", "--first-seed", "100", "--episodes", "6"]
+    args += ["--recipes", "hold", "--hold-randomize", "rig_hold:angle_penalty=0"]
+    args += ["--sampler-param", "proposal_std:=0.35", "--rig-episodes", "2"]
+    args += ["--hold-episodes", "1", "--hold-s", "0.2", "--fleet-episodes", "0"]
+    args += ["--gym-episodes", "2", "--test-episodes", "2", "--chip-seeds", ""]
+    args += ["--substep-episodes", "0", "--jobs", "1"]
+    assert rig_study.main(args) == 0
+    doc = json.loads((tmp_path / "rig.json").read_text())
+    md = (tmp_path / "rig.md").read_text()
+    recipe = doc["recipes"]["hold"]
+    assert recipe["randomize"] == "rig_hold:angle_penalty=0"
+    assert recipe["sampler_params"] == [["proposal_std", 0.35]]
+    assert "`TrainConfig` defaults but `proposal_std:=0.35`" in md
+    assert (
+        "make train RANDOMIZE=rig_hold:angle_penalty=0 EPISODES=1600 "
+        'SAMPLER_PARAMS="proposal_std:=0.35"' in md
+    )
+    (row,) = doc["rows"]
+    again = rig_study.train(
+        rig_study.Recipe("hold", recipe["randomize"], sampler_params=(("proposal_std", 0.35),)),
+        100,
+        6,
+        test_episodes=2,
+    )
+    assert list(again.chosen_best()[1]) == row["theta"]
+    assert rig_study.main(["--out", str(tmp_path), "--render-only"]) == 0
+    assert (tmp_path / "rig.md").read_text() == md
+
+
 def test_rig_study_end_to_end_on_a_tiny_budget(tmp_path):
     args = ["--out", str(tmp_path), "--seeds", "2", "--first-seed", "5", "--episodes", "6"]
     args += ["--rig-episodes", "3", "--hold-episodes", "2", "--hold-s", "1.6"]

@@ -86,7 +86,9 @@ def train_inprocess(
 
 
 # -- command line: the same run folder as the ROS graph writes ------------------------------
-def _value(text: str):
+def param_value(text: str):
+    """The value of a NAME:=VALUE text as ROS reads it: [a, b] a list of strings, then an int,
+    a float, true / false, else the text."""
     if text.startswith("[") and text.endswith("]"):  # a list of strings, as ROS reads [a, b]
         return [item.strip() for item in text[1:-1].split(",") if item.strip()]
     for cast in (int, float):
@@ -158,7 +160,7 @@ def main(argv=None) -> int:
                 file=sys.stderr,
             )
             return 2
-        params[name] = _value(value)
+        params[name] = param_value(value)
     architecture_values = {name: params.pop(name) for name in network}
     try:
         architecture = from_flat(Architecture, architecture_values)
