@@ -148,7 +148,9 @@ def sampler_params(items) -> tuple:
     return tuple(params.items())
 
 
-def recipes(randomize: str, hold_randomize: str = HOLD_RANDOMIZE) -> dict[str, Recipe]:
+def recipes(
+    randomize: str, hold_randomize: str = HOLD_RANDOMIZE, hold_episodes: int = HOLD_EPISODES
+) -> dict[str, Recipe]:
     return {
         "gym": Recipe("gym", "", description="trained on Gymnasium CartPole-v1"),
         "randomized": Recipe(
@@ -166,8 +168,8 @@ def recipes(randomize: str, hold_randomize: str = HOLD_RANDOMIZE) -> dict[str, R
         "hold": Recipe(
             "hold",
             hold_randomize,
-            description=f"trained to hold: `{hold_randomize}`, budget {HOLD_EPISODES}",
-            episodes=HOLD_EPISODES,
+            description=f"trained to hold: `{hold_randomize}`, budget {hold_episodes}",
+            episodes=hold_episodes,
         ),
         "hold_warm": Recipe(
             "hold_warm",
@@ -901,7 +903,9 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     table = {
         name: replace(recipe, sampler_params=params)
-        for name, recipe in recipes(args.randomize, args.hold_randomize).items()
+        for name, recipe in recipes(
+            args.randomize, args.hold_randomize, args.episodes or HOLD_EPISODES
+        ).items()
     }
     table["randomized"] = replace(table["randomized"], train_episode_steps=args.train_episode_steps)
     unknown = [r for r in args.recipes if r not in table]

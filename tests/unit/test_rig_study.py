@@ -109,9 +109,10 @@ def test_a_lever_row_on_its_own_spec_and_parameters(tmp_path):
     recipe = doc["recipes"]["hold"]
     assert recipe["randomize"] == "rig_hold:angle_penalty=0"
     assert recipe["sampler_params"] == [["proposal_std", 0.35]]
+    assert recipe["episodes"] == 6 and recipe["description"].endswith("budget 6")  # --episodes
     assert "`TrainConfig` defaults but `proposal_std:=0.35`" in md
     assert (
-        "make train RANDOMIZE=rig_hold:angle_penalty=0 EPISODES=1600 "
+        "make train RANDOMIZE=rig_hold:angle_penalty=0 EPISODES=6 "
         'SAMPLER_PARAMS="proposal_std:=0.35"' in md
     )
     (row,) = doc["rows"]
