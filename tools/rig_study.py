@@ -36,14 +36,9 @@ neither saw).  Writes <out>/rig.md (generated), <out>/rig.json and <out>/img/rig
         [--chip-seeds 0,1,2] [--recipes gym randomized]
         [--hold-randomize rig_hold] [--sampler-param NAME:=VALUE ...]
 
-A lever is measured as the hold row was chosen, on tuning seeds (100 and up, never the study's
-0..9) and into a folder of its own, e.g. a smaller random-walk step:
-
-    .venv/bin/python tools/rig_study.py --out runs/lever --first-seed 100 --seeds 24 \
-        --recipes hold --chip-seeds '' --substep-episodes 0 --sampler-param proposal_std:=0.35
-
---sampler-param takes the names and values of `make train SAMPLER_PARAMS=` and applies to
-every recipe's training (not to the chip row's, tools/mismatch_experiment.py's own).
+--hold-randomize and --sampler-param (the names and values of `make train SAMPLER_PARAMS=`,
+for every recipe's training but not the chip row's, tools/mismatch_experiment.py's own) measure
+a lever on tuning seeds: docs/randomization.md has the command.
 """
 
 from __future__ import annotations
@@ -532,13 +527,14 @@ def recipe_lines(doc: dict) -> list[str]:
             continue
         recipe = doc["recipes"][name]
         train = (
-            f"`make train RANDOMIZE={recipe['randomize']} EPISODES={recipe['episodes']}`"
+            f"make train RANDOMIZE={recipe['randomize']} EPISODES={recipe['episodes']}"
             if recipe["plant"] == "gym"
-            else "`make train PLANT=emulator INIT=<that run>`"
+            else "make train PLANT=emulator INIT=<that run>"
         )
         if recipe.get("sampler_params"):
             pairs = " ".join(f"{k}:={v}" for k, v in recipe["sampler_params"])
-            train = f'{train[:-1]} SAMPLER_PARAMS="{pairs}"`'
+            train += f' SAMPLER_PARAMS="{pairs}"'
+        train = f"`{train}`"
         kind = "simulated plant time" if recipe["plant"] == "gym" else "rig time"
         fleet = s.get("fleet")
         fleet_text = (
