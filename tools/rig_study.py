@@ -74,6 +74,7 @@ from snn_mh_core.evaluator import BatchEvaluator  # noqa: E402
 from snn_mh_core.hold import duration, episode_ends, hold_figure, hold_steps_of  # noqa: E402
 from snn_mh_core.inprocess import param_value  # noqa: E402
 from snn_mh_core.lif import DeviceModel, LifShape, pack, sigmoid  # noqa: E402
+from snn_mh_core.mh import BlockScales  # noqa: E402
 from snn_mh_core.randomization import (  # noqa: E402
     RandomizedCartPoleBatch,
     parse_randomize,
@@ -100,9 +101,14 @@ RIG_2 = RigConfig(
 )
 RIGS = {"rig": RigConfig(), "rig_2": RIG_2}
 # The recipe that holds (issue #33), chosen on tuning seeds 100+ (docs/randomization.md):
-# episodes start across the recoverable region, with four times the default budget.
+# episodes start across the recoverable region, with four times the default budget, and the
+# chain searches the weights of the velocity readings (ẋ, θ̇: finite differences, noise / T)
+# at HOLD_VELOCITY_FACTOR times the scale of the positions' (x, θ), in its prior and its step.
 HOLD_RANDOMIZE = "rig_hold"
 HOLD_EPISODES = 1600
+HOLD_VELOCITY_FACTOR = 0.3
+_PER_INPUT = f"W_in=1/{HOLD_VELOCITY_FACTOR}/1/{HOLD_VELOCITY_FACTOR}"  # CartPole: x ẋ θ θ̇
+HOLD_SAMPLER_PARAMS = (("prior_scales", [_PER_INPUT]), ("proposal_scales", [_PER_INPUT]))
 # The issue's hand-written rule (#33): push right when 0.1 x + 0.5 ẋ + 3 θ + θ̇ > 0 on the
 # readings.  Nobody trains it; held on the same rigs and episodes as the trained controllers,
 # it shows what the hold and fleet figures are for a rule this network can express.
@@ -163,8 +169,10 @@ def recipes(
         "hold": Recipe(
             "hold",
             hold_randomize,
-            description=f"trained to hold: `{hold_randomize}`, budget {hold_episodes}",
+            description=f"trained to hold: `{hold_randomize}`, velocity inputs' scale "
+            f"{HOLD_VELOCITY_FACTOR}, budget {hold_episodes}",
             episodes=hold_episodes,
+            sampler_params=HOLD_SAMPLER_PARAMS,
         ),
         "hold_warm": Recipe(
             "hold_warm",
@@ -243,7 +251,13 @@ def train(
         theta = tuple(float(v) for v in init_theta)
         init = WarmStart(f"{recipe.init_from} seed {seed}", theta, None, None, None, {})
     chains = ChainSet(
-        config, evaluator.shape.n_params, seed, threshold, info["return_bounds"], init=init
+        config,
+        evaluator.shape.n_params,
+        seed,
+        threshold,
+        info["return_bounds"],
+        init=init,
+        scales=BlockScales.of(config.mh, evaluator.shape.layout()),
     )
     while not chains.done:
         evaluator.run(
@@ -532,7 +546,7 @@ def recipe_lines(doc: dict) -> list[str]:
             else "make train PLANT=emulator INIT=<that run>"
         )
         if recipe.get("sampler_params"):
-            pairs = " ".join(f"{k}:={v}" for k, v in recipe["sampler_params"])
+            pairs = " ".join(f"{k}:={param_text(v)}" for k, v in recipe["sampler_params"])
             train += f' SAMPLER_PARAMS="{pairs}"'
         train = f"`{train}`"
         kind = "simulated plant time" if recipe["plant"] == "gym" else "rig time"
@@ -591,9 +605,17 @@ def mtbf_text(s: dict, rig: str) -> str:
     return f"> {s[f'{rig}_hold_plant_time_s'] / 3600:.1f} h"
 
 
+def param_text(value) -> str:
+    """A sampler parameter's value as make train SAMPLER_PARAMS= takes it (param_value's
+    inverse): [a,b] for a list, true / false, else the number or text."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(str(v) for v in value) + "]"
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def _but(params) -> str:
     """' but `a:=1`, `b:=x`' for the study's sampler parameters, '' without any."""
-    return " but " + ", ".join(f"`{k}:={v}`" for k, v in params) if params else ""
+    return " but " + ", ".join(f"`{k}:={param_text(v)}`" for k, v in params) if params else ""
 
 
 def render(doc: dict, image: str | None) -> str:
@@ -897,8 +919,10 @@ def main(argv=None) -> int:
         params = sampler_params(args.sampler_param)
     except ValueError as exc:
         ap.error(str(exc))
-    table = {
-        name: replace(recipe, sampler_params=params)
+    table = {  # the options' parameters on top of the recipe's own (the same name: theirs)
+        name: replace(
+            recipe, sampler_params=tuple({**dict(recipe.sampler_params), **dict(params)}.items())
+        )
         for name, recipe in recipes(
             args.randomize, args.hold_randomize, args.episodes or HOLD_EPISODES
         ).items()

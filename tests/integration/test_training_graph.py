@@ -248,8 +248,8 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
 ):
     """hidden_neurons:=4 (snn_policy's parameter; and hidden_skip:=true, its skip path) on a
     non-ideal chip, 16 episodes per state message, a per-block step and prior (the sampler's
-    proposal_scales, prior_scales; W_skip's too): the graph's chain, best_params.json and
-    test are the in-process ones."""
+    proposal_scales, prior_scales; W_skip's too, and W_in's per input): the graph's chain,
+    best_params.json and test are the in-process ones."""
     from snn_mh_core.lif import DeviceModel
 
     chip = ("weight_bits:=6", "mismatch_std:=0.1", "membrane_noise_std:=0.05", "device_seed:=2")
@@ -265,7 +265,7 @@ def test_a_hidden_layer_on_an_emulated_chip_is_the_same_chain_over_ros_and_in_pr
         40,
         "test_episodes:=8",
         f"proposal_scales:=[{steps}]",
-        "prior_scales:=[W_out=2.0]",
+        "prior_scales:=[W_out=2.0, W_in=1/0.5/1/0.5]",  # W_in: a factor per input
         batch=16,
         extra=extra,
     )

@@ -236,6 +236,57 @@ def test_block_scales_resolve_over_the_layout_and_refuse_what_it_lacks():
     assert parse_block_scales(["a=1.5"]) == {"a": 1.5}
 
 
+def test_column_factors_broadcast_over_a_blocks_rows_and_must_fit_its_columns():
+    from snn_mh_core.mh import BlockScales, parse_block_scales
+
+    layout = {  # a network's W_in (2 outputs x 4 inputs, row-major as theta) and mu
+        "n_params": 10,
+        "blocks": [
+            {"name": "W_in", "offset": 0, "size": 8, "shape": [2, 4]},
+            {"name": "mu", "offset": 8, "size": 2, "shape": [2]},
+        ],
+    }
+    s = BlockScales.of(
+        MHConfig(prior_scales=["W_in=1/0.5/1/0.25"], proposal_scales=["mu=3"]), layout
+    )
+    np.testing.assert_array_equal(s.prior, [1, 0.5, 1, 0.25, 1, 0.5, 1, 0.25, 1, 1])
+    np.testing.assert_array_equal(s.proposal, [1] * 8 + [3, 3])
+    with pytest.raises(ValueError, match=r"gives W_in 3 factors; the block's shape \[2, 4\] has 4"):
+        BlockScales.of(MHConfig(prior_scales=["W_in=1/2/3"]), layout)
+    for bad in (["W_in=1/0"], ["W_in=1//2"], ["W_in=1/x"], ["W_in=/1"]):
+        with pytest.raises(ValueError, match="prior_scales must be a list of BLOCK=FACTOR"):
+            MHConfig(prior_scales=bad)
+    assert parse_block_scales(["a=1/0.5"]) == {"a": (1.0, 0.5)}
+
+
+def test_input_column_factors_train_as_if_those_inputs_came_in_at_that_gain():
+    """W_in=1/0.5/1/0.5 on the prior and the step is the chain of input_scale (s, s/2, s, s/2)
+    (factors of 2: bit for bit), its theta the other's with those columns halved."""
+    from snn_mh_core.config import TrainConfig
+    from snn_mh_core.inprocess import train_inprocess
+    from snn_mh_core.randomization import parse_randomize
+    from snn_mh_core.task_defaults import input_scale_for
+
+    half = ["W_in=1/0.5/1/0.5"]
+    budget = {"episodes": 24, "test_episodes": 4}
+    cfg = TrainConfig.from_flat({**budget, "prior_scales": half, "proposal_scales": half})
+    rig = parse_randomize("rig")
+    ours = train_inprocess("CartPole-v1", 5, cfg, randomization=rig)
+    s = input_scale_for("CartPole-v1")
+    gain = train_inprocess(
+        "CartPole-v1",
+        5,
+        TrainConfig.from_flat(budget),
+        input_scale=(s, s / 2, s, s / 2),
+        randomization=rig,
+    )
+    returns = [r.episode_return for r in ours.rows]
+    assert returns == [r.episode_return for r in gain.rows] and len(set(returns)) > 1
+    theirs = np.array(gain.chosen_best()[1])
+    theirs[:8] *= np.tile([1, 0.5, 1, 0.5], 2)
+    assert np.array(ours.chosen_best()[1]).tobytes() == theirs.tobytes()
+
+
 def test_block_scales_scale_the_step_the_prior_and_w0_and_nothing_else():
     from snn_mh_core.mh import BlockScales
 

@@ -103,15 +103,17 @@ def test_an_auto_is_spelled_one_way_per_kind_and_old_spellings_map_to_it():
 def test_the_readme_and_deploy_md_recommend_the_rig_studys_hold_recipe():
     """The recipe README's "From simulator to rig" and docs/deploy.md's "Which controller"
     recommend is the one whose figures docs/rig.md has (tools/rig_study.py's `hold` row: its
-    profile and budget), and both send the reader to rig.md for the figures."""
+    profile, budget and sampler parameters), and send the reader to rig.md for the figures."""
     import rig_study
 
     recipe = f"make train RANDOMIZE={rig_study.HOLD_RANDOMIZE} EPISODES={rig_study.HOLD_EPISODES}"
+    pairs = " ".join(f"{k}:={rig_study.param_text(v)}" for k, v in rig_study.HOLD_SAMPLER_PARAMS)
     for doc, heading, link in (
         ("README.md", "## From simulator to rig", "(docs/rig.md)"),
         ("docs/deploy.md", "**Which controller.**", "(rig.md)"),
+        ("docs/randomization.md", "**The recipe's chain", "(rig.md)"),
     ):
         text = (REPO / doc).read_text()
         section = text.split(heading, 1)[1].split("\n## ", 1)[0].split("\n### ", 1)[0]
         flat = " ".join(section.replace("`", "").split())
-        assert recipe in flat and link in section, doc
+        assert recipe in flat and f'SAMPLER_PARAMS="{pairs}"' in flat and link in section, doc

@@ -62,9 +62,19 @@ def test_a_rows_training_is_train_inprocess(spec):
     assert ours.final_eval["returns"] == core.final_eval["returns"]
 
 
-def test_a_sampler_parameter_reaches_a_rows_training_as_train_inprocess_takes_it():
-    params = rig_study.sampler_params(["proposal_std:=0.35", "independence_prob:=0"])
-    assert params == (("proposal_std", 0.35), ("independence_prob", 0))
+@pytest.mark.parametrize(
+    "items, values",
+    [
+        (["proposal_std:=0.35", "independence_prob:=0"], [0.35, 0]),
+        (  # the per-block factors reach the chain too (rig_study builds its own ChainSet)
+            ["prior_scales:=[W_in=1/0.5/1/0.5]", "proposal_scales:=[mu=0.5]"],
+            [["W_in=1/0.5/1/0.5"], ["mu=0.5"]],
+        ),
+    ],
+)
+def test_a_sampler_parameter_reaches_a_rows_training_as_train_inprocess_takes_it(items, values):
+    params = rig_study.sampler_params(items)
+    assert [v for _, v in params] == values
     recipe = rig_study.Recipe("r", "rig", sampler_params=params)
     ours = rig_study.train(recipe, 3, 12, test_episodes=5)
     core = train_inprocess(
@@ -100,6 +110,7 @@ def test_a_lever_row_on_its_own_spec_and_parameters(tmp_path):
     args = ["--out", str(tmp_path), "--seeds", "1", "--first-seed", "100", "--episodes", "6"]
     args += ["--recipes", "hold", "--hold-randomize", "rig_hold:angle_penalty=0"]
     args += ["--sampler-param", "proposal_std:=0.35", "--rig-episodes", "2"]
+    args += ["--sampler-param", "proposal_scales:=[W_in=2]"]  # replaces the recipe's own
     args += ["--hold-episodes", "1", "--hold-s", "0.2", "--fleet-episodes", "0"]
     args += ["--gym-episodes", "2", "--test-episodes", "2", "--chip-seeds", ""]
     args += ["--substep-episodes", "0", "--jobs", "1"]
@@ -108,16 +119,18 @@ def test_a_lever_row_on_its_own_spec_and_parameters(tmp_path):
     md = (tmp_path / "rig.md").read_text()
     recipe = doc["recipes"]["hold"]
     assert recipe["randomize"] == "rig_hold:angle_penalty=0"
-    assert recipe["sampler_params"] == [["proposal_std", 0.35]]
+    half = "W_in=1/0.3/1/0.3"  # the recipe's velocity inputs (rig_study.HOLD_SAMPLER_PARAMS)
+    params = [["prior_scales", [half]], ["proposal_scales", ["W_in=2"]], ["proposal_std", 0.35]]
+    assert recipe["sampler_params"] == params
     assert recipe["episodes"] == 6 and recipe["description"].endswith("budget 6")  # --episodes
-    assert "`TrainConfig` defaults but `proposal_std:=0.35`" in md
+    assert "`TrainConfig` defaults but `proposal_std:=0.35`, `proposal_scales:=[W_in=2]`" in md
     assert (
-        "make train RANDOMIZE=rig_hold:angle_penalty=0 EPISODES=6 "
-        'SAMPLER_PARAMS="proposal_std:=0.35"' in md
+        "make train RANDOMIZE=rig_hold:angle_penalty=0 EPISODES=6 SAMPLER_PARAMS="
+        f'"prior_scales:=[{half}] proposal_scales:=[W_in=2] proposal_std:=0.35"' in md
     )
     (row,) = doc["rows"]
     again = rig_study.train(
-        rig_study.Recipe("hold", recipe["randomize"], sampler_params=(("proposal_std", 0.35),)),
+        rig_study.Recipe("hold", recipe["randomize"], sampler_params=tuple(map(tuple, params))),
         100,
         6,
         test_episodes=2,

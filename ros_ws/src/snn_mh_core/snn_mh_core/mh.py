@@ -54,7 +54,9 @@ Proposal options (all off by default, which is the proposal above):
 
 Per-block scales (`prior_scales`, `proposal_scales`, both empty by default): entries
 "BLOCK=FACTOR" naming blocks of the policy's layout (policy/layout `blocks`; e.g. a hidden
-layer's W_in and W_out).  Coordinate i of a named block has the prior std prior_std * f_i
+layer's W_in and W_out), or "BLOCK=F1/F2/.../Fk" with one factor per column of the block (its
+last axis, broadcast over the rows: for W_in, one per input, as if that input's reading came
+in at F_j times its gain).  Coordinate i of a named block has the prior std prior_std * f_i
 (the prior, its independence draws and W_0) and the random-walk step s_n * g_i (RAM: S_0 =
 proposal_std diag(g)); every other coordinate has f_i = g_i = 1, the chain above to the bit.
 BlockScales.of(config, layout) resolves them; the chain only sees the two vectors.
@@ -79,18 +81,23 @@ from snn_mh_core.params import in_range, one_of, param, positive_finite, validat
 ACCEPTANCE_RULES = ("tempered", "shifted")
 
 
-def parse_block_scales(entries) -> dict[str, float]:
-    """["BLOCK=FACTOR", ...] -> {block: factor}; ValueError naming a bad entry."""
-    out: dict[str, float] = {}
+BLOCK_SCALE = "BLOCK=FACTOR (or F1/F2/..., one per column; 0 < F < inf)"
+
+
+def parse_block_scales(entries) -> dict[str, float | tuple[float, ...]]:
+    """["BLOCK=FACTOR", ...] -> {block: factor}; FACTOR is one number for the whole block or
+    F1/F2/.../Fk, one per column of the block (its last axis: for W_in, one per input);
+    ValueError naming a bad entry."""
+    out: dict[str, float | tuple[float, ...]] = {}
     for entry in entries:
         name, sep, factor = str(entry).partition("=")
         try:
-            value = float(factor)
+            values = tuple(float(f) for f in factor.split("/"))
         except ValueError:
-            value = math.nan
-        if not sep or not name or not (0.0 < value < math.inf) or name in out:
-            raise ValueError(f"{entry!r} is not BLOCK=FACTOR with a new block and 0 < FACTOR < inf")
-        out[name] = value
+            values = (math.nan,)
+        if not sep or not name or name in out or not all(0.0 < v < math.inf for v in values):
+            raise ValueError(f"{entry!r} is not {BLOCK_SCALE} with a new block")
+        out[name] = values[0] if len(values) == 1 else values
     return out
 
 
@@ -102,7 +109,7 @@ def _block_scales_rule():
             return False
         return True
 
-    return check, "a list of BLOCK=FACTOR (a layout block, 0 < FACTOR < inf, each block once)"
+    return check, f"a list of {BLOCK_SCALE}, each layout block once"
 
 
 BEST_RULES = ("sample_mean", "proposal_return")
@@ -157,13 +164,15 @@ class MHConfig:
     prior_scales: tuple = param(
         (),
         "per-block prior: BLOCK=FACTOR multiplies prior_std for that block of the policy's "
-        "layout (its independence draws and W_0 too); other blocks 1",
+        "layout (its independence draws and W_0 too), BLOCK=F1/F2/... per column (for W_in, "
+        "per input); other blocks 1",
         _block_scales_rule(),
     )
     proposal_scales: tuple = param(
         (),
         "per-block random-walk step: BLOCK=FACTOR multiplies proposal_std (the adapted scale) "
-        "for that block of the policy's layout; other blocks 1",
+        "for that block of the policy's layout, BLOCK=F1/F2/... per column (for W_in, per "
+        "input); other blocks 1",
         _block_scales_rule(),
     )
 
@@ -201,7 +210,16 @@ class BlockScales:
             vector = np.ones(int(layout["n_params"]))
             for name, factor in named.items():
                 b = blocks[name]
-                vector[b["offset"] : b["offset"] + b["size"]] = factor
+                shape = tuple(b.get("shape", (b["size"],)))
+                if isinstance(factor, tuple) and len(factor) != shape[-1]:
+                    raise ValueError(
+                        f"{kind} gives {name} {len(factor)} factors; the block's shape "
+                        f"{list(shape)} has {shape[-1]} columns"
+                    )
+                # one per column: broadcast over the rows as numpy does (row-major, as theta)
+                vector[b["offset"] : b["offset"] + b["size"]] = np.broadcast_to(
+                    factor, shape
+                ).ravel()
             out[kind] = vector
         return cls(out["prior_scales"], out["proposal_scales"])
 
