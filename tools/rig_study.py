@@ -546,8 +546,7 @@ def recipe_lines(doc: dict) -> list[str]:
             else "make train PLANT=emulator INIT=<that run>"
         )
         if recipe.get("sampler_params"):
-            pairs = " ".join(f"{k}:={param_text(v)}" for k, v in recipe["sampler_params"])
-            train += f' SAMPLER_PARAMS="{pairs}"'
+            train += f' SAMPLER_PARAMS="{sampler_params_text(recipe["sampler_params"])}"'
         train = f"`{train}`"
         kind = "simulated plant time" if recipe["plant"] == "gym" else "rig time"
         fleet = s.get("fleet")
@@ -611,6 +610,11 @@ def param_text(value) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ",".join(str(v) for v in value) + "]"
     return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def sampler_params_text(params) -> str:
+    """((name, value), ...) as the words of make train SAMPLER_PARAMS="...": 'a:=1 b:=[x]'."""
+    return " ".join(f"{k}:={param_text(v)}" for k, v in params)
 
 
 def _but(params) -> str:

@@ -16,7 +16,10 @@ from snn_mh_core.mh import BlockScales, MHConfig
 
 LAYOUT = {
     "n_params": 3,
-    "blocks": [{"name": "a", "offset": 0, "size": 2}, {"name": "b", "offset": 2, "size": 1}],
+    "blocks": [
+        {"name": "a", "offset": 0, "size": 2, "shape": [2]},
+        {"name": "b", "offset": 2, "size": 1, "shape": [1]},
+    ],
 }
 
 

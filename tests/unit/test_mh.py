@@ -211,9 +211,9 @@ def test_ram_adapts_a_cholesky_factor_along_the_proposed_directions():
 LAYOUT = {  # three blocks of 2, 3 and 1 values
     "n_params": 6,
     "blocks": [
-        {"name": "W_in", "offset": 0, "size": 2},
-        {"name": "W_out", "offset": 2, "size": 3},
-        {"name": "mu", "offset": 5, "size": 1},
+        {"name": "W_in", "offset": 0, "size": 2, "shape": [2]},
+        {"name": "W_out", "offset": 2, "size": 3, "shape": [3]},
+        {"name": "mu", "offset": 5, "size": 1, "shape": [1]},
     ],
 }
 

@@ -107,7 +107,7 @@ def test_the_readme_and_deploy_md_recommend_the_rig_studys_hold_recipe():
     import rig_study
 
     recipe = f"make train RANDOMIZE={rig_study.HOLD_RANDOMIZE} EPISODES={rig_study.HOLD_EPISODES}"
-    pairs = " ".join(f"{k}:={rig_study.param_text(v)}" for k, v in rig_study.HOLD_SAMPLER_PARAMS)
+    pairs = rig_study.sampler_params_text(rig_study.HOLD_SAMPLER_PARAMS)
     for doc, heading, link in (
         ("README.md", "## From simulator to rig", "(docs/rig.md)"),
         ("docs/deploy.md", "**Which controller.**", "(rig.md)"),

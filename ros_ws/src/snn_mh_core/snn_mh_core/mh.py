@@ -210,7 +210,7 @@ class BlockScales:
             vector = np.ones(int(layout["n_params"]))
             for name, factor in named.items():
                 b = blocks[name]
-                shape = tuple(b.get("shape", (b["size"],)))
+                shape = tuple(b["shape"])  # a layout block's shape: contract rule of policy/layout
                 if isinstance(factor, tuple) and len(factor) != shape[-1]:
                     raise ValueError(
                         f"{kind} gives {name} {len(factor)} factors; the block's shape "
